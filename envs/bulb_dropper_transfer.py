@@ -292,7 +292,9 @@ class BulbDropperTransfer(Env):
         g = self.geometry(d, info)
         dq = d.qpos[self.dropper_q:self.dropper_q + 7]
         vol = jnp.stack([info["v_src"], info["v_drop"], info["v_tgt"], info["v_spill"]])
-        return jnp.concatenate([dq, g["tip"], g["floor"], g["rim"] - g["tip"], g["surface"][None],
+        # TCP-relative positions of the dropper, the source well and the target neck.
+        return jnp.concatenate([dq, g["tip"], g["floor"], dq[:3] - g["tcp"], g["floor"] - g["tcp"],
+                                g["rim"] - g["tcp"], g["rim"] - g["tip"], g["surface"][None],
                                 g["compression"][None], vol, g["held"][None].astype(jnp.float32),
                                 info["phase"][None].astype(jnp.float32)])
 

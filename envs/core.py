@@ -49,6 +49,9 @@ from robots.pgi import STROKE
 from robots.scene import MountedArm, Scene
 
 CONTROL_HZ = 15.0
+# The scripted experts' largest rotation per control step (rad) when they bring the tool back to
+# its home orientation: three executed steps match the 0.04 rad a decision they used to command.
+ROT_STEP = 0.013
 
 # Collision bits used by the task files (robots/_xml.py: robot geoms contype 2,
 # conaffinity 1, so they touch every geom whose contype has bit 1).
@@ -582,8 +585,14 @@ class Env:
         return jnp.concatenate(out).astype(jnp.float32)
 
     def privileged_vector(self, d, info):
+        """Each arm's TCP (world) and its commanded end-effector state, then the task's vector.
+
+        The commanded state is what the scripted experts (and an operator) act on besides the
+        geometry: leaving it out would make their behaviour depend on unobserved state.
+        """
         tcp = [self.tcp_world(d, s)[0] for s in self.slots]
-        return jnp.concatenate(tcp + [jnp.ravel(self.privileged(d, info))]).astype(jnp.float32)
+        cmd = [jnp.asarray(info[f"g_{s.arm.prefix}"], jnp.float32) for s in self.slots]
+        return jnp.concatenate(tcp + cmd + [jnp.ravel(self.privileged(d, info))]).astype(jnp.float32)
 
     def _privileged_template(self) -> int:
         st = jax.eval_shape(self.reset, jax.random.key(0))
@@ -595,14 +604,17 @@ class Env:
 
     def arm_deltas(self, d, s: ArmSlot, p, R, goal, vmax, horizon: int, R_home=None):
         """An expert's arm part of a chunk [horizon, 6] in the arm's base frame: translation moving
-        ``p`` towards ``goal`` at most ``vmax`` per step, and in the first step a rotation (at most
-        0.04 rad) from ``R`` back to ``R_home`` (default: the first arm's home tool orientation)."""
+        ``p`` towards ``goal`` at most ``vmax`` per step, and a rotation from ``R`` back to
+        ``R_home`` (default: the first arm's home tool orientation) spread smoothly over the chunk,
+        at most ``ROT_STEP`` rad a step. Every step of the chunk carries its share of the command,
+        as a teleoperator's would: a chunk then looks the same whichever control step it starts
+        at, which a policy that sees no step counter needs."""
         dp_w = expert_path(p, goal, vmax, horizon)
         R_home = jnp.asarray(self._home_tcp[0][1]) if R_home is None else R_home
-        dr_w = so3.log(R_home @ R.T)
-        dr_w = dr_w * jnp.minimum(1.0, 0.04 / jnp.maximum(jnp.linalg.norm(dr_w), 1e-12))
+        # Small-angle path in the log domain: the remaining error shrinks by each step's share.
+        dr_w = expert_path(jnp.zeros(3), so3.log(R_home @ R.T), ROT_STEP, horizon)
         Rb = self.base_frame(d, s)[1]
-        return jnp.concatenate([dp_w @ Rb, jnp.zeros((horizon, 3)).at[0].set(Rb.T @ dr_w)], -1)
+        return jnp.concatenate([dp_w @ Rb, dr_w @ Rb], -1)
 
     # -- rendering (host side) -------------------------------------------------------
     def render(self, data, cameras=None) -> dict:

@@ -157,8 +157,9 @@ class RubberStopperInsertion(Env):
         g = self.geometry(d)
         sq = d.qpos[self.stopper_q:self.stopper_q + 7]
         bq = d.qpos[self.bottle_q:self.bottle_q + 7]
-        return jnp.concatenate([sq, bq, g["rim"] - g["plug"], g["grasp_rel"][2:3],
-                                info["phase"][None].astype(jnp.float32)])
+        # TCP-relative positions of the part and the target: what the grasp and the alignment act on.
+        return jnp.concatenate([sq, bq, g["plug"] - g["tcp"], g["rim"] - g["tcp"], g["rim"] - g["plug"],
+                                g["grasp_rel"][2:3], info["phase"][None].astype(jnp.float32)])
 
     def success(self, d, info):
         g = self.geometry(d)

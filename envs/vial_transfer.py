@@ -285,7 +285,9 @@ class VialTransfer(Env):
         g = self.geometry(d)
         k = info["current"]
         poses = [d.qpos[q:q + 7] for q in self.vial_q] + [d.qpos[self.rack_q:self.rack_q + 7]]
-        return jnp.concatenate(poses + [g["rim"][k] - g["bottom"][k], g["grasp_rel"][k, 2:3],
+        # TCP-relative positions of the current vial and its socket, as the expert acts on them.
+        return jnp.concatenate(poses + [g["bottom"][k] - g["tcp"], g["rim"][k] - g["tcp"],
+                                        g["rim"][k] - g["bottom"][k], g["grasp_rel"][k, 2:3],
                                         jnp.stack([k, info["phase"]]).astype(jnp.float32)])
 
     def _in_slot(self, g):

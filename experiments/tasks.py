@@ -8,7 +8,7 @@ mapped to [-1, 1], in the model's first camera slots; unused slots are masked,
 as pi0.5 masks an absent camera). Its actions live in the normalised space of the Stage-I
 demonstrations: ``to_env`` maps a model chunk to step-wise deltas u_t in env
 units and clips it to [-1, 1] first, so no model output can command more
-than the demonstrations' 1%-99% range; ``to_model`` maps executed (operator)
+than the demonstrations' range plus a 5% margin; ``to_model`` maps executed (operator)
 chunks back for the learner. Everything here is jnp and jittable.
 
 ``stream_env`` is the factory the actor-learner system calls by name
@@ -67,15 +67,19 @@ def instruction_tokens(env) -> int:
 
 
 def model_overrides(env, cfg: ModelConfig | None = None, use_images: bool = False) -> dict:
-    """ModelConfig fields a task fixes: state, privileged and action sizes, and a prompt that fits.
+    """ModelConfig fields a task fixes: state, privileged and action sizes, the critic's and the
+    reference loss's action projections (P_c: the executed steps of a chunk, every dim the
+    platform commands; P_b: the arm dims, the end effector excluded), and a prompt that fits.
 
     Given the preset ``cfg``, its text length grows to the instruction's if that is longer
     (an instruction is never cut: a truncated one is a different task); with ``use_images``
     its camera slots grow to the platform's cameras if it has more (the dual-arm platform's
     three on a two-slot preset).
     """
+    body = tuple(i for sl in env.action_slices() for i in range(sl.start, sl.start + 6))
     out = {"state_dim": int(env.state_size), "privileged_dim": int(env.privileged_size),
-           "action_dim": int(env.action_size)}
+           "action_dim": int(env.action_size), "critic_action_dims": None, "body_action_dims": body,
+           "critic_action_steps": int(env.executed_steps)}
     if cfg is not None and cfg.max_text_tokens < instruction_tokens(env):
         out["max_text_tokens"] = instruction_tokens(env)
     if cfg is not None and use_images and cfg.num_cameras < len(env.scene.cameras):
@@ -86,12 +90,28 @@ def model_overrides(env, cfg: ModelConfig | None = None, use_images: bool = Fals
 # A dimension the demonstrations never vary (a gripper held closed) still gets a finite scale:
 # the operator may command it, and its normalised value must stay bounded.
 MIN_SPAN = 1e-3
+# Actions map the demonstrations' [min, max], widened by this share of the range on each side, to
+# [-1, 1]: the policy can command every action the expert gave (a 1-99% quantile range would cap
+# the fastest moves) and a little more, never far beyond.
+ACTION_MARGIN = 0.05
+# A privileged dimension with less spread than this over the demonstrations (an upright part's
+# tilt quaternion) is centred but not scaled: dividing by its tiny spread would turn a harmless
+# perturbation into a large input the model never saw.
+PRIV_MIN_STD = 1e-3
 
 
 def _quantile_map(stats: NormStats):
     lo = jnp.asarray(stats.q01, jnp.float32)
     span = jnp.maximum(jnp.asarray(stats.q99, jnp.float32) - lo, MIN_SPAN)
     return lo, span
+
+
+def _action_map(stats: NormStats):
+    if stats.min is None or stats.max is None:      # statistics written before min/max existed
+        return _quantile_map(stats)
+    lo, hi = jnp.asarray(stats.min, jnp.float32), jnp.asarray(stats.max, jnp.float32)
+    pad = ACTION_MARGIN * (hi - lo)
+    return lo - pad, jnp.maximum(hi - lo + 2 * pad, MIN_SPAN)
 
 
 class TaskIO:
@@ -124,17 +144,18 @@ class TaskIO:
         self.env, self.cfg = env, cfg
         ids, mask = ByteTokenizer(cfg.max_text_tokens).encode(env.instruction)
         self.tokens, self.token_mask = jnp.asarray(ids)[None], jnp.asarray(mask)[None]
-        self.a_lo, self.a_span = _quantile_map(stats["actions"])
+        self.a_lo, self.a_span = _action_map(stats["actions"])
         self.s_lo, self.s_span = _quantile_map(stats["state"])
         self.p_mean = jnp.asarray(stats["privileged"].mean, jnp.float32)
-        self.p_std = jnp.maximum(jnp.asarray(stats["privileged"].std, jnp.float32), MIN_SPAN)
+        std = jnp.asarray(stats["privileged"].std, jnp.float32)
+        self.p_std = jnp.where(std < PRIV_MIN_STD, 1.0, std)
 
     def state_to_model(self, q):
         return jnp.clip((q - self.s_lo) / self.s_span * 2.0 - 1.0, -1.0, 1.0)
 
     def privileged_to_model(self, p):
         # Standardised, and bounded so an object far outside the demonstrations cannot blow up.
-        return jnp.clip((p - self.p_mean) / self.p_std, -10.0, 10.0)
+        return jnp.clip((p - self.p_mean) / self.p_std, -5.0, 5.0)
 
     def images_to_model(self, images):
         """uint8 [B, C_env, H, W, 3] -> float [B, C_model, H, W, 3] in [-1, 1], empty slots zero."""

@@ -10,7 +10,7 @@ adds to an existing directory until it holds that many successful episodes.
 from absl import app, flags
 
 from experiments.logs import quiet_library_logs
-from experiments.pipeline import collect_demos
+from experiments.pipeline import DEFAULT_DART_NOISE, collect_demos
 
 _TASK = flags.DEFINE_string("task", "rubber_stopper_insertion", "Task name (envs.TASKS).")
 _EPISODES = flags.DEFINE_integer("episodes", None, "Successful demonstrations to record (default: Table II).")
@@ -19,13 +19,15 @@ _SEED = flags.DEFINE_integer("seed", 0, "Random seed of the resets.")
 _RENDER = flags.DEFINE_bool("render", False, "Also store every camera's image at every step.")
 _IMAGE_SIZE = flags.DEFINE_integer("image_size", 224, "Rendered image side (the model preset's image_size).")
 _LATERAL = flags.DEFINE_float("lateral_error_m", 0.0, "Lateral alignment error of the expert (m).")
+_NOISE = flags.DEFINE_float("noise", DEFAULT_DART_NOISE, "DART noise: executed commands get Gaussian noise of "
+                            "this share of each step's motion; the clean expert action is the label (0: none).")
 
 
 def main(argv):
     del argv
     quiet_library_logs()
     collect_demos(_TASK.value, _OUT.value, _EPISODES.value, seed=_SEED.value, lateral_error_m=_LATERAL.value,
-                  render=_RENDER.value, image_size=_IMAGE_SIZE.value)
+                  render=_RENDER.value, image_size=_IMAGE_SIZE.value, noise=_NOISE.value)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,8 @@ A demo directory holds:
         actions     [N, A]    the executed u_t (Eq. 21), env units
         intervened  [N]       1 where an operator's correction produced u_t (0 for pure demos)
         proposal    [N, A]    what the policy proposed at that step (= actions where none)
+        executed    [N, A]    optional: what the robot executed where it differs from the label
+                              ``actions`` (DART demonstrations: noisy commands, clean labels)
         success     []        episode success label
         images/NAME [N+1, h, w, 3] uint8, optional, one key per camera
 
@@ -54,7 +56,7 @@ class DemoWriter:
         self._next = existing[-1] + 1 if existing else 0
 
     def add_episode(self, *, state, privileged, actions, success, intervened=None, proposal=None,
-                    images: dict | None = None) -> int:
+                    images: dict | None = None, executed=None) -> int:
         actions = np.asarray(actions, np.float32)
         n = len(actions)
         if actions.ndim != 2 or actions.shape[1] != self.meta["action_size"]:
@@ -69,6 +71,11 @@ class DemoWriter:
                   "intervened": np.zeros(n, np.float32) if intervened is None else np.asarray(intervened, np.float32),
                   "proposal": actions if proposal is None else np.asarray(proposal, np.float32),
                   "success": np.asarray(float(success), np.float32)}
+        if executed is not None:
+            executed = np.asarray(executed, np.float32)
+            if executed.shape != actions.shape or not np.all(np.isfinite(executed)):
+                raise ValueError(f"executed must be finite and shaped like actions {actions.shape}")
+            arrays["executed"] = executed
         for cam, img in (images or {}).items():
             arrays[f"images/{cam}"] = np.asarray(img, np.uint8)
         index = self._next

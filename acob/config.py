@@ -59,9 +59,12 @@ class ModelConfig:
     critic_depth: int = 2
     critic_feature_dim: int = 64  # projected width of the frozen visual features in omega
     # Dims of the model action that the critic sees (P_c) and that L_ref regularises (P_b);
-    # None means "all dims".
+    # None means "all dims". P_c also keeps only the first critic_action_steps steps of a chunk
+    # (the part the robot executes; None: all H). A task sets all three per platform
+    # (experiments/tasks.py model_overrides: executed steps, every active dim, the arm dims).
     critic_action_dims: tuple[int, ...] | None = None
     body_action_dims: tuple[int, ...] | None = None
+    critic_action_steps: int | None = None
     # Numerics.
     dtype: str = "float32"  # activation dtype
     param_dtype: str = "float32"
@@ -76,6 +79,9 @@ class ModelConfig:
             raise ValueError(f"num_heads={self.num_heads} must be a multiple of num_kv_heads={self.num_kv_heads}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size={self.image_size} must be a multiple of patch_size={self.patch_size}")
+        if self.critic_action_steps is not None and not 1 <= self.critic_action_steps <= self.horizon:
+            raise ValueError(f"ModelConfig.critic_action_steps={self.critic_action_steps} must be in [1, horizon="
+                             f"{self.horizon}]")
         for name in ("critic_action_dims", "body_action_dims"):
             dims = getattr(self, name)
             if dims is not None and (not dims or any(not 0 <= i < self.action_dim for i in dims)):
@@ -91,6 +97,9 @@ class ModelConfig:
 
     def critic_dims(self) -> tuple[int, ...]:
         return tuple(range(self.action_dim)) if self.critic_action_dims is None else tuple(self.critic_action_dims)
+
+    def critic_steps(self) -> int:
+        return self.horizon if self.critic_action_steps is None else int(self.critic_action_steps)
 
     def body_dims_mask(self) -> tuple[bool, ...]:
         dims = set(range(self.action_dim) if self.body_action_dims is None else self.body_action_dims)
@@ -114,9 +123,16 @@ class ACoBConfig:
     tau: float = 0.005  # Polyak rate of the target critics
     critic_lr: float = 3e-4
     actor_lr: float = 1e-4
-    il_lr: float = 1e-4
+    # Stage I: peak rate, linear warm-up, then cosine decay to il_final_lr_ratio * il_lr over
+    # il_decay_steps (openpi's schedule; 0 keeps the peak after warm-up). The pipeline sets the
+    # decay length to the run's Stage-I steps.
+    il_lr: float = 1e-3
+    il_warmup_steps: int = 100
+    il_decay_steps: int = 0
+    il_final_lr_ratio: float = 0.1
     weight_decay: float = 0.0
     max_grad_norm: float = 1.0
+    critic_updates: int = 2  # N_c of Algorithm 1: critic updates per CTA cycle (the last joint with the actor)
     # Ablation switches (Section IV-D) live here so one loss path serves every variant.
     paired_comparison: Literal["advantage", "aggregated_q"] = "advantage"  # what Eq. 11 differences
     policy_signal: Literal["relative_advantage", "q_max"] = "relative_advantage"
@@ -128,6 +144,13 @@ class ACoBConfig:
             raise ValueError(f"actor_weights must be three non-negative numbers, got {self.actor_weights}")
         if abs(sum(self.actor_weights) - 1.0) > 1e-6:
             raise ValueError(f"actor_weights must sum to one (Eq. 15), got {self.actor_weights}")
+        if not self.il_lr > 0 or self.il_warmup_steps < 0 or self.il_decay_steps < 0:
+            raise ValueError(f"Stage-I schedule needs il_lr > 0 and non-negative step counts, got il_lr={self.il_lr}, "
+                             f"il_warmup_steps={self.il_warmup_steps}, il_decay_steps={self.il_decay_steps}")
+        if not 0.0 <= self.il_final_lr_ratio <= 1.0:
+            raise ValueError(f"il_final_lr_ratio must be in [0, 1], got {self.il_final_lr_ratio}")
+        if self.critic_updates < 1:
+            raise ValueError(f"critic_updates (N_c) must be >= 1, got {self.critic_updates}")
         if not self.rel_kappa > 0:
             raise ValueError(f"rel_kappa must be > 0, got {self.rel_kappa}")
         if self.paired_comparison not in ("advantage", "aggregated_q"):
@@ -147,6 +170,16 @@ PRESETS: dict[str, ModelConfig] = {
         vision_mlp_dim=32, vision_heads=2, privileged_dim=16, num_privileged_tokens=2, state_dim=19,
         expert_width=32, expert_mlp_dim=64, action_dim=7, horizon=4, num_sample_steps=4, lora_rank=4,
         lora_alpha=4.0, num_critics=2, critic_hidden=32, critic_depth=2, critic_feature_dim=16,
+    ),
+    # The CPU demo (two cores, minutes): between tiny and small. Wide enough to imitate a
+    # scripted expert from the privileged vector (width 128, four prefix layers over 8 + 19 + text
+    # tokens, a 128-wide two-layer expert), H = 10 as in the paper, 16 px cameras.
+    "cpu": ModelConfig(
+        width=128, depth=4, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32, vocab_size=264,
+        max_text_tokens=8, num_cameras=2, image_size=16, patch_size=8, vision_width=32, vision_depth=1,
+        vision_mlp_dim=64, vision_heads=2, privileged_dim=16, num_privileged_tokens=8, state_dim=19,
+        expert_width=128, expert_mlp_dim=256, action_dim=7, horizon=10, num_sample_steps=10, lora_rank=8,
+        lora_alpha=8.0, num_critics=2, critic_hidden=128, critic_depth=2, critic_feature_dim=32,
     ),
     # Simulation training runs. As in pi0.5 the prefix costs several times the expert:
     # ~40x its parameters over ~15x its tokens (147 prefix tokens vs 10 action tokens), so that on

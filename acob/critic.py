@@ -22,12 +22,13 @@ from acob.layers import layer_norm
 __all__ = ["CriticEnsemble", "CriticOutput", "critic_action_repr", "polyak"]
 
 
-def critic_action_repr(actions: Float[Array, "B H D"], dims) -> Float[Array, "B HDc"]:
-    """a_hat = vec(P_c a_{0:H}): keep the active dims ``dims`` and flatten over the chunk."""
+def critic_action_repr(actions: Float[Array, "B H D"], dims, steps: int | None = None) -> Float[Array, "B HDc"]:
+    """a_hat = vec(P_c a_{0:H}): keep the first ``steps`` steps (the executed part; None: all)
+    and the active dims ``dims``, flattened over the chunk."""
     if actions.ndim != 3:
         raise ValueError(f"actions must be [B, H, D], got {actions.shape}")
     idx = np.asarray(dims, dtype=np.int32)
-    return actions[..., idx].reshape(actions.shape[0], -1)
+    return actions[:, :steps, idx].reshape(actions.shape[0], -1)
 
 
 @struct.dataclass
@@ -65,7 +66,7 @@ class CriticEnsemble(nnx.Module):
         self.cfg = cfg
         k = cfg.num_critics
         self.feature_dim = feature_dim
-        self.action_repr_dim = cfg.horizon * len(cfg.critic_dims())
+        self.action_repr_dim = cfg.critic_steps() * len(cfg.critic_dims())
         # Each critic projects the (possibly wide) frozen features to a small width first.
         self.feat_w = nnx.Param(jax.random.normal(rngs.params(), (k, feature_dim, cfg.critic_feature_dim))
                                 / math.sqrt(feature_dim))

@@ -27,7 +27,7 @@ import optax
 from acob import losses
 from acob.config import ACoBConfig
 from acob.critic import critic_action_repr, polyak
-from acob.state import ACoBState, Graphs, ILState, make_optimizer, merge_expert, merge_prefix, merge_vla
+from acob.state import ACoBState, Graphs, ILState, il_optimizer, make_optimizer, merge_expert, merge_prefix, merge_vla
 from acob.vla import Context, sample_actions, sample_flow_time
 
 __all__ = ["Learner", "make_learner", "CRITIC_KEYS", "ACTOR_KEYS", "IL_KEYS", "check_batch"]
@@ -69,8 +69,9 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
     n_steps = cfg.num_sample_steps
     actor_opt = make_optimizer(acob.actor_lr, acob.max_grad_norm, acob.weight_decay)
     critic_opt = make_optimizer(acob.critic_lr, acob.max_grad_norm, acob.weight_decay)
-    il_opt = make_optimizer(acob.il_lr, acob.max_grad_norm, acob.weight_decay)
-    rep = lambda a: critic_action_repr(a, cdims)  # noqa: E731
+    il_opt = il_optimizer(acob)
+    csteps = cfg.critic_steps()
+    rep = lambda a: critic_action_repr(a, cdims, csteps)  # noqa: E731
 
     def critic_of(params):
         from flax import nnx  # local: keeps module import light for stream workers
@@ -104,14 +105,18 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         omega = critic.omega(batch["feat"], batch["state"])
         v = critic.value_fn(omega)
         adv_exec = critic.advantage_fn(omega, rep(batch["a_exec"]))
-        adv_prop = critic.advantage_fn(omega, rep(batch["a_prop"]))
         q = v + adv_exec
         rl = batch["rl_mask"].astype(jnp.float32)
         c = corrections(batch) * rl
         td = losses.td_loss(q, y, rl)
-        rank = losses.rank_loss(adv_exec, adv_prop, c, acob.rank_margin)
+        # The ranking loss (Eq. 9) shapes A only: through a stop-gradient omega it cannot move the
+        # feature projection that V shares with A.
+        omega_a = jax.lax.stop_gradient(omega)
+        adv_exec_r = critic.advantage_fn(omega_a, rep(batch["a_exec"]))
+        adv_prop = critic.advantage_fn(omega_a, rep(batch["a_prop"]))
+        rank = losses.rank_loss(adv_exec_r, adv_prop, c, acob.rank_margin)
         loss = losses.critic_loss(td, rank, acob.lambda_rank)
-        gap = losses.masked_mean(jnp.mean(adv_exec - adv_prop, axis=0), c)
+        gap = losses.masked_mean(jnp.mean(adv_exec_r - adv_prop, axis=0), c)
         metrics = {"critic_loss": loss, "td_loss": td, "rank_loss": rank, "q_mean": losses.masked_mean(
             jnp.mean(q, 0), rl), "target_mean": losses.masked_mean(y, rl), "adv_gap_corrections": gap,
             "correction_fraction": jnp.sum(c) / jnp.maximum(jnp.sum(rl), 1.0)}
@@ -186,24 +191,28 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         merged = with_critic.replace(lora=with_actor.lora, actor_opt=with_actor.actor_opt, step=with_actor.step)
         return merged, {**mc, **ma}
 
+    n_c = int(acob.critic_updates)
+
     def cta_cycle(state: ACoBState, batch: dict, rng):
-        """One critic-only update, then one joint critic-actor update (N_c = 2), targets after each."""
-        k1, k2 = jax.random.split(rng)
-        state, m1 = critic_update(state, batch, k1)
-        state, _ = target_update(state)
-        state, m2 = joint_update(state, batch, k2)
+        """N_c - 1 critic-only updates, then one joint critic-actor update, targets after each."""
+        keys = jax.random.split(rng, n_c)
+        first = None
+        for k in keys[:-1]:
+            state, m1 = critic_update(state, batch, k)
+            state, _ = target_update(state)
+            first = m1["td_loss"] if first is None else first
+        state, m2 = joint_update(state, batch, keys[-1])
         state, _ = target_update(state)
         m = dict(m2)
-        m["td_loss_first"] = m1["td_loss"]
+        m["td_loss_first"] = m2["td_loss"] if first is None else first
         return state, m
 
     def critic_warmup(state: ACoBState, batch: dict, rng):
-        """Algorithm 1's warm-up body: N_c = 2 critic updates (with target updates), theta untouched."""
-        k1, k2 = jax.random.split(rng)
-        state, _ = critic_update(state, batch, k1)
-        state, _ = target_update(state)
-        state, m = critic_update(state, batch, k2)
-        state, _ = target_update(state)
+        """Algorithm 1's warm-up body: N_c critic updates (with target updates), theta untouched."""
+        m = {}
+        for k in jax.random.split(rng, n_c):
+            state, m = critic_update(state, batch, k)
+            state, _ = target_update(state)
         return state, m
 
     # ---- Stage I: full-parameter flow-matching imitation ---------------------

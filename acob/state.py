@@ -22,7 +22,7 @@ from acob.critic import CriticEnsemble
 from acob.lora import split_trainable, zero_lora_b
 from acob.vla import VLA, ActionExpert, PrefixEncoder
 
-__all__ = ["Graphs", "ILState", "ACoBState", "make_optimizer", "init_il", "init_acob", "critic_feature_dim",
+__all__ = ["Graphs", "ILState", "ACoBState", "make_optimizer", "il_schedule", "il_optimizer", "init_il", "init_acob", "critic_feature_dim",
            "merge_vla", "merge_expert"]
 
 
@@ -63,8 +63,24 @@ class ACoBState:
     prefix: nnx.State | None = None  # only for the no_kv_cache mode (M1)
 
 
-def make_optimizer(lr: float, max_grad_norm: float, weight_decay: float = 0.0) -> optax.GradientTransformation:
+def make_optimizer(lr, max_grad_norm: float, weight_decay: float = 0.0) -> optax.GradientTransformation:
+    """Global-norm clipping then AdamW; ``lr`` a number or an optax schedule."""
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adamw(lr, weight_decay=weight_decay))
+
+
+def il_schedule(acob: ACoBConfig) -> optax.Schedule:
+    """Stage-I rate: linear warm-up to ``il_lr``, then cosine decay over ``il_decay_steps``."""
+    warm = max(int(acob.il_warmup_steps), 1)
+    if acob.il_decay_steps <= warm:
+        return optax.join_schedules([optax.linear_schedule(0.0, acob.il_lr, warm), optax.constant_schedule(
+            acob.il_lr)], [warm])
+    return optax.warmup_cosine_decay_schedule(0.0, acob.il_lr, warm, int(acob.il_decay_steps),
+                                              end_value=acob.il_lr * acob.il_final_lr_ratio)
+
+
+def il_optimizer(acob: ACoBConfig) -> optax.GradientTransformation:
+    """The one Stage-I optimiser (state and update functions must agree on its structure)."""
+    return make_optimizer(il_schedule(acob), acob.max_grad_norm, acob.weight_decay)
 
 
 def critic_feature_dim(cfg: ModelConfig, use_images: bool) -> int:
@@ -98,8 +114,7 @@ def init_il(cfg: ModelConfig, acob: ACoBConfig, rng: jax.Array, *, use_images: b
     graphs = _graphs(cfg, vla, critic, critic_feature_dim(cfg, use_images))
     _, lora, params = split_trainable(vla)
     lora = zero_lora_b(lora)
-    opt = make_optimizer(acob.il_lr, acob.max_grad_norm, acob.weight_decay)
-    opt_state = opt.init(params) if with_optimizer else None
+    opt_state = il_optimizer(acob).init(params) if with_optimizer else None
     return graphs, ILState(step=jnp.zeros((), jnp.int32), params=params, lora=lora, opt_state=opt_state)
 
 

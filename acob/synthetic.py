@@ -115,7 +115,7 @@ def run(sc: SyntheticConfig = SyntheticConfig(), acob: ACoBConfig | None = None,
         return batch_from(r + c)
 
     interventions, step = 0, 0
-    while len(replay) < sc.batch or len(corrections) < sc.batch // 2:  # Algorithm 1: wait for data
+    while len(replay) < sc.batch or len(corrections) < sc.batch:  # Algorithm 1: |R| >= B and |C| >= B
         interventions += int(act(rng.integers(0, n, 8), step).sum())
         step += 1
     t0 = time.time()

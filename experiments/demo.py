@@ -11,11 +11,13 @@ import os
 
 from absl import app, flags
 
+from acob.config import PRESETS
+
 from experiments.logs import quiet_library_logs
 from experiments.pipeline import TrainConfig, collect_demos, train
 
 _TASK = flags.DEFINE_string("task", "rubber_stopper_insertion", "Task name (envs.TASKS).")
-_PRESET = flags.DEFINE_enum("preset", "tiny", ["tiny", "small", "pi05"], "Model preset.")
+_PRESET = flags.DEFINE_enum("preset", "tiny", sorted(PRESETS), "Model preset.")
 _OUT = flags.DEFINE_string("out", "runs/demo", "Run directory.")
 _NUM_DEMOS = flags.DEFINE_integer("num_demos", 16, "Stage-I demonstrations.")
 _IL_STEPS = flags.DEFINE_integer("il_steps", 1500, "Stage-I steps.")

@@ -38,7 +38,7 @@ from acob.normalize import load_stats
 from acob.state import init_il, merge_prefix
 from experiments.logs import Progress, ScalarLog, write_csv
 from experiments.methods import method_spec
-from experiments.stage1 import _PolicyFn, demo_dataset, evaluate_policy, make_policy, restore_stage1, train_stage1
+from experiments.stage1 import _PolicyFn, action_fit, demo_dataset, evaluate_policy, make_policy, restore_stage1, train_stage1
 from experiments.tasks import TaskIO, budget, model_overrides
 from stream.actor_loop import ActorConfig
 from stream.buffers import ExperienceLog, commit_episode
@@ -48,9 +48,11 @@ from stream.launch import actor_main, init_run, learner_main, load_run
 from stream.learner_loop import StreamConfig, run_paths
 from stream.policy import FileTransport, unflatten
 
-__all__ = ["collect_demos", "TrainConfig", "train", "evaluate_run", "stage2_episodes", "RESULT_KEYS"]
+__all__ = ["collect_demos", "dart_noise", "TrainConfig", "train", "evaluate_run", "stage1_fit", "stage2_episodes", "RESULT_KEYS"]
 
 OBS_KINDS = ("privileged", "images")
+# DART noise of recorded demonstrations (see dart_noise): 30% of each step's own motion.
+DEFAULT_DART_NOISE = 0.3
 RESULT_KEYS = ("task", "method", "ablation", "autonomous_success_rate", "effective_success_rate", "interventions",
                "intervention_rate", "mean_success_time_s", "train_robot_minutes", "trials", "wilson_low",
                "wilson_high")
@@ -80,14 +82,35 @@ def _read_json(path: str):
 
 
 # ---- demonstrations ----------------------------------------------------------------------------
+def dart_noise(chunk: np.ndarray, env, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """The commands a noisy demonstrator executes for the expert's clean ``chunk`` [k, A] (DART,
+    Laskey et al. 2017): each arm's translation and rotation get zero-mean Gaussian noise with a
+    standard deviation of ``scale`` times that step's own magnitude (signal-dependent, as a
+    person's motor noise is: fast moves wander, fine alignment stays fine); end-effector
+    commands are executed as given."""
+    if scale <= 0:
+        return chunk
+    out = np.array(chunk, np.float32, copy=True)
+    for sl in env.action_slices():
+        for part in (slice(sl.start, sl.start + 3), slice(sl.start + 3, sl.start + 6)):
+            x = out[:, part]
+            mag = np.linalg.norm(x, axis=-1, keepdims=True) / np.sqrt(3.0)
+            out[:, part] = x + scale * mag * rng.standard_normal(x.shape).astype(np.float32)
+    return out
+
+
 def collect_demos(task: str, out: str, episodes: int | None = None, *, seed: int = 0, lateral_error_m: float = 0.0,
                   max_attempts: int | None = None, env_overrides: dict | None = None, render: bool = False,
-                  image_size: int = 224, log=print) -> dict:
+                  image_size: int = 224, noise: float = DEFAULT_DART_NOISE, log=print) -> dict:
     """Records scripted-expert demonstrations until ``out`` holds ``episodes`` successful ones.
 
     Default count: the task's Stage-I demonstrations (Table II). Failed attempts are discarded,
     as a human demonstrator's would be. Resumable: existing episodes count. ``render``: also
     store every camera's image (``image_size`` square) at every step, for image-based training.
+    ``noise`` (DART, see ``dart_noise``): the robot executes noisy commands while the episode
+    stores the expert's clean ones as its ``actions`` (the labels) and the noisy ones as
+    ``executed``, so imitation sees the states a policy's own small errors lead to, and the
+    expert's recovery from them. 0 records the clean expert.
     """
     episodes = budget(task).stage1_demos if episodes is None else int(episodes)
     if episodes < 1:
@@ -106,14 +129,16 @@ def collect_demos(task: str, out: str, episodes: int | None = None, *, seed: int
     while have < episodes and attempt < max_attempts + writer._next:
         key = jax.random.fold_in(jax.random.key(seed), attempt)
         k_reset, k_pol = jax.random.split(key)
+        np_rng = np.random.default_rng([seed, attempt])
         s = env.jit_reset(k_reset)
-        states, privs, actions = [np.asarray(s.obs["state"])], [np.asarray(s.obs["privileged"])], []
+        states, privs, actions, executed = [np.asarray(s.obs["state"])], [np.asarray(s.obs["privileged"])], [], []
         frames = [np.asarray(s.obs["images"])] if render else []
         for t in range(env.max_decisions):
-            chunk = np.asarray(envs._call_policy(policy, s, jax.random.fold_in(k_pol, t)))
-            for a in chunk[:env.executed_steps]:
-                s = step(s, a)
+            chunk = np.asarray(envs._call_policy(policy, s, jax.random.fold_in(k_pol, t)))[:env.executed_steps]
+            for a, a_run in zip(chunk, dart_noise(chunk, env, noise, np_rng)):
+                s = step(s, a_run)
                 actions.append(a)
+                executed.append(a_run)
                 states.append(np.asarray(s.obs["state"]))
                 privs.append(np.asarray(s.obs["privileged"]))
                 if render:
@@ -127,7 +152,7 @@ def collect_demos(task: str, out: str, episodes: int | None = None, *, seed: int
             images = ({c: np.stack([f[i] for f in frames]) for i, c in enumerate(env.scene.cameras)}
                       if render else None)
             writer.add_episode(state=np.stack(states), privileged=np.stack(privs), actions=np.stack(actions),
-                               success=True, images=images)
+                               success=True, images=images, executed=np.stack(executed))
             have += 1
         prog.update(have, f"attempts {attempt - writer._next + have}")
     prog.close()
@@ -156,6 +181,8 @@ class TrainConfig:
     num_demos: int | None = None  # default: Table II (Stage-I demos, or SFT demos for bc_only)
     il_steps: int | None = None  # default: Table II (Stage-I steps, or SFT steps for bc_only)
     il_batch: int = 32
+    il_lr: float = 1e-3  # Stage-I peak rate (warm-up, then cosine decay over the Stage-I steps)
+    il_warmup: int = 100  # Stage-I warm-up steps
     batch: int = 32  # Stage-II B
     warmup_steps: int = 50
     n_pub: int = 10
@@ -209,11 +236,20 @@ def _preloaded(stream_dir: str) -> int:
     return _read_json(path)["episodes"] if os.path.exists(path) else 0
 
 
-def _preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, codec, executed_steps: int):
-    """hil_serl: demonstrations go into R and C (every step a correction), as HIL-SERL's demo buffer.
+def _preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, codec, executed_steps: int,
+                   as_corrections: bool = False):
+    """The Stage-I demonstrations enter the learner's data, their contexts encoded once by the
+    frozen prefix and stored like any other episode.
 
-    They are committed as the run's first episodes, in order; ``preloaded.json`` (written last)
-    says how many, so training metrics skip them and a restart resumes an interrupted preload.
+    ACoB (Eq. 13: BC "over task demonstrations, successful online executions, and effective
+    human corrections"): each demonstration is a successful episode whose proposal equals its
+    action, so it is always BC-eligible (y_suc = 1) and trains the critic's TD term, but is no
+    correction and never enters the ranking loss. ``as_corrections`` (hil_serl): every step is
+    a correction against a zero proposal, so the demos fill C, as HIL-SERL's demo buffer.
+
+    They are committed as the run's first episodes, in order, at the demos' decision steps;
+    ``preloaded.json`` (written last) says how many, so training metrics skip them and a
+    restart resumes an interrupted preload.
     """
     if os.path.exists(os.path.join(stream_dir, "preloaded.json")):
         return
@@ -234,11 +270,13 @@ def _preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, c
         rewards[-1, int(n_exec[-1]) - 1] = float(e["success"])
         done = np.zeros(len(t_obs), np.float32)
         done[-1] = 1.0
-        steps = {"a_exec": chunks, "a_prop": np.zeros_like(chunks), "intervened": np.ones(len(t_obs), np.float32),
+        steps = {"a_exec": chunks, "a_prop": np.zeros_like(chunks) if as_corrections else chunks,
+                 "intervened": np.full(len(t_obs), float(as_corrections), np.float32),
                  "rewards": rewards, "done": done, "n_exec": n_exec}
         commit_episode(exp_log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
                        steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs["state"])},
-                       success=bool(e["success"]), critic_dims=cfg.critic_dims(), eps=acob.correction_eps)
+                       success=bool(e["success"]), critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(),
+                       eps=acob.correction_eps)
     store.close()
     _write_json(os.path.join(stream_dir, "preloaded.json"), {"episodes": len(demos)})
 
@@ -317,8 +355,10 @@ def _final_lora(stream_dir: str, like):
 def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True):
     """Builds (or reloads) everything a run needs: env, model config, Stage-I state, TaskIO, demos."""
     spec = method_spec(tc.method, tc.ablation)
-    preset = spec.preset_override or tc.preset
     b = budget(tc.task)
+    spec = dataclasses.replace(spec, acob=spec.acob.replace(
+        il_lr=tc.il_lr, il_warmup_steps=tc.il_warmup, il_decay_steps=_il_steps(tc)))
+    preset = spec.preset_override or tc.preset
     image_size = get_preset(preset).image_size
     env = envs.make(tc.task, **tc.env_overrides, **(
         {"render": True, "image_size": image_size} if tc.use_images else {}))
@@ -343,6 +383,11 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True):
     return spec, preset, env, demos, overrides, cfg, io, graphs, il
 
 
+def _il_steps(tc: TrainConfig) -> int:
+    b = budget(tc.task)
+    return tc.il_steps or (b.sft_steps if tc.method == "bc_only" else b.stage1_steps)
+
+
 def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
     """Stage I, Stage-I evaluation, Stage II (unless bc_only), final evaluation, results.json."""
     os.makedirs(out, exist_ok=True)
@@ -360,13 +405,19 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
     try:
         # Stage I: full-parameter flow-matching imitation (hil_serl starts from scratch instead).
         if spec.stage1:
-            steps = tc.il_steps or (b.sft_steps if tc.method == "bc_only" else b.stage1_steps)
+            steps = _il_steps(tc)
             data = demo_dataset(demos, io, cfg.horizon)
             prog = Progress("stage I", steps, " steps")
             il = train_stage1(graphs, il, spec.acob, data, io, steps=steps, batch=tc.il_batch,
                               ckpt_dir=os.path.join(out, "stage1"), seed=tc.seed, progress=prog,
                               on_metrics=lambda s, m: scalars.write(s, {f"stage1/{k}": float(v) for k, v in m.items()}))
             prog.close()
+            fit_path = os.path.join(out, "stage1_fit.json")
+            if not os.path.exists(fit_path):
+                fit = action_fit(graphs, il, io, data, seed=tc.seed)
+                _write_json(fit_path, fit)
+                log(f"stage I: chunk MSE {fit['chunk_mse']:.4f} (predicting the mean: "
+                    f"{fit['chunk_mse_predict_mean']:.4f}); R^2 per dim " + " ".join(f"{r:.2f}" for r in fit["r2"]))
         fn = _PolicyFn(graphs, io)
         stage1_eval_path = os.path.join(out, "eval_stage1.json")
         if tc.eval_trials and not os.path.exists(stage1_eval_path):
@@ -385,9 +436,9 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                      use_images=tc.use_images, active_cameras=range(len(env.scene.cameras)) if tc.use_images else None,
                      extra={"task": tc.task, "env_overrides": tc.env_overrides,
                             "norm_stats": os.path.abspath(os.path.join(demos, "norm_stats.json"))})
-            if spec.demo_fraction > 0:
-                _, _, _, _, _, _, _, codec = load_run(stream_dir)
-                _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, env.executed_steps)
+            _, _, _, _, _, _, _, codec = load_run(stream_dir)
+            _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, env.executed_steps,
+                           as_corrections=spec.demo_fraction > 0)
             learner_summary = _run_stage2(out, tc, scalars, log)
             if learner_summary:
                 scalars.write(int(learner_summary.get("step", 0)), {
@@ -436,6 +487,21 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int = 2, video: int = 0, r
     log(f"evaluate: autonomous success {ev['autonomous_success_rate']:.2f} "
         f"[{ev['wilson_low']:.2f}, {ev['wilson_high']:.2f}] over {trials} trials (policy v{version})")
     return summarize(run)
+
+
+def stage1_fit(run: str, demos: str | None = None, *, max_samples: int = 1024) -> dict:
+    """``action_fit`` of the run's Stage-I policy on ``demos`` (default: the run's own); the result
+    is also written to ``<run>/stage1_fit_<basename of demos>.json``."""
+    if not os.path.exists(os.path.join(run, "config.json")):
+        raise FileNotFoundError(f"{run} is not a training run directory (no config.json)")
+    tc = TrainConfig(**_read_json(os.path.join(run, "config.json")))
+    spec, preset, env, run_demos, overrides, cfg, io, graphs, il = _setup(run, tc, print, collect=False)
+    il = restore_stage1(os.path.join(run, "stage1"), il)
+    demos = demos or run_demos
+    fit = action_fit(graphs, il, io, demo_dataset(demos, io, cfg.horizon), max_samples=max_samples)
+    fit["demos"] = os.path.abspath(demos)
+    _write_json(os.path.join(run, f"stage1_fit_{os.path.basename(os.path.normpath(demos))}.json"), fit)
+    return fit
 
 
 def _record_videos(run: str, env, policy, n: int, seed: int) -> list[str]:

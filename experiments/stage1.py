@@ -1,6 +1,6 @@
 """Stage I (full-parameter flow-matching imitation on demonstrations) and policy evaluation.
 
-- ``demo_dataset``: every control step of every demonstration becomes one
+- ``demo_dataset``: every decision step of every demonstration becomes one
   sample (q_t, privileged_t or the camera images, chunk a_{t:t+H}); chunks past an episode's end
   repeat its last action, as openpi pads them.
 - ``train_stage1``: ``il_step`` over uniform batches, orbax checkpoints every
@@ -29,28 +29,39 @@ from acob.vla import sample_actions
 from experiments.tasks import TaskIO
 from stream.demos import action_chunks, load_demos
 
-__all__ = ["demo_dataset", "restore_stage1", "train_stage1", "make_policy", "evaluate_policy"]
+__all__ = ["demo_dataset", "split_dataset", "action_fit", "restore_stage1", "train_stage1", "make_policy",
+           "evaluate_policy"]
 
 
-def demo_dataset(demos_dir: str, io: TaskIO, horizon: int, max_episodes: int | None = None) -> dict:
+def demo_dataset(demos_dir: str, io: TaskIO, horizon: int, max_episodes: int | None = None,
+                 stride: int | None = None) -> dict:
     """-> {"state" [N, S], "privileged" [N, P] (raw), "actions" [N, H, D] (model space)}, and with
-    ``io.use_images`` "images" [N, C, h, w, 3] uint8 (the env's cameras, in its order)."""
+    ``io.use_images`` "images" [N, C, h, w, 3] uint8 (the env's cameras, in its order).
+
+    Samples start at the demonstrations' decision steps only (every ``stride`` control steps,
+    default the env's executed steps H_e), where the policy is queried: a chunk that started
+    between two decisions would teach a target that depends on t mod H_e, which nothing the
+    policy observes encodes."""
     eps = load_demos(demos_dir)
     eps = [e for e in eps if float(e["success"]) > 0] or eps
     if max_episodes is not None:
         eps = eps[:max_episodes]
     if not eps:
         raise ValueError(f"no demonstrations in {demos_dir}")
+    stride = int(stride or io.env.executed_steps)
+    if stride < 1:
+        raise ValueError(f"stride must be positive, got {stride}")
     cols = {"state": [], "privileged": [], "actions": []}
     images = []
     for e in eps:
         n = len(e["actions"])
+        t = np.arange(0, n, stride)
         chunks, _ = action_chunks(e["actions"], horizon)
-        cols["state"].append(e["state"][:n])
-        cols["privileged"].append(e["privileged"][:n])
-        cols["actions"].append(np.asarray(io.to_model(chunks)))
+        cols["state"].append(e["state"][t])
+        cols["privileged"].append(e["privileged"][t])
+        cols["actions"].append(np.asarray(io.to_model(chunks[t])))
         if io.use_images:
-            images.append(io.episode_images(e, slice(0, n)))
+            images.append(io.episode_images(e, t))
     out = {k: np.concatenate(v).astype(np.float32) for k, v in cols.items()}
     if io.use_images:
         out["images"] = np.concatenate(images)
@@ -115,6 +126,50 @@ def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, s
     mgr.wait_until_finished()
     mgr.close()
     return il
+
+
+def split_dataset(data: dict, held_out: float, seed: int = 0) -> tuple[dict, dict]:
+    """(train, held-out) by whole episodes is not possible after flattening, so by sample rows."""
+    n = len(data["actions"])
+    idx = np.random.default_rng(seed).permutation(n)
+    k = int(round(n * held_out))
+    pick = lambda rows: {k_: (v[rows] if isinstance(v, np.ndarray) else v) for k_, v in data.items()}  # noqa: E731
+    return pick(np.sort(idx[k:])), pick(np.sort(idx[:k]))
+
+
+def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_samples: int = 512, seed: int = 0,
+               batch: int = 128) -> dict:
+    """How well the Stage-I policy reproduces the demonstrations' chunks (model space).
+
+    Samples each chunk with the policy (prefix once, Euler steps, fresh noise) and compares it
+    with the label: per action dimension the MSE, the MSE of predicting the dataset mean, and
+    R^2 = 1 - MSE / MSE_mean. Returns lists over dims plus the first executed action's figures.
+    """
+    n = min(len(data["actions"]), max_samples)
+    rows = np.random.default_rng(seed).choice(len(data["actions"]), n, replace=False)
+    cfg = graphs.model
+
+    @jax.jit
+    def predict(params, lora, obs, rng):
+        ctx, _ = merge_prefix(graphs, params["prefix"]).encode(obs)
+        noise = jax.random.normal(rng, (obs["state"].shape[0], cfg.horizon, cfg.action_dim))
+        return sample_actions(merge_expert(graphs, params["expert"], lora), ctx, noise, cfg.num_sample_steps)
+
+    preds = []
+    for i in range(0, n, batch):
+        r = rows[i:i + batch]
+        obs = io.obs_from(data["state"][r], data["privileged"][r], data["images"][r] if "images" in data else None)
+        preds.append(np.asarray(predict(il.params, il.lora["expert"], obs, jax.random.key(seed + i))))
+    pred, target = np.concatenate(preds), np.asarray(data["actions"][rows])
+    mean = np.asarray(data["actions"]).reshape(-1, target.shape[-1]).mean(0)
+    mse = ((pred - target) ** 2).mean((0, 1))
+    mse_mean = ((target - mean) ** 2).mean((0, 1))
+    first = ((pred[:, 0] - target[:, 0]) ** 2).mean(0)
+    first_mean = ((target[:, 0] - mean) ** 2).mean(0)
+    r2 = lambda a, b: (1.0 - a / np.maximum(b, 1e-12)).tolist()  # noqa: E731
+    return {"samples": int(n), "mse": mse.tolist(), "mse_predict_mean": mse_mean.tolist(), "r2": r2(mse, mse_mean),
+            "r2_first_step": r2(first, first_mean), "chunk_mse": float(mse.mean()),
+            "chunk_mse_predict_mean": float(mse_mean.mean())}
 
 
 class _PolicyFn:

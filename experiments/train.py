@@ -14,13 +14,15 @@ import json
 
 from absl import app, flags
 
+from acob.config import PRESETS
+
 from experiments.logs import quiet_library_logs
 from experiments.methods import ABLATIONS, METHODS
 from experiments.pipeline import OBS_KINDS, TrainConfig, train
 
 D = TrainConfig()
 _TASK = flags.DEFINE_string("task", D.task, "Task name (envs.TASKS).")
-_PRESET = flags.DEFINE_enum("preset", D.preset, ["tiny", "small", "pi05"], "Model preset.")
+_PRESET = flags.DEFINE_enum("preset", D.preset, sorted(PRESETS), "Model preset.")
 _METHOD = flags.DEFINE_enum("method", D.method, list(METHODS), "Method.")
 _ABLATION = flags.DEFINE_enum("ablation", D.ablation, list(ABLATIONS), "Ablation of acob.")
 _MINUTES = flags.DEFINE_float("robot_minutes", D.robot_minutes, "Stage-II budget in simulated robot minutes.")
@@ -29,6 +31,8 @@ _DEMOS = flags.DEFINE_string("demos", None, "Demonstration directory (default: <
 _NUM_DEMOS = flags.DEFINE_integer("num_demos", None, "Demonstrations (default: Table II).")
 _IL_STEPS = flags.DEFINE_integer("il_steps", None, "Stage-I steps (default: Table II).")
 _IL_BATCH = flags.DEFINE_integer("il_batch", D.il_batch, "Stage-I batch size.")
+_IL_LR = flags.DEFINE_float("il_lr", D.il_lr, "Stage-I peak learning rate (cosine decay over --il_steps).")
+_IL_WARMUP = flags.DEFINE_integer("il_warmup", D.il_warmup, "Stage-I linear warm-up steps.")
 _BATCH = flags.DEFINE_integer("batch", D.batch, "Stage-II batch size B.")
 _WARMUP = flags.DEFINE_integer("warmup_steps", D.warmup_steps, "Critic warm-up steps N_w.")
 _PACE = flags.DEFINE_float("updates_per_robot_s", D.updates_per_robot_s,
@@ -45,7 +49,7 @@ def main(argv):
     quiet_library_logs()
     tc = TrainConfig(task=_TASK.value, preset=_PRESET.value, method=_METHOD.value, ablation=_ABLATION.value,
                      robot_minutes=_MINUTES.value, demos=_DEMOS.value, num_demos=_NUM_DEMOS.value,
-                     il_steps=_IL_STEPS.value, il_batch=_IL_BATCH.value, batch=_BATCH.value,
+                     il_steps=_IL_STEPS.value, il_batch=_IL_BATCH.value, il_lr=_IL_LR.value, il_warmup=_IL_WARMUP.value, batch=_BATCH.value,
                      warmup_steps=_WARMUP.value, updates_per_robot_s=_PACE.value or None,
                      eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
                      seed=_SEED.value)

@@ -55,7 +55,8 @@ class Sampler:
     _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False)  # workers share rng
 
     def ready(self) -> bool:
-        return self.replay.size >= self.batch and len(self.replay.corrections) >= self.batch // 2
+        # Algorithm 1: the learner starts once |R| >= B and |C| >= B.
+        return self.replay.size >= self.batch and len(self.replay.corrections) >= self.batch
 
     def sample(self) -> np.ndarray:
         with self.replay.lock:

@@ -68,7 +68,8 @@ class ActorCore:
 
 
 def run_actor(run_dir: str, env, obs_fn: Callable[[object], dict], core: ActorCore, codec: ContextCodec,
-              operator: Operator, ac: ActorConfig, critic_dims, *, to_env=lambda a: a, to_model=lambda a: a,
+              operator: Operator, ac: ActorConfig, critic_dims, *, critic_steps: int | None = None,
+              to_env=lambda a: a, to_model=lambda a: a,
               episodes: int | None = None, stop: threading.Event | None = None,
               log: Callable[[str], None] = lambda s: None, on_episode: Callable[[dict], None] | None = None) -> list:
     """Runs episodes until ``episodes`` or ``stop``; commits each (Algorithm 1, actor side)."""
@@ -137,7 +138,7 @@ def run_actor(run_dir: str, env, obs_fn: Callable[[object], dict], core: ActorCo
             contexts=(np.concatenate(ks, axis=1), np.concatenate(vs, axis=1), np.concatenate(masks, axis=0)),
             steps={k: np.stack(v) for k, v in steps.items()},
             observations={"feat": np.stack(feats), "state": np.stack(states)}, success=success,
-            critic_dims=critic_dims, eps=ac.correction_eps, extra_obs=extra)
+            critic_dims=critic_dims, critic_steps=critic_steps, eps=ac.correction_eps, extra_obs=extra)
         summary = {"episode": index, "success": success, "decisions": len(steps["a_exec"]),
                    "low_level_steps": low_level, "intervention_steps": intervention_steps,
                    "intervened": any(steps["intervened"]), "policy_versions": sorted(versions),

@@ -58,7 +58,7 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
                    "rewards": np.zeros((steps, 3), np.float32),
                    "done": (np.arange(steps) == steps - 1).astype(np.float32)},
             observations={"feat": np.asarray(feat), "state": obs["state"]}, success=bool(rng.uniform() < 0.5),
-            critic_dims=cfg.critic_dims(), eps=acob.correction_eps, extra_obs=obs)
+            critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(), eps=acob.correction_eps, extra_obs=obs)
         total += steps
     store.close()
     return total

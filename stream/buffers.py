@@ -33,10 +33,12 @@ OBS_KEYS = ("feat", "state")
 _EP = re.compile(r"^ep_(\d{8})\.npz$")
 
 
-def correction_flags_np(a_exec, a_prop, intervened, critic_dims, eps):
-    """c_t on critic representations (numpy twin of acob.losses.correction_flags)."""
+def correction_flags_np(a_exec, a_prop, intervened, critic_dims, eps, critic_steps=None):
+    """c_t on critic representations (numpy twin of acob.losses.correction_flags): the first
+    ``critic_steps`` steps (None: all) of the active dims ``critic_dims``."""
     d = np.asarray(critic_dims)
-    diff = (np.asarray(a_exec)[..., d] - np.asarray(a_prop)[..., d]).reshape(len(a_exec), -1)
+    diff = (np.asarray(a_exec)[:, :critic_steps, d] - np.asarray(a_prop)[:, :critic_steps, d]).reshape(
+        len(a_exec), -1)
     return ((np.asarray(intervened) > 0) & (np.linalg.norm(diff, axis=-1) > eps)).astype(np.float32)
 
 
@@ -90,8 +92,8 @@ class ExperienceLog:
 
 
 def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec, *, contexts, steps: dict,
-                   observations: dict, success: bool, critic_dims, eps: float, extra_obs: dict | None = None
-                   ) -> int:
+                   observations: dict, success: bool, critic_dims, eps: float, extra_obs: dict | None = None,
+                   critic_steps: int | None = None) -> int:
     """Commits one episode (Algorithm 1: attach y_suc, append to R, C and K). Returns its index.
 
     contexts: (k, v [L, T+1, Tp, Hkv, Dh], mask [T+1, Tp]) for every observation and the final successor.
@@ -115,7 +117,7 @@ def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec,
             raise ValueError(f"steps[{key!r}] contains NaN or inf; the episode is not committed")
     records, cmask = codec.encode(k, v, mask)
     ids = store.put(records)  # durable before the episode that references it
-    c = correction_flags_np(steps["a_exec"], steps["a_prop"], steps["intervened"], critic_dims, eps)
+    c = correction_flags_np(steps["a_exec"], steps["a_prop"], steps["intervened"], critic_dims, eps, critic_steps)
     arrays = {
         "ctx_id": ids[:-1], "next_ctx_id": ids[1:], "ctx_mask": cmask[:-1], "next_ctx_mask": cmask[1:],
         "feat": observations["feat"][:-1], "feat_next": observations["feat"][1:],

@@ -122,7 +122,8 @@ def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=
         stop.wait(0.05)
     core = ActorCore(graphs, il.params["prefix"], il.params["expert"], subscriber)
     try:
-        return run_actor(run_dir, env, obs_fn, core, codec, operator, ac, cfg.critic_dims(), to_env=to_env,
+        return run_actor(run_dir, env, obs_fn, core, codec, operator, ac, cfg.critic_dims(),
+                         critic_steps=cfg.critic_steps(), to_env=to_env,
                          to_model=to_model, episodes=episodes, stop=stop, log=log, on_episode=on_episode)
     finally:
         subscriber.close()

@@ -211,7 +211,7 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
     def out_of_time():
         return stop.is_set() or (max_seconds is not None and time.perf_counter() - t_start > max_seconds)
 
-    while not source.sampler.ready():  # Algorithm 1: wait until |R| >= B and |C| >= B/2
+    while not source.sampler.ready():  # Algorithm 1: wait until |R| >= B and |C| >= B
         if out_of_time():
             return {"cta_cycles": 0, "ready": False}
         time.sleep(0.05)

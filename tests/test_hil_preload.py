@@ -20,7 +20,7 @@ from stream.demos import DemoWriter, demo_meta
 from stream.launch import init_run, load_run
 
 ENV = types.SimpleNamespace(name="stand_in", instruction="insert the stopper", state_size=19, privileged_size=22,
-                            action_size=7)
+                            action_size=7, executed_steps=3, action_slices=lambda: [slice(0, 7)])
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,7 @@ def preloaded(tmp_path_factory):
     init_run(stream_dir, preset="tiny", env_factory="", model_overrides=model_overrides(ENV, get_preset("tiny")),
              acob=spec.acob, il_state=il)
     codec = load_run(stream_dir)[-1]
-    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3)
+    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
     return stream_dir, lengths, (demos, cfg, spec, il, graphs, io, codec)
 
 
@@ -62,8 +62,25 @@ def test_demos_become_corrections_in_r_and_c(preloaded):
 
 def test_preload_is_idempotent(preloaded):
     stream_dir, _, (demos, cfg, spec, il, graphs, io, codec) = preloaded
-    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3)
+    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
     assert ExperienceLog(stream_dir).indices() == [0, 1, 2]
     os.remove(os.path.join(stream_dir, "preloaded.json"))  # as if killed before the marker: resumes, no duplicates
-    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3)
+    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
     assert ExperienceLog(stream_dir).indices() == [0, 1, 2] and _preloaded(stream_dir) == 3
+
+
+def test_acob_demos_are_bc_eligible_successes_not_corrections(preloaded, tmp_path):
+    """ACoB (Eq. 13): demos enter R as successful episodes (always BC-eligible), never as
+    corrections (the ranking loss must not rank them against a made-up proposal)."""
+    _, lengths, (demos, cfg, _, il, graphs, io, codec) = preloaded
+    spec = method_spec("acob")
+    stream_dir = str(tmp_path / "acob")
+    init_run(stream_dir, preset="tiny", env_factory="", model_overrides=model_overrides(ENV, get_preset("tiny")),
+             acob=spec.acob, il_state=il)
+    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3)
+    replay = ReplayBuffer()
+    for _, ep in ExperienceLog(stream_dir).new_episodes():
+        assert np.all(ep["c"] == 0) and np.all(ep["intervened"] == 0) and np.all(ep["success"] == 1)
+        np.testing.assert_array_equal(ep["a_prop"], ep["a_exec"])
+        replay.add(ep)
+    assert replay.episodes == len(lengths) and len(replay.corrections) == 0

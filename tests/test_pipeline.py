@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -19,7 +20,10 @@ import pytest
 import envs
 from acob.config import get_preset
 from experiments.logs import read_events
+from acob.config import ACoBConfig
+from acob.state import init_il
 from experiments.pipeline import RESULT_KEYS, TrainConfig, evaluate_run, stage2_episodes, train
+from experiments.stage1 import action_fit, demo_dataset, train_stage1
 from experiments.tasks import TABLE_II, TaskIO, budget, model_overrides
 from stream.demos import demo_meta, load_demos
 
@@ -129,6 +133,28 @@ def test_zero_robot_minutes_evaluates_the_stage1_policy(run, tmp_path):
 def test_evaluating_a_directory_that_is_no_run_says_so(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a training run directory"):
         evaluate_run(str(tmp_path), 1)
+
+
+def test_stage1_imitates_the_expert_on_every_action_dim(run, tmp_path):
+    """Regression (issue 11): Stage I must fit the scripted expert's chunks far better than
+    predicting their mean on every dim, rotation and gripper included (the run's two demos,
+    the tiny model, a bounded number of steps; no wall clock involved)."""
+    out, _ = run
+    _, stats = demo_meta(os.path.join(out, "demos"))
+    env = envs.make(NAME, max_decisions=60)
+    cfg = get_preset("tiny", **model_overrides(env, get_preset("tiny")))
+    io = TaskIO(env, cfg, stats)
+    data = demo_dataset(os.path.join(out, "demos"), io, cfg.horizon)
+    acob = ACoBConfig(il_lr=3e-3, il_warmup_steps=50, il_decay_steps=1500)
+    graphs, il = init_il(cfg, acob, jax.random.key(0))
+    before = action_fit(graphs, il, io, data)
+    il = train_stage1(graphs, il, acob, data, io, steps=1500, batch=32, ckpt_dir=str(tmp_path / "s1"),
+                      save_every=10_000)
+    fit = action_fit(graphs, il, io, data)
+    mse, base = np.asarray(fit["mse"]), np.asarray(fit["mse_predict_mean"])
+    assert np.all(base > 1e-3), f"a dim without variation in the demos: {base}"
+    assert np.all(mse < 0.35 * base), f"per-dim MSE {mse} vs predict-the-mean {base}"
+    assert fit["chunk_mse"] < 0.5 * before["chunk_mse"]
 
 
 def test_bad_names_are_rejected():

@@ -292,11 +292,14 @@ class BulbDropperTransfer(Env):
         g = self.geometry(d, info)
         dq = d.qpos[self.dropper_q:self.dropper_q + 7]
         vol = jnp.stack([info["v_src"], info["v_drop"], info["v_tgt"], info["v_spill"]])
-        # TCP-relative positions of the dropper, the source well and the target neck.
-        return jnp.concatenate([dq, g["tip"], g["floor"], dq[:3] - g["tcp"], g["floor"] - g["tcp"],
-                                g["rim"] - g["tcp"], g["rim"] - g["tip"], g["surface"][None],
+        return jnp.concatenate([dq, g["tip"], g["floor"], g["surface"][None],
                                 g["compression"][None], vol, g["held"][None].astype(jnp.float32),
                                 info["phase"][None].astype(jnp.float32)])
+
+    def offsets(self, d, info):
+        """TCP to the dropper, tip to the source well's floor, tip to the target neck's rim."""
+        g = self.geometry(d, info)
+        return [d.qpos[self.dropper_q:self.dropper_q + 3] - g["tcp"], g["floor"] - g["tip"], g["rim"] - g["tip"]]
 
     def success(self, d, info):
         g = self.geometry(d, info)

@@ -49,6 +49,9 @@ from robots.pgi import STROKE
 from robots.scene import MountedArm, Scene
 
 CONTROL_HZ = 15.0
+# Length scales (m) of the squashed copies of a task's offsets in the privileged vector: the
+# approach (centimetres) and the alignment (millimetres) a precise task's behaviour turns on.
+OFFSET_SCALES = (0.01, 0.001)
 # The scripted experts' largest rotation per control step (rad) when they bring the tool back to
 # its home orientation: three executed steps match the 0.04 rad a decision they used to command.
 ROT_STEP = 0.013
@@ -338,6 +341,11 @@ class Env:
     def privileged(self, d: mjx.Data, info: dict) -> jax.Array:
         return jnp.zeros(0)
 
+    def offsets(self, d: mjx.Data, info: dict) -> list:
+        """World 3-vectors the task's behaviour is a function of: TCP to part, part to target.
+        ``privileged_vector`` gives each at three scales (see OFFSET_SCALES)."""
+        return []
+
     def success(self, d: mjx.Data, info: dict) -> jax.Array:
         return jnp.zeros(())
 
@@ -585,14 +593,20 @@ class Env:
         return jnp.concatenate(out).astype(jnp.float32)
 
     def privileged_vector(self, d, info):
-        """Each arm's TCP (world) and its commanded end-effector state, then the task's vector.
+        """Each arm's TCP (world) and commanded end-effector state, the task's offsets at three
+        scales, then the task's own vector.
 
         The commanded state is what the scripted experts (and an operator) act on besides the
-        geometry: leaving it out would make their behaviour depend on unobserved state.
+        geometry: leaving it out would make their behaviour depend on unobserved state. Each
+        offset comes raw (metres) and squashed as tanh(x / s) for each s in OFFSET_SCALES: a
+        standardised raw offset spans the whole workspace, so the millimetres that decide a grasp
+        or an insertion would be a hundredth of its unit; the squashed copies resolve them.
         """
         tcp = [self.tcp_world(d, s)[0] for s in self.slots]
         cmd = [jnp.asarray(info[f"g_{s.arm.prefix}"], jnp.float32) for s in self.slots]
-        return jnp.concatenate(tcp + cmd + [jnp.ravel(self.privileged(d, info))]).astype(jnp.float32)
+        offs = [jnp.asarray(o, jnp.float32) for o in self.offsets(d, info)]
+        fine = [jnp.tanh(o / s) for s in OFFSET_SCALES for o in offs]
+        return jnp.concatenate(tcp + cmd + offs + fine + [jnp.ravel(self.privileged(d, info))]).astype(jnp.float32)
 
     def _privileged_template(self) -> int:
         st = jax.eval_shape(self.reset, jax.random.key(0))

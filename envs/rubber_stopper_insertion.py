@@ -157,9 +157,13 @@ class RubberStopperInsertion(Env):
         g = self.geometry(d)
         sq = d.qpos[self.stopper_q:self.stopper_q + 7]
         bq = d.qpos[self.bottle_q:self.bottle_q + 7]
-        # TCP-relative positions of the part and the target: what the grasp and the alignment act on.
-        return jnp.concatenate([sq, bq, g["plug"] - g["tcp"], g["rim"] - g["tcp"], g["rim"] - g["plug"],
-                                g["grasp_rel"][2:3], info["phase"][None].astype(jnp.float32)])
+        return jnp.concatenate([sq, bq, g["grasp_rel"][2:3], info["phase"][None].astype(jnp.float32)])
+
+    def offsets(self, d, info):
+        """TCP to the nominal grasp point, TCP to the rim, plug bottom to the rim."""
+        g = self.geometry(d)
+        grasp_pt = g["plug"] + g["Rs"] @ jnp.array([0.0, 0.0, GRASP_Z])
+        return [grasp_pt - g["tcp"], g["rim"] - g["tcp"], g["rim"] - g["plug"]]
 
     def success(self, d, info):
         g = self.geometry(d)

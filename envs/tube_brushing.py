@@ -222,12 +222,15 @@ class TubeBrushing(Env):
 
     def privileged(self, d, info):
         g = self.geometry(d)
-        # Each TCP relative to the part it picks (object frames, as the grasp checks measure them)
-        # and the brush tip relative to the tube mouth (world), besides the poses.
         return jnp.concatenate([d.qpos[self.tube_q:self.tube_q + 7], d.qpos[self.brush_q:self.brush_q + 7],
-                                g["rel_l"], g["rel_r"], g["tip"] - g["mouth"], g["mouth"] - g["tcp_r"],
-                                g["off"], jnp.stack([info["strokes"], info["armed"], info["phase"]]).astype(
+                                jnp.stack([info["strokes"], info["armed"], info["phase"]]).astype(
                                     jnp.float32)])
+
+    def offsets(self, d, info):
+        """Each TCP relative to the part it picks (in the part's frame, as the grasp checks
+        measure it), and the brush tip relative to the tube mouth (in the tube's frame)."""
+        g = self.geometry(d)
+        return [g["rel_l"], g["rel_r"], g["off"]]
 
     def success(self, d, info):
         g = self.geometry(d)

@@ -285,10 +285,14 @@ class VialTransfer(Env):
         g = self.geometry(d)
         k = info["current"]
         poses = [d.qpos[q:q + 7] for q in self.vial_q] + [d.qpos[self.rack_q:self.rack_q + 7]]
-        # TCP-relative positions of the current vial and its socket, as the expert acts on them.
-        return jnp.concatenate(poses + [g["bottom"][k] - g["tcp"], g["rim"][k] - g["tcp"],
-                                        g["rim"][k] - g["bottom"][k], g["grasp_rel"][k, 2:3],
+        return jnp.concatenate(poses + [g["grasp_rel"][k, 2:3],
                                         jnp.stack([k, info["phase"]]).astype(jnp.float32)])
+
+    def offsets(self, d, info):
+        """TCP to the current vial's bottom, TCP to its socket rim, vial bottom to the rim."""
+        g = self.geometry(d)
+        k = info["current"]
+        return [g["bottom"][k] - g["tcp"], g["rim"][k] - g["tcp"], g["rim"][k] - g["bottom"][k]]
 
     def _in_slot(self, g):
         return (g["depth"] >= DEPTH_OK) & (g["lateral"] <= self.tolerance_m) & (g["upright"] > UPRIGHT_COS)

@@ -28,9 +28,12 @@ import threading
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import envs
+from envs.core import batch_map, tree_where
+from envs.core import jit as core_jit
 from acob.config import get_preset
 from acob.lora import from_pure
 from acob.metrics import episode_metrics, rolling_mean
@@ -99,9 +102,27 @@ def dart_noise(chunk: np.ndarray, env, scale: float, rng: np.random.Generator) -
     return out
 
 
+def _demo_batch_fns(env, policy, num_envs: int):
+    """(reset(keys), act(state, keys) -> chunks [N, H, A] numpy, step(state, actions [N, A])) over a
+    batch of ``num_envs`` episodes. One env uses the env's own compiled reset/step (shared with
+    every other user in the process); more step as one batched call (lax.map on CPU, vmap on an
+    accelerator), an env that is done staying as it is."""
+    if num_envs == 1:
+        one = lambda s: jax.tree.map(lambda x: x[None], s)  # noqa: E731
+        first = lambda s: jax.tree.map(lambda x: x[0], s)  # noqa: E731
+        return (lambda keys: one(env.jit_reset(keys[0])),
+                lambda s, keys: np.asarray(envs._call_policy(policy, first(s), keys[0]))[None],
+                lambda s, a: one(env.jit_step(first(s), jnp.asarray(a[0]))))
+    reset = core_jit(lambda keys: batch_map(env.reset, keys))
+    act = core_jit(lambda p, s, keys: batch_map(lambda s_, k: p(s_, k), s, keys))
+    step = core_jit(lambda s, a: batch_map(lambda s_, a_: tree_where(s_.done > 0, s_, env.step(s_, a_)), s,
+                                           jnp.asarray(a, jnp.float32)))
+    return reset, lambda s, keys: np.asarray(act(policy, s, keys)), step
+
+
 def collect_demos(task: str, out: str, episodes: int | None = None, *, seed: int = 0, lateral_error_m: float = 0.0,
                   max_attempts: int | None = None, env_overrides: dict | None = None, render: bool = False,
-                  image_size: int = 224, noise: float = DEFAULT_DART_NOISE, log=print) -> dict:
+                  image_size: int = 224, noise: float = DEFAULT_DART_NOISE, num_envs: int = 1, log=print) -> dict:
     """Records scripted-expert demonstrations until ``out`` holds ``episodes`` successful ones.
 
     Default count: the task's Stage-I demonstrations (Table II). Failed attempts are discarded,
@@ -110,11 +131,13 @@ def collect_demos(task: str, out: str, episodes: int | None = None, *, seed: int
     ``noise`` (DART, see ``dart_noise``): the robot executes noisy commands while the episode
     stores the expert's clean ones as its ``actions`` (the labels) and the noisy ones as
     ``executed``, so imitation sees the states a policy's own small errors lead to, and the
-    expert's recovery from them. 0 records the clean expert.
+    expert's recovery from them. 0 records the clean expert. ``num_envs``: attempts recorded
+    side by side in one batched env call (use many on an accelerator); attempt ``i`` draws the
+    same reset and the same noise whatever the batch size.
     """
     episodes = budget(task).stage1_demos if episodes is None else int(episodes)
-    if episodes < 1:
-        raise ValueError(f"episodes must be positive, got {episodes}")
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"episodes and num_envs must be positive, got {episodes} and {num_envs}")
     kw = dict(env_overrides or {})
     if render:
         kw.update(render=True, image_size=int(image_size))
@@ -122,39 +145,52 @@ def collect_demos(task: str, out: str, episodes: int | None = None, *, seed: int
     writer = DemoWriter(out, task=task, instruction=env.instruction, action_size=env.action_size)
     have = sum(float(e["success"]) > 0 for e in load_demos(out, check_meta=False))
     policy = envs.scripted_expert(task, lateral_error_m, env=env)
-    step = env.jit_step
+    reset, act, step = _demo_batch_fns(env, policy, num_envs)
+    he = env.executed_steps
     max_attempts = max_attempts or 2 * episodes + 10
     prog = Progress(f"demos {task}", episodes, " ep")
-    attempt = writer._next
-    while have < episodes and attempt < max_attempts + writer._next:
-        key = jax.random.fold_in(jax.random.key(seed), attempt)
-        k_reset, k_pol = jax.random.split(key)
-        np_rng = np.random.default_rng([seed, attempt])
-        s = env.jit_reset(k_reset)
-        states, privs, actions, executed = [np.asarray(s.obs["state"])], [np.asarray(s.obs["privileged"])], [], []
-        frames = [np.asarray(s.obs["images"])] if render else []
+    first = attempt = writer.next_index
+    while have < episodes and attempt < max_attempts + first:
+        keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(jax.random.key(seed), i)))(
+            jnp.arange(attempt, attempt + num_envs))
+        k_reset, k_pol = keys[:, 0], keys[:, 1]
+        np_rngs = [np.random.default_rng([seed, attempt + i]) for i in range(num_envs)]
+        s = reset(k_reset)
+        obs = lambda s: {"state": np.asarray(s.obs["state"]), "privileged": np.asarray(s.obs["privileged"]),  # noqa
+                         **({"images": np.asarray(s.obs["images"])} if render else {})}
+        rec = {k: [v] for k, v in obs(s).items()}
+        rec["actions"], rec["executed"] = [], []
+        alive = np.ones(num_envs, bool)
+        length = np.zeros(num_envs, int)  # actions each episode took before it ended
         for t in range(env.max_decisions):
-            chunk = np.asarray(envs._call_policy(policy, s, jax.random.fold_in(k_pol, t)))[:env.executed_steps]
-            for a, a_run in zip(chunk, dart_noise(chunk, env, noise, np_rng)):
-                s = step(s, a_run)
-                actions.append(a)
-                executed.append(a_run)
-                states.append(np.asarray(s.obs["state"]))
-                privs.append(np.asarray(s.obs["privileged"]))
-                if render:
-                    frames.append(np.asarray(s.obs["images"]))
-                if float(s.done) > 0:
+            chunk = act(s, jax.vmap(lambda k: jax.random.fold_in(k, t))(k_pol))[:, :he]
+            noisy = np.stack([dart_noise(c, env, noise, r) for c, r in zip(chunk, np_rngs)])
+            for h in range(he):
+                s = step(s, noisy[:, h])
+                rec["actions"].append(chunk[:, h])
+                rec["executed"].append(noisy[:, h])
+                for k, v in obs(s).items():
+                    rec[k].append(v)
+                length += alive
+                alive &= np.asarray(s.done).reshape(-1) <= 0
+                if not alive.any():
                     break
-            if float(s.done) > 0:
+            if not alive.any():
                 break
-        attempt += 1
-        if float(s.success) > 0:
-            images = ({c: np.stack([f[i] for f in frames]) for i, c in enumerate(env.scene.cameras)}
+        success = np.asarray(s.success).reshape(-1) > 0
+        cols = {k: np.stack(v, axis=1) for k, v in rec.items()}  # [N, T(+1), ...]
+        for i in range(num_envs):
+            attempt += 1
+            if not success[i] or have >= episodes:
+                continue
+            n = int(length[i])
+            images = ({c: cols["images"][i, :n + 1, j] for j, c in enumerate(env.scene.cameras)}
                       if render else None)
-            writer.add_episode(state=np.stack(states), privileged=np.stack(privs), actions=np.stack(actions),
-                               success=True, images=images, executed=np.stack(executed))
+            writer.add_episode(state=cols["state"][i, :n + 1], privileged=cols["privileged"][i, :n + 1],
+                               actions=cols["actions"][i, :n], executed=cols["executed"][i, :n], success=True,
+                               images=images)
             have += 1
-        prog.update(have, f"attempts {attempt - writer._next + have}")
+        prog.update(have, f"attempts {attempt - first}")
     prog.close()
     if have < episodes:
         log(f"collect_demos: only {have} of {episodes} successful demonstrations after {max_attempts} attempts")
@@ -187,6 +223,7 @@ class TrainConfig:
     warmup_steps: int = 50
     n_pub: int = 10
     updates_per_robot_s: float | None = 2.0  # about the paper's learner pace against a real-time robot
+    lockstep: bool = True  # the actor also waits for the learner's paced updates (load-independent results)
     eval_trials: int = 20
     max_decisions: int | None = None  # cap episodes below Table II's max horizon (quick runs, tests)
     obs: str = "privileged"  # or "images": the rendered wrist and external cameras
@@ -430,7 +467,9 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
             ac = ActorConfig(executed_steps=env.executed_steps, max_decisions=env.max_decisions,
                              correction_eps=spec.acob.correction_eps, seed=tc.seed)
             sc = StreamConfig(batch=tc.batch, warmup_steps=tc.warmup_steps, n_pub=tc.n_pub,
-                              checkpoint_every=100, updates_per_robot_s=tc.updates_per_robot_s, seed=tc.seed)
+                              checkpoint_every=100, updates_per_robot_s=tc.updates_per_robot_s, seed=tc.seed,
+                              lockstep=tc.lockstep and tc.updates_per_robot_s is not None,
+                              unpaced_episodes=_read_json(os.path.join(demos, "meta.json"))["episodes"])
             init_run(stream_dir, preset=preset, env_factory="experiments.tasks:stream_env",
                      model_overrides=overrides, acob=spec.acob, stream=sc, actor=ac, il_state=il, seed=tc.seed,
                      use_images=tc.use_images, active_cameras=range(len(env.scene.cameras)) if tc.use_images else None,

@@ -37,6 +37,8 @@ _BATCH = flags.DEFINE_integer("batch", D.batch, "Stage-II batch size B.")
 _WARMUP = flags.DEFINE_integer("warmup_steps", D.warmup_steps, "Critic warm-up steps N_w.")
 _PACE = flags.DEFINE_float("updates_per_robot_s", D.updates_per_robot_s,
                            "CTA cycles allowed per second of committed robot time (0: unpaced).")
+_LOCKSTEP = flags.DEFINE_bool("lockstep", D.lockstep, "The actor waits at each episode start for the learner's "
+                              "paced updates (results independent of machine load).")
 _TRIALS = flags.DEFINE_integer("eval_trials", D.eval_trials, "Autonomous evaluation trials (Stage I and final).")
 _MAX_DECISIONS = flags.DEFINE_integer("max_decisions", None, "Cap episodes below Table II's horizon (quick runs).")
 _OBS = flags.DEFINE_enum("obs", D.obs, list(OBS_KINDS),
@@ -50,7 +52,7 @@ def main(argv):
     tc = TrainConfig(task=_TASK.value, preset=_PRESET.value, method=_METHOD.value, ablation=_ABLATION.value,
                      robot_minutes=_MINUTES.value, demos=_DEMOS.value, num_demos=_NUM_DEMOS.value,
                      il_steps=_IL_STEPS.value, il_batch=_IL_BATCH.value, il_lr=_IL_LR.value, il_warmup=_IL_WARMUP.value, batch=_BATCH.value,
-                     warmup_steps=_WARMUP.value, updates_per_robot_s=_PACE.value or None,
+                     warmup_steps=_WARMUP.value, updates_per_robot_s=_PACE.value or None, lockstep=_LOCKSTEP.value,
                      eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
                      seed=_SEED.value)
     print(json.dumps(train(_OUT.value, tc), indent=1))

@@ -71,8 +71,11 @@ def run_actor(run_dir: str, env, obs_fn: Callable[[object], dict], core: ActorCo
               operator: Operator, ac: ActorConfig, critic_dims, *, critic_steps: int | None = None,
               to_env=lambda a: a, to_model=lambda a: a,
               episodes: int | None = None, stop: threading.Event | None = None,
+              before_episode: Callable[[], None] | None = None,
               log: Callable[[str], None] = lambda s: None, on_episode: Callable[[dict], None] | None = None) -> list:
-    """Runs episodes until ``episodes`` or ``stop``; commits each (Algorithm 1, actor side)."""
+    """Runs episodes until ``episodes`` or ``stop``; commits each (Algorithm 1, actor side).
+
+    ``before_episode`` runs at every episode start (lockstep pacing waits there for the learner)."""
     store = ContextStore.open(f"{run_dir}/contexts")
     exp_log = ExperienceLog(run_dir)
     stop = stop or threading.Event()
@@ -84,6 +87,10 @@ def run_actor(run_dir: str, env, obs_fn: Callable[[object], dict], core: ActorCo
     summaries = []
     e = exp_log.next_index()  # a restarted actor continues the episode numbering
     while not stop.is_set() and (episodes is None or len(summaries) < episodes):
+        if before_episode is not None:
+            before_episode()
+            if stop.is_set():
+                break
         t0 = time.perf_counter()
         state = reset_fn(jax.random.fold_in(key, e))
         if hasattr(operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh

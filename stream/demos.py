@@ -55,6 +55,11 @@ class DemoWriter:
         existing = sorted(int(m.group(1)) for f in os.listdir(directory) if (m := _EP.match(f)))
         self._next = existing[-1] + 1 if existing else 0
 
+    @property
+    def next_index(self) -> int:
+        """The index the next episode gets (after the highest already in the directory)."""
+        return self._next
+
     def add_episode(self, *, state, privileged, actions, success, intervened=None, proposal=None,
                     images: dict | None = None, executed=None) -> int:
         actions = np.asarray(actions, np.float32)

@@ -28,7 +28,7 @@ from acob.state import ILState, init_acob, init_il
 from stream.actor_loop import ActorConfig, ActorCore, run_actor
 from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
-from stream.learner_loop import StreamConfig, run_learner, run_paths
+from stream.learner_loop import LockstepGate, StreamConfig, run_learner, run_paths
 from stream.policy import FileTransport, PolicySubscriber
 
 __all__ = ["init_run", "load_run", "actor_main", "learner_main", "spawn"]
@@ -121,9 +121,10 @@ def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=
     while subscriber.active() is None and not stop.is_set():  # the learner publishes version 0 at start
         stop.wait(0.05)
     core = ActorCore(graphs, il.params["prefix"], il.params["expert"], subscriber)
+    gate = LockstepGate(run_dir, sc, subscriber, stop, log) if sc.lockstep else None
     try:
         return run_actor(run_dir, env, obs_fn, core, codec, operator, ac, cfg.critic_dims(),
-                         critic_steps=cfg.critic_steps(), to_env=to_env,
+                         critic_steps=cfg.critic_steps(), before_episode=gate and gate.wait, to_env=to_env,
                          to_model=to_model, episodes=episodes, stop=stop, log=log, on_episode=on_episode)
     finally:
         subscriber.close()

@@ -9,6 +9,7 @@ checkpoint, and continues; nothing committed is lost.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import statistics
 import threading
@@ -32,7 +33,8 @@ from stream.context_store import ContextStore
 from stream.modes import RamContextCache, get_mode
 from stream.policy import FileTransport, PolicyPublisher
 
-__all__ = ["StreamConfig", "to_device_batch", "BatchSource", "run_learner", "run_paths"]
+__all__ = ["StreamConfig", "to_device_batch", "BatchSource", "run_learner", "run_paths", "paced_updates",
+           "robot_steps_of", "READY_MARKER", "LockstepGate"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,18 +56,67 @@ class StreamConfig:
     # clock, so pacing is what makes updates per robot minute, and results, comparable.
     updates_per_robot_s: float | None = None
     control_hz: float = 15.0
+    # Two-sided pacing: the actor also waits, at each episode start, until the learner has made
+    # every update the committed robot time allows. Robot time and updates then advance in
+    # lockstep, and a run's outcome does not depend on how fast or loaded the machine is.
+    lockstep: bool = False
+    # The first this many committed episodes (preloaded demonstrations) are not robot time.
+    unpaced_episodes: int = 0
     seed: int = 0
 
     def __post_init__(self):
         get_mode(self.mode)
         if self.updates_per_robot_s is not None and not self.updates_per_robot_s > 0:
             raise ValueError(f"updates_per_robot_s must be > 0 or None, got {self.updates_per_robot_s}")
+        if self.lockstep and self.updates_per_robot_s is None:
+            raise ValueError("lockstep pacing needs updates_per_robot_s")
         if self.batch < 2 or self.batch % 2:
             raise ValueError(f"batch must be even and >= 2 (B/2 from R and from C), got {self.batch}")
 
 
 def run_paths(run_dir: str) -> dict[str, str]:
     return {k: os.path.join(run_dir, k) for k in ("contexts", "episodes", "policy", "checkpoints")}
+
+
+READY_MARKER = "learner_ready"  # in the run dir: the learner has its first full batch and is updating
+
+
+def robot_steps_of(index: int, ep: dict, sc: StreamConfig) -> float:
+    """Control periods of robot time in committed episode ``index`` (0 for a preloaded demo)."""
+    if index < sc.unpaced_episodes:
+        return 0.0
+    return float(np.sum(ep["n_exec"])) if "n_exec" in ep else float(len(ep["ctx_id"]))
+
+
+def paced_updates(sc: StreamConfig, robot_steps: float) -> int:
+    """CTA cycles the committed robot time allows: the learner stops there until more arrives."""
+    return math.ceil(sc.updates_per_robot_s * robot_steps / sc.control_hz - 1e-9)
+
+
+class LockstepGate:
+    """Actor side of lockstep pacing: ``wait()`` at an episode start returns once the active
+    policy is the learner's version for all robot time committed so far (or at once while the
+    learner is not updating yet: it first needs the actor's data). ``subscriber.active()`` gives
+    the actor's (version, params)."""
+
+    def __init__(self, run_dir: str, sc: StreamConfig, subscriber, stop: threading.Event, log=lambda s: None):
+        self.run_dir, self.sc, self.subscriber, self.stop, self.log = run_dir, sc, subscriber, stop, log
+        self._log = ExperienceLog(run_dir)
+        self.robot_steps = 0.0
+
+    def wait(self) -> None:
+        for i, ep in self._log.new_episodes():
+            self.robot_steps += robot_steps_of(i, ep, self.sc)
+        need = paced_updates(self.sc, self.robot_steps)
+        t0, said = time.perf_counter(), False
+        while not self.stop.is_set() and os.path.exists(os.path.join(self.run_dir, READY_MARKER)):
+            active = self.subscriber.active()
+            if active is not None and active[0] >= need:
+                return
+            if not said and time.perf_counter() - t0 > 30.0:
+                self.log(f"actor: waiting for the learner to reach update {need} (lockstep pacing)")
+                said = True
+            self.stop.wait(0.01)
 
 
 def to_device_batch(host: dict, dtype, sharding=None) -> dict:
@@ -179,10 +230,10 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
 
     def ingest():
         n = 0
-        for _, ep in log_r.new_episodes():
+        for i, ep in log_r.new_episodes():
             replay.add(ep)
             source.admit(ep)
-            robot_steps[0] += float(np.sum(ep["n_exec"])) if "n_exec" in ep else float(len(ep["ctx_id"]))
+            robot_steps[0] += robot_steps_of(i, ep, sc)
             n += 1
         return n
 
@@ -190,7 +241,7 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
         """True while the learner is ahead of the robot-time budget (then it waits for experience)."""
         if sc.updates_per_robot_s is None:
             return False
-        return step >= sc.updates_per_robot_s * robot_steps[0] / sc.control_hz
+        return step >= paced_updates(sc, robot_steps[0])
 
     ingest()
     log(f"learner: rebuilt R ({replay.size} transitions, {replay.episodes} episodes) and C "
@@ -222,6 +273,8 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
             state, m = learner.critic_warmup(state, source.get(), jax.random.fold_in(rng, 10**8 + w))
         log(f"learner: critic warm-up done ({sc.warmup_steps} steps), td {float(m['td_loss']):.4f}")
     source.phase(need_current=True)
+    with open(os.path.join(run_dir, READY_MARKER), "w"):
+        pass
     latencies, last_poll, first_cycle_s = [], time.perf_counter(), float("nan")
     cycle_end: list[float] = []  # learner time at the end of each cycle (throughput over time)
     wait0, bytes0, cycles = source.wait_s, source.bytes_read, 0
@@ -230,6 +283,10 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
     while not (stop.is_set() or (cycles > 0 and out_of_time())) and (max_cycles is None or cycles < max_cycles):
         step = int(state.step)
         if paced(step):
+            if sc.lockstep:  # caught up: publish this version, which the waiting actor asks for
+                publisher.close()  # an asynchronous publication still in flight lands first
+                if publisher.last_published != step:
+                    publisher.publish(step, to_pure(state.lora), block=True)
             time.sleep(0.05)
             ingest()
             continue

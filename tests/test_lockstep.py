@@ -1,0 +1,66 @@
+"""Two-sided pacing (issue 11): robot time and learner updates advance in lockstep.
+
+No wall-clock races: the actor-side gate is driven by events (a published version, the
+learner's ready marker); the only timeout used bounds a wait that must *not* return.
+"""
+
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from stream.buffers import ExperienceLog
+from stream.learner_loop import READY_MARKER, LockstepGate, StreamConfig, paced_updates, robot_steps_of
+
+
+class _Subscriber:
+    def __init__(self, version=None):
+        self.version = version
+
+    def active(self):
+        return None if self.version is None else (self.version, None)
+
+
+def _episode(log: ExperienceLog, n_exec):
+    log.write({"ctx_id": np.arange(len(n_exec)), "n_exec": np.asarray(n_exec, np.float32)})
+
+
+def test_paced_updates_count_robot_time_but_not_preloaded_demos():
+    sc = StreamConfig(updates_per_robot_s=2.0, unpaced_episodes=2)
+    ep = {"ctx_id": np.arange(4), "n_exec": np.array([3.0, 3.0, 3.0, 1.0])}
+    assert robot_steps_of(0, ep, sc) == 0.0 and robot_steps_of(1, ep, sc) == 0.0
+    assert robot_steps_of(2, ep, sc) == 10.0
+    assert paced_updates(sc, 15.0) == 2 and paced_updates(sc, 16.0) == 3  # ceil(2 * 16 / 15)
+    with pytest.raises(ValueError, match="lockstep"):
+        StreamConfig(lockstep=True)
+
+
+def test_gate_waits_for_the_learner_version_of_committed_time(tmp_path):
+    run = str(tmp_path)
+    sc = StreamConfig(updates_per_robot_s=3.0, lockstep=True, unpaced_episodes=1)
+    log = ExperienceLog(run)
+    _episode(log, [3.0] * 10)   # a preloaded demonstration: no robot time
+    _episode(log, [3.0] * 10)   # 30 control periods = 2 robot s -> 6 updates
+    sub, stop = _Subscriber(version=0), threading.Event()
+    gate = LockstepGate(run, sc, sub, stop)
+    gate.wait()  # the learner is not updating yet (no ready marker): the actor goes on
+    assert gate.robot_steps == 30.0
+    open(os.path.join(run, READY_MARKER), "w").close()
+    done = threading.Event()
+    th = threading.Thread(target=lambda: (gate.wait(), done.set()), daemon=True)
+    th.start()
+    th.join(0.3)
+    assert not done.is_set()  # version 0 < 6: still waiting
+    sub.version = 6
+    th.join(30)
+    assert done.is_set()
+    _episode(log, [3.0] * 5)   # +15 periods -> 9 updates in all
+    sub.version = 8
+    th = threading.Thread(target=lambda: gate.wait(), daemon=True)
+    th.start()
+    th.join(0.3)
+    assert th.is_alive()
+    stop.set()  # a stopping actor is never held
+    th.join(30)
+    assert not th.is_alive() and gate.robot_steps == 45.0

@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-__all__ = ["load_runs", "results_table", "label", "load_bench", "throughput_curve", "trial_times"]
+__all__ = ["load_runs", "results_table", "label", "load_bench", "throughput_curve", "trial_times", "plot_training"]
 
 
 def _json(path):
@@ -75,3 +75,43 @@ def throughput_curve(result: dict, window_s: float = 5.0) -> tuple[np.ndarray, n
     span = np.minimum(grid - t[0], window_s)
     rate = np.where(span > 0, counts / np.maximum(span, 1e-9), np.nan)
     return grid, rate
+
+
+def plot_training(run_dir: str, path: str) -> str:
+    """The run's Stage-II curves over robot minutes (intervention rate per episode and its
+    rolling mean; autonomous and effective success, rolling) beside both stages' evaluated
+    success with Wilson intervals; saved as a PNG at ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = next(r for r in load_runs(run_dir) if os.path.samefile(r["dir"], run_dir))
+    rows, res = run["episodes"], run["results"]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [2.2, 1]})
+    if rows:
+        t = [r["robot_minutes"] for r in rows]
+        ax1.plot(t, [r["intervention_rate"] for r in rows], ".", color="tab:red", alpha=0.4, label="intervention rate")
+        ax1.plot(t, [r["intervention_rate_rolling"] for r in rows], "-", color="tab:red", label="  (rolling)")
+        ax1.plot(t, [r["autonomous_success_rolling"] for r in rows], "-", color="tab:green",
+                 label="autonomous success (rolling)")
+        ax1.plot(t, [r["effective_success_rolling"] for r in rows], "--", color="tab:blue",
+                 label="effective success (rolling)")
+    ax1.set(xlabel="robot minutes (Stage II)", ylim=(-0.05, 1.05), title="Stage II training")
+    ax1.legend(fontsize=7, loc="best")
+    names, vals, lo, hi = [], [], [], []
+    for name, key, k_lo, k_hi in (("Stage I", "stage1_autonomous_success_rate", "stage1_wilson_low",
+                                   "stage1_wilson_high"),
+                                  ("Stage II", "autonomous_success_rate", "wilson_low", "wilson_high")):
+        if res.get(key) is not None:
+            names.append(name)
+            vals.append(res[key])
+            lo.append(res[key] - res[k_lo])
+            hi.append(res[k_hi] - res[key])
+    ax2.bar(names, vals, yerr=[lo, hi], capsize=6, color=["tab:gray", "tab:green"][:len(names)])
+    ax2.set(ylim=(0, 1), title=f"autonomous success ({res.get('trials', 0)} trials, Wilson 95%)")
+    fig.suptitle(f"{res['task']} / {res['method']} / {res['preset']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

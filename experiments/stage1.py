@@ -216,4 +216,7 @@ def evaluate_policy(env, policy, trials: int, seed: int = 0, executed_steps: int
     times = out["decision_steps"][success] * executed_steps / control_hz
     return {"trials": trials, "successes": k, "autonomous_success_rate": k / trials, "wilson_low": lo,
             "wilson_high": hi, "mean_success_time_s": float(times.mean()) if k else float("nan"),
-            "success": success.astype(int).tolist(), "decision_steps": out["decision_steps"].astype(int).tolist()}
+            "success": success.astype(int).tolist(), "decision_steps": out["decision_steps"].astype(int).tolist(),
+            # Each trial's task metrics at its end (phase reached, depth, lateral error, failure
+            # flags): what a failed trial got wrong.
+            "final_metrics": {k: np.round(np.asarray(v, np.float64), 6).tolist() for k, v in out["metrics"].items()}}

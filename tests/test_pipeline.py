@@ -28,7 +28,7 @@ from experiments.tasks import TABLE_II, TaskIO, budget, model_overrides
 from stream.demos import demo_meta, load_demos
 
 NAME = "rubber_stopper_insertion"
-TC = TrainConfig(task=NAME, preset="tiny", robot_minutes=0.15, num_demos=2, il_steps=40, il_batch=16, batch=4,
+TC = TrainConfig(task=NAME, preset="tiny", robot_minutes=0.15, num_demos=2, il_steps=40, il_batch=16, batch=2,
                  warmup_steps=2, updates_per_robot_s=1.0, eval_trials=1, max_decisions=60)
 
 

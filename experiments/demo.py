@@ -22,13 +22,13 @@ from experiments.pipeline import TrainConfig, collect_demos, stage2_episodes, tr
 _TASK = flags.DEFINE_string("task", "rubber_stopper_insertion", "Task name (envs.TASKS).")
 _PRESET = flags.DEFINE_enum("preset", "cpu", sorted(PRESETS), "Model preset.")
 _OUT = flags.DEFINE_string("out", "runs/demo", "Run directory.")
-_NUM_DEMOS = flags.DEFINE_integer("num_demos", 24, "Stage-I demonstrations.")
-_IL_STEPS = flags.DEFINE_integer("il_steps", 1500, "Stage-I steps.")
+_NUM_DEMOS = flags.DEFINE_integer("num_demos", 12, "Stage-I demonstrations.")
+_IL_STEPS = flags.DEFINE_integer("il_steps", 1000, "Stage-I steps.")
 _IL_LR = flags.DEFINE_float("il_lr", 3e-3, "Stage-I peak learning rate.")
-_MINUTES = flags.DEFINE_float("robot_minutes", 3.0, "Stage-II budget in simulated robot minutes.")
+_MINUTES = flags.DEFINE_float("robot_minutes", 2.0, "Stage-II budget in simulated robot minutes.")
 _TRIALS = flags.DEFINE_integer("trials", 20, "Autonomous evaluation trials of each stage.")
 _MAX_DECISIONS = flags.DEFINE_integer("max_decisions", 70, "Episode cap in decisions (the expert needs about 45).")
-_PACE = flags.DEFINE_float("updates_per_robot_s", 4.0, "CTA cycles per robot second (0: unpaced).")
+_PACE = flags.DEFINE_float("updates_per_robot_s", 2.0, "CTA cycles per robot second (0: unpaced).")
 _SEED = flags.DEFINE_integer("seed", 0, "Random seed.")
 
 

@@ -29,7 +29,8 @@ from stream.demos import demo_meta, load_demos
 
 NAME = "rubber_stopper_insertion"
 TC = TrainConfig(task=NAME, preset="tiny", robot_minutes=0.15, num_demos=2, il_steps=40, il_batch=16, batch=2,
-                 warmup_steps=2, updates_per_robot_s=1.0, eval_trials=1, max_decisions=60)
+                 warmup_steps=2, updates_per_robot_s=1.0, eval_trials=1, max_decisions=60,
+                 lockstep=False)  # lockstep pacing has its own tests (tests/test_lockstep.py)
 
 
 @pytest.fixture(scope="module")

@@ -23,8 +23,9 @@ from experiments.tasks import TaskIO, model_overrides
 from stream.demos import demo_meta, load_demos
 
 NAME = "rubber_stopper_insertion"
-TC = TrainConfig(task=NAME, preset="tiny", robot_minutes=0.01, num_demos=1, il_steps=8, il_batch=8, batch=4,
-                 warmup_steps=1, updates_per_robot_s=1.0, eval_trials=0, max_decisions=60, obs="images")
+TC = TrainConfig(task=NAME, preset="tiny", robot_minutes=0.01, num_demos=1, il_steps=8, il_batch=8,
+                 warmup_steps=1, updates_per_robot_s=1.0, eval_trials=0, max_decisions=60, obs="images",
+                 lockstep=False, batch=2)
 SIZE = get_preset("tiny").image_size
 
 

@@ -29,7 +29,7 @@ from acob.vla import sample_actions
 from experiments.tasks import TaskIO
 from stream.demos import action_chunks, load_demos
 
-__all__ = ["demo_dataset", "split_dataset", "action_fit", "restore_stage1", "train_stage1", "make_policy",
+__all__ = ["demo_dataset", "action_fit", "restore_stage1", "train_stage1", "make_policy",
            "evaluate_policy"]
 
 
@@ -126,15 +126,6 @@ def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, s
     mgr.wait_until_finished()
     mgr.close()
     return il
-
-
-def split_dataset(data: dict, held_out: float, seed: int = 0) -> tuple[dict, dict]:
-    """(train, held-out) by whole episodes is not possible after flattening, so by sample rows."""
-    n = len(data["actions"])
-    idx = np.random.default_rng(seed).permutation(n)
-    k = int(round(n * held_out))
-    pick = lambda rows: {k_: (v[rows] if isinstance(v, np.ndarray) else v) for k_, v in data.items()}  # noqa: E731
-    return pick(np.sort(idx[k:])), pick(np.sort(idx[:k]))
 
 
 def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_samples: int = 512, seed: int = 0,

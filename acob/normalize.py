@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 
 import numpy as np
+
+from acob.atomic import atomic_write
 
 __all__ = ["NormStats", "compute_stats", "save_stats", "load_stats"]
 
@@ -57,12 +58,7 @@ def compute_stats(x) -> NormStats:
 
 
 def save_stats(path: str, stats: dict[str, NormStats]) -> None:
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump({k: v.to_json() for k, v in stats.items()}, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps({k: v.to_json() for k, v in stats.items()}, indent=1))
 
 
 def load_stats(path: str) -> dict[str, NormStats]:

@@ -16,6 +16,8 @@ import struct
 import sys
 import time
 
+from acob.atomic import atomic_open
+
 __all__ = ["EventWriter", "read_events", "ScalarLog", "Progress", "write_csv"]
 
 
@@ -156,13 +158,11 @@ def read_events(path: str) -> list[tuple[int, str, float]]:
 
 def write_csv(path: str, rows: list[dict]) -> None:
     """Whole-file CSV by write-then-rename (the file is a view that is rebuilt, never appended)."""
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         if rows:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-    os.replace(tmp, path)
 
 
 class ScalarLog:

@@ -34,6 +34,7 @@ import numpy as np
 import envs
 from envs.core import batch_map, tree_where
 from envs.core import jit as core_jit
+from acob.atomic import atomic_write
 from acob.config import get_preset
 from acob.lora import from_pure
 from acob.metrics import episode_metrics, rolling_mean
@@ -73,10 +74,7 @@ def _strict(obj):
 
 
 def _write_json(path: str, obj) -> None:
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(_strict(obj), f, indent=1, allow_nan=False)
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(_strict(obj), indent=1, allow_nan=False))
 
 
 def _read_json(path: str):

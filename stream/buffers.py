@@ -18,6 +18,7 @@ import threading
 
 import numpy as np
 
+from acob.atomic import atomic_open
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
@@ -42,14 +43,6 @@ def correction_flags_np(a_exec, a_prop, intervened, critic_dims, eps, critic_ste
     return ((np.asarray(intervened) > 0) & (np.linalg.norm(diff, axis=-1) > eps)).astype(np.float32)
 
 
-def _fsync_dir(path):
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 class ExperienceLog:
     """The durable history: ``run_dir/episodes/ep_XXXXXXXX.npz`` in commit order."""
 
@@ -69,13 +62,8 @@ class ExperienceLog:
     def write(self, arrays: dict[str, np.ndarray]) -> int:
         index = self.next_index() if self._next is None else self._next
         final = os.path.join(self.dir, f"ep_{index:08d}.npz")
-        tmp = os.path.join(self.dir, f".tmp_{index:08d}_{os.getpid()}.npz")
-        with open(tmp, "wb") as f:
+        with atomic_open(final, "wb", tmp_name=f".tmp_{index:08d}_{os.getpid()}.npz") as f:
             np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-        _fsync_dir(self.dir)
         self._next = index + 1
         return index
 

@@ -29,6 +29,8 @@ import zlib
 import numpy as np
 import tensorstore as ts
 
+from acob.atomic import atomic_write
+
 __all__ = ["ContextStore", "ContextStoreError", "UnknownIdError"]
 
 _ENTRY = struct.Struct("<Q16sI")  # id, blake2b-128 of the record bytes, crc32 of the two
@@ -50,24 +52,6 @@ def _np_dtype(dtype) -> np.dtype:
 
         return np.dtype(ml_dtypes.bfloat16)
     return np.dtype(dtype)
-
-
-def _fsync_dir(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _atomic_write_text(path: str, text: str) -> None:
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(os.path.dirname(path) or ".")
 
 
 class ContextStore:
@@ -124,7 +108,7 @@ class ContextStore:
         meta = {"record_shape": list(record_shape), "dtype": dtype_name, "capacity": capacity, "kvstore": kv,
                 "format": 1}
         open(os.path.join(path, _LOG), "ab").close()
-        _atomic_write_text(os.path.join(path, _META), json.dumps(meta))  # last: marks the store complete
+        atomic_write(os.path.join(path, _META), json.dumps(meta))  # last: marks the store complete
         return cls.open(path)
 
     @classmethod

@@ -28,6 +28,7 @@ import re
 
 import numpy as np
 
+from acob.atomic import atomic_open, atomic_write
 from acob.normalize import NormStats, compute_stats, load_stats, save_stats
 
 __all__ = ["DemoWriter", "load_demos", "demo_meta", "action_chunks", "FORMAT"]
@@ -35,15 +36,6 @@ __all__ = ["DemoWriter", "load_demos", "demo_meta", "action_chunks", "FORMAT"]
 FORMAT = 1
 _EP = re.compile(r"^ep_(\d{6})\.npz$")
 REQUIRED = ("state", "privileged", "actions", "intervened", "proposal", "success")
-
-
-def _atomic_npz(path: str, arrays: dict) -> None:
-    tmp = f"{path}.tmp.{os.getpid()}.npz"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 class DemoWriter:
@@ -84,7 +76,9 @@ class DemoWriter:
         for cam, img in (images or {}).items():
             arrays[f"images/{cam}"] = np.asarray(img, np.uint8)
         index = self._next
-        _atomic_npz(os.path.join(self.dir, f"ep_{index:06d}.npz"), arrays)
+        name = f"ep_{index:06d}.npz"
+        with atomic_open(os.path.join(self.dir, name), "wb", tmp_name=f"{name}.tmp.{os.getpid()}.npz") as f:
+            np.savez(f, **arrays)
         self._next += 1
         return index
 
@@ -97,10 +91,7 @@ class DemoWriter:
                  "privileged": compute_stats(np.concatenate([e["privileged"] for e in eps]))}
         save_stats(os.path.join(self.dir, "norm_stats.json"), stats)
         meta = dict(self.meta, episodes=len(eps), successes=int(sum(float(e["success"]) for e in eps)))
-        tmp = os.path.join(self.dir, f"meta.json.tmp.{os.getpid()}")
-        with open(tmp, "w") as f:
-            json.dump(meta, f, indent=1)
-        os.replace(tmp, os.path.join(self.dir, "meta.json"))
+        atomic_write(os.path.join(self.dir, "meta.json"), json.dumps(meta, indent=1))  # last: marks it finalised
         return stats
 
 

@@ -22,6 +22,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from acob.atomic import atomic_write
 from acob.config import ACoBConfig, get_preset
 from acob.lora import from_pure
 from acob.state import ILState, init_acob, init_il
@@ -66,10 +67,7 @@ def init_run(run_dir: str, *, preset: str, env_factory: str, model_overrides: di
             "acob": dataclasses.asdict(acob), "stream": dataclasses.asdict(stream),
             "actor": dataclasses.asdict(actor), "use_images": use_images, "schema": schema.tolist(),
             "store_dtype": store_dtype, "seed": seed, "extra": extra or {}}
-    tmp = cfg_path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(spec, f, indent=1)
-    os.replace(tmp, cfg_path)  # last: a run.json means a complete run directory
+    atomic_write(cfg_path, json.dumps(spec, indent=1))  # last: a run.json means a complete run directory
     return spec
 
 

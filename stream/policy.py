@@ -21,6 +21,8 @@ from typing import Protocol
 import jax
 import numpy as np
 
+from acob.atomic import atomic_open, atomic_write
+
 __all__ = ["PolicyTransport", "FileTransport", "flatten", "unflatten", "PolicyPublisher", "PolicySubscriber"]
 
 
@@ -76,18 +78,10 @@ class FileTransport:
 
     def publish(self, version: int, flat: dict[str, np.ndarray]) -> None:
         final = os.path.join(self.dir, f"policy_{version:010d}.npz")
-        tmp = os.path.join(self.dir, f".tmp_{version:010d}_{os.getpid()}.npz")
-        with open(tmp, "wb") as f:
+        with atomic_open(final, "wb", tmp_name=f".tmp_{version:010d}_{os.getpid()}.npz") as f:
             np.savez(f, **flat)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-        ptr_tmp = os.path.join(self.dir, f".LATEST.{os.getpid()}")
-        with open(ptr_tmp, "w") as f:
-            f.write(str(version))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(ptr_tmp, os.path.join(self.dir, "LATEST"))
+        # The pointer last: LATEST only ever names a complete file.
+        atomic_write(os.path.join(self.dir, "LATEST"), str(version), tmp_name=f".LATEST.{os.getpid()}")
         for old in sorted(self._versions())[: -self.keep]:
             try:
                 os.remove(os.path.join(self.dir, f"policy_{old:010d}.npz"))

@@ -1,29 +1,27 @@
-"""Compute benchmarks of the learner and the actor at a given preset (device-resident data, no I/O).
+"""Compute benchmarks of the learner at a given preset (device-resident data, no I/O).
 
 FLOPs are XLA's own cost analysis of the compiled update (``compiled.cost_analysis()``),
 so MFU = flops * calls/s / the card's dense bf16 peak (``PEAK_BF16_TFLOPS``).
 
     python -m experiments.bench_learner --preset=pi05 --batch=32 --horizon=10 --modes=acob_stream,no_kv_cache
-    python -m experiments.bench_actor --preset=pi05
+
+The actor's benchmark (``bench_actor``, which times policy publication too) is in stream/bench.py.
 """
 
 from __future__ import annotations
 
 import statistics
-import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from acob.config import ACoBConfig, get_preset
 from acob.learner import make_learner
-from acob.lora import to_pure
-from acob.state import critic_feature_dim, init_acob, init_il, merge_expert, merge_prefix
-from acob.vla import Context, sample_actions
+from acob.state import critic_feature_dim, init_acob, init_il
+from acob.vla import Context
 
-__all__ = ["PEAK_BF16_TFLOPS", "peak_tflops", "bench_learner", "bench_actor"]
+__all__ = ["PEAK_BF16_TFLOPS", "peak_tflops", "random_obs", "bench_learner"]
 
 # Dense bf16 tensor-core peaks (no sparsity), TFLOP/s.
 PEAK_BF16_TFLOPS = {"H100": 989.4, "H200": 989.4, "A100": 312.0, "A800": 312.0, "L40S": 362.0}
@@ -99,7 +97,8 @@ def _peak_memory() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
-def _obs(cfg, b, key, use_images, n_valid_cams=None):
+def random_obs(cfg, b, key, use_images, n_valid_cams=None):
+    """A random batch of ``b`` observations shaped for ``cfg`` (images or the privileged vector)."""
     k1, k2 = jax.random.split(key)
     obs = {"tokens": jnp.full((b, cfg.max_text_tokens), 5, jnp.int32),
            "token_mask": jnp.arange(cfg.max_text_tokens)[None].repeat(b, 0) < cfg.max_text_tokens,
@@ -130,8 +129,8 @@ def _batch(cfg, b, key, *, use_images, with_obs):
         "done": jnp.zeros((b,)), "rl_mask": jnp.ones((b,)), "success": (jnp.arange(b) % 3 == 0).astype(jnp.float32),
     }
     if with_obs:
-        batch["obs"] = _obs(cfg, b, ks[0], use_images)
-        batch["obs_next"] = _obs(cfg, b, ks[1], use_images)
+        batch["obs"] = random_obs(cfg, b, ks[0], use_images)
+        batch["obs_next"] = random_obs(cfg, b, ks[1], use_images)
     else:
         mask = jnp.ones((b, t), bool)
         for name, k in (("ctx", ks[0]), ("ctx_next", ks[1])):
@@ -196,69 +195,3 @@ def bench_learner(preset: str, *, batch: int, horizon: int, modes, iters: int = 
         results.append(row)
         del state, data
     return results
-
-
-def _percentiles(xs):
-    xs = np.asarray(xs)
-    return {"p50_ms": float(np.percentile(xs, 50) * 1e3), "p99_ms": float(np.percentile(xs, 99) * 1e3)}
-
-
-def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0) -> dict:
-    """Latency of prefix encoding and of N-step sampling for one observation, and of a policy refresh."""
-    from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber
-    from acob.lora import from_pure
-
-    out = {"preset": preset, "device": jax.devices()[0].device_kind}
-    key = jax.random.key(seed)
-    for n_cams in cameras:
-        cfg = get_preset(preset, num_cameras=n_cams)
-        graphs, il = init_il(cfg, ACoBConfig(), key, use_images=True, with_optimizer=False)
-        prefix, expert, lora = il.params["prefix"], il.params["expert"], il.lora["expert"]
-        encode = jax.jit(lambda p, o: merge_prefix(graphs, p).encode(o)[0])
-        sample = jax.jit(lambda lo, base, ctx, noise: sample_actions(merge_expert(graphs, base, lo), ctx, noise,
-                                                                   cfg.num_sample_steps))
-        obs = _obs(cfg, 1, key, True)
-        noise = jax.random.normal(key, (1, cfg.horizon, cfg.action_dim))
-        ctx = jax.block_until_ready(encode(prefix, obs))
-        jax.block_until_ready(sample(lora, expert, ctx, noise))
-        t_enc, t_smp, t_all = [], [], []
-        for _ in range(iters):
-            t0 = time.perf_counter()
-            ctx = jax.block_until_ready(encode(prefix, obs))
-            t1 = time.perf_counter()
-            jax.block_until_ready(sample(lora, expert, ctx, noise))
-            t2 = time.perf_counter()
-            t_enc.append(t1 - t0)
-            t_smp.append(t2 - t1)
-            t_all.append(t2 - t0)
-        out[f"cams{n_cams}"] = {"prefix_tokens": cfg.prefix_len(True), "encode": _percentiles(t_enc),
-                                f"sample_{cfg.num_sample_steps}_steps": _percentiles(t_smp),
-                                "encode_plus_sample": _percentiles(t_all)}
-    # Policy refresh, publish -> active on device: the LoRA subspace vs the whole model.
-    with tempfile.TemporaryDirectory(dir="/dev/shm" if _has_shm() else None) as d:
-        for name, tree, like in (("lora", to_pure(lora), lora), ("full_model", to_pure(il.params), il.params)):
-            transport = FileTransport(f"{d}/{name}")
-            pub = PolicyPublisher(transport)
-            place = (lambda pure, like=like: jax.block_until_ready(jax.device_put(from_pure(like, pure))))
-            sub = PolicySubscriber(transport, place, poll_s=0.001)
-            lat = []
-            for v in range(1, 6):
-                t0 = time.perf_counter()
-                pub.publish(v, tree)
-                deadline = time.perf_counter() + 120
-                while (sub.active() or (0,))[0] != v:
-                    if time.perf_counter() > deadline:
-                        raise TimeoutError(f"policy version {v} never became active")
-                    time.sleep(0.0005)
-                lat.append(time.perf_counter() - t0)
-            sub.close()
-            pub.close()
-            nbytes = int(sum(np.asarray(x).nbytes for x in jax.tree.leaves(tree)))
-            out[f"refresh_{name}"] = {"bytes": nbytes, **_percentiles(lat), "mean_ms": float(np.mean(lat) * 1e3)}
-    return out
-
-
-def _has_shm() -> bool:
-    import os
-
-    return os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK)

@@ -8,7 +8,7 @@ import json
 
 from absl import app, flags
 
-from acob.bench import bench_actor
+from stream.bench import bench_actor
 
 _PRESET = flags.DEFINE_string("preset", "pi05", "Model preset.")
 _ITERS = flags.DEFINE_integer("iters", 50, "Timed inferences per configuration.")

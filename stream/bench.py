@@ -1,10 +1,12 @@
-"""Learner-throughput benchmark of the system modes (Section IV-C), on one machine, side by side.
+"""Learner-throughput benchmark of the system modes (Section IV-C), on one machine, side by side;
+and the actor's latency benchmark (prefix encoding, sampling, policy refresh through the publisher).
 
 A run directory is filled once with synthetic episodes whose contexts are real
 prefix encodings (random observations through the preset's prefix), then each
 mode runs the same learner for the same wall time from a fresh learner state.
 
     python -m experiments.bench_stream --preset=small --modes=acob_stream,no_kv_cache --minutes=1
+    python -m experiments.bench_actor --preset=pi05
 """
 
 from __future__ import annotations
@@ -13,20 +15,26 @@ import dataclasses
 import os
 import shutil
 import tempfile
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from acob.bench import random_obs
+from acob.config import ACoBConfig, get_preset
 from acob.learner import make_learner
-from acob.state import init_acob, merge_prefix
+from acob.lora import from_pure, to_pure
+from acob.state import init_acob, init_il, merge_expert, merge_prefix
 from acob.tokenizer import ByteTokenizer
+from acob.vla import sample_actions
 from stream.buffers import ExperienceLog, commit_episode
 from stream.context_store import ContextStore
 from stream.launch import init_run, load_run
 from stream.learner_loop import StreamConfig, run_learner, run_paths
+from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber
 
-__all__ = ["fill_synthetic", "bench_modes"]
+__all__ = ["fill_synthetic", "bench_modes", "bench_actor"]
 
 
 def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: float = 0.4, seed: int = 0) -> int:
@@ -94,3 +102,64 @@ def bench_modes(preset: str, modes, *, minutes: float, batch: int = 32, episodes
     finally:
         if own:
             shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _percentiles(xs):
+    xs = np.asarray(xs)
+    return {"p50_ms": float(np.percentile(xs, 50) * 1e3), "p99_ms": float(np.percentile(xs, 99) * 1e3)}
+
+
+def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0) -> dict:
+    """Latency of prefix encoding and of N-step sampling for one observation, and of a policy refresh."""
+    out = {"preset": preset, "device": jax.devices()[0].device_kind}
+    key = jax.random.key(seed)
+    for n_cams in cameras:
+        cfg = get_preset(preset, num_cameras=n_cams)
+        graphs, il = init_il(cfg, ACoBConfig(), key, use_images=True, with_optimizer=False)
+        prefix, expert, lora = il.params["prefix"], il.params["expert"], il.lora["expert"]
+        encode = jax.jit(lambda p, o: merge_prefix(graphs, p).encode(o)[0])
+        sample = jax.jit(lambda lo, base, ctx, noise: sample_actions(merge_expert(graphs, base, lo), ctx, noise,
+                                                                   cfg.num_sample_steps))
+        obs = random_obs(cfg, 1, key, True)
+        noise = jax.random.normal(key, (1, cfg.horizon, cfg.action_dim))
+        ctx = jax.block_until_ready(encode(prefix, obs))
+        jax.block_until_ready(sample(lora, expert, ctx, noise))
+        t_enc, t_smp, t_all = [], [], []
+        for _ in range(iters):
+            t0 = time.perf_counter()
+            ctx = jax.block_until_ready(encode(prefix, obs))
+            t1 = time.perf_counter()
+            jax.block_until_ready(sample(lora, expert, ctx, noise))
+            t2 = time.perf_counter()
+            t_enc.append(t1 - t0)
+            t_smp.append(t2 - t1)
+            t_all.append(t2 - t0)
+        out[f"cams{n_cams}"] = {"prefix_tokens": cfg.prefix_len(True), "encode": _percentiles(t_enc),
+                                f"sample_{cfg.num_sample_steps}_steps": _percentiles(t_smp),
+                                "encode_plus_sample": _percentiles(t_all)}
+    # Policy refresh, publish -> active on device: the LoRA subspace vs the whole model.
+    with tempfile.TemporaryDirectory(dir="/dev/shm" if _has_shm() else None) as d:
+        for name, tree, like in (("lora", to_pure(lora), lora), ("full_model", to_pure(il.params), il.params)):
+            transport = FileTransport(f"{d}/{name}")
+            pub = PolicyPublisher(transport)
+            place = (lambda pure, like=like: jax.block_until_ready(jax.device_put(from_pure(like, pure))))
+            sub = PolicySubscriber(transport, place, poll_s=0.001)
+            lat = []
+            for v in range(1, 6):
+                t0 = time.perf_counter()
+                pub.publish(v, tree)
+                deadline = time.perf_counter() + 120
+                while (sub.active() or (0,))[0] != v:
+                    if time.perf_counter() > deadline:
+                        raise TimeoutError(f"policy version {v} never became active")
+                    time.sleep(0.0005)
+                lat.append(time.perf_counter() - t0)
+            sub.close()
+            pub.close()
+            nbytes = int(sum(np.asarray(x).nbytes for x in jax.tree.leaves(tree)))
+            out[f"refresh_{name}"] = {"bytes": nbytes, **_percentiles(lat), "mean_ms": float(np.mean(lat) * 1e3)}
+    return out
+
+
+def _has_shm() -> bool:
+    return os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK)

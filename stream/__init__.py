@@ -1,0 +1,23 @@
+"""The online-RL stream: the context store K, episode commit and replay, sampling and retrieval,
+the system modes, policy publication and swap, the actor and learner processes and their run directory.
+
+``from stream import ContextStore`` works; names are imported on first use (acob/lazy.py), so
+``import stream.demos`` stays light. stream may import acob and envs, never experiments.
+"""
+
+from acob.lazy import lazy_face
+
+_EXPORTS = {
+    "context_store": ("ContextStore", "ContextStoreError", "UnknownIdError"),
+    "codec": ("ContextCodec", "schema_mask"),
+    "buffers": ("ExperienceLog", "ReplayBuffer", "commit_episode"),
+    "access": ("Sampler", "Prefetcher", "AccessStats", "retrieve"),
+    "modes": ("ModeSpec", "MODES", "get_mode"),
+    "policy": ("PolicyTransport", "FileTransport", "PolicyPublisher", "PolicySubscriber"),
+    "actor_loop": ("ActorConfig", "ActorCore", "run_actor"),
+    "learner_loop": ("StreamConfig", "LockstepGate", "run_learner", "run_paths"),
+    "launch": ("init_run", "load_run", "actor_main", "learner_main", "spawn"),
+    "demos": ("DemoWriter", "load_demos", "demo_meta"),
+}
+
+__getattr__, __dir__, __all__ = lazy_face(__name__, _EXPORTS)

@@ -17,8 +17,10 @@ import jax
 import jax.numpy as jnp
 
 from acob.config import ACoBConfig, get_preset
+from acob.critic import correction_flags_of
 from acob.learner import make_learner
 from acob.state import critic_feature_dim, init_acob, init_il
+from acob.types import Transition
 from acob.vla import Context
 
 __all__ = ["PEAK_BF16_TFLOPS", "peak_tflops", "random_obs", "bench_learner"]
@@ -120,23 +122,23 @@ def _batch(cfg, b, key, *, use_images, with_obs):
     shape = (cfg.depth, b, t, cfg.num_kv_heads, cfg.head_dim)
     act = (b, cfg.horizon, cfg.action_dim)
     fdim = critic_feature_dim(cfg, use_images)
-    batch = {
-        "feat": jax.random.normal(ks[2], (b, fdim)), "state": jax.random.uniform(ks[3], (b, cfg.state_dim)),
-        "feat_next": jax.random.normal(ks[4], (b, fdim)),
-        "state_next": jax.random.uniform(ks[5], (b, cfg.state_dim)),
-        "a_exec": jax.random.normal(ks[6], act) * 0.5, "a_prop": jax.random.normal(ks[7], act) * 0.5,
-        "intervened": (jnp.arange(b) % 2).astype(jnp.float32), "rewards": jnp.zeros((b, 3)),
-        "done": jnp.zeros((b,)), "rl_mask": jnp.ones((b,)), "success": (jnp.arange(b) % 3 == 0).astype(jnp.float32),
-    }
+    a_exec, a_prop = jax.random.normal(ks[6], act) * 0.5, jax.random.normal(ks[7], act) * 0.5
+    intervened = (jnp.arange(b) % 2).astype(jnp.float32)
+    fields = dict(
+        feat=jax.random.normal(ks[2], (b, fdim)), state=jax.random.uniform(ks[3], (b, cfg.state_dim)),
+        feat_next=jax.random.normal(ks[4], (b, fdim)), state_next=jax.random.uniform(ks[5], (b, cfg.state_dim)),
+        a_exec=a_exec, a_prop=a_prop, intervened=intervened, rewards=jnp.zeros((b, 3)), done=jnp.zeros((b,)),
+        rl_mask=jnp.ones((b,)), success=(jnp.arange(b) % 3 == 0).astype(jnp.float32),
+        c=jnp.asarray(correction_flags_of(a_exec, a_prop, intervened, dims=cfg.critic_dims(), steps=cfg.critic_steps(),
+                                        eps=ACoBConfig().correction_eps)))
     if with_obs:
-        batch["obs"] = random_obs(cfg, b, ks[0], use_images)
-        batch["obs_next"] = random_obs(cfg, b, ks[1], use_images)
-    else:
-        mask = jnp.ones((b, t), bool)
-        for name, k in (("ctx", ks[0]), ("ctx_next", ks[1])):
-            kk, kv = jax.random.split(k)
-            batch[name] = Context(k=jax.random.normal(kk, shape, dt), v=jax.random.normal(kv, shape, dt), mask=mask)
-    return batch
+        return Transition(**fields, obs=random_obs(cfg, b, ks[0], use_images),
+                          obs_next=random_obs(cfg, b, ks[1], use_images))
+    mask = jnp.ones((b, t), bool)
+    for name, k in (("ctx", ks[0]), ("ctx_next", ks[1])):
+        kk, kv = jax.random.split(k)
+        fields[name] = Context(k=jax.random.normal(kk, shape, dt), v=jax.random.normal(kv, shape, dt), mask=mask)
+    return Transition(**fields)
 
 
 def _time(fn, state, batch, iters, key):

@@ -61,7 +61,7 @@ class ModelConfig:
     # Dims of the model action that the critic sees (P_c) and that L_ref regularises (P_b);
     # None means "all dims". P_c also keeps only the first critic_action_steps steps of a chunk
     # (the part the robot executes; None: all H). A task sets all three per platform
-    # (experiments/tasks.py model_overrides: executed steps, every active dim, the arm dims).
+    # (stream/task_io.py model_overrides: executed steps, every active dim, the arm dims).
     critic_action_dims: tuple[int, ...] | None = None
     body_action_dims: tuple[int, ...] | None = None
     critic_action_steps: int | None = None

@@ -17,9 +17,10 @@ from flax import nnx, struct
 from jaxtyping import Array, Float
 
 from acob.config import ModelConfig
+from acob.losses import correction_flags
 from acob.layers import layer_norm
 
-__all__ = ["CriticEnsemble", "CriticOutput", "critic_action_repr", "polyak"]
+__all__ = ["CriticEnsemble", "CriticOutput", "critic_action_repr", "correction_flags_of", "polyak"]
 
 
 def critic_action_repr(actions: Float[Array, "B H D"], dims, steps: int | None = None) -> Float[Array, "B HDc"]:
@@ -29,6 +30,15 @@ def critic_action_repr(actions: Float[Array, "B H D"], dims, steps: int | None =
         raise ValueError(f"actions must be [B, H, D], got {actions.shape}")
     idx = np.asarray(dims, dtype=np.int32)
     return actions[:, :steps, idx].reshape(actions.shape[0], -1)
+
+
+def correction_flags_of(a_exec, a_prop, intervened, *, dims, steps: int | None, eps: float) -> np.ndarray:
+    """c_t of chunks [B, H, D] (Section III-B) on the critic representation P_c (the first
+    ``steps`` steps, dims ``dims``: ModelConfig.critic_steps() / critic_dims()): the one place c_t
+    is computed. The stream calls it once per committed episode and stores the flags; the
+    learner reads the stored flags."""
+    rep = lambda a: critic_action_repr(jnp.asarray(a, jnp.float32), dims, steps)  # noqa: E731
+    return np.asarray(correction_flags(rep(a_exec), rep(a_prop), jnp.asarray(intervened, jnp.float32), eps))
 
 
 @struct.dataclass

@@ -2,13 +2,9 @@
 
 ``make_learner`` closes pure update functions over the static graphdefs and
 configs and returns them jitted with the state buffer donated (``jit=False``
-gives the same functions unjitted, for reference tests). A batch is a dict:
-
-    critic:  ctx_next (Context z_{t+1}), feat, state, feat_next, state_next   omega_t, omega_{t+1}
-             a_exec, a_prop [B, H, D] (normalised model space), intervened [B],
-             rewards [B, He], done [B], rl_mask [B] (eligible for value learning)
-    actor:   + ctx (Context z_t), success [B] (episode success label y_suc)
-    Stage I: obs (observation dict), actions [B, H, D], mask [B]
+gives the same functions unjitted, for reference tests). Stage-II updates take an
+``acob.types.Transition`` (the critic reads z_{t+1}, the actor z_t; both use the stored
+correction flag c_t), Stage I an ``acob.types.ILBatch``.
 
 In the no_kv_cache mode (state.prefix set) ``obs`` / ``obs_next`` replace the
 contexts, and the learner recomputes them with the frozen prefix.
@@ -24,24 +20,19 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from acob import losses
+from acob import losses, policy
 from acob.config import ACoBConfig
 from acob.critic import critic_action_repr, polyak
-from acob.state import ACoBState, Graphs, ILState, il_optimizer, make_optimizer, merge_expert, merge_prefix, merge_vla
-from acob.vla import Context, sample_actions, sample_flow_time
+from acob.state import ACoBState, Graphs, ILState, il_optimizer, make_optimizer, merge_expert, merge_vla
+from acob.types import ILBatch, Transition
+from acob.vla import Context, sample_flow_time
 
-__all__ = ["Learner", "make_learner", "CRITIC_KEYS", "ACTOR_KEYS", "IL_KEYS", "check_batch"]
-
-CRITIC_KEYS = ("feat", "state", "feat_next", "state_next", "a_exec", "a_prop", "intervened", "rewards", "done",
-               "rl_mask")
-ACTOR_KEYS = ("feat", "state", "a_exec", "a_prop", "intervened", "success", "rl_mask")
-IL_KEYS = ("obs", "actions")
+__all__ = ["Learner", "make_learner"]
 
 
-def check_batch(batch: dict, keys, *, where: str) -> None:
-    missing = [k for k in keys if k not in batch]
-    if missing:
-        raise KeyError(f"{where} batch is missing {missing}")
+def _check_batch(batch, cls, where: str) -> None:
+    if not isinstance(batch, cls):
+        raise TypeError(f"the {where} update takes an acob.types.{cls.__name__}, got {type(batch).__name__}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +57,6 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
     cfg = graphs.model
     cdims = cfg.critic_dims()
     body = np.asarray(cfg.body_dims_mask())
-    n_steps = cfg.num_sample_steps
     actor_opt = make_optimizer(acob.actor_lr, acob.max_grad_norm, acob.weight_decay)
     critic_opt = make_optimizer(acob.critic_lr, acob.max_grad_norm, acob.weight_decay)
     il_opt = il_optimizer(acob)
@@ -78,42 +68,40 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
 
         return nnx.merge(graphs.critic, params)
 
-    def contexts(state: ACoBState, batch: dict, key: str):
-        if key in batch:
-            return batch[key]
+    def contexts(state: ACoBState, batch: Transition, key: str):
+        ctx = getattr(batch, key)
+        if ctx is not None:
+            return ctx
         obs_key = "obs" if key == "ctx" else "obs_next"
-        if state.prefix is None or obs_key not in batch:
+        obs = getattr(batch, obs_key)
+        if state.prefix is None or obs is None:
             raise KeyError(f"batch needs {key!r} (or {obs_key!r} with prefix weights in the state)")
-        ctx, _ = merge_prefix(graphs, jax.lax.stop_gradient(state.prefix)).encode(batch[obs_key])
+        ctx, _ = policy.encode(graphs, jax.lax.stop_gradient(state.prefix), obs)
         return jax.tree.map(jax.lax.stop_gradient, ctx)
 
-    def corrections(batch):
-        return losses.correction_flags(rep(batch["a_exec"]), rep(batch["a_prop"]), batch["intervened"],
-                                       acob.correction_eps)
-
     # ---- critic (Eqs. 6-10) ------------------------------------------------
-    def critic_terms(critic_params, state: ACoBState, batch: dict, rng):
-        check_batch(batch, CRITIC_KEYS, where="critic")
+    def critic_terms(critic_params, state: ACoBState, batch: Transition, rng):
+        _check_batch(batch, Transition, "critic")
         ctx_next: Context = contexts(state, batch, "ctx_next")
-        noise = jax.random.normal(rng, batch["a_exec"].shape, jnp.float32)
+        noise = jax.random.normal(rng, batch.a_exec.shape, jnp.float32)
         # Bootstrap action decoded by the *current* theta at z_{t+1} (Eq. 6).
-        a_next = sample_actions(merge_expert(graphs, state.expert, state.lora), ctx_next, noise, n_steps)
+        a_next = policy.sample(graphs, state.expert, state.lora, ctx_next, noise)
         a_next = jax.lax.stop_gradient(a_next)
-        q_next = critic_of(state.target_critic)(batch["feat_next"], batch["state_next"], rep(a_next)).q
-        y = losses.td_target(batch["rewards"], batch["done"], jax.lax.stop_gradient(q_next), acob.gamma)
+        q_next = critic_of(state.target_critic)(batch.feat_next, batch.state_next, rep(a_next)).q
+        y = losses.td_target(batch.rewards, batch.done, jax.lax.stop_gradient(q_next), acob.gamma)
         critic = critic_of(critic_params)
-        omega = critic.omega(batch["feat"], batch["state"])
+        omega = critic.omega(batch.feat, batch.state)
         v = critic.value_fn(omega)
-        adv_exec = critic.advantage_fn(omega, rep(batch["a_exec"]))
+        adv_exec = critic.advantage_fn(omega, rep(batch.a_exec))
         q = v + adv_exec
-        rl = batch["rl_mask"].astype(jnp.float32)
-        c = corrections(batch) * rl
+        rl = batch.rl_mask.astype(jnp.float32)
+        c = batch.c * rl
         td = losses.td_loss(q, y, rl)
         # The ranking loss (Eq. 9) shapes A only: through a stop-gradient omega it cannot move the
         # feature projection that V shares with A.
         omega_a = jax.lax.stop_gradient(omega)
-        adv_exec_r = critic.advantage_fn(omega_a, rep(batch["a_exec"]))
-        adv_prop = critic.advantage_fn(omega_a, rep(batch["a_prop"]))
+        adv_exec_r = critic.advantage_fn(omega_a, rep(batch.a_exec))
+        adv_prop = critic.advantage_fn(omega_a, rep(batch.a_prop))
         rank = losses.rank_loss(adv_exec_r, adv_prop, c, acob.rank_margin)
         loss = losses.critic_loss(td, rank, acob.lambda_rank)
         gap = losses.masked_mean(jnp.mean(adv_exec_r - adv_prop, axis=0), c)
@@ -122,7 +110,7 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
             "correction_fraction": jnp.sum(c) / jnp.maximum(jnp.sum(rl), 1.0)}
         return loss, metrics
 
-    def critic_update(state: ACoBState, batch: dict, rng):
+    def critic_update(state: ACoBState, batch: Transition, rng):
         grads, m = jax.grad(critic_terms, has_aux=True)(state.critic, state, batch, rng)
         updates, opt = critic_opt.update(grads, state.critic_opt, state.critic)
         m["critic_grad_norm"] = _global_norm(grads)
@@ -132,24 +120,23 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         return state.replace(target_critic=polyak(state.target_critic, state.critic, acob.tau)), {}
 
     # ---- actor (Eqs. 11-15) -------------------------------------------------
-    def actor_terms(lora, state: ACoBState, batch: dict, rng):
-        check_batch(batch, ACTOR_KEYS, where="actor")
+    def actor_terms(lora, state: ACoBState, batch: Transition, rng):
+        _check_batch(batch, Transition, "actor")
         ctx: Context = contexts(state, batch, "ctx")
         k_dec, k_eta, k_bc = jax.random.split(rng, 3)
-        a_exec = batch["a_exec"]
+        a_exec = batch.a_exec
         eps = jax.random.normal(k_dec, a_exec.shape, jnp.float32)
         # Current theta and frozen reference decode with the same noise (Eq. 11).
-        a_theta = sample_actions(merge_expert(graphs, state.expert, lora), ctx, eps, n_steps)
-        a_ref = jax.lax.stop_gradient(
-            sample_actions(merge_expert(graphs, state.expert, state.lora_ref), ctx, eps, n_steps))
+        a_theta = policy.sample(graphs, state.expert, lora, ctx, eps)
+        a_ref = jax.lax.stop_gradient(policy.sample(graphs, state.expert, state.lora_ref, ctx, eps))
         # Critic parameters are held fixed: theta is reached only through a_hat_theta.
         critic = critic_of(jax.lax.stop_gradient(state.critic))
-        omega = jax.lax.stop_gradient(critic.omega(batch["feat"], batch["state"]))
+        omega = jax.lax.stop_gradient(critic.omega(batch.feat, batch.state))
         adv_theta = critic.advantage_fn(omega, rep(a_theta))
         adv_ref = jax.lax.stop_gradient(critic.advantage_fn(omega, rep(a_ref)))
-        adv_prop = jax.lax.stop_gradient(critic.advantage_fn(omega, rep(batch["a_prop"])))
-        rl = batch["rl_mask"].astype(jnp.float32)
-        c = corrections(batch) * rl
+        adv_prop = jax.lax.stop_gradient(critic.advantage_fn(omega, rep(batch.a_prop)))
+        rl = batch.rl_mask.astype(jnp.float32)
+        c = batch.c * rl
         if acob.policy_signal == "relative_advantage":
             if acob.paired_comparison == "advantage":
                 delta = losses.relative_advantage(adv_theta, adv_ref, adv_prop, c)
@@ -167,7 +154,7 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         eps_bc = jax.random.normal(k_bc, a_exec.shape, jnp.float32)
         x_eta = eta[:, None, None] * eps_bc + (1.0 - eta[:, None, None]) * a_exec
         v_pred = merge_expert(graphs, state.expert, lora)(ctx, x_eta, eta)
-        chi = losses.behavior_mask(batch["success"], c)
+        chi = losses.behavior_mask(batch.success, c)
         bc = losses.flow_matching_bc_loss(v_pred, eps_bc, a_exec, chi)
         ref = losses.reference_loss(a_theta, a_ref, body)
         loss = losses.actor_loss(bc, rel, ref, acob.actor_weights)
@@ -177,13 +164,13 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
                    "behavior_fraction": jnp.mean(chi), "actor_correction_fraction": jnp.mean(c)}
         return loss, metrics
 
-    def actor_update(state: ACoBState, batch: dict, rng):
+    def actor_update(state: ACoBState, batch: Transition, rng):
         grads, m = jax.grad(actor_terms, has_aux=True)(state.lora, state, batch, rng)
         updates, opt = actor_opt.update(grads, state.actor_opt, state.lora)
         m["actor_grad_norm"] = _global_norm(grads)
         return state.replace(lora=optax.apply_updates(state.lora, updates), actor_opt=opt, step=state.step + 1), m
 
-    def joint_update(state: ACoBState, batch: dict, rng):
+    def joint_update(state: ACoBState, batch: Transition, rng):
         """Critic and actor gradients from the same state, applied together."""
         k_c, k_a = jax.random.split(rng)
         with_critic, mc = critic_update(state, batch, k_c)
@@ -193,7 +180,7 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
 
     n_c = int(acob.critic_updates)
 
-    def cta_cycle(state: ACoBState, batch: dict, rng):
+    def cta_cycle(state: ACoBState, batch: Transition, rng):
         """N_c - 1 critic-only updates, then one joint critic-actor update, targets after each."""
         keys = jax.random.split(rng, n_c)
         first = None
@@ -207,7 +194,7 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         m["td_loss_first"] = m2["td_loss"] if first is None else first
         return state, m
 
-    def critic_warmup(state: ACoBState, batch: dict, rng):
+    def critic_warmup(state: ACoBState, batch: Transition, rng):
         """Algorithm 1's warm-up body: N_c critic updates (with target updates), theta untouched."""
         m = {}
         for k in jax.random.split(rng, n_c):
@@ -216,28 +203,28 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         return state, m
 
     # ---- Stage I: full-parameter flow-matching imitation ---------------------
-    def il_terms(params, il: ILState, batch: dict, rng):
-        check_batch(batch, IL_KEYS, where="Stage-I")
+    def il_terms(params, il: ILState, batch: ILBatch, rng):
+        _check_batch(batch, ILBatch, "Stage-I")
         vla = merge_vla(graphs, params, il.lora)
-        actions = batch["actions"]
+        actions = batch.actions
         k_eta, k_eps = jax.random.split(rng)
-        ctx, _ = vla.encode_prefix(batch["obs"])
+        ctx, _ = vla.encode_prefix(batch.obs)
         eta = sample_flow_time(k_eta, actions.shape[0])
         eps = jax.random.normal(k_eps, actions.shape, jnp.float32)
         x_eta = eta[:, None, None] * eps + (1.0 - eta[:, None, None]) * actions
         v = vla.expert(ctx, x_eta, eta)
-        mask = batch.get("mask", jnp.ones(actions.shape[:1], jnp.float32))
+        mask = jnp.ones(actions.shape[:1], jnp.float32) if batch.mask is None else batch.mask
         loss = losses.flow_matching_bc_loss(v, eps, actions, mask)
         return loss, {"il_loss": loss}
 
-    def il_step(il: ILState, batch: dict, rng):
+    def il_step(il: ILState, batch: ILBatch, rng):
         grads, m = jax.grad(il_terms, has_aux=True)(il.params, il, batch, rng)
         updates, opt = il_opt.update(grads, il.opt_state, il.params)
         m["il_grad_norm"] = _global_norm(grads)
         return il.replace(params=optax.apply_updates(il.params, updates), opt_state=opt, step=il.step + 1), m
 
     def sample(lora, expert_base, ctx, noise):
-        return sample_actions(merge_expert(graphs, expert_base, lora), ctx, noise, n_steps)
+        return policy.sample(graphs, expert_base, lora, ctx, noise)
 
     fns = dict(critic_update=critic_update, actor_update=actor_update, joint_update=joint_update,
                target_update=target_update, cta_cycle=cta_cycle, critic_warmup=critic_warmup, il_step=il_step)

@@ -36,7 +36,7 @@ def replicate(tree, mesh: Mesh):
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
-def batch_sharding(batch: dict, mesh: Mesh):
+def batch_sharding(batch, mesh: Mesh):
     """Sharding tree for a learner batch: batch axis 0, except contexts' k/v (batch axis 1)."""
     n = mesh.devices.size
 
@@ -55,7 +55,7 @@ def batch_sharding(batch: dict, mesh: Mesh):
     return jax.tree_util.tree_map_with_path(spec, batch)
 
 
-def shard_batch(batch: dict, mesh: Mesh) -> dict:
+def shard_batch(batch, mesh: Mesh):
     return jax.device_put(batch, batch_sharding(batch, mesh))
 
 

@@ -21,10 +21,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from acob import policy
 from acob.config import ACoBConfig, get_preset
+from acob.critic import correction_flags_of
 from acob.learner import make_learner
-from acob.state import init_acob, init_il, merge_vla
+from acob.state import init_acob, init_il
 from acob.tokenizer import ByteTokenizer
+from acob.types import ILBatch, Transition
 
 __all__ = ["SyntheticConfig", "run"]
 
@@ -67,10 +70,9 @@ def run(sc: SyntheticConfig = SyntheticConfig(), acob: ACoBConfig | None = None,
     demos[..., 0] += sc.demo_offset
     t0 = time.time()
     for i in range(sc.il_steps):  # Stage I: full-parameter flow-matching imitation
-        il, m = learner.il_step(il, {"obs": obs, "actions": jnp.asarray(demos)}, jax.random.fold_in(key, i))
+        il, m = learner.il_step(il, ILBatch(obs=obs, actions=jnp.asarray(demos)), jax.random.fold_in(key, i))
     log(f"stage I: {sc.il_steps} steps, flow-matching loss {float(m['il_loss']):.4f} ({time.time() - t0:.1f}s)")
-    vla = merge_vla(graphs, il.params, il.lora)
-    ctx, feat = vla.encode_prefix(obs)  # the actor's contexts, computed once
+    ctx, feat = policy.encode(graphs, il.params["prefix"], obs)  # the actor's contexts, computed once
     state = init_acob(graphs, il, acob, jax.random.fold_in(key, 10**6))
     rng = np.random.default_rng(sc.seed + 1)
 
@@ -100,13 +102,16 @@ def run(sc: SyntheticConfig = SyntheticConfig(), acob: ACoBConfig | None = None,
         s = np.array([t[0] for t in trs])
         sub = jax.tree.map(lambda c: c[:, s] if c.ndim == 5 else c[s], ctx)
         b = len(trs)
-        return {"ctx": sub, "ctx_next": sub, "feat": feat[s], "state": obs["state"][s], "feat_next": feat[s],
-                "state_next": obs["state"][s], "a_prop": jnp.asarray(np.stack([t[1] for t in trs])),
-                "a_exec": jnp.asarray(np.stack([t[2] for t in trs])),
-                "intervened": jnp.asarray([t[3] for t in trs], jnp.float32),
-                # Executed chunks always succeed here (the operator fixes misses); reward on the last step.
-                "rewards": jnp.zeros((b, 3)).at[:, -1].set(1.0), "done": jnp.ones(b),
-                "rl_mask": jnp.ones(b), "success": jnp.ones(b) - jnp.asarray([t[3] for t in trs], jnp.float32)}
+        a_prop, a_exec = np.stack([t[1] for t in trs]), np.stack([t[2] for t in trs])
+        intervened = np.asarray([t[3] for t in trs], np.float32)
+        return Transition(
+            ctx=sub, ctx_next=sub, feat=feat[s], state=obs["state"][s], feat_next=feat[s], state_next=obs["state"][s],
+            a_prop=jnp.asarray(a_prop), a_exec=jnp.asarray(a_exec), intervened=jnp.asarray(intervened),
+            c=jnp.asarray(correction_flags_of(a_exec, a_prop, intervened, dims=cfg.critic_dims(),
+                                                steps=cfg.critic_steps(), eps=acob.correction_eps)),
+            # Executed chunks always succeed here (the operator fixes misses); reward on the last step.
+            rewards=jnp.zeros((b, 3)).at[:, -1].set(1.0), done=jnp.ones(b), rl_mask=jnp.ones(b),
+            success=jnp.ones(b) - jnp.asarray(intervened))
 
     def sample_batch():
         half = sc.batch // 2

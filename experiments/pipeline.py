@@ -39,17 +39,18 @@ from acob.config import get_preset
 from acob.lora import from_pure
 from acob.metrics import episode_metrics, rolling_mean
 from acob.normalize import load_stats
-from acob.state import init_il, merge_prefix
+from acob.state import init_il
 from experiments.logs import Progress, ScalarLog, write_csv
 from experiments.methods import method_spec
-from experiments.stage1 import _PolicyFn, action_fit, demo_dataset, evaluate_policy, make_policy, restore_stage1, train_stage1
-from experiments.tasks import TaskIO, budget, model_overrides
+from experiments.stage1 import (PolicyFn, action_fit, demo_dataset, evaluate_policy, make_policy, restore_stage1,
+                                train_stage1)
+from experiments.tasks import budget
 from stream.actor_loop import ActorConfig
-from stream.buffers import ExperienceLog, commit_episode
-from stream.context_store import ContextStore
+from stream.buffers import ExperienceLog
 from stream.demos import DemoWriter, load_demos
 from stream.launch import actor_main, init_run, learner_main, load_run
 from stream.learner_loop import StreamConfig, run_paths
+from stream.task_io import TaskIO, model_overrides, preload_demos, preloaded_episodes
 from stream.policy import FileTransport, unflatten
 
 __all__ = ["collect_demos", "dart_noise", "TrainConfig", "train", "evaluate_run", "stage1_fit", "stage2_episodes", "RESULT_KEYS"]
@@ -109,7 +110,7 @@ def _demo_batch_fns(env, policy, num_envs: int):
         one = lambda s: jax.tree.map(lambda x: x[None], s)  # noqa: E731
         first = lambda s: jax.tree.map(lambda x: x[0], s)  # noqa: E731
         return (lambda keys: one(env.jit_reset(keys[0])),
-                lambda s, keys: np.asarray(envs._call_policy(policy, first(s), keys[0]))[None],
+                lambda s, keys: np.asarray(envs.call_policy(policy, first(s), keys[0]))[None],
                 lambda s, a: one(env.jit_step(first(s), jnp.asarray(a[0]))))
     reset = core_jit(lambda keys: batch_map(env.reset, keys))
     act = core_jit(lambda p, s, keys: batch_map(lambda s_, k: p(s_, k), s, keys))
@@ -248,7 +249,7 @@ def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20)
     """Per-episode training metrics (Section IV-A) from the committed experience, in commit order."""
     log = ExperienceLog(stream_dir)
     rows, minutes, cumulative = [], 0.0, 0
-    for i in log.indices()[_preloaded(stream_dir):]:  # demonstrations placed in the buffers are not robot time
+    for i in log.indices()[preloaded_episodes(stream_dir):]:  # demonstrations placed in the buffers are not robot time
         with np.load(os.path.join(log.dir, f"ep_{i:08d}.npz"), allow_pickle=False) as z:
             n_exec = z["n_exec"] if "n_exec" in z.files else np.full(len(z["intervened"]), 1.0)
             intervened, success = z["intervened"], bool(z["success"][0] > 0)
@@ -264,56 +265,6 @@ def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20)
         for r, v in zip(rows, roll):
             r[f"{key}_rolling"] = float(v)
     return rows
-
-
-def _preloaded(stream_dir: str) -> int:
-    path = os.path.join(stream_dir, "preloaded.json")
-    return _read_json(path)["episodes"] if os.path.exists(path) else 0
-
-
-def _preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, codec, executed_steps: int,
-                   as_corrections: bool = False):
-    """The Stage-I demonstrations enter the learner's data, their contexts encoded once by the
-    frozen prefix and stored like any other episode.
-
-    ACoB (Eq. 13: BC "over task demonstrations, successful online executions, and effective
-    human corrections"): each demonstration is a successful episode whose proposal equals its
-    action, so it is always BC-eligible (y_suc = 1) and trains the critic's TD term, but is no
-    correction and never enters the ranking loss. ``as_corrections`` (hil_serl): every step is
-    a correction against a zero proposal, so the demos fill C, as HIL-SERL's demo buffer.
-
-    They are committed as the run's first episodes, in order, at the demos' decision steps;
-    ``preloaded.json`` (written last) says how many, so training metrics skip them and a
-    restart resumes an interrupted preload.
-    """
-    if os.path.exists(os.path.join(stream_dir, "preloaded.json")):
-        return
-    exp_log = ExperienceLog(stream_dir)
-    demos = load_demos(demos_dir)
-    store = ContextStore.open(run_paths(stream_dir)["contexts"])
-    encode = jax.jit(lambda p, obs: merge_prefix(graphs, p).encode(obs))
-    for e in demos[len(exp_log.indices()):]:
-        n = len(e["actions"])
-        t_obs = np.arange(0, n, executed_steps)
-        obs_idx = np.append(t_obs, n)
-        images = io.episode_images(e, obs_idx) if io.use_images else None
-        obs = io.obs_from(e["state"][obs_idx], e["privileged"][obs_idx], images)
-        ctx, feat = encode(il.params["prefix"], obs)
-        chunks = np.asarray(io.to_model(e["actions"][np.minimum(t_obs[:, None] + np.arange(cfg.horizon), n - 1)]))
-        n_exec = np.minimum(executed_steps, n - t_obs).astype(np.float32)
-        rewards = np.zeros((len(t_obs), executed_steps), np.float32)
-        rewards[-1, int(n_exec[-1]) - 1] = float(e["success"])
-        done = np.zeros(len(t_obs), np.float32)
-        done[-1] = 1.0
-        steps = {"a_exec": chunks, "a_prop": np.zeros_like(chunks) if as_corrections else chunks,
-                 "intervened": np.full(len(t_obs), float(as_corrections), np.float32),
-                 "rewards": rewards, "done": done, "n_exec": n_exec}
-        commit_episode(exp_log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
-                       steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs["state"])},
-                       success=bool(e["success"]), critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(),
-                       eps=acob.correction_eps)
-    store.close()
-    _write_json(os.path.join(stream_dir, "preloaded.json"), {"episodes": len(demos)})
 
 
 def _robot_minutes(stream_dir: str) -> float:
@@ -387,7 +338,22 @@ def _final_lora(stream_dir: str, like):
     return v, jax.device_put(from_pure(like, unflatten(ft.fetch(v))))
 
 
-def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True):
+@dataclasses.dataclass(frozen=True)
+class RunSetup:
+    """Everything a training run is built from: its method, env, demonstrations and models."""
+
+    spec: object           # experiments.methods.MethodSpec
+    preset: str
+    env: object            # envs.core.Env
+    demos: str             # the demonstrations directory
+    overrides: dict        # ModelConfig fields the task fixes (stream.task_io.model_overrides)
+    cfg: object            # acob.config.ModelConfig
+    io: TaskIO
+    graphs: object         # acob.state.Graphs
+    il: object             # acob.state.ILState (fresh: restore_stage1 loads a trained one)
+
+
+def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSetup:
     """Builds (or reloads) everything a run needs: env, model config, Stage-I state, TaskIO, demos."""
     spec = method_spec(tc.method, tc.ablation)
     b = budget(tc.task)
@@ -415,7 +381,8 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True):
     stats = load_stats(os.path.join(demos, "norm_stats.json"))
     io = TaskIO(env, cfg, stats, use_images=tc.use_images)
     graphs, il = init_il(cfg, spec.acob, jax.random.key(tc.seed), use_images=tc.use_images)
-    return spec, preset, env, demos, overrides, cfg, io, graphs, il
+    return RunSetup(spec=spec, preset=preset, env=env, demos=demos, overrides=overrides, cfg=cfg, io=io,
+                    graphs=graphs, il=il)
 
 
 def _il_steps(tc: TrainConfig) -> int:
@@ -434,7 +401,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                              f"  existing: {prev}\n  given:    {tc}")
     else:
         _write_json(cfg_path, dataclasses.asdict(tc))
-    spec, preset, env, demos, overrides, cfg, io, graphs, il = _setup(out, tc, log)
+    r = _setup(out, tc, log)
+    spec, env, demos, cfg, io, graphs, il = r.spec, r.env, r.demos, r.cfg, r.io, r.graphs, r.il
     b = budget(tc.task)
     scalars = ScalarLog(out)
     try:
@@ -453,7 +421,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                 _write_json(fit_path, fit)
                 log(f"stage I: chunk MSE {fit['chunk_mse']:.4f} (predicting the mean: "
                     f"{fit['chunk_mse_predict_mean']:.4f}); R^2 per dim " + " ".join(f"{r:.2f}" for r in fit["r2"]))
-        fn = _PolicyFn(graphs, io)
+        fn = PolicyFn(graphs, io)
         stage1_eval_path = os.path.join(out, "eval_stage1.json")
         if tc.eval_trials and not os.path.exists(stage1_eval_path):
             ev = evaluate_policy(env, make_policy(fn, graphs, io, il.params, il.lora["expert"]), tc.eval_trials,
@@ -462,19 +430,18 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
             log(f"stage I: autonomous success {ev['autonomous_success_rate']:.2f} over {ev['trials']} trials")
         stream_dir = os.path.join(out, "stream")
         if spec.online:
-            ac = ActorConfig(executed_steps=env.executed_steps, max_decisions=env.max_decisions,
-                             correction_eps=spec.acob.correction_eps, seed=tc.seed)
+            ac = ActorConfig(executed_steps=env.executed_steps, max_decisions=env.max_decisions, seed=tc.seed)
             sc = StreamConfig(batch=tc.batch, warmup_steps=tc.warmup_steps, n_pub=tc.n_pub,
                               checkpoint_every=100, updates_per_robot_s=tc.updates_per_robot_s, seed=tc.seed,
                               lockstep=tc.lockstep and tc.updates_per_robot_s is not None,
                               unpaced_episodes=_read_json(os.path.join(demos, "meta.json"))["episodes"])
-            init_run(stream_dir, preset=preset, env_factory="experiments.tasks:stream_env",
-                     model_overrides=overrides, acob=spec.acob, stream=sc, actor=ac, il_state=il, seed=tc.seed,
+            init_run(stream_dir, preset=r.preset, env_factory="task",
+                     model_overrides=r.overrides, acob=spec.acob, stream=sc, actor=ac, il_state=il, seed=tc.seed,
                      use_images=tc.use_images, active_cameras=range(len(env.scene.cameras)) if tc.use_images else None,
                      extra={"task": tc.task, "env_overrides": tc.env_overrides,
                             "norm_stats": os.path.abspath(os.path.join(demos, "norm_stats.json"))})
-            _, _, _, _, _, _, _, codec = load_run(stream_dir)
-            _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, env.executed_steps,
+            codec = load_run(stream_dir).codec
+            preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, env.executed_steps,
                            as_corrections=spec.demo_fraction > 0)
             learner_summary = _run_stage2(out, tc, scalars, log)
             if learner_summary:
@@ -498,13 +465,14 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int = 2, video: int = 0, r
         raise FileNotFoundError(f"{run} is not a training run directory (no config.json); pass the --out of "
                                 f"experiments.train")
     tc = TrainConfig(**_read_json(os.path.join(run, "config.json")))
-    spec, preset, env, demos, overrides, cfg, io, graphs, il = _setup(run, tc, log, collect=False)
+    r = _setup(run, tc, log, collect=False)
+    spec, env, io, graphs, il = r.spec, r.env, r.io, r.graphs, r.il
     if spec.stage1:
         il = restore_stage1(os.path.join(run, "stage1"), il)
     stream_dir = os.path.join(run, "stream")
     lora, version = il.lora["expert"], None
     if spec.online and os.path.exists(os.path.join(stream_dir, "run.json")):
-        _, _, _, _, _, _, il_run, _ = load_run(stream_dir)
+        il_run = load_run(stream_dir).il
         il = il_run  # the Stage-I weights the actor used
         if FileTransport(run_paths(stream_dir)["policy"]).latest_version() is not None:
             version, lora = _final_lora(stream_dir, il.lora["expert"])
@@ -532,10 +500,10 @@ def stage1_fit(run: str, demos: str | None = None, *, max_samples: int = 1024) -
     if not os.path.exists(os.path.join(run, "config.json")):
         raise FileNotFoundError(f"{run} is not a training run directory (no config.json)")
     tc = TrainConfig(**_read_json(os.path.join(run, "config.json")))
-    spec, preset, env, run_demos, overrides, cfg, io, graphs, il = _setup(run, tc, print, collect=False)
-    il = restore_stage1(os.path.join(run, "stage1"), il)
-    demos = demos or run_demos
-    fit = action_fit(graphs, il, io, demo_dataset(demos, io, cfg.horizon), max_samples=max_samples)
+    r = _setup(run, tc, print, collect=False)
+    il = restore_stage1(os.path.join(run, "stage1"), r.il)
+    demos = demos or r.demos
+    fit = action_fit(r.graphs, il, r.io, demo_dataset(demos, r.io, r.cfg.horizon), max_samples=max_samples)
     fit["demos"] = os.path.abspath(demos)
     _write_json(os.path.join(run, f"stage1_fit_{os.path.basename(os.path.normpath(demos))}.json"), fit)
     return fit

@@ -22,14 +22,15 @@ import orbax.checkpoint as ocp
 from jax.tree_util import Partial
 
 import envs
+from acob import policy
 from acob.learner import make_learner
 from acob.metrics import wilson_interval
-from acob.state import Graphs, ILState, merge_expert, merge_prefix
-from acob.vla import sample_actions
-from experiments.tasks import TaskIO
+from acob.state import Graphs, ILState
+from acob.types import ILBatch
 from stream.demos import action_chunks, load_demos
+from stream.task_io import TaskIO
 
-__all__ = ["demo_dataset", "action_fit", "restore_stage1", "train_stage1", "make_policy",
+__all__ = ["demo_dataset", "action_fit", "restore_stage1", "train_stage1", "PolicyFn", "make_policy",
            "evaluate_policy"]
 
 
@@ -106,9 +107,9 @@ def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, s
     every = max(1, min(50, steps // 10))
     while step < steps:
         idx = rng.integers(0, n, batch)
-        b = {"obs": io.obs_from(data["state"][idx], data["privileged"][idx],
-                                data["images"][idx] if "images" in data else None),
-             "actions": jnp.asarray(data["actions"][idx])}
+        b = ILBatch(obs=io.obs_from(data["state"][idx], data["privileged"][idx],
+                                    data["images"][idx] if "images" in data else None),
+                    actions=jnp.asarray(data["actions"][idx]))
         il, m = learner.il_step(il, b, jax.random.fold_in(key, step))
         step += 1
         if step % every == 0 or step == steps:
@@ -138,13 +139,10 @@ def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_sampl
     """
     n = min(len(data["actions"]), max_samples)
     rows = np.random.default_rng(seed).choice(len(data["actions"]), n, replace=False)
-    cfg = graphs.model
 
     @jax.jit
     def predict(params, lora, obs, rng):
-        ctx, _ = merge_prefix(graphs, params["prefix"]).encode(obs)
-        noise = jax.random.normal(rng, (obs["state"].shape[0], cfg.horizon, cfg.action_dim))
-        return sample_actions(merge_expert(graphs, params["expert"], lora), ctx, noise, cfg.num_sample_steps)
+        return policy.act(graphs, params, lora, obs, rng).actions
 
     preds = []
     for i in range(0, n, batch):
@@ -163,7 +161,7 @@ def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_sampl
             "chunk_mse_predict_mean": float(mse_mean.mean())}
 
 
-class _PolicyFn:
+class PolicyFn:
     """Static part of a policy Partial: hashable by identity, so one compile serves every LoRA."""
 
     def __init__(self, graphs: Graphs, io: TaskIO):
@@ -178,19 +176,16 @@ class _PolicyFn:
         return hash(self._key)
 
     def __eq__(self, other):
-        return isinstance(other, _PolicyFn) and other._key == self._key
+        return isinstance(other, PolicyFn) and other._key == self._key
 
     def __call__(self, prefix, expert, lora, state, rng):
-        cfg = self.graphs.model
-        ctx, _ = merge_prefix(self.graphs, prefix).encode(self.io.obs(state))
-        noise = jax.random.normal(rng, (1, cfg.horizon, cfg.action_dim))
-        a = sample_actions(merge_expert(self.graphs, expert, lora), ctx, noise, cfg.num_sample_steps)
+        a = policy.act(self.graphs, {"prefix": prefix, "expert": expert}, lora, self.io.obs(state), rng).actions
         return self.io.to_env(a[0])
 
 
-def make_policy(fn: _PolicyFn | None, graphs: Graphs, io: TaskIO, params, lora) -> Partial:
+def make_policy(fn: PolicyFn | None, graphs: Graphs, io: TaskIO, params, lora) -> Partial:
     """``(State, rng) -> chunk [H, A]`` of the VLA with expert LoRA ``lora``; pass ``fn`` to share compiles."""
-    fn = fn or _PolicyFn(graphs, io)
+    fn = fn or PolicyFn(graphs, io)
     return Partial(fn, params["prefix"], params["expert"], lora)
 
 

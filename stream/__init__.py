@@ -14,10 +14,11 @@ _EXPORTS = {
     "access": ("Sampler", "Prefetcher", "AccessStats", "retrieve"),
     "modes": ("ModeSpec", "MODES", "get_mode"),
     "policy": ("PolicyTransport", "FileTransport", "PolicyPublisher", "PolicySubscriber"),
-    "actor_loop": ("ActorConfig", "ActorCore", "run_actor"),
+    "actor_loop": ("ActorConfig", "ActorCore", "ActorEnv", "run_actor"),
     "learner_loop": ("StreamConfig", "LockstepGate", "run_learner", "run_paths"),
-    "launch": ("init_run", "load_run", "actor_main", "learner_main", "spawn"),
+    "launch": ("ENV_FACTORIES", "Run", "init_run", "load_run", "actor_main", "learner_main", "spawn"),
     "demos": ("DemoWriter", "load_demos", "demo_meta"),
+    "task_io": ("TaskIO", "model_overrides", "instruction_tokens", "task_env"),
 }
 
 __getattr__, __dir__, __all__ = lazy_face(__name__, _EXPORTS)

@@ -18,15 +18,18 @@ from collections.abc import Callable
 
 import numpy as np
 
+from acob.types import Transition
+from acob.vla import Context
 from stream.buffers import ReplayBuffer
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
-__all__ = ["default_budget_bytes", "window_transitions", "Sampler", "retrieve", "Prefetcher", "AccessStats",
-           "BATCH_KEYS"]
+__all__ = ["default_budget_bytes", "window_transitions", "Sampler", "observation_batch", "retrieve", "Prefetcher",
+           "AccessStats"]
 
-BATCH_KEYS = ("feat", "state", "feat_next", "state_next", "a_exec", "a_prop", "intervened", "rewards", "done",
-              "success", "c")
+# Transition fields that come straight from the replay columns (the rest: contexts, masks, obs).
+_COLUMNS = tuple(f.name for f in dataclasses.fields(Transition)
+                 if f.name not in ("rl_mask", "ctx", "ctx_next", "obs", "obs_next"))
 
 
 def default_budget_bytes(fraction: float = 0.5) -> int:
@@ -77,17 +80,30 @@ class AccessStats:
     batches: int = 0
 
 
+def observation_batch(replay: ReplayBuffer, idx: np.ndarray, stats: AccessStats | None = None) -> Transition:
+    """Host batch with raw observations instead of contexts (the no_kv_cache mode: the learner
+    re-encodes them with its prefix weights)."""
+    t0 = time.perf_counter()
+    cols = replay.take(idx, keys=_COLUMNS)
+    obs, obs_next = replay.observations(idx)
+    out = Transition(**cols, rl_mask=np.ones(len(idx), np.float32), obs=obs, obs_next=obs_next)
+    if stats is not None:
+        stats.assemble_s += time.perf_counter() - t0
+        stats.batches += 1
+    return out
+
+
 def retrieve(replay: ReplayBuffer, idx: np.ndarray, store: ContextStore, codec: ContextCodec, *,
              need_current: bool, dedup: bool = True, with_obs: bool = False, stats: AccessStats | None = None
-             ) -> dict:
-    """Host batch for transitions ``idx`` (numpy). Contexts come back as (k, v, mask) tuples.
+             ) -> Transition:
+    """Host batch (numpy leaves) for transitions ``idx``.
 
     ``need_current`` adds z_t (actor batches); ``dedup=False`` reads each context separately
     as the naive_context_access mode does. ``with_obs`` adds raw observations (no_kv_cache).
     """
     t0 = time.perf_counter()
     cols = replay.take(idx)
-    out = {k: cols[k] for k in BATCH_KEYS}
+    out = {k: cols[k] for k in _COLUMNS}
     out["rl_mask"] = np.ones(len(idx), np.float32)
     wanted = [("ctx_next", cols["next_ctx_id"], cols["next_ctx_mask"])]
     if need_current:
@@ -104,17 +120,16 @@ def retrieve(replay: ReplayBuffer, idx: np.ndarray, store: ContextStore, codec: 
     else:
         parts = [(name, np.stack([store.get([i])[0] for i in ids]), mask) for name, ids, mask in wanted]
     for name, recs, mask in parts:
-        out[name] = codec.decode(recs, mask)
+        k, v, m = codec.decode(recs, mask)
+        out[name] = Context(k=k, v=v, mask=m)
     if with_obs:
-        for key in cols:
-            if key.startswith("obs/") or key.startswith("obs_next/"):
-                out[key] = cols[key]
+        out["obs"], out["obs_next"] = replay.observations(idx)
     if stats is not None:
         stats.bytes_read += store.bytes_read - before
         stats.reads += 1
         stats.assemble_s += time.perf_counter() - t0
         stats.batches += 1
-    return out
+    return Transition(**out)
 
 
 class Prefetcher:

@@ -20,24 +20,35 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acob.state import Graphs, merge_expert, merge_prefix
-from acob.vla import sample_actions
-from stream.buffers import ExperienceLog, commit_episode
+from acob import policy
+from acob.state import Graphs
+from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 from stream.policy import PolicySubscriber
 
-__all__ = ["ActorConfig", "ActorCore", "Operator", "run_actor"]
+__all__ = ["ActorConfig", "ActorCore", "ActorEnv", "Operator", "run_actor"]
 
 # operator(env_state, proposal [H, D] in env units, rng) -> (intervened, command chunk [H, D])
 Operator = Callable[[object, np.ndarray, np.random.Generator], tuple[bool, np.ndarray]]
 
 
 @dataclasses.dataclass(frozen=True)
+class ActorEnv:
+    """What the actor acts in: a pure env, the model observation of its State (batch of one),
+    the ``Operator``, and the action maps model <-> env units."""
+
+    env: object
+    obs_fn: Callable
+    operator: Callable
+    to_env: Callable
+    to_model: Callable
+
+
+@dataclasses.dataclass(frozen=True)
 class ActorConfig:
     executed_steps: int = 3  # H_e: control periods of each chunk that run before the next decision
     max_decisions: int = 100  # per episode (the task's max horizon in decision steps)
-    correction_eps: float = 1e-3
     keep_observations: bool = False  # store raw observations too (the no_kv_cache mode needs them)
     seed: int = 0
 
@@ -48,34 +59,34 @@ class ActorCore:
     def __init__(self, graphs: Graphs, prefix_params, expert_params, subscriber: PolicySubscriber):
         self.graphs, self.subscriber = graphs, subscriber
         self.prefix_params, self.expert_params = prefix_params, expert_params
-        self._encode = jax.jit(lambda p, obs: merge_prefix(graphs, p).encode(obs))
-        self._sample = jax.jit(lambda lora, base, ctx, noise: sample_actions(
-            merge_expert(graphs, base, lora), ctx, noise, graphs.model.num_sample_steps))
+        self._encode, self._sample, _ = policy.jit_policy(graphs)
 
     def encode(self, obs):
         return self._encode(self.prefix_params, obs)
 
     def act(self, obs, rng) -> tuple:
-        """-> (ctx, feat, a_prop [1, H, D] model space, policy version)."""
+        """-> (ctx, feat, a_prop [B, H, D] model space, policy version)."""
         ctx, feat = self.encode(obs)
         active = self.subscriber.active()
         if active is None:
             raise RuntimeError("no policy version is active yet; the learner publishes one at start")
         version, lora = active  # one consistent pair for this whole inference
-        cfg = self.graphs.model
-        noise = jax.random.normal(rng, (1, cfg.horizon, cfg.action_dim))
-        return ctx, feat, self._sample(lora, self.expert_params, ctx, noise), version
+        eps = policy.noise(self.graphs, rng, obs["state"].shape[0])
+        return ctx, feat, self._sample(self.expert_params, lora, ctx, eps), version
 
 
-def run_actor(run_dir: str, env, obs_fn: Callable[[object], dict], core: ActorCore, codec: ContextCodec,
-              operator: Operator, ac: ActorConfig, critic_dims, *, critic_steps: int | None = None,
-              to_env=lambda a: a, to_model=lambda a: a,
+def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: ContextCodec, ac: ActorConfig, *,
+              critic_dims, critic_steps: int | None, correction_eps: float,
               episodes: int | None = None, stop: threading.Event | None = None,
               before_episode: Callable[[], None] | None = None,
               log: Callable[[str], None] = lambda s: None, on_episode: Callable[[dict], None] | None = None) -> list:
     """Runs episodes until ``episodes`` or ``stop``; commits each (Algorithm 1, actor side).
 
-    ``before_episode`` runs at every episode start (lockstep pacing waits there for the learner)."""
+    ``critic_dims``/``critic_steps`` (P_c) and ``correction_eps`` (eps_a, ACoBConfig) define the
+    correction flag c_t stored with each transition. ``before_episode`` runs at every episode
+    start (lockstep pacing waits there for the learner)."""
+    env, obs_fn, operator = actor_env.env, actor_env.obs_fn, actor_env.operator
+    to_env, to_model = actor_env.to_env, actor_env.to_model
     store = ContextStore.open(f"{run_dir}/contexts")
     exp_log = ExperienceLog(run_dir)
     stop = stop or threading.Event()
@@ -143,9 +154,9 @@ def run_actor(run_dir: str, env, obs_fn: Callable[[object], dict], core: ActorCo
         index = commit_episode(
             exp_log, store, codec,
             contexts=(np.concatenate(ks, axis=1), np.concatenate(vs, axis=1), np.concatenate(masks, axis=0)),
-            steps={k: np.stack(v) for k, v in steps.items()},
+            steps=EpisodeSteps(**{k: np.stack(v) for k, v in steps.items()}),
             observations={"feat": np.stack(feats), "state": np.stack(states)}, success=success,
-            critic_dims=critic_dims, critic_steps=critic_steps, eps=ac.correction_eps, extra_obs=extra)
+            critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra)
         summary = {"episode": index, "success": success, "decisions": len(steps["a_exec"]),
                    "low_level_steps": low_level, "intervention_steps": intervention_steps,
                    "intervened": any(steps["intervened"]), "policy_versions": sorted(versions),

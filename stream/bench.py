@@ -21,14 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from acob import policy
 from acob.bench import random_obs
 from acob.config import ACoBConfig, get_preset
 from acob.learner import make_learner
 from acob.lora import from_pure, to_pure
-from acob.state import init_acob, init_il, merge_expert, merge_prefix
+from acob.state import init_acob, init_il
 from acob.tokenizer import ByteTokenizer
-from acob.vla import sample_actions
-from stream.buffers import ExperienceLog, commit_episode
+from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode
 from stream.context_store import ContextStore
 from stream.launch import init_run, load_run
 from stream.learner_loop import StreamConfig, run_learner, run_paths
@@ -39,8 +39,9 @@ __all__ = ["fill_synthetic", "bench_modes", "bench_actor"]
 
 def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: float = 0.4, seed: int = 0) -> int:
     """Commits ``episodes`` episodes of ``steps`` decisions with real prefix contexts; returns transitions."""
-    spec, cfg, acob, _, _, graphs, il, codec = load_run(run_dir)
-    encode = jax.jit(lambda p, obs: merge_prefix(graphs, p).encode(obs))
+    r = load_run(run_dir)
+    spec, cfg, graphs, il, codec = r.spec, r.cfg, r.graphs, r.il, r.codec
+    encode, _, _ = policy.jit_policy(graphs)
     store = ContextStore.open(run_paths(run_dir)["contexts"])
     log = ExperienceLog(run_dir)
     rng = np.random.default_rng(seed)
@@ -62,9 +63,9 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
         a_exec = a_prop + corrected[:, None, None] * rng.normal(0, 0.3, a_prop.shape).astype(np.float32)
         commit_episode(
             log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
-            steps={"a_exec": a_exec, "a_prop": a_prop, "intervened": corrected.astype(np.float32),
-                   "rewards": np.zeros((steps, 3), np.float32),
-                   "done": (np.arange(steps) == steps - 1).astype(np.float32)},
+            steps=EpisodeSteps(a_exec=a_exec, a_prop=a_prop, intervened=corrected.astype(np.float32),
+                               rewards=np.zeros((steps, 3), np.float32),
+                               done=(np.arange(steps) == steps - 1).astype(np.float32)),
             observations={"feat": np.asarray(feat), "state": obs["state"]}, success=bool(rng.uniform() < 0.5),
             critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(), eps=acob.correction_eps, extra_obs=obs)
         total += steps
@@ -77,12 +78,13 @@ def bench_modes(preset: str, modes, *, minutes: float, batch: int = 32, episodes
     own = run_dir is None
     run_dir = run_dir or tempfile.mkdtemp(prefix="bench_stream_")
     try:
-        init_run(run_dir, preset=preset, env_factory="", use_images=use_images, seed=seed,
+        init_run(run_dir, preset=preset, env_factory="none", use_images=use_images, seed=seed,
                  stream=StreamConfig(batch=batch, warmup_steps=1, n_pub=10, checkpoint_every=10**9))
         if not ExperienceLog(run_dir).indices():
             n = fill_synthetic(run_dir, episodes=episodes, steps=steps, seed=seed)
             log(f"bench: filled {n} transitions")
-        spec, cfg, acob, sc, _, graphs, il, codec = load_run(run_dir)
+        r = load_run(run_dir)
+        spec, cfg, acob, sc, graphs, il, codec = r.spec, r.cfg, r.acob, r.stream, r.graphs, r.il, r.codec
         learner = make_learner(graphs, acob)  # one compile cache shared by every mode
         results = []
         for mode in modes:
@@ -117,11 +119,11 @@ def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0) 
         cfg = get_preset(preset, num_cameras=n_cams)
         graphs, il = init_il(cfg, ACoBConfig(), key, use_images=True, with_optimizer=False)
         prefix, expert, lora = il.params["prefix"], il.params["expert"], il.lora["expert"]
-        encode = jax.jit(lambda p, o: merge_prefix(graphs, p).encode(o)[0])
-        sample = jax.jit(lambda lo, base, ctx, noise: sample_actions(merge_expert(graphs, base, lo), ctx, noise,
-                                                                   cfg.num_sample_steps))
+        encode_both, sample_expert, _ = policy.jit_policy(graphs)
+        encode = lambda p, o: encode_both(p, o)[0]  # noqa: E731
+        sample = lambda lo, base, ctx, eps: sample_expert(base, lo, ctx, eps)  # noqa: E731
         obs = random_obs(cfg, 1, key, True)
-        noise = jax.random.normal(key, (1, cfg.horizon, cfg.action_dim))
+        noise = policy.noise(graphs, key, 1)
         ctx = jax.block_until_ready(encode(prefix, obs))
         jax.block_until_ready(sample(lora, expert, ctx, noise))
         t_enc, t_smp, t_all = [], [], []

@@ -12,6 +12,7 @@ Episode files hold only arrays (``np.load(..., allow_pickle=False)``).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import threading
@@ -19,28 +20,37 @@ import threading
 import numpy as np
 
 from acob.atomic import atomic_open
+from acob.critic import correction_flags_of
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
-__all__ = ["STEP_KEYS", "commit_episode", "ExperienceLog", "ReplayBuffer", "correction_flags_np"]
+__all__ = ["EpisodeSteps", "commit_episode", "ExperienceLog", "ReplayBuffer"]
 
-# Per-transition arrays an actor hands to commit_episode (leading dim T).
-STEP_KEYS = ("a_exec", "a_prop", "intervened", "rewards", "done")
-# Optional per-transition arrays: control periods executed by each decision (robot time and
-# intervention counts in low-level steps are then exact, also after a restart).
-OPTIONAL_STEP_KEYS = ("n_exec",)
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSteps:
+    """An episode's T decisions as the actor hands them to ``commit_episode`` (model space):
+    executed and proposed chunks [T, H, D], i_t [T], the executed periods' rewards [T, He],
+    done [T], and ``n_exec`` [T], the control periods each decision ran (robot time and
+    intervention counts in low-level steps are then exact, also after a restart; None: H_e)."""
+
+    a_exec: np.ndarray
+    a_prop: np.ndarray
+    intervened: np.ndarray
+    rewards: np.ndarray
+    done: np.ndarray
+    n_exec: np.ndarray | None = None
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
+                if getattr(self, f.name) is not None}
+
+
 # Per-observation arrays (leading dim T + 1: every step's observation and the final successor).
 OBS_KEYS = ("feat", "state")
 _EP = re.compile(r"^ep_(\d{8})\.npz$")
-
-
-def correction_flags_np(a_exec, a_prop, intervened, critic_dims, eps, critic_steps=None):
-    """c_t on critic representations (numpy twin of acob.losses.correction_flags): the first
-    ``critic_steps`` steps (None: all) of the active dims ``critic_dims``."""
-    d = np.asarray(critic_dims)
-    diff = (np.asarray(a_exec)[:, :critic_steps, d] - np.asarray(a_prop)[:, :critic_steps, d]).reshape(
-        len(a_exec), -1)
-    return ((np.asarray(intervened) > 0) & (np.linalg.norm(diff, axis=-1) > eps)).astype(np.float32)
+# Episode-file name prefixes of raw observations and their successors (a flat .npz names them).
+_RAW, _RAW_NEXT = "obs/", "obs_next/"
 
 
 class ExperienceLog:
@@ -79,45 +89,48 @@ class ExperienceLog:
                 yield i, self.read(i)
 
 
-def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec, *, contexts, steps: dict,
+def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec, *, contexts, steps: EpisodeSteps,
                    observations: dict, success: bool, critic_dims, eps: float, extra_obs: dict | None = None,
                    critic_steps: int | None = None) -> int:
     """Commits one episode (Algorithm 1: attach y_suc, append to R, C and K). Returns its index.
 
     contexts: (k, v [L, T+1, Tp, Hkv, Dh], mask [T+1, Tp]) for every observation and the final successor.
-    steps: STEP_KEYS arrays with leading dim T. observations: OBS_KEYS arrays with leading dim T + 1.
+    steps: the T decisions. observations: OBS_KEYS arrays with leading dim T + 1.
     extra_obs: raw observations [T+1, ...] kept for the no_kv_cache mode (keys prefixed ``obs/``).
     """
     k, v, mask = contexts
-    t = len(steps["a_exec"])
+    if not isinstance(steps, EpisodeSteps):
+        raise TypeError(f"steps must be a stream.buffers.EpisodeSteps, got {type(steps).__name__}")
+    cols = steps.arrays()
+    t = len(cols["a_exec"])
     if t == 0:
         raise ValueError("cannot commit an empty episode")
-    for key in STEP_KEYS + tuple(k for k in OPTIONAL_STEP_KEYS if k in steps):
-        if key not in steps or len(steps[key]) != t:
-            raise ValueError(f"steps[{key!r}] must have leading dim {t}")
+    for key, val in cols.items():
+        if len(val) != t:
+            raise ValueError(f"steps.{key} must have leading dim {t}")
     for key in OBS_KEYS:
         if key not in observations or len(observations[key]) != t + 1:
             raise ValueError(f"observations[{key!r}] must have leading dim {t + 1} (T + 1)")
     if np.asarray(mask).shape[0] != t + 1:
         raise ValueError(f"contexts must cover T + 1 = {t + 1} observations, got {np.asarray(mask).shape[0]}")
     for key in ("a_exec", "a_prop", "rewards"):
-        if not np.all(np.isfinite(steps[key])):
-            raise ValueError(f"steps[{key!r}] contains NaN or inf; the episode is not committed")
+        if not np.all(np.isfinite(cols[key])):
+            raise ValueError(f"steps.{key} contains NaN or inf; the episode is not committed")
     records, cmask = codec.encode(k, v, mask)
     ids = store.put(records)  # durable before the episode that references it
-    c = correction_flags_np(steps["a_exec"], steps["a_prop"], steps["intervened"], critic_dims, eps, critic_steps)
+    c = correction_flags_of(cols["a_exec"], cols["a_prop"], cols["intervened"], dims=critic_dims,
+                            steps=critic_steps, eps=eps)
     arrays = {
         "ctx_id": ids[:-1], "next_ctx_id": ids[1:], "ctx_mask": cmask[:-1], "next_ctx_mask": cmask[1:],
         "feat": observations["feat"][:-1], "feat_next": observations["feat"][1:],
         "state": observations["state"][:-1], "state_next": observations["state"][1:],
         "c": c, "success": np.full((t,), float(success), np.float32),
-        **{key: np.asarray(steps[key]) for key in STEP_KEYS},
-        **{key: np.asarray(steps[key]) for key in OPTIONAL_STEP_KEYS if key in steps},
+        **cols,
     }
     for key, val in (extra_obs or {}).items():
         val = np.asarray(val)
-        arrays[f"obs/{key}"] = val[:-1]
-        arrays[f"obs_next/{key}"] = val[1:]
+        arrays[_RAW + key] = val[:-1]
+        arrays[_RAW_NEXT + key] = val[1:]
     return log.write(arrays)
 
 
@@ -168,3 +181,13 @@ class ReplayBuffer:
 
     def keys(self):
         return tuple(self._cols)
+
+    def observations(self, idx) -> tuple[dict, dict]:
+        """Raw model observations of transitions ``idx`` and of their successors (runs that keep
+        them: the no_kv_cache mode), as the model's observation dicts."""
+        cols = self.take(idx, keys=[k for k in self._cols if k.startswith((_RAW, _RAW_NEXT))])
+        obs = {k[len(_RAW):]: v for k, v in cols.items() if k.startswith(_RAW)}
+        nxt = {k[len(_RAW_NEXT):]: v for k, v in cols.items() if k.startswith(_RAW_NEXT)}
+        if not obs:
+            raise KeyError("this run keeps no raw observations (ActorConfig.keep_observations)")
+        return obs, nxt

@@ -2,16 +2,20 @@
 
 ``init_run`` writes ``run.json`` (everything both roles need to rebuild the
 same models), the Stage-I parameters (orbax) and an empty context store. Then
-``python -m experiments.actor_learner --run_dir=D --role=actor|learner|both``
+
+    python -m stream.launch --run_dir=D --role=actor|learner|both
+
 starts a role; ``both`` starts the two as child processes. The processes share
 only files (the store, episode files and policy versions); a restarted role
 picks up where the files say it was.
+
+``run.json`` names its env factory from ``ENV_FACTORIES`` (a fixed registry): a
+run directory is data, and never chooses code to import.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import os
 import subprocess
@@ -32,7 +36,38 @@ from stream.context_store import ContextStore
 from stream.learner_loop import LockstepGate, StreamConfig, run_learner, run_paths
 from stream.policy import FileTransport, PolicySubscriber
 
-__all__ = ["init_run", "load_run", "actor_main", "learner_main", "spawn"]
+__all__ = ["ENV_FACTORIES", "Run", "init_run", "load_run", "actor_main", "learner_main", "spawn", "main"]
+
+
+def _task_env(cfg, spec):
+    from stream.task_io import task_env  # imports envs (MuJoCo): only for runs that act in a task
+
+    return task_env(cfg, spec)
+
+
+def _reach_env(cfg, spec):
+    from stream.reach_env import reach_env
+
+    return reach_env(cfg, spec)
+
+
+# name -> factory(model config, run spec) -> stream.actor_loop.ActorEnv. "none": a run that is
+# only learned from (preloaded or synthetic episodes); its actor cannot start.
+ENV_FACTORIES = {"task": _task_env, "reach": _reach_env, "none": None}
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """A run directory's models and configs, rebuilt identically in both roles."""
+
+    spec: dict
+    cfg: object            # acob.config.ModelConfig
+    acob: ACoBConfig
+    stream: StreamConfig
+    actor: ActorConfig
+    graphs: object         # acob.state.Graphs
+    il: ILState
+    codec: ContextCodec
 
 
 def _tuplify(d):
@@ -46,9 +81,11 @@ def init_run(run_dir: str, *, preset: str, env_factory: str, model_overrides: di
              extra: dict | None = None) -> dict:
     """Creates the run directory once (idempotent: an existing run is left as it is).
 
-    ``env_factory`` is "module:function"; the function gets (model config, run spec) and returns
-    (env, obs_fn, operator, to_env, to_model). ``extra`` is free-form JSON for that factory.
+    ``env_factory`` is a name in ``ENV_FACTORIES``; that factory gets (model config, run spec)
+    and returns the actor's ``ActorEnv``. ``extra`` is free-form JSON data for it.
     """
+    if env_factory not in ENV_FACTORIES:
+        raise ValueError(f"env_factory {env_factory!r} is not registered; known: {sorted(ENV_FACTORIES)}")
     cfg_path = os.path.join(run_dir, "run.json")
     if os.path.exists(cfg_path):
         with open(cfg_path) as f:
@@ -71,10 +108,14 @@ def init_run(run_dir: str, *, preset: str, env_factory: str, model_overrides: di
     return spec
 
 
-def load_run(run_dir: str):
-    """-> (spec, cfg, acob, stream, actor, graphs, il_state, codec), identical in both roles."""
-    with open(os.path.join(run_dir, "run.json")) as f:
+def load_run(run_dir: str) -> Run:
+    """The run directory's models and configs, identical in both roles."""
+    path = os.path.join(run_dir, "run.json")
+    with open(path) as f:
         spec = json.load(f)
+    if spec.get("env_factory") not in ENV_FACTORIES:
+        raise ValueError(f"{path}: env_factory {spec.get('env_factory')!r} is not registered; known: "
+                         f"{sorted(ENV_FACTORIES)} (a run file names a factory, it never imports code)")
     cfg = get_preset(spec["preset"], **_tuplify(spec["model_overrides"]))
     acob = ACoBConfig(**_tuplify(spec["acob"]))
     graphs, il = init_il(cfg, acob, jax.random.key(spec["seed"]), use_images=spec["use_images"])
@@ -89,19 +130,15 @@ def load_run(run_dir: str):
 
         store_dtype = np.dtype(ml_dtypes.bfloat16)
     codec = ContextCodec(cfg, np.asarray(spec["schema"], bool), store_dtype)
-    return (spec, cfg, acob, StreamConfig(**spec["stream"]), ActorConfig(**spec["actor"]), graphs, il, codec)
-
-
-def _env_factory(path: str):
-    module, fn = path.split(":")
-    return getattr(importlib.import_module(module), fn)
+    return Run(spec=spec, cfg=cfg, acob=acob, stream=StreamConfig(**spec["stream"]), actor=ActorConfig(**spec["actor"]),
+               graphs=graphs, il=il, codec=codec)
 
 
 def learner_main(run_dir: str, *, max_cycles=None, max_seconds=None, stop=None, log=print, on_metrics=None) -> dict:
-    spec, cfg, acob, sc, _, graphs, il, codec = load_run(run_dir)
-    keep_prefix = sc.mode == "no_kv_cache"
-    summary = run_learner(run_dir, graphs, acob, sc, codec,
-                          lambda: init_acob(graphs, il, acob, jax.random.key(spec["seed"] + 1),
+    r = load_run(run_dir)
+    keep_prefix = r.stream.mode == "no_kv_cache"
+    summary = run_learner(run_dir, r.graphs, r.acob, r.stream, r.codec,
+                          lambda: init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1),
                                             keep_prefix=keep_prefix),
                           max_cycles=max_cycles, max_seconds=max_seconds, stop=stop, log=log,
                           on_metrics=on_metrics)
@@ -110,27 +147,66 @@ def learner_main(run_dir: str, *, max_cycles=None, max_seconds=None, stop=None, 
 
 
 def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=None) -> list:
-    spec, cfg, acob, sc, ac, graphs, il, codec = load_run(run_dir)
-    env, obs_fn, operator, to_env, to_model = _env_factory(spec["env_factory"])(cfg, spec)
-    lora_like = il.lora["expert"]
+    r = load_run(run_dir)
+    factory = ENV_FACTORIES[r.spec["env_factory"]]
+    if factory is None:
+        raise ValueError(f"{run_dir}/run.json: env_factory 'none' has no env to act in")
+    ae = factory(r.cfg, r.spec)
+    lora_like = r.il.lora["expert"]
     place = lambda pure: jax.device_put(from_pure(lora_like, pure))  # noqa: E731
     subscriber = PolicySubscriber(FileTransport(run_paths(run_dir)["policy"]), place)
     stop = stop or threading.Event()
     while subscriber.active() is None and not stop.is_set():  # the learner publishes version 0 at start
         stop.wait(0.05)
-    core = ActorCore(graphs, il.params["prefix"], il.params["expert"], subscriber)
-    gate = LockstepGate(run_dir, sc, subscriber, stop, log) if sc.lockstep else None
+    core = ActorCore(r.graphs, r.il.params["prefix"], r.il.params["expert"], subscriber)
+    gate = LockstepGate(run_dir, r.stream, subscriber, stop, log) if r.stream.lockstep else None
     try:
-        return run_actor(run_dir, env, obs_fn, core, codec, operator, ac, cfg.critic_dims(),
-                         critic_steps=cfg.critic_steps(), before_episode=gate and gate.wait, to_env=to_env,
-                         to_model=to_model, episodes=episodes, stop=stop, log=log, on_episode=on_episode)
+        return run_actor(run_dir, ae, core, r.codec, r.actor, critic_dims=r.cfg.critic_dims(),
+                         critic_steps=r.cfg.critic_steps(), correction_eps=r.acob.correction_eps,
+                         before_episode=gate and gate.wait, episodes=episodes, stop=stop, log=log,
+                         on_episode=on_episode)
     finally:
         subscriber.close()
 
 
 def spawn(run_dir: str, role: str, *extra: str, **popen_kw) -> subprocess.Popen:
-    """Starts one role as a child process (``python -m experiments.actor_learner``)."""
+    """Starts one role as a child process (``python -m stream.launch``)."""
     if role not in ("actor", "learner"):
         raise ValueError(f"role must be 'actor' or 'learner', got {role!r}")
-    cmd = [sys.executable, "-m", "experiments.actor_learner", f"--run_dir={run_dir}", f"--role={role}", *extra]
+    cmd = [sys.executable, "-m", "stream.launch", f"--run_dir={run_dir}", f"--role={role}", *extra]
     return subprocess.Popen(cmd, **popen_kw)
+
+
+def main(argv=None) -> int:
+    """``python -m stream.launch --run_dir=D --role=actor|learner|both [--episodes N] [--max_cycles N]
+    [--max_seconds S]``; returns the exit code."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m stream.launch", description=main.__doc__)
+    p.add_argument("--run_dir", required=True, help="run directory made by stream.launch.init_run")
+    p.add_argument("--role", choices=("actor", "learner", "both"), default="both")
+    p.add_argument("--episodes", type=int, default=None, help="actor: stop after this many episodes")
+    p.add_argument("--max_cycles", type=int, default=None, help="learner: stop after this many CTA cycles")
+    p.add_argument("--max_seconds", type=float, default=None, help="learner: stop after this many seconds")
+    a = p.parse_args(argv)
+    if not os.path.exists(os.path.join(a.run_dir, "run.json")):
+        p.error(f"--run_dir={a.run_dir}: no run.json (make the run with stream.launch.init_run)")
+    say = lambda s: print(s, flush=True)  # noqa: E731
+    if a.role == "actor":
+        actor_main(a.run_dir, episodes=a.episodes, log=say)
+        return 0
+    if a.role == "learner":
+        print(json.dumps(learner_main(a.run_dir, max_cycles=a.max_cycles, max_seconds=a.max_seconds, log=say)),
+              flush=True)
+        return 0
+    opt = lambda k, v: [f"--{k}={v}"] if v is not None else []  # noqa: E731
+    learner = spawn(a.run_dir, "learner", *opt("max_seconds", a.max_seconds), *opt("max_cycles", a.max_cycles))
+    actor = spawn(a.run_dir, "actor", *opt("episodes", a.episodes))
+    code = learner.wait()
+    actor.terminate()
+    actor.wait()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

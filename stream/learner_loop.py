@@ -25,8 +25,9 @@ from acob.learner import make_learner
 from acob.lora import to_pure
 from acob.state import ACoBState, Graphs
 from acob.config import ACoBConfig
-from acob.vla import Context
-from stream.access import AccessStats, Prefetcher, Sampler, default_budget_bytes, retrieve, window_transitions
+from acob.types import Transition
+from stream.access import (AccessStats, Prefetcher, Sampler, default_budget_bytes, observation_batch, retrieve,
+                           window_transitions)
 from stream.buffers import ExperienceLog, ReplayBuffer
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
@@ -119,19 +120,11 @@ class LockstepGate:
             self.stop.wait(0.01)
 
 
-def to_device_batch(host: dict, dtype, sharding=None) -> dict:
-    """Host batch -> learner batch: context tuples become ``Context``; ``obs/*`` keys nest."""
-    out: dict = {}
-    for key, val in host.items():
-        if key in ("ctx", "ctx_next"):
-            k, v, mask = val
-            out[key] = Context(k=np.asarray(k, dtype), v=np.asarray(v, dtype), mask=np.asarray(mask, bool))
-        elif "/" in key:
-            group, name = key.split("/", 1)
-            out.setdefault(group, {})[name] = val
-        elif key != "c":
-            out[key] = val
-    return jax.device_put(out, sharding) if sharding is not None else jax.device_put(out)
+def to_device_batch(host: Transition, dtype, sharding=None) -> Transition:
+    """Host batch -> learner batch: contexts in the learner's dtype, every leaf placed."""
+    cast = lambda c: None if c is None else c.replace(k=np.asarray(c.k, dtype), v=np.asarray(c.v, dtype))  # noqa
+    batch = host.replace(ctx=cast(host.ctx), ctx_next=cast(host.ctx_next))
+    return jax.device_put(batch, sharding) if sharding is not None else jax.device_put(batch)
 
 
 class BatchSource:
@@ -158,21 +151,15 @@ class BatchSource:
         if isinstance(self.reader, RamContextCache):
             self.reader.admit(np.concatenate([ep["ctx_id"], ep["next_ctx_id"]]))
 
-    def host_batch(self) -> dict:
+    def host_batch(self) -> Transition:
         idx = self.sampler.sample()
         if self.spec.recompute_prefix:  # M1 reads observations, never contexts
-            t0 = time.perf_counter()
-            cols = self.replay.take(idx)
-            out = {k: v for k, v in cols.items() if not k.endswith("ctx_id") and not k.endswith("ctx_mask")}
-            out["rl_mask"] = np.ones(len(idx), np.float32)
-            self.stats.assemble_s += time.perf_counter() - t0
-            self.stats.batches += 1
-            return out
+            return observation_batch(self.replay, idx, self.stats)
         need_current = self._need_current or not self.spec.objective_aligned
         return retrieve(self.replay, idx, self.reader, self.codec, need_current=need_current,
                         dedup=self.spec.objective_aligned, stats=self.stats)
 
-    def place(self, host: dict) -> dict:
+    def place(self, host: Transition) -> Transition:
         return to_device_batch(host, self.dtype, self.sharding)
 
     def phase(self, *, need_current: bool) -> None:

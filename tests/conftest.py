@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from acob.config import ACoBConfig, get_preset
+from acob.critic import correction_flags_of
 from acob.learner import make_learner
 from acob.state import init_acob, init_il, merge_vla
+from acob.types import Transition
 
 
 @pytest.fixture(scope="session")
@@ -66,12 +68,13 @@ def make_batch(cfg, vla, batch=8, seed=0, corrections=True):
     a_prop = rng.normal(size=(batch, cfg.horizon, cfg.action_dim)).astype(np.float32) * 0.5
     shift = np.where(rng.uniform(size=(batch, 1, 1)) < 0.5, 0.3, 0.0) if corrections else 0.0
     a_exec = (a_prop + shift).astype(np.float32)
-    return {
-        "ctx": ctx, "ctx_next": ctx_next, "feat": feat, "state": obs["state"], "feat_next": feat_next,
-        "state_next": obs_next["state"], "a_exec": jnp.asarray(a_exec), "a_prop": jnp.asarray(a_prop),
-        "intervened": jnp.asarray((np.abs(a_exec - a_prop).sum((1, 2)) > 0).astype(np.float32)),
-        "rewards": jnp.asarray(rng.uniform(size=(batch, 3)).astype(np.float32)),
-        "done": jnp.asarray((rng.uniform(size=batch) < 0.2).astype(np.float32)),
-        "rl_mask": jnp.ones((batch,), jnp.float32),
-        "success": jnp.asarray((rng.uniform(size=batch) < 0.5).astype(np.float32)),
-    }
+    intervened = (np.abs(a_exec - a_prop).sum((1, 2)) > 0).astype(np.float32)
+    return Transition(
+        ctx=ctx, ctx_next=ctx_next, feat=feat, state=obs["state"], feat_next=feat_next, state_next=obs_next["state"],
+        a_exec=jnp.asarray(a_exec), a_prop=jnp.asarray(a_prop), intervened=jnp.asarray(intervened),
+        c=jnp.asarray(correction_flags_of(a_exec, a_prop, intervened, dims=cfg.critic_dims(),
+                                          steps=cfg.critic_steps(), eps=ACoBConfig().correction_eps)),
+        rewards=jnp.asarray(rng.uniform(size=(batch, 3)).astype(np.float32)),
+        done=jnp.asarray((rng.uniform(size=batch) < 0.2).astype(np.float32)),
+        rl_mask=jnp.ones((batch,), jnp.float32),
+        success=jnp.asarray((rng.uniform(size=batch) < 0.5).astype(np.float32)))

@@ -13,11 +13,11 @@ import pytest
 from acob.config import get_preset
 from acob.state import init_il
 from experiments.methods import method_spec
-from experiments.pipeline import _preload_demos, _preloaded, stage2_episodes
-from experiments.tasks import TaskIO, model_overrides
+from experiments.pipeline import stage2_episodes
 from stream.buffers import ExperienceLog, ReplayBuffer
 from stream.demos import DemoWriter, demo_meta
 from stream.launch import init_run, load_run
+from stream.task_io import TaskIO, model_overrides, preload_demos, preloaded_episodes
 
 ENV = types.SimpleNamespace(name="stand_in", instruction="insert the stopper", state_size=19, privileged_size=22,
                             action_size=7, executed_steps=3, action_slices=lambda: [slice(0, 7)])
@@ -38,17 +38,17 @@ def preloaded(tmp_path_factory):
     cfg = get_preset("tiny", **model_overrides(ENV, get_preset("tiny")))
     graphs, il = init_il(cfg, spec.acob, __import__("jax").random.key(0))
     io = TaskIO(ENV, cfg, demo_meta(demos)[1])
-    init_run(stream_dir, preset="tiny", env_factory="", model_overrides=model_overrides(ENV, get_preset("tiny")),
+    init_run(stream_dir, preset="tiny", env_factory="none", model_overrides=model_overrides(ENV, get_preset("tiny")),
              acob=spec.acob, il_state=il)
-    codec = load_run(stream_dir)[-1]
-    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
+    codec = load_run(stream_dir).codec
+    preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
     return stream_dir, lengths, (demos, cfg, spec, il, graphs, io, codec)
 
 
 def test_demos_become_corrections_in_r_and_c(preloaded):
     stream_dir, lengths, _ = preloaded
     log = ExperienceLog(stream_dir)
-    assert log.indices() == [0, 1, 2] and _preloaded(stream_dir) == 3
+    assert log.indices() == [0, 1, 2] and preloaded_episodes(stream_dir) == 3
     replay = ReplayBuffer()
     for (i, ep), n in zip(log.new_episodes(), lengths):
         decisions = -(-n // 3)
@@ -62,11 +62,11 @@ def test_demos_become_corrections_in_r_and_c(preloaded):
 
 def test_preload_is_idempotent(preloaded):
     stream_dir, _, (demos, cfg, spec, il, graphs, io, codec) = preloaded
-    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
+    preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
     assert ExperienceLog(stream_dir).indices() == [0, 1, 2]
     os.remove(os.path.join(stream_dir, "preloaded.json"))  # as if killed before the marker: resumes, no duplicates
-    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
-    assert ExperienceLog(stream_dir).indices() == [0, 1, 2] and _preloaded(stream_dir) == 3
+    preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3, as_corrections=True)
+    assert ExperienceLog(stream_dir).indices() == [0, 1, 2] and preloaded_episodes(stream_dir) == 3
 
 
 def test_acob_demos_are_bc_eligible_successes_not_corrections(preloaded, tmp_path):
@@ -75,9 +75,9 @@ def test_acob_demos_are_bc_eligible_successes_not_corrections(preloaded, tmp_pat
     _, lengths, (demos, cfg, _, il, graphs, io, codec) = preloaded
     spec = method_spec("acob")
     stream_dir = str(tmp_path / "acob")
-    init_run(stream_dir, preset="tiny", env_factory="", model_overrides=model_overrides(ENV, get_preset("tiny")),
+    init_run(stream_dir, preset="tiny", env_factory="none", model_overrides=model_overrides(ENV, get_preset("tiny")),
              acob=spec.acob, il_state=il)
-    _preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3)
+    preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3)
     replay = ReplayBuffer()
     for _, ep in ExperienceLog(stream_dir).new_episodes():
         assert np.all(ep["c"] == 0) and np.all(ep["intervened"] == 0) and np.all(ep["success"] == 1)

@@ -9,6 +9,7 @@ from acob.config import ACoBConfig
 from acob.learner import make_learner
 from acob.lora import to_pure
 from acob.state import init_acob, merge_vla
+from acob.types import ILBatch, Transition
 from tests.conftest import fresh_acob_state, make_batch, make_obs
 
 
@@ -53,7 +54,7 @@ def test_updates_touch_only_their_parameters(tiny_cfg, tiny_models, tiny_vla, ti
                 "critic_grad_norm", "actor_grad_norm", "correction_fraction", "delta_adv_mean"}
     assert expected <= set(m)
     assert all(bool(jnp.isfinite(v)) for v in m.values())
-    c_expected = float(np.mean(np.asarray(batch["intervened"])))
+    c_expected = float(np.mean(np.asarray(batch.intervened)))
     np.testing.assert_allclose(m["correction_fraction"], c_expected, atol=1e-6)
 
 
@@ -80,19 +81,17 @@ def test_stage1_il_step_learns_the_demonstrations(tiny_cfg, tiny_models):
 
     before = action_error(il)
     for i in range(150):
-        il, m = learner.il_step(il, {"obs": obs, "actions": target}, jax.random.key(i))
+        il, m = learner.il_step(il, ILBatch(obs=obs, actions=target), jax.random.key(i))
     assert action_error(il) < 0.3 * before
     assert not _tree_equal(il.params["prefix"], il0.params["prefix"])  # full-parameter training
 
 
 def test_bad_batch_is_rejected(tiny_cfg, tiny_vla, tiny_learner, tiny_models):
     batch = make_batch(tiny_cfg, tiny_vla, batch=4, seed=4)
-    with pytest.raises(KeyError, match="rewards"):
-        tiny_learner.critic_update(fresh_acob_state(tiny_models), {k: v for k, v in batch.items() if k != "rewards"},
-                                   jax.random.key(0))
-    with pytest.raises(KeyError, match="ctx"):
-        tiny_learner.actor_update(fresh_acob_state(tiny_models), {k: v for k, v in batch.items() if k != "ctx"},
-                                  jax.random.key(0))
+    with pytest.raises(TypeError, match="Transition"):  # an untyped dict of the same arrays
+        tiny_learner.critic_update(fresh_acob_state(tiny_models), dict(vars(batch)), jax.random.key(0))
+    with pytest.raises(KeyError, match="ctx"):  # no z_t and no prefix weights to compute it
+        tiny_learner.actor_update(fresh_acob_state(tiny_models), batch.replace(ctx=None), jax.random.key(0))
 
 
 # --- behaviour: corrections beat proposals, and the policy moves toward them --------------------
@@ -107,12 +106,11 @@ def _synthetic(tiny_cfg, tiny_vla, direction_sign, n=48, seed=0):
     d = np.zeros(tiny_cfg.action_dim, np.float32)
     d[0] = 1.0
     a_exec = a_prop + direction_sign * 0.5 * d
-    return {
-        "ctx": ctx, "ctx_next": ctx, "feat": feat, "state": obs["state"], "feat_next": feat,
-        "state_next": obs["state"], "a_exec": jnp.asarray(a_exec, jnp.float32),
-        "a_prop": jnp.asarray(a_prop, jnp.float32), "intervened": jnp.ones(n), "rewards": jnp.zeros((n, 3)),
-        "done": jnp.ones(n), "rl_mask": jnp.ones(n), "success": jnp.zeros(n),
-    }, d
+    return Transition(
+        ctx=ctx, ctx_next=ctx, feat=feat, state=obs["state"], feat_next=feat, state_next=obs["state"],
+        a_exec=jnp.asarray(a_exec, jnp.float32), a_prop=jnp.asarray(a_prop, jnp.float32), intervened=jnp.ones(n),
+        c=jnp.ones(n),  # every shift (0.5) is far above eps_a: all effective corrections
+        rewards=jnp.zeros((n, 3)), done=jnp.ones(n), rl_mask=jnp.ones(n), success=jnp.zeros(n)), d
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +126,7 @@ def test_policy_moves_the_way_the_corrections_point(tiny_cfg, tiny_models, tiny_
     data, d = _synthetic(tiny_cfg, tiny_vla, sign)
     graphs, il = tiny_models
     state = init_acob(graphs, il, acob, jax.random.key(2))
-    n, b = data["a_exec"].shape[0], 16
+    n, b = data.a_exec.shape[0], 16
     rng = np.random.default_rng(0)
     take = lambda idx: jax.tree.map(lambda x: x[:, idx] if x.ndim == 5 else x[idx], data)  # noqa: E731
     for i in range(100):  # critic warm-up: the ranking loss learns A(exec) > A(prop)
@@ -139,9 +137,9 @@ def test_policy_moves_the_way_the_corrections_point(tiny_cfg, tiny_models, tiny_
     assert float(m["rank_loss"]) < 1e-2
     assert float(m["adv_gap_corrections"]) > 0.5 * acob.rank_margin
     # The policy moved along the correction direction, and more than across it.
-    noise = jax.random.normal(jax.random.key(99), data["a_exec"].shape)
-    a_theta = learner.sample(state.lora, state.expert, data["ctx"], noise)
-    a_ref = learner.sample(state.lora_ref, state.expert, data["ctx"], noise)
+    noise = jax.random.normal(jax.random.key(99), data.a_exec.shape)
+    a_theta = learner.sample(state.lora, state.expert, data.ctx, noise)
+    a_ref = learner.sample(state.lora_ref, state.expert, data.ctx, noise)
     shift = np.asarray(jnp.mean(a_theta - a_ref, axis=(0, 1)))
     along = float(shift @ d) * sign
     across = float(np.linalg.norm(shift - (shift @ d) * d))
@@ -157,8 +155,7 @@ def test_no_kv_cache_mode_matches_cached_contexts(tiny_cfg, tiny_models, tiny_vl
     obs, obs_next = make_obs(tiny_cfg, 6, 8), make_obs(tiny_cfg, 6, 1008)  # what make_batch encoded
     cached = tiny_learner.critic_update(init_acob(graphs, il, ACoBConfig(), jax.random.key(3)), batch,
                                         jax.random.key(4))
-    raw = {k: v for k, v in batch.items() if k not in ("ctx", "ctx_next")}
-    raw["obs"], raw["obs_next"] = obs, obs_next
+    raw = batch.replace(ctx=None, ctx_next=None, obs=obs, obs_next=obs_next)
     state = init_acob(graphs, il, ACoBConfig(), jax.random.key(3), keep_prefix=True)
     recomputed = tiny_learner.critic_update(state, raw, jax.random.key(4))
     assert _max_diff(cached[0].critic, recomputed[0].critic) < 1e-5

@@ -24,13 +24,16 @@ from acob.config import ACoBConfig
 from acob.state import init_il
 from experiments.pipeline import RESULT_KEYS, TrainConfig, evaluate_run, stage2_episodes, train
 from experiments.stage1 import action_fit, demo_dataset, train_stage1
-from experiments.tasks import TABLE_II, TaskIO, budget, model_overrides
+from experiments.tasks import TABLE_II, budget
+from stream.task_io import TaskIO, model_overrides
 from stream.demos import demo_meta, load_demos
 
 NAME = "rubber_stopper_insertion"
 TC = TrainConfig(task=NAME, preset="tiny", robot_minutes=0.15, num_demos=2, il_steps=40, il_batch=16, batch=2,
                  warmup_steps=2, updates_per_robot_s=1.0, eval_trials=1, max_decisions=60,
-                 lockstep=False)  # lockstep pacing has its own tests (tests/test_lockstep.py)
+                 # Lockstep: the learner's updates keep pace with robot time whatever the machine's
+                 # load, so the trained policy is a learner's (policy_version > 0) by construction.
+                 lockstep=True)
 
 
 @pytest.fixture(scope="module")

@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 
 import envs
+from acob import policy as acob_policy
 from acob.config import ACoBConfig, get_preset
-from acob.state import init_il, merge_prefix
+from acob.state import init_il
 from experiments.pipeline import TrainConfig, train
 from experiments.stage1 import demo_dataset, make_policy
-from experiments.tasks import TaskIO, model_overrides
+from stream.task_io import TaskIO, model_overrides
 from stream.demos import demo_meta, load_demos
 
 NAME = "rubber_stopper_insertion"
@@ -76,7 +77,7 @@ def test_model_input_is_the_images(run, io):
     assert "privileged" not in obs and obs["image_mask"].tolist() == [[True, True]] * 2
     assert float(obs["images"].min()) >= -1.0 and float(obs["images"].max()) <= 1.0
     graphs, il = init_il(io.cfg, ACoBConfig(), jax.random.key(0), use_images=True)
-    enc = jax.jit(lambda p, o: merge_prefix(graphs, p).encode(o))
+    enc = acob_policy.jit_policy(graphs)[0]
     k0 = enc(il.params["prefix"], obs)[0].k
     dark = dict(obs, images=obs["images"] * 0.0)
     assert float(jnp.abs(enc(il.params["prefix"], dark)[0].k - k0).max()) > 1e-3  # the context sees pixels

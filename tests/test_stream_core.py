@@ -1,14 +1,16 @@
 """stream/: compaction, episode commit and recovery, sampling, retrieval, prefetch, policy sync."""
 
+import dataclasses
 import threading
 import time
 
+import jax
 import numpy as np
 import pytest
 
 from acob.config import get_preset
 from stream.access import AccessStats, Prefetcher, Sampler, retrieve, window_transitions
-from stream.buffers import ExperienceLog, ReplayBuffer, commit_episode
+from stream.buffers import EpisodeSteps, ExperienceLog, ReplayBuffer, commit_episode
 from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
 from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber, flatten, unflatten
@@ -52,9 +54,9 @@ def _episode(t, seed, corrected=()):
     for i in corrected:
         a_exec[i] += 0.5
         intervened[i] = 1
-    steps = {"a_exec": a_exec, "a_prop": a_prop, "intervened": intervened,
-             "rewards": rng.uniform(size=(t, 3)).astype(np.float32), "done": (np.arange(t) == t - 1).astype(
-                 np.float32)}
+    steps = EpisodeSteps(a_exec=a_exec, a_prop=a_prop, intervened=intervened,
+                         rewards=rng.uniform(size=(t, 3)).astype(np.float32),
+                         done=(np.arange(t) == t - 1).astype(np.float32))
     obs = {"feat": rng.normal(size=(t + 1, 32)).astype(np.float32),
            "state": rng.normal(size=(t + 1, CFG.state_dim)).astype(np.float32)}
     return steps, obs
@@ -91,11 +93,11 @@ def test_commit_links_contexts_and_rebuilds_r_and_c(run):
     np.testing.assert_array_equal(first["success"], 0.0)
     np.testing.assert_array_equal(first["feat_next"], obs["feat"][1:])
     batch = retrieve(replay, np.array([2]), store, codec, need_current=True)
-    k, v, mask = batch["ctx_next"]
+    k = batch.ctx_next.k
     np.testing.assert_array_equal(k[:, 0][:, codec.schema], ctx[0][:, 3][:, codec.schema])
-    np.testing.assert_array_equal(batch["ctx"][0][:, 0][:, codec.schema], ctx[0][:, 2][:, codec.schema])
+    np.testing.assert_array_equal(batch.ctx.k[:, 0][:, codec.schema], ctx[0][:, 2][:, codec.schema])
     with pytest.raises(ValueError, match="NaN"):
-        steps_bad = dict(steps, a_exec=np.full_like(steps["a_exec"], np.nan))
+        steps_bad = dataclasses.replace(steps, a_exec=np.full_like(steps.a_exec, np.nan))
         commit_episode(log, store, codec, contexts=ctx, steps=steps_bad, observations=obs, success=True,
                        critic_dims=range(CFG.action_dim), eps=1e-3)
     assert len(log.indices()) == 2  # the rejected episode left nothing behind
@@ -113,13 +115,13 @@ def test_objective_aligned_retrieval_reads_less(run):
     a = retrieve(replay, idx, store, codec, need_current=False, stats=critic)
     b = retrieve(replay, idx, store, codec, need_current=True, stats=actor)
     c = retrieve(replay, idx, store, codec, need_current=True, dedup=False, stats=naive)
-    assert "ctx" not in a and "ctx" in b
+    assert a.ctx is None and b.ctx is not None
     rec = store.record_nbytes
     assert critic.bytes_read == len(np.unique(replay.take(idx)["next_ctx_id"])) * rec
     both = np.concatenate([replay.take(idx)["ctx_id"], replay.take(idx)["next_ctx_id"]])
     assert actor.bytes_read == len(np.unique(both)) * rec < naive.bytes_read == 2 * len(idx) * rec
     for key in ("ctx", "ctx_next"):
-        for x, y in zip(b[key], c[key]):
+        for x, y in zip(jax.tree.leaves(getattr(b, key)), jax.tree.leaves(getattr(c, key))):
             np.testing.assert_array_equal(x, y)
 
 

@@ -64,7 +64,7 @@ class _Proc:
 
 def test_kill_9_and_restart_loses_no_committed_transition(tmp_path):
     run_dir = str(tmp_path / "run")
-    init_run(run_dir, preset="tiny", env_factory="tests.stream_env:make",
+    init_run(run_dir, preset="tiny", env_factory="reach",
              stream=StreamConfig(batch=8, warmup_steps=2, n_pub=2, checkpoint_every=4, poll_s=0.1),
              actor=ActorConfig(max_decisions=12))
     rng = np.random.default_rng(0)

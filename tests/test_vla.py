@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from acob import policy
 from acob.config import ModelConfig, get_preset
 from acob.inspect import param_counts
 from acob.lora import from_pure, split_trainable, to_pure, zero_lora_b
@@ -26,15 +27,24 @@ def test_cached_prefix_matches_uncached_joint_forward(tiny_cfg, tiny_vla, images
     np.testing.assert_allclose(cached, joint, atol=2e-5, rtol=1e-5)
 
 
-def test_acting_from_cache_equals_uncached_euler(tiny_cfg, tiny_vla):
+def test_the_policy_path_equals_uncached_euler_jit_or_not(tiny_cfg, tiny_models, tiny_vla):
+    """acob.policy (the one encode-then-sample path of actor, learner and evaluation), jitted and
+    not, against plain Python Euler steps that recompute the prefix jointly at every step."""
+    graphs, il = tiny_models
     obs = make_obs(tiny_cfg, 3, seed=4)
-    noise = jax.random.normal(jax.random.key(1), (3, tiny_cfg.horizon, tiny_cfg.action_dim))
-    ctx, _ = tiny_vla.encode_prefix(obs)
-    acted = tiny_vla.sample_actions(ctx, noise)
-    x, n = noise, tiny_cfg.num_sample_steps
-    for i in range(n):  # plain Python Euler, prefix recomputed jointly every step
+    rng = jax.random.key(1)
+    lora = il.lora["expert"]
+    out = policy.act(graphs, il.params, lora, obs, rng)
+    jitted = policy.jit_policy(graphs)[2](il.params, lora, obs, rng)
+    x, n = policy.noise(graphs, rng, 3), tiny_cfg.num_sample_steps
+    for i in range(n):
         x = x - joint_velocity(tiny_vla.prefix, tiny_vla.expert, obs, x, jnp.full((3,), 1.0 - i / n)) / n
-    np.testing.assert_allclose(acted, x, atol=5e-5, rtol=1e-5)
+    assert float(jnp.max(jnp.abs(x))) > 1e-2
+    np.testing.assert_allclose(out.actions, x, atol=5e-5, rtol=1e-5)
+    np.testing.assert_allclose(jitted.actions, out.actions, atol=1e-5, rtol=1e-5)
+    # The context it returns is the one a stored-context decode starts from.
+    again = policy.sample(graphs, il.params["expert"], lora, out.ctx, policy.noise(graphs, rng, 3))
+    np.testing.assert_allclose(again, out.actions, atol=1e-6)
 
 
 def test_masked_inputs_do_not_leak(tiny_cfg, tiny_vla):

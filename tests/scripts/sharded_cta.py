@@ -27,8 +27,8 @@ def main():
     mesh = make_mesh(4)
     sharded = replicate(init_acob(graphs, il, acob, jax.random.key(1)), mesh)
     sbatch = shard_batch(batch, mesh)
-    assert sbatch["a_exec"].sharding.num_devices == 4
-    assert len(sbatch["ctx"].k.addressable_shards) == 4 and sbatch["ctx"].k.addressable_shards[0].data.shape[1] == 2
+    assert sbatch.a_exec.sharding.num_devices == 4
+    assert len(sbatch.ctx.k.addressable_shards) == 4 and sbatch.ctx.k.addressable_shards[0].data.shape[1] == 2
     for i in range(3):
         single, m1 = learner.cta_cycle(single, batch, jax.random.key(10 + i))
         sharded, m4 = learner.cta_cycle(sharded, sbatch, jax.random.key(10 + i))

@@ -1,4 +1,9 @@
-"""A small pure-JAX reaching env with an operator, for actor-learner tests (no physics)."""
+"""A small pure-JAX reaching env with an operator: the actor-learner system without physics.
+
+Registered in ``stream.launch`` as "reach": the stream's process and resume tests run real actor
+and learner processes on it in seconds, and a user can check a new transport or store backend
+on it before pointing the system at a task.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -6,6 +11,7 @@ import numpy as np
 from flax import struct
 
 from acob.tokenizer import ByteTokenizer
+from stream.actor_loop import ActorEnv
 
 TOL = 0.1
 MAX_STEPS = 12
@@ -46,7 +52,7 @@ class ReachEnv:
                          done=done.astype(jnp.float32), success=ok.astype(jnp.float32))
 
 
-def make(cfg, spec=None):
+def reach_env(cfg, spec=None) -> ActorEnv:
     env = ReachEnv(cfg.action_dim)
     ids, mask = ByteTokenizer(cfg.max_text_tokens).encode("reach")
 
@@ -64,4 +70,4 @@ def make(cfg, spec=None):
         cmd = np.repeat(np.clip(err / 3.0, -0.2, 0.2)[None], proposal.shape[0], 0)
         return True, cmd + 0.01 * rng.normal(size=cmd.shape)
 
-    return env, obs_fn, operator, (lambda a: a), (lambda a: a)
+    return ActorEnv(env=env, obs_fn=obs_fn, operator=operator, to_env=lambda a: a, to_model=lambda a: a)

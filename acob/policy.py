@@ -1,0 +1,66 @@
+"""The one policy path: encode the prefix once, then sample a chunk with a given LoRA and noise.
+
+    z_t, feat = encode(graphs, prefix, obs)                   F(o_t, l, q_t), once per decision
+    a         = sample(graphs, expert, lora, z_t, noise)      Euler(G_{psi, theta}, z_t, eps)
+    a         = act(graphs, params, lora, obs, rng).actions   both, noise drawn from rng
+
+Every caller goes through these functions: the actor (``stream.actor_loop.ActorCore``), the
+learner (TD bootstrap, the actor update, ``Learner.sample``), Stage-I fits and evaluation, videos
+and the benchmarks, as brax's ``make_inference_fn`` is the one inference path of its agents. The
+split matters: the actor keeps ``z_t`` (the learner trains from it, never re-encoding), and the
+learner decodes stored contexts with several LoRAs and one noise (theta and the frozen reference
+of Eq. 11).
+"""
+
+from __future__ import annotations
+
+import jax
+from flax import nnx, struct
+from jaxtyping import Array, Float
+
+from acob.state import Graphs, merge_expert, merge_prefix
+from acob.vla import Context, sample_actions
+
+__all__ = ["PolicyOutput", "encode", "sample", "noise", "act", "jit_policy"]
+
+
+@struct.dataclass
+class PolicyOutput:
+    """One decision: the context z_t, the frozen features for the critics, the chunk (model space)."""
+
+    ctx: Context
+    feat: Float[Array, "B F"]
+    actions: Float[Array, "B H D"]
+
+
+def encode(graphs: Graphs, prefix: nnx.State, obs: dict) -> tuple[Context, jax.Array]:
+    """-> (z_t, feat): the prefix KV cache and the frozen features omega is built from."""
+    return merge_prefix(graphs, prefix).encode(obs)
+
+
+def sample(graphs: Graphs, expert: nnx.State, lora: nnx.State, ctx: Context,
+           eps: Float[Array, "B H D"]) -> Float[Array, "B H D"]:
+    """A chunk from z_t with the expert base ``expert`` and LoRA ``lora``, from noise ``eps``
+    (differentiable in ``lora``: the relative-advantage loss backpropagates through it)."""
+    return sample_actions(merge_expert(graphs, expert, lora), ctx, eps, graphs.model.num_sample_steps)
+
+
+def noise(graphs: Graphs, rng: jax.Array, batch: int) -> Float[Array, "B H D"]:
+    """eps ~ N(0, I) of a chunk, the shape every decode starts from."""
+    cfg = graphs.model
+    return jax.random.normal(rng, (batch, cfg.horizon, cfg.action_dim))
+
+
+def act(graphs: Graphs, params: dict, lora: nnx.State, obs: dict, rng: jax.Array) -> PolicyOutput:
+    """Encode once and sample: ``params`` holds ``prefix`` and ``expert`` (the Stage-I tree)."""
+    ctx, feat = encode(graphs, params["prefix"], obs)
+    eps = noise(graphs, rng, obs["state"].shape[0])
+    return PolicyOutput(ctx=ctx, feat=feat, actions=sample(graphs, params["expert"], lora, ctx, eps))
+
+
+def jit_policy(graphs: Graphs):
+    """Jitted (encode, sample, act) for one model: compiled once per input shape, shared by callers
+    that hold a ``graphs`` (static) and pass parameters and LoRAs as arguments."""
+    return (jax.jit(lambda prefix, obs: encode(graphs, prefix, obs)),
+            jax.jit(lambda expert, lora, ctx, eps: sample(graphs, expert, lora, ctx, eps)),
+            jax.jit(lambda params, lora, obs, rng: act(graphs, params, lora, obs, rng)))

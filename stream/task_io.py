@@ -1,0 +1,290 @@
+"""The bridge between a task env and the VLA: observations, action spaces, the actor's env.
+
+The model sees the paper's inputs: the task instruction as tokens, the robot
+state q_t (Eq. 21) quantile-normalised to [-1, 1] (pi0.5 discretises it), and
+either the task's privileged vector (standardised; the fast default) or the
+rendered cameras (``use_images``: the env's wrist and external cameras, uint8
+mapped to [-1, 1], in the model's first camera slots; unused slots are masked,
+as pi0.5 masks an absent camera). Its actions live in the normalised space of the Stage-I
+demonstrations: ``to_env`` maps a model chunk to step-wise deltas u_t in env
+units and clips it to [-1, 1] first, so no model output can command more
+than the demonstrations' range plus a 5% margin; ``to_model`` maps executed (operator)
+chunks back for the learner. Everything in TaskIO is jnp and jittable.
+
+``task_env`` builds what the actor needs (``stream.actor_loop.ActorEnv``) for a run of a registered task;
+``stream.launch`` calls it by its registered name, never by an import path from a run file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from acob import policy
+from acob.atomic import atomic_write
+from acob.config import ModelConfig
+from acob.normalize import NormStats, load_stats
+from acob.tokenizer import ByteTokenizer
+from stream.actor_loop import ActorEnv
+from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode
+from stream.context_store import ContextStore
+from stream.demos import load_demos
+from stream.learner_loop import run_paths
+
+__all__ = ["TaskIO", "instruction_tokens", "model_overrides", "autonomous", "OperatorAdapter",
+           "task_env", "preload_demos", "preloaded_episodes", "ACTION_MARGIN", "MIN_SPAN", "PRIV_MIN_STD"]
+
+
+def instruction_tokens(env) -> int:
+    """Token count of the task's instruction (BOS + UTF-8 bytes + EOS)."""
+    return len(env.instruction.strip().encode("utf-8")) + 2
+
+
+def model_overrides(env, cfg: ModelConfig | None = None, use_images: bool = False) -> dict:
+    """ModelConfig fields a task fixes: state, privileged and action sizes, the critic's and the
+    reference loss's action projections (P_c: the executed steps of a chunk, every dim the
+    platform commands; P_b: the arm dims, the end effector excluded), and a prompt that fits.
+
+    Given the preset ``cfg``, its text length grows to the instruction's if that is longer
+    (an instruction is never cut: a truncated one is a different task); with ``use_images``
+    its camera slots grow to the platform's cameras if it has more (the dual-arm platform's
+    three on a two-slot preset).
+    """
+    body = tuple(i for sl in env.action_slices() for i in range(sl.start, sl.start + 6))
+    out = {"state_dim": int(env.state_size), "privileged_dim": int(env.privileged_size),
+           "action_dim": int(env.action_size), "critic_action_dims": None, "body_action_dims": body,
+           "critic_action_steps": int(env.executed_steps)}
+    if cfg is not None and cfg.max_text_tokens < instruction_tokens(env):
+        out["max_text_tokens"] = instruction_tokens(env)
+    if cfg is not None and use_images and cfg.num_cameras < len(env.scene.cameras):
+        out["num_cameras"] = len(env.scene.cameras)
+    return out
+
+
+# A dimension the demonstrations never vary (a gripper held closed) still gets a finite scale:
+# the operator may command it, and its normalised value must stay bounded.
+MIN_SPAN = 1e-3
+# Actions map the demonstrations' [min, max], widened by this share of the range on each side, to
+# [-1, 1]: the policy can command every action the expert gave (a 1-99% quantile range would cap
+# the fastest moves) and a little more, never far beyond.
+ACTION_MARGIN = 0.05
+# A privileged dimension with less spread than this over the demonstrations (an upright part's
+# tilt quaternion) is centred but not scaled: dividing by its tiny spread would turn a harmless
+# perturbation into a large input the model never saw.
+PRIV_MIN_STD = 1e-3
+
+
+def _quantile_map(stats: NormStats):
+    lo = jnp.asarray(stats.q01, jnp.float32)
+    span = jnp.maximum(jnp.asarray(stats.q99, jnp.float32) - lo, MIN_SPAN)
+    return lo, span
+
+
+def _action_map(stats: NormStats):
+    if stats.min is None or stats.max is None:      # statistics written before min/max existed
+        return _quantile_map(stats)
+    lo, hi = jnp.asarray(stats.min, jnp.float32), jnp.asarray(stats.max, jnp.float32)
+    pad = ACTION_MARGIN * (hi - lo)
+    return lo - pad, jnp.maximum(hi - lo + 2 * pad, MIN_SPAN)
+
+
+class TaskIO:
+    """Observation and action maps of one task for one model config (jnp, jittable)."""
+
+    def __init__(self, env, cfg: ModelConfig, stats: dict[str, NormStats], use_images: bool = False):
+        want = model_overrides(env)
+        got = {k: getattr(cfg, k) for k in want}
+        if cfg.max_text_tokens < instruction_tokens(env):
+            raise ValueError(f"max_text_tokens={cfg.max_text_tokens} cannot hold the {instruction_tokens(env)}-token "
+                             f"instruction of {env.name!r}; build the config with model_overrides(env, preset)")
+        if got != want:
+            raise ValueError(f"model config {got} does not match task {env.name!r} {want}; "
+                             f"build it with stream.task_io.model_overrides(env)")
+        for key in ("actions", "state", "privileged"):
+            if key not in stats:
+                raise KeyError(f"norm stats lack {key!r}; have {sorted(stats)}")
+        self.use_images = bool(use_images)
+        if self.use_images:
+            cams = len(env.scene.cameras)
+            if not env.render_images or env.image_size != cfg.image_size:
+                raise ValueError(f"image observations need the env built with render=True, "
+                                 f"image_size={cfg.image_size} (got render={env.render_images}, "
+                                 f"image_size={env.image_size})")
+            if cams > cfg.num_cameras:
+                raise ValueError(f"{env.name!r} has {cams} cameras but the model {cfg.num_cameras} slots; "
+                                 f"build the config with model_overrides(env, preset, use_images=True)")
+            self.cameras = cams
+            self.image_mask = np.arange(cfg.num_cameras) < cams
+        self.env, self.cfg = env, cfg
+        ids, mask = ByteTokenizer(cfg.max_text_tokens).encode(env.instruction)
+        self.tokens, self.token_mask = jnp.asarray(ids)[None], jnp.asarray(mask)[None]
+        self.a_lo, self.a_span = _action_map(stats["actions"])
+        self.s_lo, self.s_span = _quantile_map(stats["state"])
+        self.p_mean = jnp.asarray(stats["privileged"].mean, jnp.float32)
+        std = jnp.asarray(stats["privileged"].std, jnp.float32)
+        self.p_std = jnp.where(std < PRIV_MIN_STD, 1.0, std)
+
+    def state_to_model(self, q):
+        return jnp.clip((q - self.s_lo) / self.s_span * 2.0 - 1.0, -1.0, 1.0)
+
+    def privileged_to_model(self, p):
+        # Standardised, and bounded so an object far outside the demonstrations cannot blow up.
+        return jnp.clip((p - self.p_mean) / self.p_std, -5.0, 5.0)
+
+    def images_to_model(self, images):
+        """uint8 [B, C_env, H, W, 3] -> float [B, C_model, H, W, 3] in [-1, 1], empty slots zero."""
+        cfg = self.cfg
+        x = jnp.asarray(images)
+        want = (self.cameras, cfg.image_size, cfg.image_size, 3)
+        if x.ndim != 5 or tuple(x.shape[1:]) != want:
+            raise ValueError(f"images must be [B, {', '.join(map(str, want))}] uint8, got {x.shape}")
+        x = x.astype(jnp.float32) / 127.5 - 1.0
+        pad = cfg.num_cameras - x.shape[1]
+        return jnp.pad(x, ((0, 0), (0, pad), (0, 0), (0, 0), (0, 0))) if pad else x
+
+    def episode_images(self, ep: dict, idx) -> np.ndarray:
+        """uint8 [len(idx), C_env, h, w, 3]: a recorded episode's camera frames (stream/demos.py
+        keys ``images/<camera>``) at steps ``idx``, in the env's camera order."""
+        cams = self.env.scene.cameras
+        missing = [c for c in cams if f"images/{c}" not in ep]
+        if missing:
+            raise KeyError(f"the demonstrations have no images for cameras {missing}; record them with "
+                           f"rendering on (collect_demos(..., render=True))")
+        return np.stack([ep[f"images/{c}"][idx] for c in cams], axis=1)
+
+    def obs(self, state) -> dict:
+        """Model observation (batch of one) of an env State."""
+        return self.obs_from(state.obs["state"], state.obs["privileged"], state.obs.get("images"))
+
+    def obs_from(self, q, privileged, images=None) -> dict:
+        """Model observation from raw q_t [..., S], privileged [..., P] and, with ``use_images``, the
+        rendered cameras [..., C, H, W, 3] uint8 (any batch shape -> [B, ...])."""
+        q = jnp.asarray(q, jnp.float32).reshape(-1, self.cfg.state_dim)
+        b = q.shape[0]
+        out = {"tokens": jnp.repeat(self.tokens, b, 0), "token_mask": jnp.repeat(self.token_mask, b, 0),
+               "state": self.state_to_model(q)}
+        if self.use_images:
+            if images is None:
+                raise KeyError("this TaskIO takes image observations, and none were given (an env built "
+                               "without render=True?)")
+            images = jnp.asarray(images)
+            out["images"] = self.images_to_model(images.reshape((b,) + images.shape[-4:]))
+            out["image_mask"] = jnp.broadcast_to(self.image_mask, (b, self.cfg.num_cameras))
+        else:
+            p = jnp.asarray(privileged, jnp.float32).reshape(-1, self.cfg.privileged_dim)
+            out["privileged"] = self.privileged_to_model(p)
+        return out
+
+    def to_env(self, a_model):
+        """Model chunk [..., H, D] in [-1, 1] -> env actions u_t (clipped to the demonstrations' range)."""
+        a = jnp.clip(jnp.asarray(a_model, jnp.float32), -1.0, 1.0)
+        return (a + 1.0) * 0.5 * self.a_span + self.a_lo
+
+    def to_model(self, a_env):
+        return (jnp.asarray(a_env, jnp.float32) - self.a_lo) / self.a_span * 2.0 - 1.0
+
+
+def autonomous(state, proposal, rng):
+    """The 'operator' of evaluation trials: never intervenes."""
+    return False, proposal
+
+
+class OperatorAdapter:
+    """SimulatedOperator in the actor's calling convention, reset at every episode start."""
+
+    def __init__(self, env, executed_steps: int):
+        from envs.operator import SimulatedOperator
+
+        self.op = SimulatedOperator(env, executed_steps=executed_steps)
+
+    def reset(self):
+        self.op.reset()
+
+    def __call__(self, state, proposal, rng):
+        proposal = np.asarray(proposal)
+        intervened, chunk = self.op(state, proposal, rng)
+        # The operator's intent has the expert's horizon; the learner stores the model's.
+        chunk = np.asarray(chunk, np.float32)
+        h = len(proposal)
+        chunk = chunk[:h] if len(chunk) >= h else np.concatenate([chunk, np.repeat(chunk[-1:], h - len(chunk), 0)])
+        return bool(intervened), chunk
+
+
+def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
+    """The actor's env for a run of one of ``envs.TASKS``; ``spec["extra"]`` names it.
+
+    extra: ``task``, ``norm_stats`` (path to norm_stats.json), ``operator`` (bool, default True),
+    ``env_overrides`` (dict for envs.make). With the run's ``use_images`` the env renders its
+    cameras at the model's image size.
+    """
+    x = spec["extra"]
+    use_images = bool(spec.get("use_images", False))
+    kw = dict(x.get("env_overrides", {}))
+    if use_images:
+        kw.update(render=True, image_size=cfg.image_size)
+    env = envs.make(x["task"], **kw)
+    io = TaskIO(env, cfg, load_stats(x["norm_stats"]), use_images=use_images)
+    executed = spec["actor"]["executed_steps"]
+    operator = OperatorAdapter(env, executed) if x.get("operator", True) else autonomous
+    to_env, to_model = jax.jit(io.to_env), jax.jit(io.to_model)
+    return ActorEnv(env=env, obs_fn=jax.jit(io.obs), operator=operator,
+                    to_env=lambda a: np.asarray(to_env(a)), to_model=lambda a: np.asarray(to_model(a)))
+
+
+def preloaded_episodes(stream_dir: str) -> int:
+    """How many of a run's first episodes are preloaded demonstrations (not robot time)."""
+    path = os.path.join(stream_dir, "preloaded.json")
+    if not os.path.exists(path):
+        return 0
+    with open(path) as f:
+        return int(json.load(f)["episodes"])
+
+
+def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, codec, executed_steps: int,
+                   as_corrections: bool = False):
+    """The Stage-I demonstrations enter the learner's data, their contexts encoded once by the
+    frozen prefix and stored like any other episode.
+
+    ACoB (Eq. 13: BC "over task demonstrations, successful online executions, and effective
+    human corrections"): each demonstration is a successful episode whose proposal equals its
+    action, so it is always BC-eligible (y_suc = 1) and trains the critic's TD term, but is no
+    correction and never enters the ranking loss. ``as_corrections`` (hil_serl): every step is
+    a correction against a zero proposal, so the demos fill C, as HIL-SERL's demo buffer.
+
+    They are committed as the run's first episodes, in order, at the demos' decision steps;
+    ``preloaded.json`` (written last) says how many, so training metrics skip them and a
+    restart resumes an interrupted preload.
+    """
+    if os.path.exists(os.path.join(stream_dir, "preloaded.json")):
+        return
+    exp_log = ExperienceLog(stream_dir)
+    demos = load_demos(demos_dir)
+    store = ContextStore.open(run_paths(stream_dir)["contexts"])
+    encode, _, _ = policy.jit_policy(graphs)
+    for e in demos[len(exp_log.indices()):]:
+        n = len(e["actions"])
+        t_obs = np.arange(0, n, executed_steps)
+        obs_idx = np.append(t_obs, n)
+        images = io.episode_images(e, obs_idx) if io.use_images else None
+        obs = io.obs_from(e["state"][obs_idx], e["privileged"][obs_idx], images)
+        ctx, feat = encode(il.params["prefix"], obs)
+        chunks = np.asarray(io.to_model(e["actions"][np.minimum(t_obs[:, None] + np.arange(cfg.horizon), n - 1)]))
+        n_exec = np.minimum(executed_steps, n - t_obs).astype(np.float32)
+        rewards = np.zeros((len(t_obs), executed_steps), np.float32)
+        rewards[-1, int(n_exec[-1]) - 1] = float(e["success"])
+        done = np.zeros(len(t_obs), np.float32)
+        done[-1] = 1.0
+        steps = EpisodeSteps(a_exec=chunks, a_prop=np.zeros_like(chunks) if as_corrections else chunks,
+                             intervened=np.full(len(t_obs), float(as_corrections), np.float32),
+                             rewards=rewards, done=done, n_exec=n_exec)
+        commit_episode(exp_log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
+                       steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs["state"])},
+                       success=bool(e["success"]), critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(),
+                       eps=acob.correction_eps)
+    store.close()
+    atomic_write(os.path.join(stream_dir, "preloaded.json"), json.dumps({"episodes": len(demos)}))

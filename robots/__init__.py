@@ -4,9 +4,11 @@
   come from one definition (chain.py; data in ur5e.py, fr3.py, dh.py).
 - ``robots.get_end_effector("pgi_140_80" | "linker_l20")``: gripper / hand specs
   mounted with ``ArmSpec.mjcf(ee=...)`` (pgi.py, linker_l20.py).
-- control.py: Eq. 19 (UR force mode) and Eq. 20 (Franka impedance), numpy or jax; so3.py.
+- control.py: Eq. 19 (UR force mode) and Eq. 20 (Franka impedance), numpy or jax, and their
+  ``Gains``; so3.py.
 - scene.py: the paper's platforms with cameras, wrist F/T sensors, table, task objects.
-- sim.py: reading TCP state and wrist wrench from MuJoCo / MJX, writing torques.
+- sim.py: reading TCP state and wrist wrench from MuJoCo / MJX, writing torques; ``Names`` (ids by name).
+- mjx_arm.py: one mounted arm in an MJX scene for envs/: ids, readings, controller torques, IK.
 - interface.py: Eq. 21 state/action vectors, Eq. 22 delta decoding, safety checks.
 """
 

@@ -169,3 +169,26 @@ def platform(name: str, objects: str | Fragment = "", **kwargs) -> Scene:
     if name not in PLATFORMS:
         raise KeyError(f"unknown platform {name!r}; known: {sorted(PLATFORMS)}")
     return build_scene(PLATFORMS[name], objects=objects, name=name, **kwargs)
+
+
+def end_effector_contacts_only(m, arms: Sequence[MountedArm], keep: Sequence[str] = ("pad",)) -> None:
+    """In a compiled scene ``m``, turn off the contacts of the arms' links, bases, end-effector
+    bodies and mounts except geoms whose name contains one of ``keep`` (e.g. the gripper pads),
+    and of the table box and the floor (a task lays a collision plane on the table top instead):
+    fewer contact candidates for MJX, and task objects touch the robot only where a tool would."""
+    import mujoco
+
+    robot_bodies = set()
+    for a in arms:
+        for b in range(m.nbody):
+            nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or ""
+            if nm.startswith(a.prefix) and (nm in a.spec.link_names or nm == a.spec.base_name
+                                             or nm.startswith(a.prefix + "pgi_") or nm.startswith(a.prefix + "l20_")
+                                             or nm == a.prefix + "ee_mount"):
+                robot_bodies.add(b)
+    for g in range(m.ngeom):
+        nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+        if nm in ("floor", "table"):
+            m.geom_contype[g] = m.geom_conaffinity[g] = 0
+        elif m.geom_bodyid[g] in robot_bodies and not any(k in nm for k in keep):
+            m.geom_contype[g] = m.geom_conaffinity[g] = 0

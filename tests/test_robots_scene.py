@@ -7,7 +7,7 @@ from mujoco import mjx
 
 from robots import scene
 from robots._xml import WORLD_CONTACT, Fragment
-from robots.sim import ArmReader
+from robots.sim import ArmReader, Names
 
 VIAL = (f'<body name="vial" pos="0 0.1 0.8"><freejoint/>'
         f'<geom name="vial" type="capsule" size="0.006 0.02" mass="0.01" {WORLD_CONTACT}/></body>')
@@ -115,3 +115,14 @@ def test_objects_as_fragment_and_prefix_clash():
         scene.build_scene([scene.MountedArm(), scene.MountedArm()])
     with pytest.raises(KeyError, match="unknown platform"):
         scene.platform("ur10_robotiq")
+
+
+def test_names_give_ids_and_refuse_unknown_names():
+    s, m, _ = _load("ur5e_pgi", objects=VIAL)
+    n = Names(m)
+    assert n.site("tcp") == _id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
+    assert n.body("vial") == _id(m, mujoco.mjtObj.mjOBJ_BODY, "vial")
+    j = s.arms[0].spec.joint_names[1]
+    assert n.qpos(j) == m.jnt_qposadr[_id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
+    with pytest.raises(KeyError, match="no site named 'no_such_site'"):    # not mj_name2id's -1
+        n.site("no_such_site")

@@ -11,29 +11,15 @@ for checks of the action convention alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import mujoco
 import numpy as np
 
 from .. import so3
-from ..control import ur_force_mode_wrench
+from ..control import Gains, joint_torque
 from ..interface import Representation, SafeCommander, SafetyLimits, apply_delta, state_vector
 from ..scene import platform as make_platform
 from ..sim import ArmReader
 from .kinematics import SlaveKinematics
-
-
-@dataclass(frozen=True)
-class ForceModeGains:
-    """Eq. 19 gains; the defaults are those of envs/core.Gains so both slaves move alike."""
-
-    kp: float = 3000.0
-    kv: float = 120.0
-    kr: float = 120.0
-    kw: float = 6.0
-    sat_p: float = 0.02
-    sat_v: float = 0.5
 
 
 def _clip(x, lim):
@@ -45,7 +31,7 @@ class MjSlave:
     """One arm of a platform scene under Cartesian force-mode control at 15 Hz."""
 
     def __init__(self, platform: str = "ur5e_pgi", objects: str = "", *, timestep: float = 0.002,
-                 substeps: int = 33, gains: ForceModeGains = ForceModeGains(),
+                 substeps: int = 33, gains: Gains = Gains(),
                  limits: SafetyLimits = SafetyLimits()):
         self.scene = make_platform(platform, objects=objects, timestep=timestep)
         self.m = mujoco.MjModel.from_xml_string(self.scene.xml)
@@ -94,12 +80,10 @@ class MjSlave:
         R_des = so3.exp(_clip(u[3:6], self.limits.max_rotation)) @ R
         self.g = np.clip(u[6:], 0.0, 1.0)
         self.arm.set_ee(self.d, self.g)
-        G = self.gains
-        for _ in range(self.substeps):
+        for _ in range(self.substeps):     # the env's controller law and gains (robots/control.py)
             pc, Rc, v, w, J = self.arm.tcp_state(self.d)
-            wr = ur_force_mode_wrench(p_des, R_des, pc, Rc, v, w, kp=G.kp, kv=G.kv, kr=G.kr, kw=G.kw,
-                                      sat_p=G.sat_p, sat_v=G.sat_v, f_c=1.0)
-            self.arm.set_torque(self.d, J.T @ wr + self.arm.bias(self.d))
+            tau = joint_torque("ur_force_mode", self.gains, J, self.arm.bias(self.d), p_des, R_des, pc, Rc, v, w)
+            self.arm.set_torque(self.d, tau)
             mujoco.mj_step(self.m, self.d)
         mujoco.mj_forward(self.m, self.d)     # so tcp()/state() read this step's end, not the last substep's start
 

@@ -17,7 +17,9 @@ limits of robots.interface.SafetyLimits (1 cm, 0.05 rad per step). A blocked
 arm therefore presses with about K_p |delta| and never winds up; in free
 space it covers about 80% of each delta within the period (tau = K_v/K_p).
 
-A task is a small subclass (see rubber_stopper_insertion.py) that supplies
+Where the parts live: the arms' ids, readings (TCP state, wrist wrench,
+gripper), controllers and IK in robots/mjx_arm.py; camera images in
+envs/render.py. A task is a small subclass (see rubber_stopper_insertion.py) that supplies
 its MJCF objects, reset randomisation, a privileged vector, a task update
 (phases, abstract quantities), and a geometric success predicate.
 
@@ -28,12 +30,8 @@ CPU and ``vmap`` elsewhere. reset/step are vmappable either way.
 
 from __future__ import annotations
 
-import atexit
-import dataclasses
 import functools
-import os
-import sys
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -42,11 +40,13 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from robots import so3
-from robots.control import franka_impedance_torque, ur_force_mode_wrench
+from robots import mjx_arm, so3
+from robots.control import Gains
 from robots.interface import SafetyLimits
-from robots.pgi import STROKE
-from robots.scene import MountedArm, Scene
+from robots.mjx_arm import ArmSlot
+from robots.scene import MountedArm, Scene, end_effector_contacts_only
+
+from .render import Renderer, camera_images
 
 CONTROL_HZ = 15.0
 # Length scales (m) of the squashed copies of a task's offsets in the privileged vector: the
@@ -116,45 +116,6 @@ def jit(fn, **kwargs):
     return call
 
 
-_GL_SELECTED: str | None = None
-
-
-def select_gl() -> str:
-    """Pick the OpenGL backend of mujoco.Renderer once per process, before the first context exists.
-
-    mujoco reads MUJOCO_GL when it is imported; if it was unset then, mujoco would try GLFW, which
-    needs a display. On a headless Linux host this picks MUJOCO_GL if it has been set since, else
-    EGL when a GPU device is present and OSMesa (software rendering, CPU only; Debian/Ubuntu
-    package libosmesa6) otherwise. The choice has to be made up front: after one failed context
-    creation another backend cannot be loaded into the same process. Returns the backend's name.
-    """
-    global _GL_SELECTED
-    import ctypes.util
-
-    from mujoco.rendering.classic import gl_context
-    at_import = getattr(gl_context, "_MUJOCO_GL", os.environ.get("MUJOCO_GL", "")).lower()
-    if _GL_SELECTED or at_import or sys.platform != "linux":
-        return _GL_SELECTED or at_import or "default"
-    name = os.environ.get("MUJOCO_GL", "").lower()        # set after mujoco was imported
-    if name not in ("egl", "osmesa"):
-        if os.environ.get("DISPLAY"):
-            _GL_SELECTED = "glfw"
-            return _GL_SELECTED
-        gpu = any(os.path.exists(p) for p in ("/dev/nvidia0", "/dev/dri/renderD128"))
-        name = "egl" if gpu or not ctypes.util.find_library("OSMesa") else "osmesa"
-    try:
-        if name == "egl":
-            from mujoco.egl import GLContext
-        else:
-            from mujoco.osmesa import GLContext
-    except ImportError as e:      # PyOpenGL already bound to another platform
-        raise RuntimeError(f"cannot load the {name} GL backend ({e}); set MUJOCO_GL and "
-                           f"PYOPENGL_PLATFORM before importing mujoco") from e
-    gl_context.GLContext = GLContext
-    os.environ["MUJOCO_GL"] = _GL_SELECTED = name
-    return name
-
-
 def tree_where(c, a, b):
     """Leafwise where(c, a, b) for a scalar condition c."""
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
@@ -169,85 +130,6 @@ def batch_map(fn: Callable, *args, mode: str = "auto"):
     return jax.lax.map(lambda a: fn(*a), args)
 
 
-@dataclasses.dataclass(frozen=True)
-class Gains:
-    """Controller gains; UR force mode (Eq. 19) uses kp, kv, kr, kw, sat_p, sat_v; FR3 (Eq. 20) all."""
-
-    kp: float = 3000.0          # N/m
-    kv: float = 120.0           # N s/m
-    kr: float = 120.0           # N m/rad
-    kw: float = 6.0             # N m s/rad
-    sat_p: float = 0.02         # m
-    sat_v: float = 0.5          # m/s
-    sat_r: float = 0.3          # rad (Eq. 20 error saturation, rotational part)
-    kn: float = 10.0            # null-space stiffness, N m/rad (Eq. 20)
-    dn: float = 2.0             # null-space damping
-
-
-@dataclasses.dataclass(frozen=True)
-class ArmSlot:
-    """Static ids of one mounted arm in the compiled model (numpy; closed over under jit)."""
-
-    arm: MountedArm
-    controller: str             # "ur_force_mode" | "franka_impedance"
-    base: int
-    tcp: int
-    ft: int
-    mount: int
-    f_adr: int
-    t_adr: int
-    qadr: np.ndarray
-    dadr: np.ndarray
-    motors: np.ndarray
-    ee_act: np.ndarray
-    ee_kind: str                # "pgi" | "l20"
-    ee_ctrl_offset: np.ndarray
-    ee_ctrl_scale: np.ndarray
-    ee_tendon: int              # PGI opening-width tendon
-    ee_qadr: np.ndarray         # L20 actuated joints
-    ee_range: np.ndarray
-    home: np.ndarray
-    gains: Gains
-
-    @property
-    def n_g(self) -> int:
-        return len(self.ee_act)
-
-    @property
-    def action_size(self) -> int:
-        return 6 + self.n_g
-
-    @property
-    def state_size(self) -> int:
-        return 18 + self.n_g
-
-
-def _slot(m: mujoco.MjModel, arm: MountedArm, gains: Gains) -> ArmSlot:
-    n2i = lambda kind, n: mujoco.mj_name2id(m, kind, n)
-    O = mujoco.mjtObj
-    spec, ee = arm.spec, arm.end_effector
-    jids = [n2i(O.mjOBJ_JOINT, j) for j in spec.joint_names]
-    ft = n2i(O.mjOBJ_SITE, arm.ft_site)
-    sens = [n2i(O.mjOBJ_SENSOR, n) for n in (arm.force_sensor, arm.torque_sensor)]
-    ee_act = np.array([n2i(O.mjOBJ_ACTUATOR, a) for a in arm.ee_actuators])
-    off, one = np.atleast_1d(ee.ctrl(np.zeros(len(ee.cmd_names)))), np.atleast_1d(ee.ctrl(np.ones(len(ee.cmd_names))))
-    kind = "pgi" if ee.name == "pgi_140_80" else "l20"
-    tendon, ee_qadr, ee_range = -1, np.zeros(0, int), np.ones(len(ee.cmd_names))
-    if kind == "pgi":
-        tendon = n2i(O.mjOBJ_TENDON, arm.prefix + "pgi_width")
-    else:
-        ee_qadr = np.array([m.jnt_qposadr[n2i(O.mjOBJ_JOINT, f"{arm.prefix}l20_{c}")] for c in ee.cmd_names])
-        ee_range = np.asarray(ee.ranges, float)
-    return ArmSlot(
-        arm=arm, controller="franka_impedance" if arm.arm == "fr3" else "ur_force_mode",
-        base=n2i(O.mjOBJ_BODY, spec.base_name), tcp=n2i(O.mjOBJ_SITE, arm.tcp_site), ft=ft,
-        mount=int(m.site_bodyid[ft]), f_adr=int(m.sensor_adr[sens[0]]), t_adr=int(m.sensor_adr[sens[1]]),
-        qadr=np.array([m.jnt_qposadr[j] for j in jids]), dadr=np.array([m.jnt_dofadr[j] for j in jids]),
-        motors=np.array([n2i(O.mjOBJ_ACTUATOR, a) for a in spec.actuator_names]), ee_act=ee_act, ee_kind=kind,
-        ee_ctrl_offset=off, ee_ctrl_scale=one - off, ee_tendon=tendon, ee_qadr=ee_qadr, ee_range=ee_range,
-        home=np.asarray(spec.home, float), gains=gains)
-
-
 def quat_to_mat(q):
     w, x, y, z = q[0], q[1], q[2], q[3]
     return jnp.array([
@@ -258,11 +140,6 @@ def quat_to_mat(q):
 
 def yaw_quat(yaw):
     return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-
-
-def clip_norm(x, limit):
-    n = jnp.linalg.norm(x)
-    return x * jnp.minimum(1.0, limit / jnp.maximum(n, 1e-12))
 
 
 class Env:
@@ -299,8 +176,7 @@ class Env:
         self.timestep = timestep
         self.substeps = substeps or int(round(1.0 / CONTROL_HZ / timestep))
         self.arm_reset_m = arm_reset_m
-        lim = SafetyLimits()
-        self.max_translation, self.max_rotation = lim.max_translation, lim.max_rotation
+        self.limits = SafetyLimits()
         self.scene: Scene = _scene.platform(self.platform, objects=self.objects(), timestep=timestep)
         xml = self.scene.xml
         if self.max_contact_points is not None:
@@ -310,7 +186,7 @@ class Env:
         m.opt.iterations, m.opt.ls_iterations = solver_iterations, 6
         self._configure_collisions(m)
         self.mj_model = m
-        self.slots = tuple(_slot(m, a, gains or self.default_gains(a)) for a in self.scene.arms)
+        self.slots = tuple(mjx_arm.arm_slot(m, a, gains or self.default_gains(a)) for a in self.scene.arms)
         self._ids(m)
         self.mx = mjx.put_model(m)
         self._data0 = mjx.make_data(self.mx)
@@ -318,7 +194,7 @@ class Env:
         for s in self.slots:
             self._home_q[s.qadr] = s.home
         self._home_tcp = self._home_tcp_poses()
-        self._renderer = None
+        self.renderer = Renderer(m, image_size, self.scene.cameras)
         self.privileged_size = int(self._privileged_template())
 
     # -- task hooks (override) --------------------------------------------
@@ -393,20 +269,7 @@ class Env:
     # -- model set-up ------------------------------------------------------------
     def _configure_collisions(self, m: mujoco.MjModel) -> None:
         """Only end-effector contact geoms stay on the robot; table box and floor are replaced by a plane."""
-        robot_bodies = set()
-        for a in self.scene.arms:
-            for b in range(m.nbody):
-                nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or ""
-                if nm.startswith(a.prefix) and (nm in a.spec.link_names or nm == a.spec.base_name
-                                                 or nm.startswith(a.prefix + "pgi_") or nm.startswith(a.prefix + "l20_")
-                                                 or nm == a.prefix + "ee_mount"):
-                    robot_bodies.add(b)
-        for g in range(m.ngeom):
-            nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
-            if nm in ("floor", "table"):
-                m.geom_contype[g] = m.geom_conaffinity[g] = 0
-            elif m.geom_bodyid[g] in robot_bodies and not any(k in nm for k in self.keep_robot_geoms):
-                m.geom_contype[g] = m.geom_conaffinity[g] = 0
+        end_effector_contacts_only(m, self.scene.arms, self.keep_robot_geoms)
 
     def table_plane(self) -> str:
         """A collision plane on the table top (planes collide with every primitive in MJX)."""
@@ -427,97 +290,50 @@ class Env:
         mujoco.mj_forward(m, d)
         return [(d.site_xpos[s.tcp].copy(), d.site_xmat[s.tcp].reshape(3, 3).copy()) for s in self.slots]
 
-    # -- arm measurement and control (jax) ------------------------------------
+    # -- arm measurement (robots/mjx_arm.py), for the tasks, experts and operator ----------
     def base_frame(self, d, s: ArmSlot):
-        return d.xpos[s.base], d.xmat[s.base]
+        return mjx_arm.base_frame(d, s)
 
     def tcp_world(self, d, s: ArmSlot):
-        return d.site_xpos[s.tcp], d.site_xmat[s.tcp]
+        return mjx_arm.tcp_world(d, s)
 
-    def arm_state(self, d, s: ArmSlot, jacobian: bool = True):
+    def arm_state(self, d, s: ArmSlot):
         """TCP (p, R, v, omega) and the 6 x n arm Jacobian, all in the arm's base frame."""
-        pb, Rb = self.base_frame(d, s)
-        p, R = self.tcp_world(d, s)
-        jp, jr = mjx.jac(self.mx, d, p, int(self.mj_model.site_bodyid[s.tcp]))
-        J = jnp.concatenate([jp.T, jr.T], 0)
-        tw = J @ d.qvel
-        Rt = Rb.T
-        Jb = jnp.concatenate([Rt @ J[:3], Rt @ J[3:]], 0)[:, s.dadr]
-        return Rt @ (p - pb), Rt @ R, Rt @ tw[:3], Rt @ tw[3:], Jb
+        return mjx_arm.tcp_state(self.mx, d, s)
 
     def wrench(self, d, s: ArmSlot):
-        """External force/torque at the wrist sensor, tared, base frame (as robots.sim.ArmReader.wrench)."""
-        Rs = d.site_xmat[s.ft]
-        f_fl = Rs @ d.sensordata[s.f_adr:s.f_adr + 3]
-        t_fl = Rs @ d.sensordata[s.t_adr:s.t_adr + 3]
-        mg = self.mx.body_subtreemass[s.mount] * self.mx.opt.gravity
-        lever = d.subtree_com[s.mount] - d.site_xpos[s.ft]
-        Rt = self.base_frame(d, s)[1].T
-        return Rt @ -(f_fl + mg), Rt @ -(t_fl + jnp.cross(lever, mg))
+        return mjx_arm.wrench(self.mx, d, s)
 
     def ee_state(self, d, s: ArmSlot):
-        if s.ee_kind == "pgi":
-            return jnp.atleast_1d(1.0 - d.ten_length[s.ee_tendon] / STROKE)
-        return d.qpos[s.ee_qadr] / s.ee_range
-
-    def _torque(self, d, s: ArmSlot, p_des, R_des):
-        p, R, v, w, J = self.arm_state(d, s)
-        g = s.gains
-        bias = d.qfrc_bias[s.dadr]
-        if s.controller == "ur_force_mode":
-            wr = ur_force_mode_wrench(p_des, R_des, p, R, v, w, kp=g.kp, kv=g.kv, kr=g.kr, kw=g.kw,
-                                      sat_p=g.sat_p, sat_v=g.sat_v, f_c=1.0)
-            return J.T @ wr + bias
-        kp = jnp.array([g.kp] * 3 + [g.kr] * 3)
-        kd = jnp.array([g.kv] * 3 + [g.kw] * 3)
-        sat = jnp.array([g.sat_p] * 3 + [g.sat_r] * 3)
-        q, dq = d.qpos[s.qadr], d.qvel[s.dadr]
-        return franka_impedance_torque(J, p_des, R_des, p, R, v, w, q, dq, jnp.asarray(s.home), bias,
-                                       kp=kp, kd=kd, kn=g.kn, dn=g.dn, sat=sat)
+        return mjx_arm.ee_state(d, s)
 
     def _physics(self, d, targets):
         def sub(d, _):
             ctrl = d.ctrl
             for s, (p_des, R_des) in zip(self.slots, targets):
-                ctrl = ctrl.at[s.motors].set(self._torque(d, s, p_des, R_des))
+                ctrl = ctrl.at[s.motors].set(mjx_arm.torque(self.mx, d, s, p_des, R_des))
             return mjx.step(self.mx, d.replace(ctrl=ctrl)), None
         return jax.lax.scan(sub, d, None, length=self.substeps)[0]
 
     # -- reset ---------------------------------------------------------------
-    def _ik(self, qpos, targets_world, iters: int = 12):
-        """Damped least squares on arm joints towards world TCP poses (p, R)."""
-        d = self._data0
-
-        def it(qpos, _):
-            dd = mjx.com_pos(self.mx, mjx.kinematics(self.mx, d.replace(qpos=qpos)))
-            for s, (pt, Rt) in zip(self.slots, targets_world):
-                p, R = dd.site_xpos[s.tcp], dd.site_xmat[s.tcp]
-                jp, jr = mjx.jac(self.mx, dd, p, int(self.mj_model.site_bodyid[s.tcp]))
-                J = jnp.concatenate([jp.T, jr.T], 0)[:, s.dadr]
-                e = jnp.concatenate([pt - p, so3.log(Rt @ R.T)])
-                dq = J.T @ jnp.linalg.solve(J @ J.T + 1e-4 * jnp.eye(6), e)
-                qpos = qpos.at[s.qadr].add(dq)
-            return qpos, None
-        return jax.lax.scan(it, qpos, None, length=iters)[0]
-
     def reset(self, rng) -> State:
         k_arm, k_task, k_ep = jax.random.split(rng, 3)
         qpos = jnp.asarray(self._home_q)
         off0 = self.start_tcp_offset()
         noise = jax.random.uniform(k_arm, (len(self.slots), 3), minval=-self.arm_reset_m, maxval=self.arm_reset_m)
         targets = [(jnp.asarray(p + off0[i]) + noise[i], jnp.asarray(R)) for i, (p, R) in enumerate(self._home_tcp)]
-        qpos = self._ik(qpos, targets)
+        qpos = mjx_arm.ik(self.mx, self._data0, qpos, self.slots, targets)
         info = {"steps": jnp.zeros((), jnp.int32), "episode_seed": jax.random.bits(k_ep, (), jnp.uint32)}
         qpos, info = self.reset_task(k_task, qpos, info)
         ctrl = jnp.zeros(self.mx.nu)
         g0 = []
         for s in self.slots:
             g = info.get(f"g0_{s.arm.prefix}", jnp.zeros(s.n_g))
-            ctrl = ctrl.at[s.ee_act].set(s.ee_ctrl_offset + s.ee_ctrl_scale * g)
+            ctrl = ctrl.at[s.ee_act].set(mjx_arm.ee_ctrl(s, g))
             g0.append(g)
         d = mjx.forward(self.mx, self._data0.replace(qpos=qpos, qvel=jnp.zeros(self.mx.nv), ctrl=ctrl))
         for s, g in zip(self.slots, g0):
-            p, R, *_ = self.arm_state(d, s, jacobian=False)
+            p, R, *_ = self.arm_state(d, s)
             info[f"p0_{s.arm.prefix}"], info[f"R0_{s.arm.prefix}"] = p, R
             info[f"pt_{s.arm.prefix}"], info[f"Rt_{s.arm.prefix}"] = p, R
             info[f"g_{s.arm.prefix}"] = g
@@ -533,10 +349,9 @@ class Env:
             u = action[sl]
             P = s.arm.prefix
             p, R, *_ = self.arm_state(d, s)
-            p_des = p + clip_norm(u[:3], self.max_translation)
-            R_des = so3.exp(clip_norm(u[3:6], self.max_rotation)) @ R
+            p_des, R_des = mjx_arm.step_target(p, R, u, self.limits)
             g = jnp.clip(u[6:], 0.0, 1.0)
-            ctrl = ctrl.at[s.ee_act].set(s.ee_ctrl_offset + s.ee_ctrl_scale * g)
+            ctrl = ctrl.at[s.ee_act].set(mjx_arm.ee_ctrl(s, g))
             info[f"pt_{P}"], info[f"Rt_{P}"], info[f"g_{P}"] = p_des, R_des, g
             targets.append((p_des, R_des))
         d = self._physics(d.replace(ctrl=ctrl), targets)
@@ -576,7 +391,7 @@ class Env:
         done = ((succ > 0) | fail | timeout).astype(jnp.float32)
         obs = {"state": self.state_vector(d, info), "privileged": self.privileged_vector(d, info)}
         if self.render_images:
-            obs["images"] = self._render_callback(d)
+            obs["images"] = camera_images(self.renderer, d)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in self.task_metrics(d, info).items()}
         metrics["failed"] = fail.astype(jnp.float32)
         return State(d, obs, succ, done, succ, metrics, info)
@@ -630,42 +445,11 @@ class Env:
         Rb = self.base_frame(d, s)[1]
         return jnp.concatenate([dp_w @ Rb, dr_w @ Rb], -1)
 
-    # -- rendering (host side) -------------------------------------------------------
+    # -- rendering (host side, envs/render.py) -------------------------------------------
     def render(self, data, cameras=None) -> dict:
         """Images (uint8 H x W x 3) of one env's mjx.Data (or anything with qpos, mocap_pos and
         mocap_quat) from every scene camera, wrist cameras first; host-side, not jittable."""
-        if self._renderer is None:
-            select_gl()
-            self._renderer = mujoco.Renderer(self.mj_model, self.image_size, self.image_size)
-            # Free the GL context while its library is still loaded: left to interpreter teardown,
-            # OSMesa's destructor runs after the module is gone and prints a traceback.
-            atexit.register(self.close_renderer)
-            self._mjd = mujoco.MjData(self.mj_model)
-        md = self._mjd
-        md.qpos[:] = np.asarray(data.qpos)
-        if self.mj_model.nmocap:          # bodies a task places per episode (e.g. a drawn rack)
-            md.mocap_pos[:] = np.asarray(data.mocap_pos)
-            md.mocap_quat[:] = np.asarray(data.mocap_quat)
-        mujoco.mj_forward(self.mj_model, md)
-        out = {}
-        for c in cameras or self.scene.cameras:
-            self._renderer.update_scene(md, camera=c)
-            out[c] = self._renderer.render().copy()
-        return out
+        return self.renderer(data, cameras)
 
     def close_renderer(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def _render_callback(self, d):
-        """obs["images"]: (cameras, H, W, 3) uint8 in scene.cameras order, rendered on the host."""
-        cams = self.scene.cameras
-        shape = jax.ShapeDtypeStruct((len(cams), self.image_size, self.image_size, 3), jnp.uint8)
-
-        def host(qpos, mocap_pos, mocap_quat):
-            frame = dataclasses.make_dataclass("Frame", ["qpos", "mocap_pos", "mocap_quat"])(
-                qpos, mocap_pos, mocap_quat)
-            imgs = self.render(frame)
-            return np.stack([imgs[c] for c in cams])
-        return jax.pure_callback(host, shape, d.qpos, d.mocap_pos, d.mocap_quat, vmap_method="sequential")
+        self.renderer.close()

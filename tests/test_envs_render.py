@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 
 import envs
-from envs.core import select_gl
+from envs.render import select_gl
 
 SIZE = 64
 PROBE = """
 import mujoco
-from envs.core import select_gl
+from envs.render import select_gl
 name = select_gl()
 m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=".1"/></worldbody></mujoco>')
 r = mujoco.Renderer(m, 8, 8)

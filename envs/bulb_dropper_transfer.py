@@ -53,12 +53,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from mujoco import mjx
 
 from robots import get_end_effector
 from robots._xml import Fragment
+from robots.sim import Names
 
 from .core import BIT_A, BIT_PAD, Env
 from .rubber_stopper_insertion import lateral_offset
@@ -193,18 +193,16 @@ class BulbDropperTransfer(Env):
         return Fragment(body, equality=[weld])
 
     def _ids(self, m):
-        n2i = lambda k, n: mujoco.mj_name2id(m, k, n)
-        O = mujoco.mjtObj
-        jq = lambda n: int(m.jnt_qposadr[n2i(O.mjOBJ_JOINT, n)])
-        self.dropper_q, self.bulb_q = jq("dropper"), jq("bulb")
-        self.beaker_q, self.flask_q = jq("beaker_x"), jq("flask_x")     # x then y
-        self.dropper_b, self.palm_b = n2i(O.mjOBJ_BODY, "dropper"), n2i(O.mjOBJ_BODY, "l20_palm")
-        self.tip_site, self.rim_site = n2i(O.mjOBJ_SITE, "tip"), n2i(O.mjOBJ_SITE, "rim")
-        self.floor_site = n2i(O.mjOBJ_SITE, "beaker_floor")
-        self.weld = n2i(O.mjOBJ_EQUALITY, "hold")
+        n = Names(m)
+        self.dropper_q, self.bulb_q = n.qpos("dropper"), n.qpos("bulb")
+        self.beaker_q, self.flask_q = n.qpos("beaker_x"), n.qpos("flask_x")     # x then y
+        self.dropper_b, self.palm_b = n.body("dropper"), n.body("l20_palm")
+        self.tip_site, self.rim_site = n.site("tip"), n.site("rim")
+        self.floor_site = n.site("beaker_floor")
+        self.weld = n.equality("hold")
         s = self.slots[0]
         self.hold_q = np.asarray(s.ee_qadr[3:])
-        self.hand_q = {c: jq(f"l20_{c}") for c in ("thumb_rot", "thumb_flex", "thumb_dist", "index_flex",
+        self.hand_q = {c: n.qpos(f"l20_{c}") for c in ("thumb_rot", "thumb_flex", "thumb_dist", "index_flex",
                                                     "index_dist", "middle_flex", "middle_dist", "ring_flex",
                                                     "ring_dist", "little_flex", "little_dist")}
         self.table_z = self.scene_table_height()

@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
+
+from robots.sim import Names
 
 from .core import BIT_A, BIT_B, BIT_PAD, Env, quat_to_mat, yaw_quat
 
@@ -100,12 +101,10 @@ class RubberStopperInsertion(Env):
         return self.table_plane() + stopper_xml() + bottle_xml()
 
     def _ids(self, m):
-        n2i = lambda k, n: mujoco.mj_name2id(m, k, n)
-        O = mujoco.mjtObj
-        self.stopper_q = int(m.jnt_qposadr[n2i(O.mjOBJ_JOINT, "stopper")])
-        self.bottle_q = int(m.jnt_qposadr[n2i(O.mjOBJ_JOINT, "bottle")])
-        self.stopper_b, self.bottle_b = n2i(O.mjOBJ_BODY, "stopper"), n2i(O.mjOBJ_BODY, "bottle")
-        self.plug_site, self.rim_site = n2i(O.mjOBJ_SITE, "plug_bottom"), n2i(O.mjOBJ_SITE, "rim")
+        n = Names(m)
+        self.stopper_q, self.bottle_q = n.qpos("stopper"), n.qpos("bottle")
+        self.stopper_b, self.bottle_b = n.body("stopper"), n.body("bottle")
+        self.plug_site, self.rim_site = n.site("plug_bottom"), n.site("rim")
         for s in self.slots:
             m.actuator_forcerange[s.ee_act] = (-self.grip_force, self.grip_force)
         self.table_z = self.scene_table_height()

@@ -47,8 +47,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
+
+from robots.sim import Names
 
 from .core import BIT_PAD, Env
 
@@ -138,12 +139,10 @@ class TubeBrushing(Env):
         return self.table_plane() + tube_xml() + brush_xml()
 
     def _ids(self, m):
-        n2i = lambda k, n: mujoco.mj_name2id(m, k, n)
-        O = mujoco.mjtObj
-        self.tube_q = int(m.jnt_qposadr[n2i(O.mjOBJ_JOINT, "tube")])
-        self.brush_q = int(m.jnt_qposadr[n2i(O.mjOBJ_JOINT, "brush")])
-        self.tube_b, self.brush_b = n2i(O.mjOBJ_BODY, "tube"), n2i(O.mjOBJ_BODY, "brush")
-        self.mouth_site, self.tip_site = n2i(O.mjOBJ_SITE, "tube_mouth"), n2i(O.mjOBJ_SITE, "brush_tip")
+        n = Names(m)
+        self.tube_q, self.brush_q = n.qpos("tube"), n.qpos("brush")
+        self.tube_b, self.brush_b = n.body("tube"), n.body("brush")
+        self.mouth_site, self.tip_site = n.site("tube_mouth"), n.site("brush_tip")
         for s, f in zip(self.slots, self.grip_force):
             m.actuator_forcerange[s.ee_act] = (-f, f)
         self.table_z = self.scene_table_height()

@@ -60,6 +60,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from robots.sim import Names
+
 from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, yaw_quat
 from .rubber_stopper_insertion import lateral_offset
 
@@ -176,15 +178,13 @@ class VialTransfer(Env):
                 + vial_xml("vial_a", BIT_A, "0.15 0.3 0.8 1") + vial_xml("vial_b", BIT_B, "0.8 0.2 0.2 1"))
 
     def _ids(self, m):
-        n2i = lambda k, n: mujoco.mj_name2id(m, k, n)
-        O = mujoco.mjtObj
-        self.vial_q = tuple(int(m.jnt_qposadr[n2i(O.mjOBJ_JOINT, v)]) for v in VIALS)
-        self.vial_b = np.array([n2i(O.mjOBJ_BODY, v) for v in VIALS])
-        self.bottom_site = np.array([n2i(O.mjOBJ_SITE, v + "_bottom") for v in VIALS])
-        self.rim_site = np.array([n2i(O.mjOBJ_SITE, f"slot_{v[-1]}_rim") for v in VIALS])
-        self.rack_q = int(m.jnt_qposadr[n2i(O.mjOBJ_JOINT, "rack")])
-        self.rack_b = n2i(O.mjOBJ_BODY, "rack")
-        self.source_mocap = int(m.body_mocapid[n2i(O.mjOBJ_BODY, "source_rack")])
+        n = Names(m)
+        self.vial_q = tuple(n.qpos(v) for v in VIALS)
+        self.vial_b = np.array([n.body(v) for v in VIALS])
+        self.bottom_site = np.array([n.site(v + "_bottom") for v in VIALS])
+        self.rim_site = np.array([n.site(f"slot_{v[-1]}_rim") for v in VIALS])
+        self.rack_q, self.rack_b = n.qpos("rack"), n.body("rack")
+        self.source_mocap = n.mocap("source_rack")
         # contact roles: 1 + k the bottom ring of vial k, 3 + k the walls of its socket
         role = np.zeros(m.ngeom, np.int32)
         for k, bit in enumerate(BITS):

@@ -1,6 +1,7 @@
 """MJX chemistry-lab tasks (paper Section IV-A, Table II), scripted experts, rollout, simulated operator.
 
-- ``TASKS``: task names; ``make(name, **overrides)`` builds one (envs/core.py: State, Env).
+- ``TASKS``: task names; ``make(name, **overrides)`` builds one from its task's ``default_config()``
+  with ``overrides`` replacing fields (envs/core.py: State, EnvConfig, Env).
 - ``scripted_expert(name, lateral_error_m=0.0)``: a privileged policy ``(state, rng) -> chunk [H, A]``;
   ``lateral_error_m`` offsets its final alignment by that distance in a random horizontal direction
   (fixed per episode), which is how the tolerance tests show that clearances are real.
@@ -8,8 +9,8 @@
   of each chunk executed; returns success and decision steps per env.
 - envs/operator.py: the simulated human operator.
 
-A new task is one file defining an ``Env`` subclass ``ENV`` and an ``expert(env, params, state, rng)``
-function, plus its name in ``_MODULES``.
+A new task is one file defining an ``Env`` subclass ``ENV`` (with its ``Config``) and an
+``expert(env, params, state, rng)`` function, plus its name in ``_MODULES``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.tree_util import Partial
 
-from .core import Env, State, batch_map, tree_where  # noqa: F401
+from .core import Env, EnvConfig, State, batch_map, tree_where  # noqa: F401
 from .core import jit as core_jit
 
 _MODULES = {
@@ -44,18 +45,14 @@ def _module(name: str):
     return importlib.import_module(f".{_MODULES[name]}", __name__)
 
 
-_ENV_CACHE: dict = {}
-
-
 def make(name: str, **overrides) -> Env:
-    """The task env ``name``; overrides go to the Env constructor (render, max_decisions, ...).
+    """A new env of task ``name``: its ``default_config()`` with ``overrides`` (render, max_decisions,
+    ...) replacing fields; an unknown option raises a TypeError naming it.
 
-    Envs are cached by (name, overrides): building one compiles an MJX model.
+    Building one is cheap after the first of its config: envs of one config share their compiled
+    functions (envs.core, keyed by the config), never the env objects themselves.
     """
-    key = (name, tuple(sorted(overrides.items())))
-    if key not in _ENV_CACHE:
-        _ENV_CACHE[key] = _module(name).ENV(**overrides)
-    return _ENV_CACHE[key]
+    return _module(name).ENV(**overrides)
 
 
 def _expert_policy(name, params, state, rng, env=None, horizon=10):
@@ -78,14 +75,15 @@ def scripted_expert(name: str, lateral_error_m: float = 0.0, *, env: Env | None 
     params = {**getattr(mod, "DEFAULT_PARAMS", {}), **params, "lateral_error_m": lateral_error_m}
     params = {k: jnp.asarray(v, jnp.float32) for k, v in params.items()}
     fn = functools.partial(_expert_policy, name, env=env, horizon=horizon)
-    return Partial(_ExpertFn(fn, name, id(env), horizon), params)
+    return Partial(_ExpertFn(fn, name, env, horizon), params)
 
 
 class _ExpertFn:
-    """Hashable callable wrapper (jit caches on it by task, env and horizon)."""
+    """Hashable callable wrapper: jit caches on it by task, env (equal for equal configs) and horizon,
+    so the experts of envs built alike share one compiled policy call."""
 
-    def __init__(self, fn, name, env_id, horizon):
-        self.fn, self.key = fn, (name, env_id, horizon)
+    def __init__(self, fn, name, env, horizon):
+        self.fn, self.key = fn, (name, env, horizon)
 
     def __call__(self, params, state, rng):
         return self.fn(params, state, rng)
@@ -121,7 +119,7 @@ def episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: int |
     return s, t
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=32)       # envs hash by config: envs built alike share the program
 def _episode_fn(env, executed_steps):
     def one(policy, k):
         s, t = episode(env, policy, k, executed_steps)
@@ -192,4 +190,5 @@ def rollout(env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, m
     return jax.tree.map(lambda *x: jnp.stack(x), *outs)
 
 
-__all__ = ["TASKS", "Env", "State", "episode", "make", "rollout", "run_episode", "scripted_expert"]
+__all__ = ["TASKS", "Env", "EnvConfig", "State",
+           "episode", "make", "rollout", "run_episode", "scripted_expert"]

@@ -51,6 +51,8 @@ drips or surface tension.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -171,11 +173,14 @@ class BulbDropperTransfer(Env):
     name = "bulb_dropper_transfer"
     platform = "ur5e_l20"
     instruction = "aspirate liquid from the beaker with the bulb dropper and dispense it into the flask"
-    tolerance_m = TOLERANCE
-    max_decisions = 150
-    variation_m = (0.4, 0.2)
     keep_robot_geoms = ("thumb_dist",)   # the only hand geom that touches anything: the bulb wall
     operator_interface = "master"          # long sequence with hand actuation (Section III-D)
+
+    @dataclasses.dataclass(frozen=True)
+    class Config(Env.Config):
+        tolerance_m: float = TOLERANCE
+        max_decisions: int = 150
+        variation_m: tuple = (0.4, 0.2)
 
     # -- model ---------------------------------------------------------------------
     def _dropper_in_palm(self):

@@ -1,9 +1,11 @@
-"""The shared env core: state, arms under Cartesian control in physics substeps, observations.
+"""The abstract env: State, options (EnvConfig), pure reset/step over arms under Cartesian control.
 
 The mujoco_playground pattern: an env is a Python object holding a compiled
-MJX model; ``reset(rng) -> State`` and ``step(State, action) -> State`` are
-pure, jittable and vmappable. ``step`` advances one 15 Hz control period:
-the action u_t (Eq. 21: per arm [delta pose 6, end-effector command n_g], the
+MJX model, built from its task's ``default_config()`` with overrides
+(``envs.make(name, **overrides)``, checked against the config's fields);
+``reset(rng) -> State`` and ``step(State, action) -> State`` are pure,
+jittable and vmappable. ``step`` advances one 15 Hz control period: the
+action u_t (Eq. 21: per arm [delta pose 6, end-effector command n_g], the
 delta in the arm's base axes) moves each arm's Cartesian target, then the
 physics runs ``substeps`` steps of ``timestep`` seconds (33 x 2 ms by
 default), the controller computing joint torques in every substep: UR5e arms
@@ -19,9 +21,14 @@ space it covers about 80% of each delta within the period (tau = K_v/K_p).
 
 Where the parts live: the arms' ids, readings (TCP state, wrist wrench,
 gripper), controllers and IK in robots/mjx_arm.py; camera images in
-envs/render.py. A task is a small subclass (see rubber_stopper_insertion.py) that supplies
-its MJCF objects, reset randomisation, a privileged vector, a task update
-(phases, abstract quantities), and a geometric success predicate.
+envs/render.py. A task is a small subclass (see rubber_stopper_insertion.py)
+that supplies its options (a ``Config`` with its defaults), MJCF objects,
+reset randomisation, a privileged vector, a task update (phases, abstract
+quantities), and a geometric success predicate.
+
+An env is a value of its type and config: envs built alike compare equal and
+share one set of compiled functions (``jit_reset``/``jit_step``/``jit_execute``),
+so building another env is cheap and nothing mutable is shared between users.
 
 CPU note: XLA on CPU runs ``vmap`` over MJX data far slower per env than a
 sequential ``lax.map`` (about 10x here); ``batch_map`` picks ``lax.map`` on
@@ -30,7 +37,9 @@ CPU and ``vmap`` elsewhere. reset/step are vmappable either way.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import threading
 from typing import Callable
 
 import jax
@@ -42,9 +51,9 @@ from mujoco import mjx
 
 from robots import mjx_arm, so3
 from robots.control import Gains
-from robots.interface import SafetyLimits
+from robots.interface import SafetyLimits, state_vector
 from robots.mjx_arm import ArmSlot
-from robots.scene import MountedArm, Scene, end_effector_contacts_only
+from robots.scene import MountedArm, Scene, end_effector_contacts_only, platform
 
 from .render import Renderer, camera_images
 
@@ -74,6 +83,45 @@ class State:
     success: jax.Array
     metrics: dict
     info: dict
+
+
+def _hashable(v):
+    # options may come from JSON (run.json's env_overrides): lists become tuples
+    return tuple(_hashable(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """An env's options. A task subclasses it as ``Config`` with its own defaults and fields;
+    ``envs.make(name, **overrides)`` builds ``ENV(default_config().replace(**overrides))``.
+    Frozen and hashable: it is the key under which envs share compiled functions."""
+
+    max_decisions: int = 100            # decisions per episode (the task's Table II horizon)
+    tolerance_m: float = 1e-3           # the task's precision (success, the operator's threshold)
+    variation_m: tuple = (0.4, 0.4)     # extent of the objects' random placement, m
+    render: bool = False                # obs["images"] from every camera (host callback)
+    image_size: int = 224
+    executed_steps: int = 3             # H_e: control periods a decision executes
+    timestep: float = 0.002             # physics step, s
+    substeps: int | None = None         # physics steps per control period; None: 1 / (CONTROL_HZ timestep)
+    arm_reset_m: float = 0.03           # each arm starts within +- this of its nominal start TCP, m
+    solver_iterations: int = 6
+    # MJX allocates solver rows for every candidate contact of every colliding geom pair; a task
+    # built from many small primitives sets this to keep only the nearest candidates (MJX's
+    # max_contact_points numeric, per contact dimension). C MuJoCo ignores it.
+    max_contact_points: int | None = None
+    gains: Gains | None = None          # None: the task's default_gains(arm)
+
+    def __post_init__(self):
+        object.__setattr__(self, "max_decisions", int(self.max_decisions))
+
+    def replace(self, **overrides) -> EnvConfig:
+        """This config with ``overrides``; an unknown key raises a one-line TypeError naming it."""
+        names = [f.name for f in dataclasses.fields(self)]
+        for k in overrides:
+            if k not in names:
+                raise TypeError(f"{type(self).__qualname__} has no option {k!r} (options: {', '.join(names)})")
+        return dataclasses.replace(self, **{k: _hashable(v) for k, v in overrides.items()})
 
 
 def _compiler_options():
@@ -142,51 +190,60 @@ def yaw_quat(yaw):
     return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
 
 
+class _Shared:
+    """What every env of one type and config has in common, made once per process: the compiled
+    reset/step/execute, and the privileged vector's size (learnt by tracing reset, which takes far
+    longer than building the env). They close over the first env built with that config; any
+    other such env would trace to the same program."""
+
+    def __init__(self, env: Env):
+        self.reset, self.step, self.execute = jit(env.reset), jit(env.step), jit(env.execute)
+        self.privileged_size = int(jax.eval_shape(env.reset, jax.random.key(0)).obs["privileged"].shape[0])
+
+
+_SHARED: dict = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def _shared(env: Env) -> _Shared:
+    with _SHARED_LOCK:
+        key = (type(env), env.config)
+        if key not in _SHARED:
+            _SHARED[key] = _Shared(env)
+        return _SHARED[key]
+
+
 class Env:
-    """Base class. Subclasses set the class attributes and implement the task hooks."""
+    """Base class. Subclasses set the class constants, a ``Config`` and implement the task hooks."""
 
     # -- task constants (override) ----------------------------------------
     name = "base"
     platform = "ur5e_pgi"
     instruction = ""
-    tolerance_m = 1e-3
-    max_decisions = 100
-    variation_m = (0.4, 0.4)
     # objects that must not touch the robot's arm links: arm-link and housing collisions are off
     keep_robot_geoms = ("pad",)
-    # MJX allocates solver rows for every candidate contact of every colliding geom pair; a task
-    # built from many small primitives sets this to keep only the nearest candidates (MJX's
-    # max_contact_points numeric, per contact dimension). C MuJoCo ignores it.
-    max_contact_points: int | None = None
+    operator_interface = "keyboard"        # how the simulated operator corrects (envs/operator.py)
+    Config = EnvConfig                     # the task's options, with its defaults
 
-    def __init__(self, *, render: bool = False, image_size: int = 224, executed_steps: int = 3,
-                 timestep: float = 0.002, substeps: int | None = None, max_decisions: int | None = None,
-                 arm_reset_m: float = 0.03, solver_iterations: int = 6, gains: Gains | None = None,
-                 **task_kwargs):
-        from robots import scene as _scene
+    @classmethod
+    def default_config(cls) -> EnvConfig:
+        return cls.Config()
 
-        for k, v in task_kwargs.items():
-            if not hasattr(self, k):
-                raise TypeError(f"{type(self).__name__} has no option {k!r}")
-            setattr(self, k, v)
-        if max_decisions is not None:
-            self.max_decisions = int(max_decisions)
-        self.render_images, self.image_size = render, image_size
-        self.executed_steps = executed_steps
-        self.timestep = timestep
-        self.substeps = substeps or int(round(1.0 / CONTROL_HZ / timestep))
-        self.arm_reset_m = arm_reset_m
+    def __init__(self, config: EnvConfig | None = None, **overrides):
+        self.config = (self.default_config() if config is None else config).replace(**overrides)
+        cfg = self.config
+        self.render_images = cfg.render
         self.limits = SafetyLimits()
-        self.scene: Scene = _scene.platform(self.platform, objects=self.objects(), timestep=timestep)
+        self.scene: Scene = platform(self.platform, objects=self.objects(), timestep=cfg.timestep)
         xml = self.scene.xml
-        if self.max_contact_points is not None:
+        if cfg.max_contact_points is not None:
             xml = xml.replace("</mujoco>", f'  <custom><numeric name="max_contact_points" '
-                                           f'data="{int(self.max_contact_points)}"/></custom>\n</mujoco>')
+                                           f'data="{int(cfg.max_contact_points)}"/></custom>\n</mujoco>')
         m = mujoco.MjModel.from_xml_string(xml)
-        m.opt.iterations, m.opt.ls_iterations = solver_iterations, 6
+        m.opt.iterations, m.opt.ls_iterations = cfg.solver_iterations, 6
         self._configure_collisions(m)
         self.mj_model = m
-        self.slots = tuple(mjx_arm.arm_slot(m, a, gains or self.default_gains(a)) for a in self.scene.arms)
+        self.slots = tuple(mjx_arm.arm_slot(m, a, cfg.gains or self.default_gains(a)) for a in self.scene.arms)
         self._ids(m)
         self.mx = mjx.put_model(m)
         self._data0 = mjx.make_data(self.mx)
@@ -194,8 +251,28 @@ class Env:
         for s in self.slots:
             self._home_q[s.qadr] = s.home
         self._home_tcp = self._home_tcp_poses()
-        self.renderer = Renderer(m, image_size, self.scene.cameras)
-        self.privileged_size = int(self._privileged_template())
+        self.renderer = Renderer(m, cfg.image_size, self.scene.cameras)
+        self.privileged_size = _shared(self).privileged_size
+
+    # -- options: read as attributes, fixed at construction ---------------------------
+    def __getattr__(self, name):
+        # env.max_decisions, env.tolerance_m, a task's env.grip_force: the config's fields
+        config = self.__dict__.get("config")
+        if config is not None and name in config.__dataclass_fields__:
+            return getattr(config, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __setattr__(self, name, value):
+        # Compiled functions are shared by config: an option changed on one env would not reach them.
+        if name in self.Config.__dataclass_fields__:
+            raise AttributeError(f"{name!r} is an option of {type(self).__name__}: pass it to envs.make")
+        object.__setattr__(self, name, value)
+
+    def __eq__(self, other):
+        return type(other) is type(self) and other.config == self.config
+
+    def __hash__(self):
+        return hash((type(self), self.config))
 
     # -- task hooks (override) --------------------------------------------
     def objects(self):
@@ -206,7 +283,7 @@ class Env:
         return Gains()
 
     def _ids(self, m: mujoco.MjModel) -> None:
-        """Look up task ids after compiling."""
+        """Look up task ids after compiling (robots.sim.Names)."""
 
     def reset_task(self, rng, qpos: jax.Array, info: dict) -> tuple[jax.Array, dict]:
         return qpos, info
@@ -231,8 +308,6 @@ class Env:
     def task_metrics(self, d: mjx.Data, info: dict) -> dict:
         return {}
 
-    operator_interface = "keyboard"        # how the simulated operator corrects (envs/operator.py)
-
     def operator_view(self, d: mjx.Data, info: dict) -> dict:
         """What the simulated operator watches: critical (bool), error (3, world: held part to its
         alignment target) and progress (a scalar that grows as the task advances)."""
@@ -250,6 +325,10 @@ class Env:
     @property
     def state_size(self) -> int:
         return sum(s.state_size for s in self.slots)
+
+    @property
+    def substeps(self) -> int:
+        return self.config.substeps or int(round(1.0 / CONTROL_HZ / self.config.timestep))
 
     @property
     def control_dt(self) -> float:
@@ -365,24 +444,19 @@ class Env:
             return tree_where(s.done > 0, s, self.step(s, a)), None
         return jax.lax.scan(one, state, actions)[0]
 
+    # One compiled reset, control period and chunk execution per config, shared by demo recording,
+    # the actor, evaluation and tests (they nest in a user's jit/vmap too: see ``jit``).
     @property
     def jit_reset(self):
-        if not hasattr(self, "_jit_reset"):
-            self._jit_reset = jit(self.reset)
-        return self._jit_reset
-
-    @property
-    def jit_execute(self):
-        if not hasattr(self, "_jit_execute"):
-            self._jit_execute = jit(self.execute)
-        return self._jit_execute
+        return _shared(self).reset
 
     @property
     def jit_step(self):
-        # One compiled control period per env object, shared by demo recording, the actor and tests.
-        if not hasattr(self, "_jit_step"):
-            self._jit_step = jit(self.step)
-        return self._jit_step
+        return _shared(self).step
+
+    @property
+    def jit_execute(self):
+        return _shared(self).execute
 
     def _finish(self, d, info, first: bool = False) -> State:
         succ = self.success(d, info).astype(jnp.float32)
@@ -398,7 +472,6 @@ class Env:
 
     # -- observations ---------------------------------------------------------
     def state_vector(self, d, info):
-        from robots.interface import state_vector
         out = []
         for s in self.slots:
             P = s.arm.prefix
@@ -422,10 +495,6 @@ class Env:
         offs = [jnp.asarray(o, jnp.float32) for o in self.offsets(d, info)]
         fine = [jnp.tanh(o / s) for s in OFFSET_SCALES for o in offs]
         return jnp.concatenate(tcp + cmd + offs + fine + [jnp.ravel(self.privileged(d, info))]).astype(jnp.float32)
-
-    def _privileged_template(self) -> int:
-        st = jax.eval_shape(self.reset, jax.random.key(0))
-        return st.obs["privileged"].shape[0]
 
     # -- helpers for experts ------------------------------------------------------
     def world_to_base(self, d, s: ArmSlot, v_world):

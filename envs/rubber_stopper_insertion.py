@@ -24,6 +24,8 @@ axis from the neck axis within 0.5 mm, stopper not crushed. Sparse reward.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,10 +94,12 @@ class RubberStopperInsertion(Env):
     name = "rubber_stopper_insertion"
     platform = "ur5e_pgi"
     instruction = "insert the rubber stopper into the reagent bottle"
-    tolerance_m = 0.0005
-    max_decisions = 140
-    variation_m = (0.4, 0.4)
-    grip_force = 40.0          # N per jaw (PGI-140-80 minimum setting: a rubber part)
+
+    @dataclasses.dataclass(frozen=True)
+    class Config(Env.Config):
+        tolerance_m: float = 0.0005
+        max_decisions: int = 140
+        grip_force: float = 40.0          # N per jaw (PGI-140-80 minimum setting: a rubber part)
 
     def objects(self):
         return self.table_plane() + stopper_xml() + bottle_xml()

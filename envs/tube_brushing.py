@@ -45,6 +45,8 @@ but the tip ring; the glass does not break.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -128,12 +130,15 @@ class TubeBrushing(Env):
     name = "tube_brushing"
     platform = "dual_ur5e_pgi"
     instruction = "hold the test tube with the left arm and brush its inside with the right arm"
-    tolerance_m = 0.00325
-    max_decisions = 250
-    variation_m = ((0.10, 0.10), (0.15, 0.10))      # left (tube), right (brush)
     operator_interface = "master"                   # long bimanual sequence (Section III-D)
-    grip_force = (40.0, 60.0)                       # N per jaw: glass at the minimum, the brush handle
-    start_drop_m = 0.15                             # start TCPs this much below home, nearer the table
+
+    @dataclasses.dataclass(frozen=True)
+    class Config(Env.Config):
+        tolerance_m: float = 0.00325
+        max_decisions: int = 250
+        variation_m: tuple = ((0.10, 0.10), (0.15, 0.10))      # left (tube), right (brush)
+        grip_force: tuple = (40.0, 60.0)        # N per jaw: glass at the minimum, the brush handle
+        start_drop_m: float = 0.15              # start TCPs this much below home, nearer the table
 
     def objects(self):
         return self.table_plane() + tube_xml() + brush_xml()

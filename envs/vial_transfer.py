@@ -55,6 +55,8 @@ upright (within 30 degrees), nothing broken or jammed. Sparse reward.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -162,16 +164,16 @@ class VialTransfer(Env):
     name = "vial_transfer"
     platform = "fr3_pgi"
     instruction = "transfer the two 2 mL vials into the diagonal slots of the other rack"
-    tolerance_m = 0.00035
-    max_decisions = 250
-    variation_m = (0.4, 0.4)
-    grip_force = 40.0          # N per jaw (PGI-140-80 minimum setting: glass)
-    max_contact_points = 160   # of about 600 candidates; at most about 130 lie within 0.5 mm at once
 
-    def __init__(self, *, solver_iterations: int = 12, **kwargs):
+    @dataclasses.dataclass(frozen=True)
+    class Config(Env.Config):
+        tolerance_m: float = 0.00035
+        max_decisions: int = 250
         # With the default 6 the solver occasionally fails to converge when both vials touch their
         # sockets at once and kicks the seated vial out.
-        super().__init__(solver_iterations=solver_iterations, **kwargs)
+        solver_iterations: int = 12
+        max_contact_points: int | None = 160   # of about 600 candidates; at most about 130 within 0.5 mm
+        grip_force: float = 40.0               # N per jaw (PGI-140-80 minimum setting: glass)
 
     def objects(self):
         return (self.table_plane() + rack_xml() + source_rack_xml()

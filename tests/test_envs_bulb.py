@@ -36,7 +36,7 @@ def run(env):
 
 def test_api_shapes_and_vmap(env):
     assert NAME in envs.TASKS and NAME not in envs.PLANNED
-    assert bdt.ENV.max_decisions == 150 and env.max_decisions == CAP and env.platform == "ur5e_l20"
+    assert bdt.ENV.default_config().max_decisions == 150 and env.max_decisions == CAP and env.platform == "ur5e_l20"
     assert env.tolerance_m == 6e-3 and env.variation_m == (0.4, 0.2) and env.instruction
     # Eq. 21 with the L20's six hand commands in place of one gripper value
     assert env.slots[0].n_g == 6 and env.action_size == 12 and env.state_size == 24 and env.substeps == 33

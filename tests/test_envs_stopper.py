@@ -32,7 +32,7 @@ def run(env):
 
 
 def test_api_shapes_and_vmap(env):
-    assert NAME in envs.TASKS and rsi.ENV.max_decisions == 140 and env.max_decisions == 60
+    assert NAME in envs.TASKS and rsi.ENV.default_config().max_decisions == 140 and env.max_decisions == 60
     assert env.tolerance_m == 5e-4 and isinstance(env.instruction, str) and env.instruction
     assert env.state_size == 19 and env.action_size == 7 and env.substeps == 33
     keys = jax.random.split(jax.random.key(0), 3)
@@ -49,6 +49,17 @@ def test_api_shapes_and_vmap(env):
     assert chunk.shape == (3, 10, 7)
     with pytest.raises(KeyError):
         envs.make("no_such_task")
+    with pytest.raises(TypeError, match="no option 'no_such_option'"):
+        envs.make(NAME, no_such_option=1)
+
+
+def test_envs_built_alike_share_compiled_functions(env):
+    again = envs.make(NAME, max_decisions=60)         # a new env: cheap, nothing mutable shared
+    assert again is not env and again == env and hash(again) == hash(env)
+    assert again.jit_step is env.jit_step and again.jit_reset is env.jit_reset
+    assert again.privileged_size == env.privileged_size
+    with pytest.raises(AttributeError, match="max_decisions"):
+        again.max_decisions = 10                       # options are fixed at construction
 
 
 def _settle(env, stopper_xyz, seconds, push=0.0):

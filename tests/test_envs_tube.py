@@ -34,7 +34,7 @@ def run(env):
 
 
 def test_api_shapes_and_vmap(env):
-    assert NAME in envs.TASKS and tb.ENV.max_decisions == 250 and env.max_decisions == 90
+    assert NAME in envs.TASKS and tb.ENV.default_config().max_decisions == 250 and env.max_decisions == 90
     assert env.tolerance_m == 3.25e-3 and env.platform == "dual_ur5e_pgi" and env.instruction
     assert env.variation_m == ((0.10, 0.10), (0.15, 0.10))                # left (tube), right (brush)
     assert len(env.slots) == 2 and env.state_size == 38 and env.action_size == 14

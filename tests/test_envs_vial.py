@@ -38,7 +38,7 @@ def run(env):
 
 def test_api_shapes_and_reset_ranges(env):
     assert NAME in envs.TASKS and NAME not in envs.PLANNED
-    assert vt.ENV.max_decisions == 250 and env.max_decisions == CAP and env.platform == "fr3_pgi"
+    assert vt.ENV.default_config().max_decisions == 250 and env.max_decisions == CAP and env.platform == "fr3_pgi"
     assert env.tolerance_m == 3.5e-4 and env.variation_m == (0.4, 0.4) and env.instruction
     assert env.state_size == 19 and env.action_size == 7 and env.substeps == 33
     assert env.operator_interface == "keyboard"

@@ -128,7 +128,7 @@ def _episode_fn(env, executed_steps):
 
 
 @jax.jit
-def _call_policy(policy, state, rng):
+def call_policy(policy, state, rng):
     return policy(state, rng)
 
 
@@ -152,7 +152,7 @@ def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: i
     records, t = [], 0
     while t < max_decisions and float(s.done) <= 0:
         k_pol, sub = jax.random.split(k_pol)
-        chunk = _call_policy(policy, s, sub)
+        chunk = call_policy(policy, s, sub)
         intervened = False
         if operator is not None:
             proposal = np.asarray(chunk)
@@ -191,4 +191,4 @@ def rollout(env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, m
 
 
 __all__ = ["TASKS", "Env", "EnvConfig", "State",
-           "episode", "make", "rollout", "run_episode", "scripted_expert"]
+           "call_policy", "episode", "make", "rollout", "run_episode", "scripted_expert"]

@@ -140,6 +140,14 @@ def expert_path(p, goal, vmax, horizon):
     return jax.lax.scan(body, p, None, length=horizon)[1]
 
 
+def ramp(x, lo, hi):
+    """A smooth 0-to-1 step of x between lo and hi (cubic smoothstep): the experts blend their
+    goals with it instead of switching at a threshold, so a chunk is a continuous function of
+    what the policy observes."""
+    t = jnp.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
 def jit(fn, **kwargs):
     """jax.jit with the env compiler options of this backend (use it for anything that steps MJX).
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_PAD, Env, quat_to_mat, yaw_quat
+from .core import BIT_A, BIT_B, BIT_PAD, Env, quat_to_mat, ramp, yaw_quat
 
 R_PLUG = 0.004
 RHO = 0.00025
@@ -205,43 +205,61 @@ def lateral_offset(state, magnitude):
 DEFAULT_PARAMS = {"grasp_z": GRASP_Z}
 
 
+HOVER = 0.06                  # TCP height over the grasp point while far from it
+LIFT = 0.02                   # plug height over the rim while carrying
+
+
 def expert(env: RubberStopperInsertion, params, state, rng, horizon: int = 10):
     """Grasp at ``grasp_z`` (TCP above the plug bottom), carry, align the plug over the neck plus the
-    injected lateral error, insert."""
-    d, info = state.data, state.info
+    injected lateral error, insert.
+
+    A feedback law of what the policy observes (the TCP-to-grasp-point and plug-to-rim offsets and
+    the grasp phase), without thresholds: goals, speeds and the gripper blend smoothly (``ramp``)
+    with the lateral error, so that nearby states get nearby chunks. Its parts:
+    - free: the goal sinks from HOVER over the grasp point to the grasp point as the lateral error
+      falls from 8 mm to 1 mm (rising first when far and low); the gripper closes as the TCP comes
+      within 4 mm -> 1.5 mm of the grasp point, and opens again if the stopper is not there (but
+      not while the stopper is lifted and within 12 mm of the jaws).
+    - held: the plug's goal height over the rim falls from LIFT (lateral error >= 4 mm) to 2 mm at
+      0.3 mm, holds there down to 0.15 mm and sinks to the neck's floor below 0.1 mm (the neck's
+      clearance is 0.3 mm: a plug must not reach the rim before it is aligned, and the push must
+      be firm once it is, where a proportional command would stall against friction); a plug
+      that lands on the rim misaligned is lifted off it by the same law, one that is 1 mm into
+      the neck is pushed on whatever its lateral error; far and low it rises first.
+    """
+    d = state.data
     s = env.slots[0]
-    P = s.arm.prefix
     g = env.geometry(d)
     tcp, plug, rim = g["tcp"], g["plug"], g["rim"]
-    grasped = info["phase"] >= 1
-    g_cmd = info[f"g_{P}"][0]
+    grasped = state.info["phase"] >= 1
     up = jnp.array([0.0, 0.0, 1.0])
-    # not grasped: go over the stopper, descend, close
-    grasp_pt = plug + g["Rs"] @ jnp.array([0.0, 0.0, 1.0]) * params["grasp_z"]
-    e_xy = jnp.linalg.norm((grasp_pt - tcp)[:2])
-    hover = grasp_pt + 0.06 * up
-    at_grasp = jnp.linalg.norm(grasp_pt - tcp) < 0.0015
-    closing = g_cmd > 0.5
-    missed = closing & (g["closure"] > 0.95)
-    goal_free = jnp.where(e_xy > 0.002,
-                          jnp.where(tcp[2] < hover[2] - 0.01, jnp.array([tcp[0], tcp[1], hover[2]]), hover),
-                          grasp_pt)
-    goal_free = jnp.where(closing & ~missed, tcp, goal_free)
-    grip_free = jnp.where(missed, 0.0, jnp.where(at_grasp | closing, 1.0, 0.0))
-    # grasped: carry, align the plug over the rim + error, insert
+    # free: over the stopper, down, close
+    grasp_pt = plug + g["Rs"] @ up * params["grasp_z"]
+    to_g = grasp_pt - tcp
+    d_xy = jnp.linalg.norm(to_g[:2])
+    goal_free = grasp_pt + HOVER * ramp(d_xy, 0.001, 0.008) * up
+    hold_xy = ramp(d_xy, 0.004, 0.008) * (1.0 - ramp(tcp[2], goal_free[2] - 0.02, goal_free[2] - 0.01))
+    goal_free = goal_free.at[:2].add(hold_xy * (tcp - goal_free)[:2])
+    near, aloft = jnp.linalg.norm(to_g), ramp(plug[2] - env.table_z, 0.003, 0.006)
+    # Close at the grasp point; never let go of a stopper that is off the table and in the jaws
+    # (one tilted in a slipping grasp would otherwise be dropped onto the neck).
+    grip_free = jnp.maximum(1.0 - ramp(near, 0.0015, 0.004), aloft * (1.0 - ramp(near, 0.012, 0.02)))
+    v_free = 0.004 + 0.006 * ramp(d_xy, 0.002, 0.008)
+    # held: carry, align the plug over the rim + error, insert
     target = rim + lateral_offset(state, params["lateral_error_m"])
-    e = (target - plug)[:2]
-    en = jnp.linalg.norm(e)
-    lift_z = rim[2] + 0.02
-    plug_goal = jnp.where(en > 0.003,
-                          jnp.where(plug[2] < lift_z - 0.005, jnp.array([plug[0], plug[1], lift_z]),
-                                    jnp.array([target[0], target[1], lift_z])),
-                          jnp.where((en > 0.00015) & (g["depth"] < -0.0005),
-                                    jnp.array([target[0], target[1], jnp.minimum(plug[2], rim[2] + 0.003)]),
-                                    jnp.array([target[0], target[1], rim[2] - FLOOR_DEPTH - 0.002])))
-    goal_held = tcp + (plug_goal - plug)
-    vmax = jnp.where(grasped, jnp.where(en > 0.003, 0.01, 0.0015), jnp.where(e_xy > 0.002, 0.01, 0.004))
-    goal = jnp.where(grasped, goal_held, goal_free)
+    en = jnp.linalg.norm((target - plug)[:2])
+    sink = FLOOR_DEPTH + 0.002
+    h = -sink + (sink + 0.002) * ramp(en, 0.0001, 0.00015) + (LIFT - 0.002) * ramp(en, 0.0003, 0.004)
+    # Once the plug is in the neck the walls hold it: push on (a lateral nudge at entry is no reason
+    # to pull it out again).
+    inside = ramp(g["depth"], 0.0, 0.001) * (1.0 - ramp(g["lateral"], 0.001, 0.002))   # below the rim, over the neck
+    h = inside * -sink + (1.0 - inside) * h
+    plug_goal = jnp.array([target[0], target[1], rim[2] + h])
+    hold_xy = ramp(en, 0.004, 0.008) * (1.0 - ramp(plug[2], rim[2] + LIFT - 0.01, rim[2] + LIFT - 0.005))
+    plug_goal = plug_goal.at[:2].add(hold_xy * (plug - plug_goal)[:2])
+    v_held = 0.0015 + 0.0085 * ramp(en, 0.002, 0.004)
+    goal = jnp.where(grasped, tcp + (plug_goal - plug), goal_free)
+    vmax = jnp.where(grasped, v_held, v_free)
     grip = jnp.where(grasped, 1.0, grip_free)
     arm = env.arm_deltas(d, s, tcp, g["R"], goal, vmax, horizon)  # keeping the tool's home orientation
     return jnp.concatenate([arm, jnp.full((horizon, 1), grip)], -1)

@@ -48,7 +48,7 @@ def test_api_shapes_and_vmap(env):
     nxt = jax.eval_shape(jax.vmap(env.step), st, jax.ShapeDtypeStruct((3, 12), jnp.float32))
     assert jax.tree.structure(nxt) == jax.tree.structure(st)
     # through the jitted policy call the episodes below use, so its trace is shared
-    policy = jax.vmap(envs._call_policy, in_axes=(None, 0, 0))
+    policy = jax.vmap(envs.call_policy, in_axes=(None, 0, 0))
     chunk = jax.eval_shape(policy, envs.scripted_expert(NAME, env=env), st, jax.random.split(jax.random.key(1), 3))
     assert chunk.shape == (3, 10, 12)
     with pytest.raises(TypeError):

@@ -104,6 +104,10 @@ def test_twice_the_tolerance_jams(env, run):
 def test_grasp_height_failure_modes(env, run):
     high = run(seed=1, n=1, grasp_z=0.049)
     assert high["success"][0] == 0 and high["metrics"]["crushed"][0] == 1
-    low = run(seed=1, n=1, grasp_z=0.027)
+    # The jaws meet the shoulder when the plug is about (grasp height - 20 mm) deep: a grasp at
+    # 25 mm stops near 6 mm, short of DEPTH_OK (8 mm) by more than the contact margin. (27 mm is
+    # the boundary: the expert's firm push seats it at 8.0 mm.)
+    low = run(seed=1, n=1, grasp_z=0.025)
     assert low["success"][0] == 0 and low["metrics"]["crushed"][0] == 0
-    assert low["metrics"]["depth"][0] < rsi.DEPTH_OK                  # jaws on the shoulder: too shallow
+    assert low["metrics"]["phase"][0] >= 1                            # it was grasped and carried
+    assert low["metrics"]["depth"][0] < rsi.DEPTH_OK - 0.001          # jaws on the shoulder: too shallow

@@ -20,7 +20,7 @@ from acob.config import ACoBConfig, get_preset
 from acob.critic import correction_flags_of
 from acob.learner import make_learner
 from acob.state import critic_feature_dim, init_acob, init_il
-from acob.types import Transition
+from acob.types import Observation, Transition
 from acob.vla import Context
 
 __all__ = ["PEAK_BF16_TFLOPS", "peak_tflops", "random_obs", "bench_learner"]
@@ -102,17 +102,15 @@ def _peak_memory() -> int | None:
 def random_obs(cfg, b, key, use_images, n_valid_cams=None):
     """A random batch of ``b`` observations shaped for ``cfg`` (images or the privileged vector)."""
     k1, k2 = jax.random.split(key)
-    obs = {"tokens": jnp.full((b, cfg.max_text_tokens), 5, jnp.int32),
-           "token_mask": jnp.arange(cfg.max_text_tokens)[None].repeat(b, 0) < cfg.max_text_tokens,
-           "state": jax.random.uniform(k1, (b, cfg.state_dim), minval=-1, maxval=1)}
+    obs = Observation(tokens=jnp.full((b, cfg.max_text_tokens), 5, jnp.int32),
+                      token_mask=jnp.arange(cfg.max_text_tokens)[None].repeat(b, 0) < cfg.max_text_tokens,
+                      state=jax.random.uniform(k1, (b, cfg.state_dim), minval=-1, maxval=1))
     if use_images:
-        obs["images"] = jax.random.uniform(k2, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3),
-                                           minval=-1, maxval=1).astype(jnp.dtype(cfg.dtype))
         n = cfg.num_cameras if n_valid_cams is None else n_valid_cams
-        obs["image_mask"] = jnp.arange(cfg.num_cameras)[None].repeat(b, 0) < n
-    else:
-        obs["privileged"] = jax.random.normal(k2, (b, cfg.privileged_dim))
-    return obs
+        return obs.replace(images=jax.random.uniform(k2, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3),
+                                                     minval=-1, maxval=1).astype(jnp.dtype(cfg.dtype)),
+                           image_mask=jnp.arange(cfg.num_cameras)[None].repeat(b, 0) < n)
+    return obs.replace(privileged=jax.random.normal(k2, (b, cfg.privileged_dim)))
 
 
 def _batch(cfg, b, key, *, use_images, with_obs):

@@ -19,7 +19,8 @@ from flax import nnx, struct
 from jaxtyping import Array, Float
 
 from acob.state import Graphs, merge_expert, merge_prefix
-from acob.vla import Context, sample_actions
+from acob.types import Context, Observation
+from acob.vla import sample_actions
 
 __all__ = ["PolicyOutput", "encode", "sample", "noise", "act", "jit_policy"]
 
@@ -33,7 +34,7 @@ class PolicyOutput:
     actions: Float[Array, "B H D"]
 
 
-def encode(graphs: Graphs, prefix: nnx.State, obs: dict) -> tuple[Context, jax.Array]:
+def encode(graphs: Graphs, prefix: nnx.State, obs: Observation) -> tuple[Context, jax.Array]:
     """-> (z_t, feat): the prefix KV cache and the frozen features omega is built from."""
     return merge_prefix(graphs, prefix).encode(obs)
 
@@ -51,10 +52,10 @@ def noise(graphs: Graphs, rng: jax.Array, batch: int) -> Float[Array, "B H D"]:
     return jax.random.normal(rng, (batch, cfg.horizon, cfg.action_dim))
 
 
-def act(graphs: Graphs, params: dict, lora: nnx.State, obs: dict, rng: jax.Array) -> PolicyOutput:
+def act(graphs: Graphs, params: dict, lora: nnx.State, obs: Observation, rng: jax.Array) -> PolicyOutput:
     """Encode once and sample: ``params`` holds ``prefix`` and ``expert`` (the Stage-I tree)."""
     ctx, feat = encode(graphs, params["prefix"], obs)
-    eps = noise(graphs, rng, obs["state"].shape[0])
+    eps = noise(graphs, rng, obs.batch_size)
     return PolicyOutput(ctx=ctx, feat=feat, actions=sample(graphs, params["expert"], lora, ctx, eps))
 
 

@@ -27,7 +27,7 @@ from acob.critic import correction_flags_of
 from acob.learner import make_learner
 from acob.state import init_acob, init_il
 from acob.tokenizer import ByteTokenizer
-from acob.types import ILBatch, Transition
+from acob.types import ILBatch, Observation, Transition
 
 __all__ = ["SyntheticConfig", "run"]
 
@@ -53,8 +53,8 @@ def _problem(cfg, sc: SyntheticConfig):
     w = rng.normal(size=(cfg.privileged_dim, cfg.action_dim)).astype(np.float32) / np.sqrt(cfg.privileged_dim)
     target = np.repeat(np.tanh(x @ w)[:, None, :] * 0.5, cfg.horizon, axis=1).astype(np.float32)
     ids, mask = ByteTokenizer(cfg.max_text_tokens).encode("insert")
-    obs = {"tokens": np.repeat(ids[None], n, 0), "token_mask": np.repeat(mask[None], n, 0),
-           "state": rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32), "privileged": x}
+    obs = Observation(tokens=np.repeat(ids[None], n, 0), token_mask=np.repeat(mask[None], n, 0),
+                      state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32), privileged=x)
     return jax.tree.map(jnp.asarray, obs), target
 
 
@@ -105,7 +105,7 @@ def run(sc: SyntheticConfig = SyntheticConfig(), acob: ACoBConfig | None = None,
         a_prop, a_exec = np.stack([t[1] for t in trs]), np.stack([t[2] for t in trs])
         intervened = np.asarray([t[3] for t in trs], np.float32)
         return Transition(
-            ctx=sub, ctx_next=sub, feat=feat[s], state=obs["state"][s], feat_next=feat[s], state_next=obs["state"][s],
+            ctx=sub, ctx_next=sub, feat=feat[s], state=obs.state[s], feat_next=feat[s], state_next=obs.state[s],
             a_prop=jnp.asarray(a_prop), a_exec=jnp.asarray(a_exec), intervened=jnp.asarray(intervened),
             c=jnp.asarray(correction_flags_of(a_exec, a_prop, intervened, dims=cfg.critic_dims(),
                                                 steps=cfg.critic_steps(), eps=acob.correction_eps)),

@@ -1,4 +1,5 @@
-"""The typed data that crosses module boundaries: learner batches (as brax's ``Transition``).
+"""The typed data that crosses module boundaries: observations (as openpi's ``Observation``), the
+prefix context z_t, and learner batches (as brax's ``Transition``).
 
 A ``Transition`` batch is what the stream's sampler assembles from R and C and what every
 Stage-II update takes; an ``ILBatch`` is a Stage-I batch of demonstration chunks. The field
@@ -6,19 +7,69 @@ list is the one definition of what a batch holds: the stream fills it, the learn
 and nothing keeps a parallel list of keys. Both are pytrees (``flax.struct``), so they
 device_put, shard (``acob.sharding.batch_sharding``) and jit as they are.
 
-Model observations stay dicts of arrays (``tokens``, ``token_mask``, ``state`` and either
-``privileged`` or ``images`` + ``image_mask``; acob/vla.py checks them) because their keys
-differ between privileged and image runs.
+An ``Observation`` is what the model sees at one decision: the instruction tokens, the state and
+either privileged features (fast simulation runs) or camera images (pixel runs); the field that
+a run does not use is None (acob/vla.py checks which). It is built by ``stream.task_io.TaskIO``
+from an env State and stored, in the no_kv_cache mode, as its ``arrays()`` columns.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
+import jax.numpy as jnp
 from flax import struct
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float, Int
 
-from acob.vla import Context
+__all__ = ["Context", "Observation", "Transition", "ILBatch"]
 
-__all__ = ["Transition", "ILBatch"]
+
+@struct.dataclass
+class Context:
+    """Prefix KV cache z_t: k, v [L, B, T, kv_heads, head_dim] (after RoPE) and mask [B, T]."""
+
+    k: Float[Array, "L B T Hkv Dh"]
+    v: Float[Array, "L B T Hkv Dh"]
+    mask: Bool[Array, "B T"]
+
+    @property
+    def positions_used(self):
+        return jnp.sum(self.mask, axis=-1)
+
+
+@struct.dataclass
+class Observation:
+    """B model observations: ``tokens`` / ``token_mask`` the instruction, ``state`` q_t in [-1, 1],
+    then either ``privileged`` features or ``images`` in [-1, 1] with ``image_mask`` (a camera
+    slot the robot lacks is False)."""
+
+    tokens: Int[Array, "B Lt"]
+    token_mask: Bool[Array, "B Lt"]
+    state: Float[Array, "B S"]
+    privileged: Float[Array, "B P"] | None = None
+    images: Float[Array, "B C H W 3"] | None = None
+    image_mask: Bool[Array, "B C"] | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.state.shape[0]
+
+    @property
+    def uses_images(self) -> bool:
+        return self.images is not None
+
+    def arrays(self) -> dict:
+        """The fields that are set, by name (what an episode file stores)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if getattr(self, f.name) is not None}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict) -> Observation:
+        """The inverse of ``arrays`` (unknown names are an error, not ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(arrays) - names)
+        if unknown:
+            raise KeyError(f"not observation fields: {unknown} (fields: {sorted(names)})")
+        return cls(**arrays)
 
 
 @struct.dataclass
@@ -48,8 +99,8 @@ class Transition:
     rl_mask: Float[Array, "B"]
     ctx: Context | None = None
     ctx_next: Context | None = None
-    obs: dict | None = None
-    obs_next: dict | None = None
+    obs: Observation | None = None
+    obs_next: Observation | None = None
 
     @property
     def size(self) -> int:
@@ -61,6 +112,6 @@ class ILBatch:
     """Stage-I imitation: model observations and their demonstrated chunks (model space);
     ``mask`` weights rows (None: all ones)."""
 
-    obs: dict
+    obs: Observation
     actions: Float[Array, "B H D"]
     mask: Float[Array, "B"] | None = None

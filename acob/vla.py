@@ -9,61 +9,49 @@ and never see action tokens; action tokens see the prefix and each other. So
 the prefix cache stays valid while only the expert (or its LoRA) changes, and
 the learner can train the expert from stored contexts without prefix weights.
 
-Observations are dicts. Always: ``tokens`` int[B, Lt], ``token_mask`` bool[B, Lt]
-and ``state`` float[B, S] in [-1, 1]. Then either ``images`` float[B, C, H, W, 3]
-in [-1, 1] with ``image_mask`` bool[B, C] (pixel runs), or ``privileged``
-float[B, P] (fast simulation runs). Both give the same Context interface.
+Observations are ``acob.types.Observation``: always ``tokens`` int[B, Lt],
+``token_mask`` bool[B, Lt] and ``state`` float[B, S] in [-1, 1]; then either
+``images`` float[B, C, H, W, 3] in [-1, 1] with ``image_mask`` bool[B, C] (pixel
+runs), or ``privileged`` float[B, P] (fast simulation runs). Both give the same
+Context interface.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from flax import nnx, struct
-from jaxtyping import Array, Bool, Float
+from flax import nnx
+from jaxtyping import Array, Float
 
 from acob.config import ModelConfig
 from acob.layers import GemmaBlocks, ViTBlocks, attention, layer_norm, rms_norm, sinusoidal_embedding
+from acob.types import Context, Observation
 
 __all__ = ["Context", "PrefixEncoder", "ActionExpert", "VLA", "sample_actions", "joint_velocity",
            "sample_flow_time"]
-
-
-@struct.dataclass
-class Context:
-    """Prefix KV cache z_t: k, v [L, B, T, kv_heads, head_dim] (after RoPE) and mask [B, T]."""
-
-    k: Float[Array, "L B T Hkv Dh"]
-    v: Float[Array, "L B T Hkv Dh"]
-    mask: Bool[Array, "B T"]
-
-    @property
-    def positions_used(self):
-        return jnp.sum(self.mask, axis=-1)
 
 
 def _dtype(name):
     return jnp.dtype(name)
 
 
-def _check_obs(cfg: ModelConfig, obs: dict) -> None:
-    for key in ("tokens", "token_mask", "state"):
-        if key not in obs:
-            raise KeyError(f"observation is missing {key!r}")
-    if ("images" in obs) == ("privileged" in obs):
-        raise KeyError("observation needs exactly one of 'images' (with 'image_mask') or 'privileged'")
-    if obs["state"].shape[-1] != cfg.state_dim:
-        raise ValueError(f"obs['state'] has {obs['state'].shape[-1]} dims, config expects {cfg.state_dim}")
-    if obs["tokens"].shape[-1] != cfg.max_text_tokens:
-        raise ValueError(f"obs['tokens'] has length {obs['tokens'].shape[-1]}, config expects {cfg.max_text_tokens}")
-    if "images" in obs:
+def _check_obs(cfg: ModelConfig, obs: Observation) -> None:
+    if not isinstance(obs, Observation):
+        raise TypeError(f"observations are acob.types.Observation, got {type(obs).__name__}")
+    if obs.uses_images == (obs.privileged is not None):
+        raise ValueError("observation needs exactly one of 'images' (with 'image_mask') or 'privileged'")
+    if obs.state.shape[-1] != cfg.state_dim:
+        raise ValueError(f"obs.state has {obs.state.shape[-1]} dims, config expects {cfg.state_dim}")
+    if obs.tokens.shape[-1] != cfg.max_text_tokens:
+        raise ValueError(f"obs.tokens has length {obs.tokens.shape[-1]}, config expects {cfg.max_text_tokens}")
+    if obs.uses_images:
         want = (cfg.num_cameras, cfg.image_size, cfg.image_size, 3)
-        if tuple(obs["images"].shape[1:]) != want:
-            raise ValueError(f"obs['images'] must be [B, {', '.join(map(str, want))}], got {obs['images'].shape}")
-        if "image_mask" not in obs:
-            raise KeyError("observation with 'images' is missing 'image_mask'")
-    elif obs["privileged"].shape[-1] != cfg.privileged_dim:
-        raise ValueError(f"obs['privileged'] has {obs['privileged'].shape[-1]} dims, config expects "
+        if tuple(obs.images.shape[1:]) != want:
+            raise ValueError(f"obs.images must be [B, {', '.join(map(str, want))}], got {obs.images.shape}")
+        if obs.image_mask is None:
+            raise ValueError("observation with 'images' is missing 'image_mask'")
+    elif obs.privileged.shape[-1] != cfg.privileged_dim:
+        raise ValueError(f"obs.privileged has {obs.privileged.shape[-1]} dims, config expects "
                          f"{cfg.privileged_dim}")
 
 
@@ -108,34 +96,34 @@ class PrefixEncoder(nnx.Module):
         x = layer_norm(x, self.vision_ln_scale.value, self.vision_ln_bias.value)
         return x.reshape(b, c, -1, cfg.vision_width)
 
-    def embed(self, obs: dict):
+    def embed(self, obs: Observation):
         """Prefix tokens [B, T, W], their mask [B, T], and the critic's frozen visual features."""
         cfg = self.cfg
         _check_obs(cfg, obs)
         dt = _dtype(cfg.dtype)
-        b = obs["state"].shape[0]
-        if "images" in obs:
-            feats = self.vision_features(obs["images"])  # [B, C, Np, Wv]
-            cam_mask = jnp.asarray(obs["image_mask"], bool)
+        b = obs.batch_size
+        if obs.uses_images:
+            feats = self.vision_features(obs.images)  # [B, C, Np, Wv]
+            cam_mask = jnp.asarray(obs.image_mask, bool)
             obs_tok = (feats @ self.vision_proj.value.astype(dt)).reshape(b, -1, cfg.width)
             obs_mask = jnp.repeat(cam_mask, cfg.tokens_per_image, axis=1)
             pooled = jnp.where(cam_mask[:, :, None], jnp.mean(feats, axis=2), 0.0)
             critic_feat = pooled.reshape(b, -1).astype(jnp.float32)
         else:
-            priv = obs["privileged"].astype(dt)
+            priv = obs.privileged.astype(dt)
             obs_tok = (priv @ self.priv_proj.value.astype(dt)).reshape(b, cfg.num_privileged_tokens, cfg.width)
             obs_mask = jnp.ones((b, cfg.num_privileged_tokens), bool)
-            critic_feat = obs["privileged"].astype(jnp.float32)
-        text = jnp.take(self.text_embed.value, obs["tokens"], axis=0).astype(dt)
+            critic_feat = obs.privileged.astype(jnp.float32)
+        text = jnp.take(self.text_embed.value, obs.tokens, axis=0).astype(dt)
         # pi0.5 discretises the state into 256 bins so the prefix depends on proprioception.
-        bins = jnp.clip(((obs["state"] + 1.0) * 0.5 * cfg.state_bins).astype(jnp.int32), 0, cfg.state_bins - 1)
+        bins = jnp.clip(((obs.state + 1.0) * 0.5 * cfg.state_bins).astype(jnp.int32), 0, cfg.state_bins - 1)
         state_tok = (jnp.take(self.state_embed.value, bins, axis=0) + self.state_dim_embed.value[None]).astype(dt)
         tokens = jnp.concatenate([obs_tok.astype(dt), text, state_tok], axis=1) * jnp.sqrt(cfg.width).astype(dt)
-        mask = jnp.concatenate([obs_mask, jnp.asarray(obs["token_mask"], bool), jnp.ones(bins.shape, bool)], axis=1)
+        mask = jnp.concatenate([obs_mask, jnp.asarray(obs.token_mask, bool), jnp.ones(bins.shape, bool)], axis=1)
         return tokens, mask, critic_feat
 
     # --- the cache --------------------------------------------------------
-    def encode(self, obs: dict) -> tuple[Context, Float[Array, "B F"]]:
+    def encode(self, obs: Observation) -> tuple[Context, Float[Array, "B F"]]:
         """z_t = F(o_t, l, q_t): runs the prefix once and keeps every layer's k and v."""
         x, mask, feat = self.embed(obs)
         positions = jnp.cumsum(mask, axis=1) - 1
@@ -248,7 +236,7 @@ def sample_actions(expert: ActionExpert, ctx: Context, noise: Float[Array, "B H 
     return x
 
 
-def joint_velocity(prefix: PrefixEncoder, expert: ActionExpert, obs: dict, x_eta, eta):
+def joint_velocity(prefix: PrefixEncoder, expert: ActionExpert, obs: Observation, x_eta, eta):
     """Reference path: one uncached joint forward of prefix and action tokens.
 
     Both streams go through every layer together, in one attention over the

@@ -10,7 +10,8 @@ adds to an existing directory until it holds that many successful episodes.
 from absl import app, flags
 
 from experiments.logs import quiet_library_logs
-from experiments.pipeline import DEFAULT_DART_NOISE, collect_demos
+from experiments.pipeline import collect_demos
+from stream.collect import DEFAULT_DART_NOISE
 
 _TASK = flags.DEFINE_string("task", "rubber_stopper_insertion", "Task name (envs.TASKS).")
 _EPISODES = flags.DEFINE_integer("episodes", None, "Successful demonstrations to record (default: Table II).")

@@ -71,7 +71,7 @@ class ActorCore:
         if active is None:
             raise RuntimeError("no policy version is active yet; the learner publishes one at start")
         version, lora = active  # one consistent pair for this whole inference
-        eps = policy.noise(self.graphs, rng, obs["state"].shape[0])
+        eps = policy.noise(self.graphs, rng, obs.batch_size)
         return ctx, feat, self._sample(self.expert_params, lora, ctx, eps), version
 
 
@@ -117,7 +117,7 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             vs.append(np.asarray(ctx.v))
             masks.append(np.asarray(ctx.mask))
             feats.append(np.asarray(feat)[0])
-            states.append(np.asarray(obs["state"])[0])
+            states.append(np.asarray(obs.state)[0])
             if ac.keep_observations:
                 raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
             prop_env = np.asarray(to_env(np.asarray(a_prop)[0]))
@@ -146,11 +146,11 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
         vs.append(np.asarray(ctx.v))
         masks.append(np.asarray(ctx.mask))
         feats.append(np.asarray(feat)[0])
-        states.append(np.asarray(obs["state"])[0])
+        states.append(np.asarray(obs.state)[0])
         if ac.keep_observations:
             raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
         success = bool(state.success)
-        extra = {k: np.stack([r[k] for r in raw]) for k in raw[0]} if raw else None
+        extra = jax.tree.map(lambda *x: np.stack(x), *raw) if raw else None  # one Observation [T+1, ...]
         index = commit_episode(
             exp_log, store, codec,
             contexts=(np.concatenate(ks, axis=1), np.concatenate(vs, axis=1), np.concatenate(masks, axis=0)),

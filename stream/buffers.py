@@ -21,6 +21,7 @@ import numpy as np
 
 from acob.atomic import atomic_open
 from acob.critic import correction_flags_of
+from acob.types import Observation
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
@@ -49,8 +50,10 @@ class EpisodeSteps:
 # Per-observation arrays (leading dim T + 1: every step's observation and the final successor).
 OBS_KEYS = ("feat", "state")
 _EP = re.compile(r"^ep_(\d{8})\.npz$")
-# Episode-file name prefixes of raw observations and their successors (a flat .npz names them).
-_RAW, _RAW_NEXT = "obs/", "obs_next/"
+# Episode-file columns of raw observations and of their successors, one per Observation field
+# (a flat .npz names its arrays).
+_RAW = {f.name: f"obs_{f.name}" for f in dataclasses.fields(Observation)}
+_RAW_NEXT = {f.name: f"obs_next_{f.name}" for f in dataclasses.fields(Observation)}
 
 
 class ExperienceLog:
@@ -90,13 +93,13 @@ class ExperienceLog:
 
 
 def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec, *, contexts, steps: EpisodeSteps,
-                   observations: dict, success: bool, critic_dims, eps: float, extra_obs: dict | None = None,
+                   observations: dict, success: bool, critic_dims, eps: float, extra_obs: Observation | None = None,
                    critic_steps: int | None = None) -> int:
     """Commits one episode (Algorithm 1: attach y_suc, append to R, C and K). Returns its index.
 
     contexts: (k, v [L, T+1, Tp, Hkv, Dh], mask [T+1, Tp]) for every observation and the final successor.
     steps: the T decisions. observations: OBS_KEYS arrays with leading dim T + 1.
-    extra_obs: raw observations [T+1, ...] kept for the no_kv_cache mode (keys prefixed ``obs/``).
+    extra_obs: the raw model observations [T+1, ...], kept for the no_kv_cache mode.
     """
     k, v, mask = contexts
     if not isinstance(steps, EpisodeSteps):
@@ -127,10 +130,14 @@ def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec,
         "c": c, "success": np.full((t,), float(success), np.float32),
         **cols,
     }
-    for key, val in (extra_obs or {}).items():
-        val = np.asarray(val)
-        arrays[_RAW + key] = val[:-1]
-        arrays[_RAW_NEXT + key] = val[1:]
+    if extra_obs is not None:
+        if not isinstance(extra_obs, Observation):
+            raise TypeError(f"extra_obs must be an acob.types.Observation, got {type(extra_obs).__name__}")
+        for name, val in extra_obs.arrays().items():
+            val = np.asarray(val)
+            if len(val) != t + 1:
+                raise ValueError(f"extra_obs.{name} must have leading dim {t + 1} (T + 1)")
+            arrays[_RAW[name]], arrays[_RAW_NEXT[name]] = val[:-1], val[1:]
     return log.write(arrays)
 
 
@@ -182,12 +189,12 @@ class ReplayBuffer:
     def keys(self):
         return tuple(self._cols)
 
-    def observations(self, idx) -> tuple[dict, dict]:
+    def observations(self, idx) -> tuple[Observation, Observation]:
         """Raw model observations of transitions ``idx`` and of their successors (runs that keep
-        them: the no_kv_cache mode), as the model's observation dicts."""
-        cols = self.take(idx, keys=[k for k in self._cols if k.startswith((_RAW, _RAW_NEXT))])
-        obs = {k[len(_RAW):]: v for k, v in cols.items() if k.startswith(_RAW)}
-        nxt = {k[len(_RAW_NEXT):]: v for k, v in cols.items() if k.startswith(_RAW_NEXT)}
-        if not obs:
+        them: the no_kv_cache mode)."""
+        names = [n for n, col in _RAW.items() if col in self._cols]
+        if not names:
             raise KeyError("this run keeps no raw observations (ActorConfig.keep_observations)")
-        return obs, nxt
+        cols = self.take(idx, keys={_RAW[n] for n in names} | {_RAW_NEXT[n] for n in names})
+        return (Observation(**{n: cols[_RAW[n]] for n in names}),
+                Observation(**{n: cols[_RAW_NEXT[n]] for n in names}))

@@ -11,6 +11,7 @@ import numpy as np
 from flax import struct
 
 from acob.tokenizer import ByteTokenizer
+from acob.types import Observation
 from stream.actor_loop import ActorEnv
 
 TOL = 0.1
@@ -59,8 +60,8 @@ def reach_env(cfg, spec=None) -> ActorEnv:
     def obs_fn(s):
         priv = jnp.zeros((cfg.privileged_dim,)).at[: 2 * cfg.action_dim].set(jnp.concatenate([s.x, s.goal]))
         state = jnp.zeros((cfg.state_dim,)).at[: cfg.action_dim].set(s.x)
-        return {"tokens": jnp.asarray(ids)[None], "token_mask": jnp.asarray(mask)[None], "state": state[None],
-                "privileged": priv[None]}
+        return Observation(tokens=jnp.asarray(ids)[None], token_mask=jnp.asarray(mask)[None], state=state[None],
+                           privileged=priv[None])
 
     def operator(s, proposal, rng):
         # Take over when the first executed step moves away from the goal; then step straight to it.

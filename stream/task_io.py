@@ -30,6 +30,7 @@ from acob.atomic import atomic_write
 from acob.config import ModelConfig
 from acob.normalize import NormStats, load_stats
 from acob.tokenizer import ByteTokenizer
+from acob.types import Observation
 from stream.actor_loop import ActorEnv
 from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode
 from stream.context_store import ContextStore
@@ -157,28 +158,26 @@ class TaskIO:
                            f"rendering on (collect_demos(..., render=True))")
         return np.stack([ep[f"images/{c}"][idx] for c in cams], axis=1)
 
-    def obs(self, state) -> dict:
+    def obs(self, state) -> Observation:
         """Model observation (batch of one) of an env State."""
         return self.obs_from(state.obs["state"], state.obs["privileged"], state.obs.get("images"))
 
-    def obs_from(self, q, privileged, images=None) -> dict:
+    def obs_from(self, q, privileged, images=None) -> Observation:
         """Model observation from raw q_t [..., S], privileged [..., P] and, with ``use_images``, the
         rendered cameras [..., C, H, W, 3] uint8 (any batch shape -> [B, ...])."""
         q = jnp.asarray(q, jnp.float32).reshape(-1, self.cfg.state_dim)
         b = q.shape[0]
-        out = {"tokens": jnp.repeat(self.tokens, b, 0), "token_mask": jnp.repeat(self.token_mask, b, 0),
-               "state": self.state_to_model(q)}
+        out = Observation(tokens=jnp.repeat(self.tokens, b, 0), token_mask=jnp.repeat(self.token_mask, b, 0),
+                          state=self.state_to_model(q))
         if self.use_images:
             if images is None:
                 raise KeyError("this TaskIO takes image observations, and none were given (an env built "
                                "without render=True?)")
             images = jnp.asarray(images)
-            out["images"] = self.images_to_model(images.reshape((b,) + images.shape[-4:]))
-            out["image_mask"] = jnp.broadcast_to(self.image_mask, (b, self.cfg.num_cameras))
-        else:
-            p = jnp.asarray(privileged, jnp.float32).reshape(-1, self.cfg.privileged_dim)
-            out["privileged"] = self.privileged_to_model(p)
-        return out
+            return out.replace(images=self.images_to_model(images.reshape((b,) + images.shape[-4:])),
+                               image_mask=jnp.broadcast_to(self.image_mask, (b, self.cfg.num_cameras)))
+        p = jnp.asarray(privileged, jnp.float32).reshape(-1, self.cfg.privileged_dim)
+        return out.replace(privileged=self.privileged_to_model(p))
 
     def to_env(self, a_model):
         """Model chunk [..., H, D] in [-1, 1] -> env actions u_t (clipped to the demonstrations' range)."""
@@ -283,7 +282,7 @@ def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, co
                              intervened=np.full(len(t_obs), float(as_corrections), np.float32),
                              rewards=rewards, done=done, n_exec=n_exec)
         commit_episode(exp_log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
-                       steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs["state"])},
+                       steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs.state)},
                        success=bool(e["success"]), critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(),
                        eps=acob.correction_eps)
     store.close()

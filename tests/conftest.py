@@ -9,7 +9,7 @@ from acob.config import ACoBConfig, get_preset
 from acob.critic import correction_flags_of
 from acob.learner import make_learner
 from acob.state import init_acob, init_il, merge_vla
-from acob.types import Transition
+from acob.types import Observation, Transition
 
 
 @pytest.fixture(scope="session")
@@ -19,12 +19,12 @@ def tiny_cfg():
 
 def make_obs(cfg, batch, seed=0, images=False):
     rng = np.random.default_rng(seed)
-    obs = {
-        "tokens": rng.integers(4, 260, (batch, cfg.max_text_tokens)).astype(np.int32),
-        "token_mask": np.arange(cfg.max_text_tokens)[None].repeat(batch, 0) < rng.integers(2, cfg.max_text_tokens,
-                                                                                          (batch, 1)),
-        "state": rng.uniform(-1, 1, (batch, cfg.state_dim)).astype(np.float32),
-    }
+    obs = dict(
+        tokens=rng.integers(4, 260, (batch, cfg.max_text_tokens)).astype(np.int32),
+        token_mask=np.arange(cfg.max_text_tokens)[None].repeat(batch, 0) < rng.integers(2, cfg.max_text_tokens,
+                                                                                        (batch, 1)),
+        state=rng.uniform(-1, 1, (batch, cfg.state_dim)).astype(np.float32),
+    )
     if images:
         obs["images"] = rng.uniform(-1, 1, (batch, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)).astype(
             np.float32)
@@ -32,7 +32,7 @@ def make_obs(cfg, batch, seed=0, images=False):
         obs["image_mask"][:, 0] = True
     else:
         obs["privileged"] = rng.normal(size=(batch, cfg.privileged_dim)).astype(np.float32)
-    return jax.tree.map(jnp.asarray, obs)
+    return Observation(**jax.tree.map(jnp.asarray, obs))
 
 
 @pytest.fixture(scope="session")
@@ -70,7 +70,7 @@ def make_batch(cfg, vla, batch=8, seed=0, corrections=True):
     a_exec = (a_prop + shift).astype(np.float32)
     intervened = (np.abs(a_exec - a_prop).sum((1, 2)) > 0).astype(np.float32)
     return Transition(
-        ctx=ctx, ctx_next=ctx_next, feat=feat, state=obs["state"], feat_next=feat_next, state_next=obs_next["state"],
+        ctx=ctx, ctx_next=ctx_next, feat=feat, state=obs.state, feat_next=feat_next, state_next=obs_next.state,
         a_exec=jnp.asarray(a_exec), a_prop=jnp.asarray(a_prop), intervened=jnp.asarray(intervened),
         c=jnp.asarray(correction_flags_of(a_exec, a_prop, intervened, dims=cfg.critic_dims(),
                                           steps=cfg.critic_steps(), eps=ACoBConfig().correction_eps)),

@@ -72,7 +72,7 @@ def test_stage1_il_step_learns_the_demonstrations(tiny_cfg, tiny_models):
     learner = make_learner(graphs, ACoBConfig(il_lr=3e-3))
     il = jax.tree.map(jnp.array, il0)
     obs = make_obs(tiny_cfg, 16, seed=11)
-    target = jnp.tanh(obs["privileged"][:, : tiny_cfg.action_dim])[:, None, :].repeat(tiny_cfg.horizon, 1)
+    target = jnp.tanh(obs.privileged[:, : tiny_cfg.action_dim])[:, None, :].repeat(tiny_cfg.horizon, 1)
     noise = jax.random.normal(jax.random.key(7), target.shape)
 
     def action_error(il):
@@ -107,7 +107,7 @@ def _synthetic(tiny_cfg, tiny_vla, direction_sign, n=48, seed=0):
     d[0] = 1.0
     a_exec = a_prop + direction_sign * 0.5 * d
     return Transition(
-        ctx=ctx, ctx_next=ctx, feat=feat, state=obs["state"], feat_next=feat, state_next=obs["state"],
+        ctx=ctx, ctx_next=ctx, feat=feat, state=obs.state, feat_next=feat, state_next=obs.state,
         a_exec=jnp.asarray(a_exec, jnp.float32), a_prop=jnp.asarray(a_prop, jnp.float32), intervened=jnp.ones(n),
         c=jnp.ones(n),  # every shift (0.5) is far above eps_a: all effective corrections
         rewards=jnp.zeros((n, 3)), done=jnp.ones(n), rl_mask=jnp.ones(n), success=jnp.zeros(n)), d

@@ -74,12 +74,12 @@ def test_model_input_is_the_images(run, io):
     data = demo_dataset(os.path.join(out, "demos"), io, io.cfg.horizon)
     assert data["images"].shape == (len(data["actions"]), 2, SIZE, SIZE, 3)
     obs = io.obs_from(data["state"][:2], data["privileged"][:2], data["images"][:2])
-    assert "privileged" not in obs and obs["image_mask"].tolist() == [[True, True]] * 2
-    assert float(obs["images"].min()) >= -1.0 and float(obs["images"].max()) <= 1.0
+    assert obs.privileged is None and obs.image_mask.tolist() == [[True, True]] * 2
+    assert float(obs.images.min()) >= -1.0 and float(obs.images.max()) <= 1.0
     graphs, il = init_il(io.cfg, ACoBConfig(), jax.random.key(0), use_images=True)
     enc = acob_policy.jit_policy(graphs)[0]
     k0 = enc(il.params["prefix"], obs)[0].k
-    dark = dict(obs, images=obs["images"] * 0.0)
+    dark = obs.replace(images=obs.images * 0.0)
     assert float(jnp.abs(enc(il.params["prefix"], dark)[0].k - k0).max()) > 1e-3  # the context sees pixels
     # The evaluation policy (make_policy) on a rendered env state.
     policy = make_policy(None, graphs, io, il.params, il.lora["expert"])
@@ -94,9 +94,9 @@ def test_camera_slots_pad_and_mask(run, io):
     io3 = TaskIO(env, cfg3, io_stats(run), use_images=True)
     img = np.full((1, 2, SIZE, SIZE, 3), 255, np.uint8)
     obs = io3.obs_from(np.zeros((1, 19)), np.zeros((1, env.privileged_size)), img)
-    assert obs["image_mask"].tolist() == [[True, True, False]]
-    np.testing.assert_allclose(obs["images"][0, :2], 1.0)
-    np.testing.assert_allclose(obs["images"][0, 2], 0.0)
+    assert obs.image_mask.tolist() == [[True, True, False]]
+    np.testing.assert_allclose(obs.images[0, :2], 1.0)
+    np.testing.assert_allclose(obs.images[0, 2], 0.0)
     with pytest.raises(ValueError, match=r"images must be \[B, 2"):
         io3.obs_from(np.zeros((1, 19)), None, np.zeros((1, 3, SIZE, SIZE, 3), np.uint8))
     with pytest.raises(KeyError, match="image observations"):

@@ -11,6 +11,7 @@ from acob.config import ModelConfig, get_preset
 from acob.inspect import param_counts
 from acob.lora import from_pure, split_trainable, to_pure, zero_lora_b
 from acob.tokenizer import ByteTokenizer
+from acob.types import Observation
 from acob.vla import ActionExpert, VLA, joint_velocity, sample_actions
 from tests.conftest import make_obs
 
@@ -49,13 +50,13 @@ def test_the_policy_path_equals_uncached_euler_jit_or_not(tiny_cfg, tiny_models,
 
 def test_masked_inputs_do_not_leak(tiny_cfg, tiny_vla):
     obs = make_obs(tiny_cfg, 2, seed=5, images=True)
-    obs["image_mask"] = jnp.array([[True, False], [True, False]])
+    obs = obs.replace(image_mask=jnp.array([[True, False], [True, False]]))
     noise = jax.random.normal(jax.random.key(2), (2, tiny_cfg.horizon, tiny_cfg.action_dim))
     base = tiny_vla.sample_actions(tiny_vla.encode_prefix(obs)[0], noise)
-    changed = dict(obs, images=obs["images"].at[:, 1].set(7.0))  # only the absent camera changes
-    changed["tokens"] = jnp.where(obs["token_mask"], obs["tokens"], 99)  # and the padding
+    changed = obs.replace(images=obs.images.at[:, 1].set(7.0),                 # only the absent camera changes
+                          tokens=jnp.where(obs.token_mask, obs.tokens, 99))   # and the padding
     np.testing.assert_allclose(tiny_vla.sample_actions(tiny_vla.encode_prefix(changed)[0], noise), base, atol=1e-6)
-    visible = dict(obs, images=obs["images"].at[:, 0].set(7.0))
+    visible = obs.replace(images=obs.images.at[:, 0].set(7.0))
     assert float(jnp.max(jnp.abs(tiny_vla.sample_actions(tiny_vla.encode_prefix(visible)[0], noise) - base))) > 1e-4
 
 
@@ -110,12 +111,16 @@ def test_gradient_flows_through_the_sampler(tiny_cfg, tiny_vla):
 
 def test_bad_observations_raise(tiny_cfg, tiny_vla):
     obs = make_obs(tiny_cfg, 2)
-    with pytest.raises(KeyError, match="state"):
-        tiny_vla.encode_prefix({k: v for k, v in obs.items() if k != "state"})
+    with pytest.raises(TypeError, match="Observation, got dict"):
+        tiny_vla.encode_prefix(obs.arrays())
+    with pytest.raises(KeyError, match="not observation fields"):
+        Observation.from_arrays({**obs.arrays(), "pixels": obs.state})
     with pytest.raises(ValueError, match="privileged"):
-        tiny_vla.encode_prefix(dict(obs, privileged=jnp.zeros((2, 3))))
-    with pytest.raises(KeyError, match="exactly one"):
-        tiny_vla.encode_prefix(dict(obs, images=jnp.zeros((2, 2, 16, 16, 3))))
+        tiny_vla.encode_prefix(obs.replace(privileged=jnp.zeros((2, 3))))
+    with pytest.raises(ValueError, match="exactly one"):
+        tiny_vla.encode_prefix(obs.replace(images=jnp.zeros((2, 2, 16, 16, 3))))
+    with pytest.raises(ValueError, match="exactly one"):
+        tiny_vla.encode_prefix(obs.replace(privileged=None))
     with pytest.raises(ValueError, match="x_eta"):
         tiny_vla.expert(tiny_vla.encode_prefix(obs)[0], jnp.zeros((2, 3, 3)), 0.5)
     with pytest.raises(ValueError, match="num_kv_heads"):

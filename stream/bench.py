@@ -28,6 +28,7 @@ from acob.learner import make_learner
 from acob.lora import from_pure, to_pure
 from acob.state import init_acob, init_il
 from acob.tokenizer import ByteTokenizer
+from acob.types import Observation
 from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode
 from stream.context_store import ContextStore
 from stream.launch import init_run, load_run
@@ -49,14 +50,13 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
     n = steps + 1
     total = 0
     for _ in range(episodes):
-        obs = {"tokens": np.repeat(ids[None], n, 0), "token_mask": np.repeat(mask[None], n, 0),
-               "state": rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32)}
+        obs = Observation(tokens=np.repeat(ids[None], n, 0), token_mask=np.repeat(mask[None], n, 0),
+                          state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32))
         if spec["use_images"]:
-            obs["images"] = rng.uniform(-1, 1, (n, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)).astype(
-                np.float32)
-            obs["image_mask"] = np.ones((n, cfg.num_cameras), bool)
+            obs = obs.replace(images=rng.uniform(-1, 1, (n, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)).astype(
+                np.float32), image_mask=np.ones((n, cfg.num_cameras), bool))
         else:
-            obs["privileged"] = rng.normal(size=(n, cfg.privileged_dim)).astype(np.float32)
+            obs = obs.replace(privileged=rng.normal(size=(n, cfg.privileged_dim)).astype(np.float32))
         ctx, feat = encode(il.params["prefix"], jax.tree.map(jnp.asarray, obs))
         a_prop = rng.uniform(-1, 1, (steps, cfg.horizon, cfg.action_dim)).astype(np.float32)
         corrected = rng.uniform(size=steps) < correction_rate
@@ -66,7 +66,7 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
             steps=EpisodeSteps(a_exec=a_exec, a_prop=a_prop, intervened=corrected.astype(np.float32),
                                rewards=np.zeros((steps, 3), np.float32),
                                done=(np.arange(steps) == steps - 1).astype(np.float32)),
-            observations={"feat": np.asarray(feat), "state": obs["state"]}, success=bool(rng.uniform() < 0.5),
+            observations={"feat": np.asarray(feat), "state": obs.state}, success=bool(rng.uniform() < 0.5),
             critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(), eps=acob.correction_eps, extra_obs=obs)
         total += steps
     store.close()
@@ -151,7 +151,7 @@ def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0) 
                 t0 = time.perf_counter()
                 pub.publish(v, tree)
                 deadline = time.perf_counter() + 120
-                while (sub.active() or (0,))[0] != v:
+                while sub.active() is None or sub.active()[0].step != v:
                     if time.perf_counter() > deadline:
                         raise TimeoutError(f"policy version {v} never became active")
                     time.sleep(0.0005)

@@ -21,6 +21,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import jax
 import numpy as np
@@ -36,7 +37,12 @@ from stream.context_store import ContextStore
 from stream.learner_loop import LockstepGate, StreamConfig, run_learner, run_paths
 from stream.policy import FileTransport, PolicySubscriber
 
-__all__ = ["ENV_FACTORIES", "Run", "init_run", "load_run", "actor_main", "learner_main", "spawn", "main"]
+__all__ = ["ENV_FACTORIES", "Run", "init_run", "load_run", "wait_for_first_policy", "actor_main", "learner_main",
+           "spawn", "supervise", "main"]
+
+# How long a role waits for the other one's first output (the actor for a policy; the learner,
+# from the CLI, for a full first batch) before it gives up, in seconds.
+DEFAULT_WAIT_S = 1800.0
 
 
 def _task_env(cfg, spec):
@@ -134,19 +140,41 @@ def load_run(run_dir: str) -> Run:
                graphs=graphs, il=il, codec=codec)
 
 
-def learner_main(run_dir: str, *, max_cycles=None, max_seconds=None, stop=None, log=print, on_metrics=None) -> dict:
+def learner_main(run_dir: str, *, max_cycles=None, max_seconds=None, stop=None, log=print, on_metrics=None,
+                 wait_s: float | None = None) -> dict:
+    """The learner role: CTA cycles until ``max_cycles``, ``max_seconds`` or ``stop``; waits at
+    most ``wait_s`` for its first full batch of experience (None: as long as it takes)."""
     r = load_run(run_dir)
     keep_prefix = r.stream.mode == "no_kv_cache"
     summary = run_learner(run_dir, r.graphs, r.acob, r.stream, r.codec,
                           lambda: init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1),
                                             keep_prefix=keep_prefix),
                           max_cycles=max_cycles, max_seconds=max_seconds, stop=stop, log=log,
-                          on_metrics=on_metrics)
+                          on_metrics=on_metrics, data_wait_s=wait_s)
     summary.pop("state", None)
     return summary
 
 
-def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=None) -> list:
+def wait_for_first_policy(subscriber: PolicySubscriber, stop: threading.Event, *, wait_s: float | None,
+                          where: str, log=print, say_every_s: float = 30.0) -> None:
+    """Blocks until a policy version is active; says so every ``say_every_s`` while it waits
+    and raises TimeoutError after ``wait_s`` (None: waits as long as it takes)."""
+    t0 = last = time.monotonic()
+    while subscriber.active() is None and not stop.is_set():  # the learner publishes at start
+        now = time.monotonic()
+        if wait_s is not None and now - t0 > wait_s:
+            raise TimeoutError(f"actor: no policy was published in {where} within {wait_s:g} s; "
+                               f"is the learner running? (python -m stream.launch --role=learner)")
+        if now - last >= say_every_s:
+            log(f"actor: waiting for the learner's first policy in {where} ({now - t0:.0f} s)")
+            last = now
+        stop.wait(0.05)
+
+
+def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=None,
+               wait_s: float | None = DEFAULT_WAIT_S) -> list:
+    """The actor role: acts until ``episodes`` are committed or ``stop``; waits at most
+    ``wait_s`` for the learner's first policy."""
     r = load_run(run_dir)
     factory = ENV_FACTORIES[r.spec["env_factory"]]
     if factory is None:
@@ -154,10 +182,13 @@ def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=
     ae = factory(r.cfg, r.spec)
     lora_like = r.il.lora["expert"]
     place = lambda pure: jax.device_put(from_pure(lora_like, pure))  # noqa: E731
-    subscriber = PolicySubscriber(FileTransport(run_paths(run_dir)["policy"]), place)
+    subscriber = PolicySubscriber(FileTransport(run_paths(run_dir)["policy"]), place, log=log)
     stop = stop or threading.Event()
-    while subscriber.active() is None and not stop.is_set():  # the learner publishes version 0 at start
-        stop.wait(0.05)
+    try:
+        wait_for_first_policy(subscriber, stop, wait_s=wait_s, where=run_paths(run_dir)["policy"], log=log)
+    except BaseException:
+        subscriber.close()
+        raise
     core = ActorCore(r.graphs, r.il.params["prefix"], r.il.params["expert"], subscriber)
     gate = LockstepGate(run_dir, r.stream, subscriber, stop, log) if r.stream.lockstep else None
     try:
@@ -177,35 +208,90 @@ def spawn(run_dir: str, role: str, *extra: str, **popen_kw) -> subprocess.Popen:
     return subprocess.Popen(cmd, **popen_kw)
 
 
+def supervise(procs: dict[str, subprocess.Popen], *, log=print, poll_s: float = 0.2) -> int:
+    """Waits on the roles of ``--role=both``: when the learner ends, the actor is stopped and the
+    learner's code returned; when a role dies (non-zero exit), the other is stopped and its
+    code returned, with one line naming it. An actor that finishes its episodes leaves the
+    learner running to its own limits."""
+    live = dict(procs)
+    try:
+        while True:
+            for name, p in list(live.items()):
+                code = p.poll()
+                if code is None:
+                    continue
+                del live[name]
+                if code != 0 or name == "learner":
+                    if code != 0:
+                        log(f"stream.launch: the {name} exited with code {code}; stopping the "
+                            f"{' and '.join(live) or 'rest'}")
+                    return code
+            time.sleep(poll_s)
+    finally:
+        for p in live.values():
+            p.terminate()
+        for p in live.values():
+            p.wait()
+
+
 def main(argv=None) -> int:
     """``python -m stream.launch --run_dir=D --role=actor|learner|both [--episodes N] [--max_cycles N]
-    [--max_seconds S]``; returns the exit code."""
+    [--max_seconds S] [--wait_s S]``; returns the exit code."""
     import argparse
+
+    def count(name):
+        def parse(text):
+            try:
+                v = int(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"--{name} must be an integer, got {text!r}") from None
+            if v < 0:
+                raise argparse.ArgumentTypeError(f"--{name} must be >= 0, got {v}")
+            return v
+        return parse
+
+    def seconds(name):
+        def parse(text):
+            try:
+                v = float(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"--{name} must be a number of seconds, got {text!r}") from None
+            if not v > 0:
+                raise argparse.ArgumentTypeError(f"--{name} must be > 0, got {v}")
+            return v
+        return parse
 
     p = argparse.ArgumentParser(prog="python -m stream.launch", description=main.__doc__)
     p.add_argument("--run_dir", required=True, help="run directory made by stream.launch.init_run")
     p.add_argument("--role", choices=("actor", "learner", "both"), default="both")
-    p.add_argument("--episodes", type=int, default=None, help="actor: stop after this many episodes")
-    p.add_argument("--max_cycles", type=int, default=None, help="learner: stop after this many CTA cycles")
-    p.add_argument("--max_seconds", type=float, default=None, help="learner: stop after this many seconds")
+    p.add_argument("--episodes", type=count("episodes"), default=None, help="actor: stop after this many episodes")
+    p.add_argument("--max_cycles", type=count("max_cycles"), default=None,
+                   help="learner: stop after this many CTA cycles")
+    p.add_argument("--max_seconds", type=seconds("max_seconds"), default=None,
+                   help="learner: stop after this many seconds")
+    p.add_argument("--wait_s", type=seconds("wait_s"), default=DEFAULT_WAIT_S,
+                   help="give up when the other role has not produced anything for this long: the actor "
+                        "waiting for a first policy, the learner for a first full batch")
     a = p.parse_args(argv)
     if not os.path.exists(os.path.join(a.run_dir, "run.json")):
         p.error(f"--run_dir={a.run_dir}: no run.json (make the run with stream.launch.init_run)")
     say = lambda s: print(s, flush=True)  # noqa: E731
-    if a.role == "actor":
-        actor_main(a.run_dir, episodes=a.episodes, log=say)
-        return 0
-    if a.role == "learner":
-        print(json.dumps(learner_main(a.run_dir, max_cycles=a.max_cycles, max_seconds=a.max_seconds, log=say)),
-              flush=True)
-        return 0
+    try:
+        if a.role == "actor":
+            actor_main(a.run_dir, episodes=a.episodes, log=say, wait_s=a.wait_s)
+            return 0
+        if a.role == "learner":
+            print(json.dumps(learner_main(a.run_dir, max_cycles=a.max_cycles, max_seconds=a.max_seconds, log=say,
+                                          wait_s=a.wait_s)), flush=True)
+            return 0
+    except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError) as e:
+        print(f"stream.launch --role={a.role}: {e}", file=sys.stderr, flush=True)
+        return 1
     opt = lambda k, v: [f"--{k}={v}"] if v is not None else []  # noqa: E731
-    learner = spawn(a.run_dir, "learner", *opt("max_seconds", a.max_seconds), *opt("max_cycles", a.max_cycles))
-    actor = spawn(a.run_dir, "actor", *opt("episodes", a.episodes))
-    code = learner.wait()
-    actor.terminate()
-    actor.wait()
-    return code
+    learner = spawn(a.run_dir, "learner", *opt("max_seconds", a.max_seconds), *opt("max_cycles", a.max_cycles),
+                    *opt("wait_s", a.wait_s))
+    actor = spawn(a.run_dir, "actor", *opt("episodes", a.episodes), *opt("wait_s", a.wait_s))
+    return supervise({"learner": learner, "actor": actor}, log=lambda s: print(s, file=sys.stderr, flush=True))
 
 
 if __name__ == "__main__":

@@ -112,7 +112,7 @@ class LockstepGate:
         t0, said = time.perf_counter(), False
         while not self.stop.is_set() and os.path.exists(os.path.join(self.run_dir, READY_MARKER)):
             active = self.subscriber.active()
-            if active is not None and active[0] >= need:
+            if active is not None and active[0].step >= need:
                 return
             if not said and time.perf_counter() - t0 > 30.0:
                 self.log(f"actor: waiting for the learner to reach update {need} (lockstep pacing)")
@@ -204,8 +204,12 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
                 init_state: Callable[[], ACoBState], *, max_cycles: int | None = None,
                 max_seconds: float | None = None, stop: threading.Event | None = None, sharding=None,
                 learner=None, log: Callable[[str], None] = lambda s: None,
-                on_metrics: Callable[[int, dict], None] | None = None) -> dict:
-    """Runs the learner until ``max_cycles`` CTA cycles, ``max_seconds`` or ``stop``; returns a summary."""
+                on_metrics: Callable[[int, dict], None] | None = None, data_wait_s: float | None = None,
+                say_every_s: float = 60.0) -> dict:
+    """Runs the learner until ``max_cycles`` CTA cycles, ``max_seconds`` or ``stop``; returns a summary.
+
+    Before its first update it waits for |R| >= B and |C| >= B, saying how far it is every
+    ``say_every_s``, and raises TimeoutError after ``data_wait_s`` (None: as long as it takes)."""
     paths = run_paths(run_dir)
     stop = stop or threading.Event()
     store = ContextStore.open(paths["contexts"], writable=False)
@@ -249,9 +253,19 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
     def out_of_time():
         return stop.is_set() or (max_seconds is not None and time.perf_counter() - t_start > max_seconds)
 
+    waited0 = said = time.monotonic()
     while not source.sampler.ready():  # Algorithm 1: wait until |R| >= B and |C| >= B
         if out_of_time():
             return {"cta_cycles": 0, "ready": False}
+        now = time.monotonic()
+        have = f"|R| = {replay.size}, |C| = {len(replay.corrections)}, B = {sc.batch}"
+        if data_wait_s is not None and now - waited0 > data_wait_s:
+            publisher.close()
+            raise TimeoutError(f"learner: not enough experience in {run_dir} after {data_wait_s:g} s ({have}); "
+                               f"is the actor running? (python -m stream.launch --role=actor)")
+        if now - said >= say_every_s:
+            log(f"learner: waiting for experience ({have}; {now - waited0:.0f} s)")
+            said = now
         time.sleep(0.05)
         ingest()
     if latest is None:
@@ -272,7 +286,7 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
         if paced(step):
             if sc.lockstep:  # caught up: publish this version, which the waiting actor asks for
                 publisher.close()  # an asynchronous publication still in flight lands first
-                if publisher.last_published != step:
+                if publisher.last_published is None or publisher.last_published.step != step:
                     publisher.publish(step, to_pure(state.lora), block=True)
             time.sleep(0.05)
             ingest()

@@ -1,29 +1,55 @@
 """Policy-state synchronisation: publish the LoRA subspace, swap it atomically in the actor.
 
 Only the trainable subspace theta crosses the process boundary, as a flat
-``{path: array}`` map with a version number; nothing is pickled. The default
+``{path: array}`` map with a version; nothing is pickled. The default
 transport is a directory of versioned ``.npz`` files written by
 write-then-rename plus a ``LATEST`` pointer: on one host point it at
 ``/dev/shm`` for shared memory, or at the run directory so a restarted actor
 reloads the latest policy. ``PolicyTransport`` is the narrow interface a
 networked transport implements.
+
+Versions never go back. A version is (learner epoch, update step); a learner
+that starts (or resumes, perhaps from a checkpoint older than its last
+publication) takes the epoch after the newest published one, so its first
+publication supersedes everything before it. Each file carries a blake2b
+checksum of its arrays; the publisher refuses non-finite parameters, and the
+subscriber skips (and logs) a corrupt or non-finite publication and keeps
+polling, so a later good one still arrives.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import threading
 import time
+import zipfile
 from collections.abc import Callable
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import jax
 import numpy as np
 
 from acob.atomic import atomic_open, atomic_write
 
-__all__ = ["PolicyTransport", "FileTransport", "flatten", "unflatten", "PolicyPublisher", "PolicySubscriber"]
+__all__ = ["PolicyVersion", "PolicyTransport", "FileTransport", "CorruptPolicy", "flatten", "unflatten", "checksum",
+           "PolicyPublisher", "PolicySubscriber"]
+
+
+class PolicyVersion(NamedTuple):
+    """(learner epoch, update step), ordered as a tuple: any publication of a later epoch
+    supersedes every one of an earlier epoch, whatever its step."""
+
+    epoch: int
+    step: int
+
+    def __str__(self) -> str:
+        return f"{self.epoch}:{self.step}"
+
+
+class CorruptPolicy(ValueError):
+    """A publication that cannot be used: unreadable, failing its checksum, or non-finite."""
 
 
 _BF16 = "::bfloat16"  # npz has no bfloat16: such leaves travel as uint16 bits under a tagged name
@@ -59,66 +85,126 @@ def unflatten(flat: dict[str, np.ndarray]) -> dict:
     return tree
 
 
+def checksum(flat: dict[str, np.ndarray]) -> np.ndarray:
+    """blake2b over every array's name, dtype, shape and bytes (sorted by name), as uint8[32]."""
+    h = hashlib.blake2b(digest_size=32)
+    for name in sorted(flat):
+        a = np.ascontiguousarray(flat[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return np.frombuffer(h.digest(), np.uint8)
+
+
+def nonfinite_leaves(flat: dict[str, np.ndarray]) -> list[str]:
+    """Names of floating-point arrays holding NaN or inf (bfloat16 leaves are viewed back first)."""
+    bad = []
+    for name, val in flat.items():
+        a = np.asarray(val)
+        if name.endswith(_BF16):
+            import ml_dtypes
+
+            a = a.view(ml_dtypes.bfloat16).astype(np.float32)
+        if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+            bad.append(name)
+    return bad
+
+
 class PolicyTransport(Protocol):
-    def publish(self, version: int, flat: dict[str, np.ndarray]) -> None: ...
+    def publish(self, version: PolicyVersion, flat: dict[str, np.ndarray]) -> None: ...
 
-    def latest_version(self) -> int | None: ...
+    def latest_version(self) -> PolicyVersion | None: ...
 
-    def fetch(self, version: int) -> dict[str, np.ndarray]: ...
+    def fetch(self, version: PolicyVersion) -> dict[str, np.ndarray]: ...
 
 
-_VER = re.compile(r"^policy_(\d{10})\.npz$")
+_VER = re.compile(r"^policy_(\d{6})_(\d{10})\.npz$")
+_CHECKSUM = "__blake2b__"  # the reserved array name of a file's checksum
 
 
 class FileTransport:
     def __init__(self, directory: str, keep: int = 3):
+        if keep < 1:
+            raise ValueError(f"keep must be >= 1, got {keep}")
         self.dir = directory
         self.keep = keep
         os.makedirs(directory, exist_ok=True)
 
-    def publish(self, version: int, flat: dict[str, np.ndarray]) -> None:
-        final = os.path.join(self.dir, f"policy_{version:010d}.npz")
-        with atomic_open(final, "wb", tmp_name=f".tmp_{version:010d}_{os.getpid()}.npz") as f:
-            np.savez(f, **flat)
+    def _path(self, version: PolicyVersion) -> str:
+        return os.path.join(self.dir, f"policy_{version.epoch:06d}_{version.step:010d}.npz")
+
+    def publish(self, version: PolicyVersion, flat: dict[str, np.ndarray]) -> None:
+        version = PolicyVersion(*version)
+        if _CHECKSUM in flat:
+            raise ValueError(f"{_CHECKSUM!r} is a reserved policy array name")
+        tag = f"{version.epoch:06d}_{version.step:010d}_{os.getpid()}"
+        with atomic_open(self._path(version), "wb", tmp_name=f".tmp_{tag}.npz") as f:
+            np.savez(f, **flat, **{_CHECKSUM: checksum(flat)})
         # The pointer last: LATEST only ever names a complete file.
-        atomic_write(os.path.join(self.dir, "LATEST"), str(version), tmp_name=f".LATEST.{os.getpid()}")
-        for old in sorted(self._versions())[: -self.keep]:
+        atomic_write(os.path.join(self.dir, "LATEST"), f"{version.epoch} {version.step}", tmp_name=f".LATEST.{tag}")
+        for old in sorted(self._versions())[: -self.keep]:  # (epoch, step) order: the newest is always kept
             try:
-                os.remove(os.path.join(self.dir, f"policy_{old:010d}.npz"))
+                os.remove(self._path(old))
             except FileNotFoundError:
                 pass
 
-    def _versions(self):
-        return [int(m.group(1)) for f in os.listdir(self.dir) if (m := _VER.match(f))]
+    def _versions(self) -> list[PolicyVersion]:
+        return [PolicyVersion(int(m.group(1)), int(m.group(2))) for f in os.listdir(self.dir) if (m := _VER.match(f))]
 
-    def latest_version(self) -> int | None:
+    def latest_version(self) -> PolicyVersion | None:
         try:
             with open(os.path.join(self.dir, "LATEST")) as f:
-                return int(f.read().strip())
+                epoch, step = f.read().split()
+            return PolicyVersion(int(epoch), int(step))
         except (FileNotFoundError, ValueError):
             return None
 
-    def fetch(self, version: int) -> dict[str, np.ndarray]:
-        with np.load(os.path.join(self.dir, f"policy_{version:010d}.npz"), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+    def fetch(self, version: PolicyVersion) -> dict[str, np.ndarray]:
+        """The arrays of ``version``; FileNotFoundError if pruned, CorruptPolicy if unreadable or
+        its checksum does not match."""
+        path = self._path(PolicyVersion(*version))
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                flat = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
+            raise CorruptPolicy(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+        stored = flat.pop(_CHECKSUM, None)
+        if stored is None or not np.array_equal(stored, checksum(flat)):
+            raise CorruptPolicy(f"{path}: checksum mismatch" if stored is not None else f"{path}: no checksum")
+        return flat
 
 
 class PolicyPublisher:
-    """Learner side: publishes asynchronously, so an update never waits on the transport."""
+    """Learner side: publishes asynchronously, so an update never waits on the transport.
+
+    It takes the epoch after the transport's newest publication (0 on a fresh run), so what a
+    restarted learner publishes supersedes what it published before, whatever step it resumed at.
+    """
 
     def __init__(self, transport: PolicyTransport):
         self.transport = transport
+        newest = transport.latest_version()
+        self.epoch = 0 if newest is None else newest.epoch + 1
         self._thread: threading.Thread | None = None
-        self.last_published: int | None = None
+        self.last_published: PolicyVersion | None = None
 
-    def publish(self, version: int, pure_lora: dict, *, block: bool = False) -> None:
+    def publish(self, step: int, pure_lora: dict, *, block: bool = False) -> PolicyVersion:
+        """Publishes the LoRA state of update ``step``; raises FloatingPointError (publishing
+        nothing) if any parameter is NaN or inf."""
         flat = flatten(jax.device_get(pure_lora))  # host copy now; the learner may donate its buffers next
+        bad = nonfinite_leaves(flat)
+        if bad:
+            raise FloatingPointError(f"refusing to publish the policy of update {step}: non-finite LoRA "
+                                     f"parameters in {bad[:3]}{' ...' if len(bad) > 3 else ''}")
+        version = PolicyVersion(self.epoch, int(step))
         if self._thread is not None:
             self._thread.join()
         self._thread = threading.Thread(target=self._send, args=(version, flat), daemon=True)
         self._thread.start()
         if block:
             self._thread.join()
+        return version
 
     def _send(self, version, flat):
         self.transport.publish(version, flat)
@@ -134,10 +220,11 @@ class PolicySubscriber:
     the active (version, params) under a lock, so inference never sees a mix of two versions."""
 
     def __init__(self, transport: PolicyTransport, place: Callable[[dict], object], *, poll_s: float = 0.05,
-                 initial: tuple[int, object] | None = None):
-        self.transport, self._place, self._poll = transport, place, poll_s
+                 initial: tuple[PolicyVersion, object] | None = None, log: Callable[[str], None] = print):
+        self.transport, self._place, self._poll, self._log = transport, place, poll_s, log
         self._lock = threading.Lock()
         self._active = initial
+        self.rejected: list[tuple[PolicyVersion, str]] = []  # skipped publications and why
         self._stop = threading.Event()
         self.swap_latency_s: list[float] = []
         self._thread = threading.Thread(target=self._loop, daemon=True, name="policy-subscriber")
@@ -153,10 +240,19 @@ class PolicySubscriber:
         current = None if self._active is None else self._active[0]
         if version is None or (current is not None and version <= current):
             return False
+        if any(version == v for v, _ in self.rejected):
+            return False
         t0 = time.perf_counter()
         try:
             flat = self.transport.fetch(version)
+            bad = nonfinite_leaves(flat)
+            if bad:
+                raise CorruptPolicy(f"non-finite parameters in {bad[:3]}")
         except FileNotFoundError:  # superseded while we looked; the next poll gets the newer one
+            return False
+        except CorruptPolicy as e:  # keep acting with the current version; a later one may be good
+            self.rejected.append((version, str(e)))
+            self._log(f"actor: skipped policy version {version}: {e}")
             return False
         params = self._place(unflatten(flat))
         with self._lock:

@@ -61,8 +61,8 @@ def test_task_io_maps_are_inverse_and_bounded(run):
     big = io.to_env(a * 100)  # model outputs beyond [-1, 1] never exceed the demonstrations' range
     np.testing.assert_allclose(big, io.to_env(jnp.sign(a)), atol=1e-6)
     obs = io.obs_from(np.full((3, 19), 1e3), np.full((3, env.privileged_size), -1e6))
-    assert obs["state"].shape == (3, 19) and float(jnp.abs(obs["state"]).max()) <= 1.0
-    assert float(jnp.abs(obs["privileged"]).max()) <= 10.0 and obs["tokens"].shape == (3, cfg.max_text_tokens)
+    assert obs.state.shape == (3, 19) and float(jnp.abs(obs.state).max()) <= 1.0
+    assert float(jnp.abs(obs.privileged).max()) <= 10.0 and obs.tokens.shape == (3, cfg.max_text_tokens)
     with pytest.raises(ValueError, match="does not match"):
         TaskIO(env, get_preset("tiny", max_text_tokens=64), stats)
     with pytest.raises(ValueError, match="cannot hold"):
@@ -103,7 +103,7 @@ def test_results_json_and_training_metrics(run):
 def test_learner_trained_and_evaluation_used_its_policy(run):
     out, _ = run
     ev = json.load(open(os.path.join(out, "eval.json")))
-    assert ev["policy_version"] is not None and ev["policy_version"] > 0
+    assert ev["policy_version"] is not None and ev["policy_version"][1] > 0  # [learner epoch, update step]
     events = []
     for f in os.listdir(os.path.join(out, "tb")):
         events += read_events(os.path.join(out, "tb", f))

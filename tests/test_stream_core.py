@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 
 from acob.config import get_preset
-from stream.access import AccessStats, Prefetcher, Sampler, retrieve, window_transitions
+from acob.types import Observation
+from stream.access import AccessStats, Prefetcher, Sampler, observation_batch, retrieve, window_transitions
 from stream.buffers import EpisodeSteps, ExperienceLog, ReplayBuffer, commit_episode
 from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
-from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber, flatten, unflatten
+from stream.policy import (CorruptPolicy, FileTransport, PolicyPublisher, PolicySubscriber, PolicyVersion, flatten,
+                           unflatten)
 
 CFG = get_preset("tiny")
 
@@ -101,6 +103,34 @@ def test_commit_links_contexts_and_rebuilds_r_and_c(run):
         commit_episode(log, store, codec, contexts=ctx, steps=steps_bad, observations=obs, success=True,
                        critic_dims=range(CFG.action_dim), eps=1e-3)
     assert len(log.indices()) == 2  # the rejected episode left nothing behind
+
+
+def test_raw_observations_round_trip_for_the_no_kv_cache_mode(run):
+    tmp_path, codec, store, log = run
+    steps, obs = _episode(5, 3)
+    rng = np.random.default_rng(3)
+    raw = Observation(tokens=rng.integers(0, 9, (6, CFG.max_text_tokens)).astype(np.int32),
+                      token_mask=rng.uniform(size=(6, CFG.max_text_tokens)) < 0.5,
+                      state=obs["state"], privileged=rng.normal(size=(6, CFG.privileged_dim)).astype(np.float32))
+    commit = lambda o: commit_episode(log, store, codec, contexts=_contexts(6, 3), steps=steps, observations=obs,  # noqa
+                                      success=True, critic_dims=range(CFG.action_dim), eps=1e-3, extra_obs=o)
+    with pytest.raises(TypeError, match="Observation"):
+        commit(raw.arrays())
+    with pytest.raises(ValueError, match="extra_obs.state"):
+        commit(raw.replace(state=obs["state"][:5]))
+    commit(raw)
+    replay = ReplayBuffer()
+    for _, ep in ExperienceLog(str(tmp_path)).new_episodes():
+        replay.add(ep)
+    idx = np.array([4, 0, 2])
+    cur, nxt = replay.observations(idx)
+    assert cur.images is None and nxt.images is None
+    for name, val in raw.arrays().items():
+        np.testing.assert_array_equal(getattr(cur, name), val[idx])
+        np.testing.assert_array_equal(getattr(nxt, name), val[idx + 1])
+    batch = observation_batch(replay, idx)
+    assert isinstance(batch.obs, Observation) and batch.ctx is None
+    np.testing.assert_array_equal(batch.obs_next.privileged, raw.privileged[idx + 1])
 
 
 def test_objective_aligned_retrieval_reads_less(run):
@@ -192,7 +222,7 @@ def test_no_inference_ever_sees_a_mix_of_two_versions(tmp_path):
             version, p = sub.active()
             vals = {float(np.unique(x)[0]) for x in flatten(p).values()} | {
                 float(x.min()) for x in flatten(p).values()} | {float(x.max()) for x in flatten(p).values()}
-            if vals != {float(version)}:
+            if vals != {float(version.step)}:
                 bad.append((version, vals))
             seen.add(version)
 
@@ -203,15 +233,13 @@ def test_no_inference_ever_sees_a_mix_of_two_versions(tmp_path):
         pub.publish(v, params(v))
         time.sleep(0.002)
     pub.close()
-    deadline = time.time() + 5
-    while sub.active()[0] != 119 and time.time() < deadline:
+    while sub.active()[0].step != 119:  # the last version always arrives (the subscriber polls on)
         time.sleep(0.01)
     stop.set()
     for th in threads:
         th.join()
     sub.close()
     assert not bad
-    assert sub.active()[0] == 119  # the last version always arrives
     assert len(seen) > 5  # inference ran across many swaps
     versions = sorted(seen)
     assert versions == sorted(set(versions))
@@ -222,6 +250,67 @@ def test_bfloat16_leaves_survive_the_transport(tmp_path):
 
     t = FileTransport(str(tmp_path))
     x = np.linspace(-3, 3, 12, dtype=np.float32).astype(ml_dtypes.bfloat16).reshape(3, 4)
-    t.publish(1, flatten({"w": x, "b": np.ones(2, np.float32)}))
-    back = unflatten(t.fetch(1))
+    t.publish(PolicyVersion(0, 1), flatten({"w": x, "b": np.ones(2, np.float32)}))
+    back = unflatten(t.fetch(PolicyVersion(0, 1)))
     assert back["w"].dtype == x.dtype and np.array_equal(back["w"].astype(np.float32), x.astype(np.float32))
+
+
+def _lora(value, shape=(4, 3)):
+    return {"blocks": {"q_lora_b": np.full(shape, value, np.float32)}}
+
+
+def test_a_resumed_learner_supersedes_what_it_published_before(tmp_path):
+    transport = FileTransport(str(tmp_path), keep=2)
+    first = PolicyPublisher(transport)
+    for step in (0, 10, 20, 30):
+        first.publish(step, _lora(step), block=True)
+    sub = PolicySubscriber(transport, place=lambda p: p, poll_s=3600.0, log=lambda s: None)
+    while sub.active() is None:  # its thread polls once at start, then (here) not again: we poll by hand
+        time.sleep(0.001)
+    assert sub.active()[0] == PolicyVersion(0, 30)
+    # The learner restarts from a checkpoint at update 10 (older than its last publication, 30).
+    again = PolicyPublisher(transport)
+    assert again.epoch == 1
+    v = again.publish(10, _lora(-10), block=True)
+    assert v == PolicyVersion(1, 10) and transport.latest_version() == v
+    assert PolicyVersion(1, 10) in transport._versions()        # pruning kept the newest, not the highest step
+    assert sub.poll_once() and sub.active()[0] == v and sub.active()[1]["blocks"]["q_lora_b"][0, 0] == -10
+    again.publish(20, _lora(-20), block=True)
+    assert sub.poll_once() and sub.active()[0] == PolicyVersion(1, 20)
+    sub.close()
+
+
+def test_corrupt_or_non_finite_publications_are_skipped_and_a_later_one_arrives(tmp_path):
+    transport = FileTransport(str(tmp_path))
+    pub = PolicyPublisher(transport)
+    pub.publish(0, _lora(0.0), block=True)
+    said = []
+    sub = PolicySubscriber(transport, place=lambda p: p, poll_s=3600.0, log=said.append)
+    while sub.active() is None:
+        time.sleep(0.001)
+    assert sub.active()[0] == PolicyVersion(0, 0)
+    # The newest file is truncated garbage.
+    pub.publish(1, _lora(1.0), block=True)
+    with open(transport._path(PolicyVersion(0, 1)), "wb") as f:
+        f.write(b"PK\x03\x04 not a zip")
+    assert sub.poll_once() is False and sub.active()[0] == PolicyVersion(0, 0)
+    assert "skipped policy version 0:1" in said[-1] and "unreadable" in said[-1]
+    # A well-formed file whose arrays were changed after its checksum was taken.
+    flat = flatten(_lora(2.0))
+    pub.publish(2, _lora(2.0), block=True)
+    np.savez(transport._path(PolicyVersion(0, 2)), **flatten(_lora(2.5)), __blake2b__=__import__(
+        "stream.policy", fromlist=["checksum"]).checksum(flat))
+    with pytest.raises(CorruptPolicy, match="checksum mismatch"):
+        transport.fetch(PolicyVersion(0, 2))
+    assert sub.poll_once() is False and sub.active()[0] == PolicyVersion(0, 0)
+    # Non-finite parameters: the publisher refuses them; written past it, the subscriber does.
+    with pytest.raises(FloatingPointError, match="update 3"):
+        pub.publish(3, _lora(np.nan), block=True)
+    assert transport.latest_version() == PolicyVersion(0, 2)    # nothing was published
+    transport.publish(PolicyVersion(0, 3), flatten(_lora(np.inf)))
+    assert sub.poll_once() is False and "non-finite" in said[-1]
+    assert [str(v) for v, _ in sub.rejected] == ["0:1", "0:2", "0:3"]
+    assert sub.poll_once() is False and len(said) == 3          # each bad version is reported once
+    pub.publish(4, _lora(4.0), block=True)                      # a later good publication is taken
+    assert sub.poll_once() and sub.active()[0] == PolicyVersion(0, 4)
+    sub.close()

@@ -22,9 +22,8 @@ import numpy as np
 
 from acob import policy
 from acob.state import Graphs
-from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode
+from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.codec import ContextCodec
-from stream.context_store import ContextStore
 from stream.policy import PolicySubscriber
 
 __all__ = ["ActorConfig", "ActorCore", "ActorEnv", "Operator", "run_actor"]
@@ -87,8 +86,8 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
     start (lockstep pacing waits there for the learner)."""
     env, obs_fn, operator = actor_env.env, actor_env.obs_fn, actor_env.operator
     to_env, to_model = actor_env.to_env, actor_env.to_model
-    store = ContextStore.open(f"{run_dir}/contexts")
     exp_log = ExperienceLog(run_dir)
+    store = open_writer(f"{run_dir}/contexts", exp_log, say=log)
     stop = stop or threading.Event()
     # Envs that cache their compiled functions (envs.core.Env) share them with every other user.
     step_fn = getattr(env, "jit_step", None) or jax.jit(env.step)
@@ -97,22 +96,52 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
     np_rng = np.random.default_rng(ac.seed)
     summaries = []
     e = exp_log.next_index()  # a restarted actor continues the episode numbering
-    while not stop.is_set() and (episodes is None or len(summaries) < episodes):
-        if before_episode is not None:
-            before_episode()
-            if stop.is_set():
-                break
-        t0 = time.perf_counter()
-        state = reset_fn(jax.random.fold_in(key, e))
-        if hasattr(operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh
-            operator.reset()
-        ks, vs, masks, feats, states, steps = [], [], [], [], [], {k: [] for k in (
-            "a_exec", "a_prop", "intervened", "rewards", "done", "n_exec")}
-        raw, versions, intervention_steps, low_level = [], set(), 0, 0
-        for t in range(ac.max_decisions):
-            obs = obs_fn(state)
-            ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, e * 100_003 + t))
-            versions.add(version)
+    try:
+        while not stop.is_set() and (episodes is None or len(summaries) < episodes):
+            if before_episode is not None:
+                before_episode()
+                if stop.is_set():
+                    break
+            t0 = time.perf_counter()
+            state = reset_fn(jax.random.fold_in(key, e))
+            if hasattr(operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh
+                operator.reset()
+            ks, vs, masks, feats, states, steps = [], [], [], [], [], {k: [] for k in (
+                "a_exec", "a_prop", "intervened", "rewards", "done", "n_exec")}
+            raw, versions, intervention_steps, low_level = [], set(), 0, 0
+            for t in range(ac.max_decisions):
+                obs = obs_fn(state)
+                ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, e * 100_003 + t))
+                versions.add(version)
+                ks.append(np.asarray(ctx.k))
+                vs.append(np.asarray(ctx.v))
+                masks.append(np.asarray(ctx.mask))
+                feats.append(np.asarray(feat)[0])
+                states.append(np.asarray(obs.state)[0])
+                if ac.keep_observations:
+                    raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
+                prop_env = np.asarray(to_env(np.asarray(a_prop)[0]))
+                intervened, cmd = operator(state, prop_env, np_rng)
+                cmd = np.asarray(cmd, np.float32)
+                rewards = np.zeros(ac.executed_steps, np.float32)
+                for h in range(ac.executed_steps):
+                    state = step_fn(state, jnp.asarray(cmd[h]))
+                    rewards[h] = float(state.reward)
+                    if bool(state.done):
+                        break
+                low_level += h + 1
+                steps["n_exec"].append(float(h + 1))
+                intervention_steps += (h + 1) if intervened else 0
+                steps["a_exec"].append(np.asarray(to_model(cmd), np.float32))
+                steps["a_prop"].append(np.asarray(a_prop)[0])
+                steps["intervened"].append(float(intervened))
+                steps["rewards"].append(rewards)
+                done = bool(state.done)
+                steps["done"].append(float(done))
+                if done:
+                    break
+            obs = obs_fn(state)  # the final successor context z_{T}
+            ctx, feat = core.encode(obs)
             ks.append(np.asarray(ctx.k))
             vs.append(np.asarray(ctx.v))
             masks.append(np.asarray(ctx.mask))
@@ -120,52 +149,24 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             states.append(np.asarray(obs.state)[0])
             if ac.keep_observations:
                 raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
-            prop_env = np.asarray(to_env(np.asarray(a_prop)[0]))
-            intervened, cmd = operator(state, prop_env, np_rng)
-            cmd = np.asarray(cmd, np.float32)
-            rewards = np.zeros(ac.executed_steps, np.float32)
-            for h in range(ac.executed_steps):
-                state = step_fn(state, jnp.asarray(cmd[h]))
-                rewards[h] = float(state.reward)
-                if bool(state.done):
-                    break
-            low_level += h + 1
-            steps["n_exec"].append(float(h + 1))
-            intervention_steps += (h + 1) if intervened else 0
-            steps["a_exec"].append(np.asarray(to_model(cmd), np.float32))
-            steps["a_prop"].append(np.asarray(a_prop)[0])
-            steps["intervened"].append(float(intervened))
-            steps["rewards"].append(rewards)
-            done = bool(state.done)
-            steps["done"].append(float(done))
-            if done:
-                break
-        obs = obs_fn(state)  # the final successor context z_{T}
-        ctx, feat = core.encode(obs)
-        ks.append(np.asarray(ctx.k))
-        vs.append(np.asarray(ctx.v))
-        masks.append(np.asarray(ctx.mask))
-        feats.append(np.asarray(feat)[0])
-        states.append(np.asarray(obs.state)[0])
-        if ac.keep_observations:
-            raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
-        success = bool(state.success)
-        extra = jax.tree.map(lambda *x: np.stack(x), *raw) if raw else None  # one Observation [T+1, ...]
-        index = commit_episode(
-            exp_log, store, codec,
-            contexts=(np.concatenate(ks, axis=1), np.concatenate(vs, axis=1), np.concatenate(masks, axis=0)),
-            steps=EpisodeSteps(**{k: np.stack(v) for k, v in steps.items()}),
-            observations={"feat": np.stack(feats), "state": np.stack(states)}, success=success,
-            critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra)
-        summary = {"episode": index, "success": success, "decisions": len(steps["a_exec"]),
-                   "low_level_steps": low_level, "intervention_steps": intervention_steps,
-                   "intervened": any(steps["intervened"]), "policy_versions": sorted(versions),
-                   "seconds": time.perf_counter() - t0}
-        summaries.append(summary)
-        if on_episode is not None:
-            on_episode(summary)
-        log(f"actor: episode {index} success={success} decisions={summary['decisions']} "
-            f"interventions={intervention_steps} policy v{max(versions)}")
-        e = index + 1
-    store.close()
+            success = bool(state.success)
+            extra = jax.tree.map(lambda *x: np.stack(x), *raw) if raw else None  # one Observation [T+1, ...]
+            index = commit_episode(
+                exp_log, store, codec,
+                contexts=(np.concatenate(ks, axis=1), np.concatenate(vs, axis=1), np.concatenate(masks, axis=0)),
+                steps=EpisodeSteps(**{k: np.stack(v) for k, v in steps.items()}),
+                observations={"feat": np.stack(feats), "state": np.stack(states)}, success=success,
+                critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra)
+            summary = {"episode": index, "success": success, "decisions": len(steps["a_exec"]),
+                       "low_level_steps": low_level, "intervention_steps": intervention_steps,
+                       "intervened": any(steps["intervened"]), "policy_versions": sorted(versions),
+                       "seconds": time.perf_counter() - t0}
+            summaries.append(summary)
+            if on_episode is not None:
+                on_episode(summary)
+            log(f"actor: episode {index} success={success} decisions={summary['decisions']} "
+                f"interventions={intervention_steps} policy v{max(versions)}")
+            e = index + 1
+    finally:
+        store.close()  # releases the writer lock, also when an episode raised
     return summaries

@@ -29,8 +29,7 @@ from acob.lora import from_pure, to_pure
 from acob.state import init_acob, init_il
 from acob.tokenizer import ByteTokenizer
 from acob.types import Observation
-from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode
-from stream.context_store import ContextStore
+from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.launch import init_run, load_run
 from stream.learner_loop import StreamConfig, run_learner, run_paths
 from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber
@@ -43,33 +42,35 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
     r = load_run(run_dir)
     spec, cfg, graphs, il, codec = r.spec, r.cfg, r.graphs, r.il, r.codec
     encode, _, _ = policy.jit_policy(graphs)
-    store = ContextStore.open(run_paths(run_dir)["contexts"])
     log = ExperienceLog(run_dir)
+    store = open_writer(run_paths(run_dir)["contexts"], log)
     rng = np.random.default_rng(seed)
     ids, mask = ByteTokenizer(cfg.max_text_tokens).encode("insert")
     n = steps + 1
     total = 0
-    for _ in range(episodes):
-        obs = Observation(tokens=np.repeat(ids[None], n, 0), token_mask=np.repeat(mask[None], n, 0),
-                          state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32))
-        if spec["use_images"]:
-            obs = obs.replace(images=rng.uniform(-1, 1, (n, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)).astype(
-                np.float32), image_mask=np.ones((n, cfg.num_cameras), bool))
-        else:
-            obs = obs.replace(privileged=rng.normal(size=(n, cfg.privileged_dim)).astype(np.float32))
-        ctx, feat = encode(il.params["prefix"], jax.tree.map(jnp.asarray, obs))
-        a_prop = rng.uniform(-1, 1, (steps, cfg.horizon, cfg.action_dim)).astype(np.float32)
-        corrected = rng.uniform(size=steps) < correction_rate
-        a_exec = a_prop + corrected[:, None, None] * rng.normal(0, 0.3, a_prop.shape).astype(np.float32)
-        commit_episode(
-            log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
-            steps=EpisodeSteps(a_exec=a_exec, a_prop=a_prop, intervened=corrected.astype(np.float32),
-                               rewards=np.zeros((steps, 3), np.float32),
-                               done=(np.arange(steps) == steps - 1).astype(np.float32)),
-            observations={"feat": np.asarray(feat), "state": obs.state}, success=bool(rng.uniform() < 0.5),
-            critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(), eps=acob.correction_eps, extra_obs=obs)
-        total += steps
-    store.close()
+    try:
+        for _ in range(episodes):
+            obs = Observation(tokens=np.repeat(ids[None], n, 0), token_mask=np.repeat(mask[None], n, 0),
+                              state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32))
+            if spec["use_images"]:
+                obs = obs.replace(images=rng.uniform(-1, 1, (n, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)).astype(
+                    np.float32), image_mask=np.ones((n, cfg.num_cameras), bool))
+            else:
+                obs = obs.replace(privileged=rng.normal(size=(n, cfg.privileged_dim)).astype(np.float32))
+            ctx, feat = encode(il.params["prefix"], jax.tree.map(jnp.asarray, obs))
+            a_prop = rng.uniform(-1, 1, (steps, cfg.horizon, cfg.action_dim)).astype(np.float32)
+            corrected = rng.uniform(size=steps) < correction_rate
+            a_exec = a_prop + corrected[:, None, None] * rng.normal(0, 0.3, a_prop.shape).astype(np.float32)
+            commit_episode(
+                log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
+                steps=EpisodeSteps(a_exec=a_exec, a_prop=a_prop, intervened=corrected.astype(np.float32),
+                                   rewards=np.zeros((steps, 3), np.float32),
+                                   done=(np.arange(steps) == steps - 1).astype(np.float32)),
+                observations={"feat": np.asarray(feat), "state": obs.state}, success=bool(rng.uniform() < 0.5),
+                critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(), eps=acob.correction_eps, extra_obs=obs)
+            total += steps
+    finally:
+        store.close()
     return total
 
 

@@ -25,7 +25,7 @@ from acob.types import Observation
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
-__all__ = ["EpisodeSteps", "commit_episode", "ExperienceLog", "ReplayBuffer"]
+__all__ = ["EpisodeSteps", "commit_episode", "ExperienceLog", "open_writer", "ReplayBuffer"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +80,23 @@ class ExperienceLog:
         self._next = index + 1
         return index
 
+    def max_context_id(self) -> int:
+        """The highest context id any committed episode refers to (-1: none)."""
+        top = -1
+        for i in self.indices():
+            with np.load(os.path.join(self.dir, f"ep_{i:08d}.npz"), allow_pickle=False) as z:
+                top = max(top, int(z["next_ctx_id"].max()), int(z["ctx_id"].max()))
+        return top
+
+    def remove_temporary(self) -> int:
+        """Deletes the ``.tmp_*`` files killed writers left (writer only: a live one may be writing)."""
+        n = 0
+        for f in os.listdir(self.dir):
+            if f.startswith(".tmp_"):
+                os.remove(os.path.join(self.dir, f))
+                n += 1
+        return n
+
     def read(self, index: int) -> dict[str, np.ndarray]:
         with np.load(os.path.join(self.dir, f"ep_{index:08d}.npz"), allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
@@ -90,6 +107,22 @@ class ExperienceLog:
             if i not in self._seen:
                 self._seen.add(i)
                 yield i, self.read(i)
+
+
+def open_writer(store_path: str, log: ExperienceLog, say=lambda s: None) -> ContextStore:
+    """The run's one context-store writer (an exclusive lock), after a crash made clean: the
+    contexts a killed commit stored for an episode that was never written are reclaimed (ids
+    past the last one any committed episode refers to), and its temporary files deleted."""
+    store = ContextStore.open(store_path)
+    try:
+        orphans = store.reclaim(log.max_context_id() + 1)
+        tmp = log.remove_temporary()
+    except BaseException:
+        store.close()
+        raise
+    if orphans or tmp:
+        say(f"stream: reclaimed {orphans} orphan contexts and {tmp} temporary files of an interrupted commit")
+    return store
 
 
 def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec, *, contexts, steps: EpisodeSteps,

@@ -15,10 +15,23 @@ log also carries each record's content hash, which rebuilds the dedup index.
 
 One writer (the actor) and any number of readers (the learner) may share a
 store; readers see new ids after ``refresh()`` (``get`` refreshes on a miss).
+The writer holds an exclusive lock (``writer.lock``, released by the kernel if
+it dies), so a second writer gets a clear error instead of reusing ids.
+
+The store checks itself: ``get`` verifies every record against the hash in the
+log (a deleted or altered chunk raises, naming the id, rather than returning
+zeros); a complete index entry that fails its CRC, or names an id out of
+sequence, is an error rather than a silent truncation (only a short torn tail,
+what a killed append leaves, is cut). The default records location is stored
+relative to the store directory, so a copied or moved run reads and writes its
+own records. ``reclaim(keep_below)`` drops the tail ids no episode refers to
+(the orphans a killed commit leaves), before the writer puts anything new.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
 import os
@@ -36,6 +49,8 @@ __all__ = ["ContextStore", "ContextStoreError", "UnknownIdError"]
 _ENTRY = struct.Struct("<Q16sI")  # id, blake2b-128 of the record bytes, crc32 of the two
 _LOG = "index.log"
 _META = "store.json"
+_LOCK = "writer.lock"
+_RECORDS = "records"  # the default records directory, relative to the store's
 
 
 class ContextStoreError(RuntimeError):
@@ -57,8 +72,9 @@ def _np_dtype(dtype) -> np.dtype:
 class ContextStore:
     """Fixed-shape records ``[N, *record_shape]`` addressed by integer ids."""
 
-    def __init__(self, path: str, meta: dict, array: ts.TensorStore, writable: bool):
+    def __init__(self, path: str, meta: dict, array: ts.TensorStore, writable: bool, lock_fd: int | None = None):
         self.path = path
+        self._lock_fd = lock_fd
         self.record_shape = tuple(meta["record_shape"])
         self.dtype = _np_dtype(meta["dtype"])
         self.capacity = int(meta["capacity"])
@@ -67,9 +83,11 @@ class ContextStore:
         self._writable = writable
         self._lock = threading.Lock()
         self._hash_to_id: dict[bytes, int] = {}
+        self._digest = np.zeros((self.capacity, 16), np.uint8)  # each valid id's blake2b-128
         self._valid = np.zeros((self.capacity,), bool)
         self._count = 0  # next id to allocate
         self._log_offset = 0
+        self._log_file: tuple[int, int] | None = None  # (device, inode) of the log last read
         self.bytes_read = 0
         self._log_path = os.path.join(path, _LOG)
         self._log = open(self._log_path, "ab") if writable else None
@@ -99,14 +117,17 @@ class ContextStore:
                 return cls.open(path)
             raise FileExistsError(f"a context store already exists at {path}")
         os.makedirs(path, exist_ok=True)
-        kv = kvstore or {"driver": "file", "path": os.path.join(os.path.abspath(path), "records")}
+        kv = kvstore or {"driver": "file", "path": os.path.join(os.path.abspath(path), _RECORDS)}
         spec = {"driver": "zarr3", "kvstore": kv, "metadata": {
             "shape": [capacity, *record_shape], "data_type": dtype_name,
             "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [1, *record_shape]}},
             "codecs": [{"name": "bytes", "configuration": {"endian": "little"}}]}}
         ts.open(spec, create=True, delete_existing=True).result()
-        meta = {"record_shape": list(record_shape), "dtype": dtype_name, "capacity": capacity, "kvstore": kv,
-                "format": 1}
+        meta = {"record_shape": list(record_shape), "dtype": dtype_name, "capacity": capacity, "format": 1}
+        if kvstore is None:
+            meta["records"] = _RECORDS  # relative: the store directory may be copied or moved
+        else:
+            meta["kvstore"] = kv
         open(os.path.join(path, _LOG), "ab").close()
         atomic_write(os.path.join(path, _META), json.dumps(meta))  # last: marks the store complete
         return cls.open(path)
@@ -116,15 +137,47 @@ class ContextStore:
         meta_path = os.path.join(path, _META)
         if not os.path.exists(meta_path):
             raise FileNotFoundError(f"no context store at {path} (missing {_META})")
-        with open(meta_path) as f:
-            meta = json.load(f)
-        array = ts.open({"driver": "zarr3", "kvstore": meta["kvstore"]}, open=True).result()
-        return cls(path, meta, array, writable)
+        try:
+            with open(meta_path) as f:
+                meta = json.load(f)
+            kv = (meta["kvstore"] if "records" not in meta else
+                  {"driver": "file", "path": os.path.join(os.path.abspath(path), meta["records"])})
+            for key in ("record_shape", "dtype", "capacity"):
+                meta[key]
+        except (ValueError, KeyError, TypeError) as e:
+            raise ContextStoreError(f"{meta_path}: not a valid store description ({type(e).__name__}: {e})") from None
+        lock_fd = cls._lock_writer(path) if writable else None
+        try:
+            array = ts.open({"driver": "zarr3", "kvstore": kv}, open=True).result()
+            return cls(path, meta, array, writable, lock_fd)
+        except BaseException:
+            if lock_fd is not None:
+                os.close(lock_fd)
+            raise
+
+    @staticmethod
+    def _lock_writer(path: str) -> int:
+        fd = os.open(os.path.join(path, _LOCK), os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            if e.errno in (errno.EAGAIN, errno.EACCES):
+                raise ContextStoreError(f"context store at {path} already has a writer (pid {holder}); open it "
+                                        f"with writable=False to read, or stop the other writer") from None
+            raise
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        return fd
 
     def close(self) -> None:
         if self._log is not None:
             self._log.close()
             self._log = None
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # releases the writer lock
+            self._lock_fd = None
 
     def __enter__(self):
         return self
@@ -136,20 +189,57 @@ class ContextStore:
         return self._count
 
     # ---- index ------------------------------------------------------------------
+    def _reset_index(self) -> None:
+        self._hash_to_id.clear()
+        self._valid[:] = False
+        self._count = self._log_offset = 0
+
     def refresh(self) -> None:
-        """Reads index entries appended since the last refresh (by this or another process)."""
+        """Reads index entries appended since the last refresh (by this or another process).
+
+        A short tail (a killed writer's torn append) is left for the writer to cut; a complete
+        entry that fails its CRC, or names an id other than the next one, raises."""
         with open(self._log_path, "rb") as f:
+            st = os.fstat(f.fileno())
+            if (st.st_dev, st.st_ino) != self._log_file or st.st_size < self._log_offset:
+                self._reset_index()  # a new log (the writer reclaimed orphans): read it from the start
+                self._log_file = (st.st_dev, st.st_ino)
             f.seek(self._log_offset)
             data = f.read()
         n = len(data) // _ENTRY.size
         for i in range(n):
             rid, digest, crc = _ENTRY.unpack_from(data, i * _ENTRY.size)
-            if zlib.crc32(data[i * _ENTRY.size: i * _ENTRY.size + 24]) != crc or rid >= self.capacity:
-                break  # torn or foreign tail: everything before it is valid
+            at = self._log_offset
+            if zlib.crc32(data[i * _ENTRY.size: i * _ENTRY.size + 24]) != crc:
+                raise ContextStoreError(f"{self._log_path}: index entry {at // _ENTRY.size} (byte {at}) is corrupt "
+                                        f"(CRC mismatch); the store cannot be trusted past it")
+            if rid != self._count or rid >= self.capacity:
+                raise ContextStoreError(f"{self._log_path}: index entry {at // _ENTRY.size} names id {rid}, "
+                                        f"expected {self._count} (capacity {self.capacity})")
             self._valid[rid] = True
+            self._digest[rid] = np.frombuffer(digest, np.uint8)
             self._hash_to_id.setdefault(digest, rid)
-            self._count = max(self._count, rid + 1)
+            self._count = rid + 1
             self._log_offset += _ENTRY.size
+
+    def reclaim(self, keep_below: int) -> int:
+        """Writer only, before any put: forgets ids >= ``keep_below`` (orphans of a killed commit:
+        records no committed episode refers to), so their capacity is used again. Returns how many."""
+        if not self._writable or self._log is None:
+            raise ContextStoreError("reclaim needs the store's writer")
+        keep_below = max(0, int(keep_below))
+        with self._lock:
+            dropped = self._count - keep_below
+            if dropped <= 0:
+                return 0
+            self._log.close()
+            with open(self._log_path, "rb") as f:
+                kept = f.read(keep_below * _ENTRY.size)
+            atomic_write(self._log_path, kept)
+            self._log = open(self._log_path, "ab")
+            self._reset_index()
+            self.refresh()
+            return dropped
 
     # ---- put / get --------------------------------------------------------------
     def put(self, records) -> np.ndarray:
@@ -191,6 +281,7 @@ class ContextStore:
                 self._log_offset += len(buf)
                 for r, d in zip(new_ids, new_digests):
                     self._valid[r] = True
+                    self._digest[r] = np.frombuffer(d, np.uint8)
                     self._hash_to_id[d] = r
                 self._count += len(new_ids)
             return ids
@@ -209,4 +300,13 @@ class ContextStore:
         uniq, inverse = np.unique(ids, return_inverse=True)
         data = self._array[uniq.tolist()].read().result()
         self.bytes_read += int(data.nbytes)
+        self._verify(uniq, data)
         return data[inverse]
+
+    def _verify(self, ids: np.ndarray, data: np.ndarray) -> None:
+        """Each record's bytes against the hash its index entry holds."""
+        for rid, rec in zip(ids.tolist(), data):
+            digest = hashlib.blake2b(np.ascontiguousarray(rec).tobytes(), digest_size=16).digest()
+            if digest != self._digest[rid].tobytes():
+                raise ContextStoreError(f"context id {rid} in {self.path} is corrupt: its record does not match "
+                                        f"the hash in {_LOG} (a deleted or altered chunk)")

@@ -32,8 +32,7 @@ from acob.normalize import NormStats, load_stats
 from acob.tokenizer import ByteTokenizer
 from acob.types import Observation
 from stream.actor_loop import ActorEnv
-from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode
-from stream.context_store import ContextStore
+from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.demos import load_demos
 from stream.learner_loop import run_paths
 
@@ -263,27 +262,29 @@ def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, co
         return
     exp_log = ExperienceLog(stream_dir)
     demos = load_demos(demos_dir)
-    store = ContextStore.open(run_paths(stream_dir)["contexts"])
+    store = open_writer(run_paths(stream_dir)["contexts"], exp_log)
     encode, _, _ = policy.jit_policy(graphs)
-    for e in demos[len(exp_log.indices()):]:
-        n = len(e["actions"])
-        t_obs = np.arange(0, n, executed_steps)
-        obs_idx = np.append(t_obs, n)
-        images = io.episode_images(e, obs_idx) if io.use_images else None
-        obs = io.obs_from(e["state"][obs_idx], e["privileged"][obs_idx], images)
-        ctx, feat = encode(il.params["prefix"], obs)
-        chunks = np.asarray(io.to_model(e["actions"][np.minimum(t_obs[:, None] + np.arange(cfg.horizon), n - 1)]))
-        n_exec = np.minimum(executed_steps, n - t_obs).astype(np.float32)
-        rewards = np.zeros((len(t_obs), executed_steps), np.float32)
-        rewards[-1, int(n_exec[-1]) - 1] = float(e["success"])
-        done = np.zeros(len(t_obs), np.float32)
-        done[-1] = 1.0
-        steps = EpisodeSteps(a_exec=chunks, a_prop=np.zeros_like(chunks) if as_corrections else chunks,
-                             intervened=np.full(len(t_obs), float(as_corrections), np.float32),
-                             rewards=rewards, done=done, n_exec=n_exec)
-        commit_episode(exp_log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
-                       steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs.state)},
-                       success=bool(e["success"]), critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(),
-                       eps=acob.correction_eps)
-    store.close()
+    try:
+        for e in demos[len(exp_log.indices()):]:
+            n = len(e["actions"])
+            t_obs = np.arange(0, n, executed_steps)
+            obs_idx = np.append(t_obs, n)
+            images = io.episode_images(e, obs_idx) if io.use_images else None
+            obs = io.obs_from(e["state"][obs_idx], e["privileged"][obs_idx], images)
+            ctx, feat = encode(il.params["prefix"], obs)
+            chunks = np.asarray(io.to_model(e["actions"][np.minimum(t_obs[:, None] + np.arange(cfg.horizon), n - 1)]))
+            n_exec = np.minimum(executed_steps, n - t_obs).astype(np.float32)
+            rewards = np.zeros((len(t_obs), executed_steps), np.float32)
+            rewards[-1, int(n_exec[-1]) - 1] = float(e["success"])
+            done = np.zeros(len(t_obs), np.float32)
+            done[-1] = 1.0
+            steps = EpisodeSteps(a_exec=chunks, a_prop=np.zeros_like(chunks) if as_corrections else chunks,
+                                 intervened=np.full(len(t_obs), float(as_corrections), np.float32),
+                                 rewards=rewards, done=done, n_exec=n_exec)
+            commit_episode(exp_log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
+                           steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs.state)},
+                           success=bool(e["success"]), critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(),
+                           eps=acob.correction_eps)
+    finally:
+        store.close()
     atomic_write(os.path.join(stream_dir, "preloaded.json"), json.dumps({"episodes": len(demos)}))

@@ -102,3 +102,86 @@ def test_put_survives_kill_9(tmp_path, seed):
     # The store keeps working after the crash: the next id follows the valid ones.
     nxt = store.put(np.full((1, 64, 32), -5.0, np.float32))
     assert int(nxt[0]) == len(store) - 1 >= max(confirmed) + 1
+
+
+def _filled(tmp_path, n=5, name="k"):
+    store = ContextStore.create(str(tmp_path / name), (8,), np.float32, capacity=32)
+    recs = np.arange(n * 8, dtype=np.float32).reshape(n, 8)
+    return store, recs, store.put(recs)
+
+
+def test_a_copied_or_moved_store_uses_its_own_records(tmp_path):
+    import json
+    import shutil
+
+    store, recs, ids = _filled(tmp_path)
+    store.close()
+    assert "records" in json.load(open(tmp_path / "k" / "store.json"))  # relative, not an absolute path
+    shutil.copytree(tmp_path / "k", tmp_path / "copy")
+    copy = ContextStore.open(str(tmp_path / "copy"))
+    assert copy.put(np.full((1, 8), -1.0, np.float32)).tolist() == [5]
+    copy.close()
+    original = ContextStore.open(str(tmp_path / "k"), writable=False)
+    assert len(original) == 5                                  # the copy wrote into its own records
+    np.testing.assert_array_equal(original.get(ids), recs)
+    original.close()
+    shutil.move(str(tmp_path / "k"), str(tmp_path / "moved"))
+    moved = ContextStore.open(str(tmp_path / "moved"))
+    np.testing.assert_array_equal(moved.get(ids), recs)
+
+
+def test_one_writer_at_a_time(tmp_path):
+    from stream.context_store import ContextStoreError
+
+    store, recs, ids = _filled(tmp_path)
+    with pytest.raises(ContextStoreError, match=f"already has a writer \\(pid {os.getpid()}\\)"):
+        ContextStore.open(str(tmp_path / "k"))
+    reader = ContextStore.open(str(tmp_path / "k"), writable=False)  # readers need no lock
+    np.testing.assert_array_equal(reader.get(ids), recs)
+    store.close()
+    ContextStore.open(str(tmp_path / "k")).close()               # the lock goes with its writer
+
+
+def test_a_corrupt_index_entry_is_an_error_not_a_truncation(tmp_path):
+    from stream.context_store import ContextStoreError
+
+    store, _, _ = _filled(tmp_path, n=10)
+    store.close()
+    log = tmp_path / "k" / "index.log"
+    data = bytearray(log.read_bytes())
+    data[5 * 28 + 3] ^= 0x40                                       # one flipped bit in entry 5
+    log.write_bytes(bytes(data))
+    for writable in (True, False):
+        with pytest.raises(ContextStoreError, match="index entry 5 .* is corrupt"):
+            ContextStore.open(str(tmp_path / "k"), writable=writable)
+    assert log.stat().st_size == 10 * 28                           # nothing was cut
+
+
+def test_get_verifies_each_record_against_its_hash(tmp_path):
+    import glob
+
+    from stream.context_store import ContextStoreError
+
+    store, recs, ids = _filled(tmp_path)
+    chunks = sorted(glob.glob(str(tmp_path / "k" / "records" / "c" / "**" / "*"), recursive=True))
+    chunk_of_3 = [c for c in chunks if os.path.isfile(c) and c.endswith(os.sep + "3" + os.sep + "0")]
+    assert len(chunk_of_3) == 1, chunks
+    os.remove(chunk_of_3[0])                                       # a deleted record chunk
+    with pytest.raises(ContextStoreError, match="context id 3 .* is corrupt"):
+        store.get([1, 3])
+    np.testing.assert_array_equal(store.get([0, 1, 4]), recs[[0, 1, 4]])  # the others still read
+
+
+def test_reclaim_drops_unreferenced_tail_ids_and_readers_follow(tmp_path):
+    store, recs, ids = _filled(tmp_path)
+    reader = ContextStore.open(str(tmp_path / "k"), writable=False)
+    np.testing.assert_array_equal(reader.get([4]), recs[[4]])
+    assert store.reclaim(3) == 2 and len(store) == 3
+    new = np.full((2, 8), 7.0, np.float32) + np.arange(2, dtype=np.float32)[:, None]
+    assert store.put(new).tolist() == [3, 4]                         # the reclaimed capacity is used again
+    assert store.put(recs[4:5]).tolist() == [5]                      # forgotten content is new content
+    reader.refresh()                                                 # a new log file: read from the start
+    np.testing.assert_array_equal(reader.get([3, 4, 0]), np.concatenate([new, recs[:1]]))
+    assert store.reclaim(10) == 0
+    with pytest.raises(Exception, match="writer"):
+        reader.reclaim(0)

@@ -1,6 +1,7 @@
 """stream/: compaction, episode commit and recovery, sampling, retrieval, prefetch, policy sync."""
 
 import dataclasses
+import os
 import threading
 import time
 
@@ -11,7 +12,7 @@ import pytest
 from acob.config import get_preset
 from acob.types import Observation
 from stream.access import AccessStats, Prefetcher, Sampler, observation_batch, retrieve, window_transitions
-from stream.buffers import EpisodeSteps, ExperienceLog, ReplayBuffer, commit_episode
+from stream.buffers import EpisodeSteps, ExperienceLog, ReplayBuffer, commit_episode, open_writer
 from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
 from stream.policy import (CorruptPolicy, FileTransport, PolicyPublisher, PolicySubscriber, PolicyVersion, flatten,
@@ -314,3 +315,30 @@ def test_corrupt_or_non_finite_publications_are_skipped_and_a_later_one_arrives(
     pub.publish(4, _lora(4.0), block=True)                      # a later good publication is taken
     assert sub.poll_once() and sub.active()[0] == PolicyVersion(0, 4)
     sub.close()
+
+
+def test_open_writer_reclaims_what_a_killed_commit_left(run):
+    tmp_path, codec, store, log = run
+    _commit(run, 4, 1)
+    _commit(run, 3, 2)
+    top = log.max_context_id()
+    assert top == len(store) - 1
+    # A commit killed after its contexts were stored and before its episode file was renamed:
+    records, _ = codec.encode(*_contexts(5, 9))
+    store.put(records)
+    open(os.path.join(log.dir, ".tmp_00000002_999.npz"), "wb").close()
+    assert len(store) == top + 1 + 5
+    store.close()
+    said = []
+    store = open_writer(str(tmp_path / "contexts"), log, say=said.append)
+    assert len(store) == top + 1 and not any(f.startswith(".tmp_") for f in os.listdir(log.dir))
+    assert said == ["stream: reclaimed 5 orphan contexts and 1 temporary files of an interrupted commit"]
+    idx, _, _, ctx = _commit((tmp_path, codec, store, log), 2, 3)
+    ep = log.read(idx)
+    assert ep["ctx_id"].min() == top + 1                           # the orphans' ids, now referenced
+    replay = ReplayBuffer()
+    for _, e in ExperienceLog(str(tmp_path)).new_episodes():
+        replay.add(e)
+    got = retrieve(replay, np.arange(replay.size), store, codec, need_current=True)  # every context verifies
+    assert got.ctx.k.shape[1] == replay.size
+    store.close()

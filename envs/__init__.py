@@ -25,6 +25,7 @@ from jax.tree_util import Partial
 
 from .core import Env, EnvConfig, State, batch_map, tree_where  # noqa: F401
 from .core import jit as core_jit
+from robots.mjx_arm import FAULTS
 
 _MODULES = {
     "rubber_stopper_insertion": "rubber_stopper_insertion",
@@ -190,5 +191,11 @@ def rollout(env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, m
     return jax.tree.map(lambda *x: jnp.stack(x), *outs)
 
 
+def stop_reason(state: State) -> str | None:
+    """Why the safety layer stopped the robot in this (unbatched) State, or None
+    (robots.mjx_arm.guarded_target: a non-finite command or the force/torque stop)."""
+    return FAULTS.get(int(state.info["fault"]))
+
+
 __all__ = ["TASKS", "Env", "EnvConfig", "State",
-           "call_policy", "episode", "make", "rollout", "run_episode", "scripted_expert"]
+           "call_policy", "episode", "make", "rollout", "run_episode", "scripted_expert", "stop_reason"]

@@ -15,9 +15,14 @@ FR3 the impedance law of Eq. 20.
 Targets (Eq. 22, step mode, base frame): each delta is applied to the TCP
 pose measured at the start of the control period ("relative to the
 preceding-step TCP pose", Section III-D), after clipping to the safety
-limits of robots.interface.SafetyLimits (1 cm, 0.05 rad per step). A blocked
-arm therefore presses with about K_p |delta| and never winds up; in free
-space it covers about 80% of each delta within the period (tau = K_v/K_p).
+limits of robots.interface.SafetyLimits (1 cm, 0.05 rad per step) and the
+target to its workspace box. A blocked arm therefore presses with about
+K_p |delta| and never winds up; in free space it covers about 80% of each
+delta within the period (tau = K_v/K_p). Every command passes that safety
+layer (robots.mjx_arm.guarded_target) before anything moves: a non-finite
+command is refused and a wrist wrench over the force/torque limit is a
+protective stop; either holds the arms and ends the episode, and
+``info["fault"]`` (``metrics["fault"]``, ``envs.stop_reason``) says why.
 
 Where the parts live: the arms' ids, readings (TCP state, wrist wrench,
 gripper), controllers and IK in robots/mjx_arm.py; camera images in
@@ -410,7 +415,8 @@ class Env:
         noise = jax.random.uniform(k_arm, (len(self.slots), 3), minval=-self.arm_reset_m, maxval=self.arm_reset_m)
         targets = [(jnp.asarray(p + off0[i]) + noise[i], jnp.asarray(R)) for i, (p, R) in enumerate(self._home_tcp)]
         qpos = mjx_arm.ik(self.mx, self._data0, qpos, self.slots, targets)
-        info = {"steps": jnp.zeros((), jnp.int32), "episode_seed": jax.random.bits(k_ep, (), jnp.uint32)}
+        info = {"steps": jnp.zeros((), jnp.int32), "episode_seed": jax.random.bits(k_ep, (), jnp.uint32),
+                "fault": jnp.zeros((), jnp.int32)}
         qpos, info = self.reset_task(k_task, qpos, info)
         ctrl = jnp.zeros(self.mx.nu)
         g0 = []
@@ -431,16 +437,25 @@ class Env:
     def step(self, state: State, action) -> State:
         d, info = state.data, dict(state.info)
         action = jnp.asarray(action, jnp.float32)
-        targets, ctrl = [], d.ctrl
+        targets, ctrl, fault = [], d.ctrl, state.info["fault"]
+        # Every command passes the safety layer before anything moves (mjx_arm.guarded_target);
+        # a fault on any arm holds every arm, ends the episode and stays in info["fault"].
+        checked = []
         for s, sl in zip(self.slots, self.action_slices()):
-            u = action[sl]
-            P = s.arm.prefix
             p, R, *_ = self.arm_state(d, s)
-            p_des, R_des = mjx_arm.step_target(p, R, u, self.limits)
-            g = jnp.clip(u[6:], 0.0, 1.0)
+            f, t = self.wrench(d, s)
+            p_des, R_des, why = mjx_arm.guarded_target(p, R, action[sl], f, t, self.limits)
+            fault = jnp.maximum(fault, why)
+            checked.append((p, R, p_des, R_des))
+        hold = fault != mjx_arm.FAULT_NONE
+        for s, sl, (p, R, p_des, R_des) in zip(self.slots, self.action_slices(), checked):
+            P = s.arm.prefix
+            p_des, R_des = jnp.where(hold, p, p_des), jnp.where(hold, R, R_des)
+            g = jnp.where(hold, info[f"g_{P}"], jnp.clip(jnp.nan_to_num(action[sl][6:]), 0.0, 1.0))
             ctrl = ctrl.at[s.ee_act].set(mjx_arm.ee_ctrl(s, g))
             info[f"pt_{P}"], info[f"Rt_{P}"], info[f"g_{P}"] = p_des, R_des, g
             targets.append((p_des, R_des))
+        info["fault"] = fault
         d = self._physics(d.replace(ctrl=ctrl), targets)
         info["steps"] = state.info["steps"] + 1
         info = self.task_update(d, info)
@@ -470,12 +485,13 @@ class Env:
         succ = self.success(d, info).astype(jnp.float32)
         fail = self.failed(d, info)
         timeout = info["steps"] >= self.max_control_steps
-        done = ((succ > 0) | fail | timeout).astype(jnp.float32)
+        done = ((succ > 0) | fail | timeout | (info["fault"] != mjx_arm.FAULT_NONE)).astype(jnp.float32)
         obs = {"state": self.state_vector(d, info), "privileged": self.privileged_vector(d, info)}
         if self.render_images:
             obs["images"] = camera_images(self.renderer, d)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in self.task_metrics(d, info).items()}
         metrics["failed"] = fail.astype(jnp.float32)
+        metrics["fault"] = info["fault"].astype(jnp.float32)  # robots.mjx_arm.FAULTS: why the arm was stopped
         return State(d, obs, succ, done, succ, metrics, info)
 
     # -- observations ---------------------------------------------------------

@@ -126,6 +126,32 @@ def clip_norm(x, limit):
     return x * jnp.minimum(1.0, limit / jnp.maximum(n, 1e-12))
 
 
+# Why a guarded step held the arm instead of moving it (``guarded_target``); 0: it moved.
+FAULT_NONE, FAULT_NONFINITE, FAULT_FORCE = 0, 1, 2
+FAULTS = {FAULT_NONFINITE: "non-finite command", FAULT_FORCE: "force/torque stop"}
+
+
+def guarded_target(p, R, u, force, torque, limits: SafetyLimits = SafetyLimits()):
+    """The simulated arm's safety layer, the in-graph twin of ``robots.interface.SafeCommander``:
+    every command passes here before the arm moves. Returns (p', R', fault).
+
+    - a command with NaN or inf is refused: the arm holds its pose (fault FAULT_NONFINITE);
+    - the measured wrench (the last sensor reading) over ``max_force`` / ``max_torque``, or
+      non-finite, stops motion like a protective stop: the arm holds (FAULT_FORCE);
+    - otherwise the per-step translation and rotation are clipped to their limits and the
+      target to the workspace box (base frame).
+    """
+    finite = jnp.all(jnp.isfinite(u))
+    wrench_ok = jnp.all(jnp.isfinite(force)) & jnp.all(jnp.isfinite(torque))
+    over = ~wrench_ok | (jnp.linalg.norm(jnp.where(wrench_ok, force, 0.0)) > limits.max_force) | (
+        jnp.linalg.norm(jnp.where(wrench_ok, torque, 0.0)) > limits.max_torque)
+    p_des, R_des = step_target(p, R, jnp.where(finite, u, 0.0), limits)
+    p_des = jnp.clip(p_des, jnp.asarray(limits.workspace_lo), jnp.asarray(limits.workspace_hi))
+    fault = jnp.where(~finite, FAULT_NONFINITE, jnp.where(over, FAULT_FORCE, FAULT_NONE)).astype(jnp.int32)
+    hold = fault != FAULT_NONE
+    return jnp.where(hold, p, p_des), jnp.where(hold, R, R_des), fault
+
+
 def step_target(p, R, u, limits: SafetyLimits = SafetyLimits()):
     """Eq. 22 in step mode, base frame: the target (p', R') a delta u[:6] sets from the pose (p, R),
     each part clipped to its per-step safety limit (a blocked arm then presses with about

@@ -35,13 +35,15 @@ Operator = Callable[[object, np.ndarray, np.random.Generator], tuple[bool, np.nd
 @dataclasses.dataclass(frozen=True)
 class ActorEnv:
     """What the actor acts in: a pure env, the model observation of its State (batch of one),
-    the ``Operator``, and the action maps model <-> env units."""
+    the ``Operator``, the action maps model <-> env units, and ``stop_reason(State)``: why the
+    env's safety layer stopped the robot (None: it did not), recorded in the episode summary."""
 
     env: object
     obs_fn: Callable
     operator: Callable
     to_env: Callable
     to_model: Callable
+    stop_reason: Callable[[object], str | None] = lambda state: None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,9 +122,15 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 states.append(np.asarray(obs.state)[0])
                 if ac.keep_observations:
                     raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
+                if not np.all(np.isfinite(np.asarray(a_prop))):  # nothing moves on a broken policy
+                    raise FloatingPointError(f"actor: policy version {version} proposed a non-finite chunk at "
+                                             f"episode {e}, decision {t}; nothing of it was executed")
                 prop_env = np.asarray(to_env(np.asarray(a_prop)[0]))
                 intervened, cmd = operator(state, prop_env, np_rng)
                 cmd = np.asarray(cmd, np.float32)
+                if not np.all(np.isfinite(cmd)):
+                    raise FloatingPointError(f"actor: the operator returned a non-finite command at episode {e}, "
+                                             f"decision {t}; nothing of it was executed")
                 rewards = np.zeros(ac.executed_steps, np.float32)
                 for h in range(ac.executed_steps):
                     state = step_fn(state, jnp.asarray(cmd[h]))
@@ -160,6 +168,7 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             summary = {"episode": index, "success": success, "decisions": len(steps["a_exec"]),
                        "low_level_steps": low_level, "intervention_steps": intervention_steps,
                        "intervened": any(steps["intervened"]), "policy_versions": sorted(versions),
+                       "stop_reason": actor_env.stop_reason(state),
                        "seconds": time.perf_counter() - t0}
             summaries.append(summary)
             if on_episode is not None:

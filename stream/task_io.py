@@ -231,7 +231,8 @@ def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     operator = OperatorAdapter(env, executed) if x.get("operator", True) else autonomous
     to_env, to_model = jax.jit(io.to_env), jax.jit(io.to_model)
     return ActorEnv(env=env, obs_fn=jax.jit(io.obs), operator=operator,
-                    to_env=lambda a: np.asarray(to_env(a)), to_model=lambda a: np.asarray(to_model(a)))
+                    to_env=lambda a: np.asarray(to_env(a)), to_model=lambda a: np.asarray(to_model(a)),
+                    stop_reason=envs.stop_reason)
 
 
 def preloaded_episodes(stream_dir: str) -> int:

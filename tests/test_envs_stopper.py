@@ -62,6 +62,21 @@ def test_envs_built_alike_share_compiled_functions(env):
         again.max_decisions = 10                       # options are fixed at construction
 
 
+def test_safety_layer_refuses_a_non_finite_command_before_it_moves(env):
+    s = env.jit_reset(jax.random.key(0))
+    P = env.slots[0].arm.prefix
+    p0 = np.asarray(env.arm_state(s.data, env.slots[0])[0])
+    stopped = env.jit_step(s, jnp.zeros(7).at[1].set(jnp.nan))
+    assert envs.stop_reason(stopped) == "non-finite command" and float(stopped.done) == 1.0
+    assert stopped.metrics["fault"] == 1.0
+    np.testing.assert_array_equal(np.asarray(stopped.info[f"pt_{P}"]), p0)   # the target was the held pose
+    np.testing.assert_array_equal(np.asarray(stopped.info[f"g_{P}"]), np.asarray(s.info[f"g_{P}"]))
+    assert np.isfinite(np.asarray(stopped.data.qpos)).all()
+    moved = env.jit_step(s, jnp.zeros(7).at[0].set(0.005))
+    assert envs.stop_reason(moved) is None and float(moved.done) == 0.0
+    np.testing.assert_allclose(np.asarray(moved.info[f"pt_{P}"]), p0 + [0.005, 0, 0], atol=1e-6)
+
+
 def _settle(env, stopper_xyz, seconds, push=0.0):
     """C MuJoCo on the env's own model: arm held by gravity compensation; max penetration after 0.2 s."""
     m = env.mj_model

@@ -273,3 +273,30 @@ def test_mjx_site_state_matches_mujoco():
     out = jax.jit(lambda dx: mjx_site_state(mx, mjx.forward(mx, dx), sid))(mjx.put_data(m, d))
     for a, b in zip(out, site_state(m, d, sid)):
         np.testing.assert_allclose(np.asarray(a), b, atol=1e-5)
+
+
+def test_guarded_target_refuses_holds_and_clips():
+    from robots.interface import SafetyLimits
+    from robots.mjx_arm import FAULT_FORCE, FAULT_NONE, FAULT_NONFINITE, guarded_target, step_target
+
+    lim = SafetyLimits()
+    p, R = jnp.array([0.3, 0.1, 0.2]), jnp.asarray(so3.exp(np.array([0.1, -0.2, 0.3])))
+    calm = (jnp.array([1.0, -2.0, 0.5]), jnp.array([0.1, 0.0, 0.2]))
+    u = jnp.array([0.004, -0.003, 0.002, 0.01, 0.0, -0.02, 0.5])
+    p1, R1, why = guarded_target(p, R, u, *calm, lim)
+    want = step_target(p, R, u, lim)
+    assert int(why) == FAULT_NONE
+    np.testing.assert_allclose(p1, want[0], atol=1e-7)
+    np.testing.assert_allclose(R1, want[1], atol=1e-7)
+    for bad in (jnp.nan, jnp.inf, -jnp.inf):                     # refused: the arm holds its pose
+        p2, R2, why = guarded_target(p, R, u.at[4].set(bad), *calm, lim)
+        assert int(why) == FAULT_NONFINITE and np.array_equal(p2, p) and np.array_equal(R2, R)
+    for f, t in ((jnp.array([0.0, 0.0, 41.0]), calm[1]), (calm[0], jnp.array([0.0, 4.5, 0.0])),
+                 (jnp.array([jnp.nan, 0.0, 0.0]), calm[1])):      # protective stop (a broken sensor too)
+        p2, R2, why = guarded_target(p, R, u, f, t, lim)
+        assert int(why) == FAULT_FORCE and np.array_equal(p2, p) and np.array_equal(R2, R)
+    edge = jnp.array([0.795, 0.0, 0.004])                          # the workspace box clips the target
+    p3, _, why = guarded_target(edge, R, jnp.array([0.008, 0.0, -0.006, 0.0, 0.0, 0.0, 0.0]), *calm, lim)
+    assert int(why) == FAULT_NONE and np.allclose(p3, [0.8, 0.0, 0.0])
+    big = guarded_target(p, R, u.at[0].set(1.0), *calm, lim)[0]      # and the per-step limit
+    assert float(jnp.linalg.norm(big - p)) <= lim.max_translation * (1 + 1e-6)

@@ -342,3 +342,36 @@ def test_open_writer_reclaims_what_a_killed_commit_left(run):
     got = retrieve(replay, np.arange(replay.size), store, codec, need_current=True)  # every context verifies
     assert got.ctx.k.shape[1] == replay.size
     store.close()
+
+
+def test_the_actor_refuses_a_non_finite_proposal_before_anything_moves(run):
+    from types import SimpleNamespace
+
+    from acob.types import Context
+    from stream.actor_loop import ActorConfig, ActorEnv, run_actor
+
+    tmp_path, codec, store, _ = run
+    store.close()
+    stepped = []
+    state = SimpleNamespace(reward=0.0, done=0.0, success=0.0)
+    env = SimpleNamespace(jit_reset=lambda k: state, jit_step=lambda s, u: stepped.append(u) or s)
+    k, v, mask = _contexts(1, 0)
+
+    class Core:
+        def encode(self, obs):
+            return Context(k=k, v=v, mask=mask), np.zeros((1, 32), np.float32)
+
+        def act(self, obs, rng):
+            a = np.zeros((1, CFG.horizon, CFG.action_dim), np.float32)
+            a[0, 1, 2] = np.nan
+            return *self.encode(obs), a, PolicyVersion(0, 7)
+
+    obs = SimpleNamespace(state=np.zeros((1, CFG.state_dim), np.float32))
+    ae = ActorEnv(env=env, obs_fn=lambda s: obs, operator=lambda s, prop, rng: (False, prop),
+                  to_env=lambda a: a, to_model=lambda a: a)
+    with pytest.raises(FloatingPointError, match="policy version 0:7 proposed a non-finite chunk at episode 0, "
+                                                  "decision 0"):
+        run_actor(str(tmp_path), ae, Core(), codec, ActorConfig(max_decisions=3), critic_dims=range(3),
+                  critic_steps=None, correction_eps=1e-3, episodes=1)
+    assert stepped == [] and ExperienceLog(str(tmp_path)).indices() == []
+    ContextStore.open(str(tmp_path / "contexts")).close()     # the actor released the store on the way out

@@ -81,7 +81,7 @@ class ContextStore:
         self.record_nbytes = int(np.prod(self.record_shape)) * self.dtype.itemsize
         self._array = array
         self._writable = writable
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # put, refresh and reclaim: prefetch threads share a reader
         self._hash_to_id: dict[bytes, int] = {}
         self._digest = np.zeros((self.capacity, 16), np.uint8)  # each valid id's blake2b-128
         self._valid = np.zeros((self.capacity,), bool)
@@ -199,6 +199,10 @@ class ContextStore:
 
         A short tail (a killed writer's torn append) is left for the writer to cut; a complete
         entry that fails its CRC, or names an id other than the next one, raises."""
+        with self._lock:
+            self._refresh()
+
+    def _refresh(self) -> None:
         with open(self._log_path, "rb") as f:
             st = os.fstat(f.fileno())
             if (st.st_dev, st.st_ino) != self._log_file or st.st_size < self._log_offset:
@@ -216,8 +220,8 @@ class ContextStore:
             if rid != self._count or rid >= self.capacity:
                 raise ContextStoreError(f"{self._log_path}: index entry {at // _ENTRY.size} names id {rid}, "
                                         f"expected {self._count} (capacity {self.capacity})")
+            self._digest[rid] = np.frombuffer(digest, np.uint8)  # before valid: get() reads both unlocked
             self._valid[rid] = True
-            self._digest[rid] = np.frombuffer(digest, np.uint8)
             self._hash_to_id.setdefault(digest, rid)
             self._count = rid + 1
             self._log_offset += _ENTRY.size
@@ -280,8 +284,8 @@ class ContextStore:
                 os.fsync(self._log.fileno())
                 self._log_offset += len(buf)
                 for r, d in zip(new_ids, new_digests):
-                    self._valid[r] = True
                     self._digest[r] = np.frombuffer(d, np.uint8)
+                    self._valid[r] = True
                     self._hash_to_id[d] = r
                 self._count += len(new_ids)
             return ids

@@ -185,3 +185,36 @@ def test_reclaim_drops_unreferenced_tail_ids_and_readers_follow(tmp_path):
     assert store.reclaim(10) == 0
     with pytest.raises(Exception, match="writer"):
         reader.reclaim(0)
+
+
+def test_concurrent_readers_of_one_store_object_agree(tmp_path):
+    """Prefetch threads share one reader: refreshes must not interleave (each entry read once)."""
+    import threading
+
+    w = ContextStore.create(str(tmp_path / "k"), (8,), np.float32, capacity=4096)
+    r = ContextStore.open(str(tmp_path / "k"), writable=False)
+    errors, stop = [], threading.Event()
+
+    def read():
+        while not stop.is_set():
+            try:
+                n = len(r)
+                if n:
+                    got = r.get(np.arange(n))
+                    assert np.array_equal(got[:, 0], np.arange(n, dtype=np.float32))
+                r.refresh()
+            except Exception as e:  # noqa: BLE001 - collected and reported below
+                errors.append(e)
+                return
+
+    threads = [threading.Thread(target=read) for _ in range(4)]
+    for th in threads:
+        th.start()
+    for i in range(0, 600, 3):
+        w.put(np.arange(i, i + 3, dtype=np.float32)[:, None] * np.ones((1, 8), np.float32))
+    stop.set()
+    for th in threads:
+        th.join()
+    assert not errors, errors[0]
+    r.refresh()
+    assert len(r) == 600

@@ -6,7 +6,9 @@ policy refresh (publish -> active) of the LoRA subspace against a full-model syn
 
 import json
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 from stream.bench import bench_actor
 
@@ -20,4 +22,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

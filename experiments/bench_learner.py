@@ -5,7 +5,9 @@
 
 import json
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 from acob.bench import bench_learner
 
@@ -28,4 +30,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -17,7 +17,9 @@ import time
 
 import jax
 import jax.numpy as jnp
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 import envs
 from envs.core import batch_map
@@ -69,4 +71,4 @@ def main(_):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

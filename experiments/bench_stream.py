@@ -6,7 +6,9 @@
 import json
 import sys
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 from stream.bench import bench_modes
 from stream.modes import MODES
@@ -41,4 +43,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -7,21 +7,25 @@ The default count is the task's Stage-I demonstrations in Table II. Rerunning
 adds to an existing directory until it holds that many successful episodes.
 """
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 from experiments.logs import quiet_library_logs
 from experiments.pipeline import collect_demos
 from stream.collect import DEFAULT_DART_NOISE
 
 _TASK = flags.DEFINE_string("task", "rubber_stopper_insertion", "Task name (envs.TASKS).")
-_EPISODES = flags.DEFINE_integer("episodes", None, "Successful demonstrations to record (default: Table II).")
+_EPISODES = flags.DEFINE_integer("episodes", None, "Successful demonstrations to record (default: Table II).",
+                                 lower_bound=1)
 _OUT = flags.DEFINE_string("out", None, "Output directory.", required=True)
 _SEED = flags.DEFINE_integer("seed", 0, "Random seed of the resets.")
 _RENDER = flags.DEFINE_bool("render", False, "Also store every camera's image at every step.")
-_IMAGE_SIZE = flags.DEFINE_integer("image_size", 224, "Rendered image side (the model preset's image_size).")
+_IMAGE_SIZE = flags.DEFINE_integer("image_size", 224, "Rendered image side (the model preset's image_size).",
+                                   lower_bound=1)
 _LATERAL = flags.DEFINE_float("lateral_error_m", 0.0, "Lateral alignment error of the expert (m).")
 _NUM_ENVS = flags.DEFINE_integer("num_envs", 1, "Attempts recorded side by side in one batched env call "
-                                 "(many on an accelerator).")
+                                 "(many on an accelerator).", lower_bound=1)
 _NOISE = flags.DEFINE_float("noise", DEFAULT_DART_NOISE, "DART noise: executed commands get Gaussian noise of "
                             "this share of each step's motion; the clean expert action is the label (0: none).")
 
@@ -34,4 +38,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -9,15 +9,17 @@ N trials as uint8 arrays in <run>/videos/trial_XXX.npz.
 
 import json
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 from experiments.logs import quiet_library_logs
 from experiments.pipeline import evaluate_run
 
 _RUN = flags.DEFINE_string("run", None, "Run directory of experiments.train.", required=True)
-_TRIALS = flags.DEFINE_integer("trials", 20, "Autonomous trials.")
+_TRIALS = flags.DEFINE_integer("trials", 20, "Autonomous trials.", lower_bound=1)
 _SEED = flags.DEFINE_integer("seed", 2, "Seed of the trial resets.")
-_VIDEO = flags.DEFINE_integer("video", 0, "Record the first N trials' camera frames.")
+_VIDEO = flags.DEFINE_integer("video", 0, "Record the first N trials' camera frames.", lower_bound=0)
 
 
 def main(argv):
@@ -27,4 +29,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -5,7 +5,9 @@
 
 import json
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 from acob.config import get_preset
 from acob.inspect import param_counts
@@ -19,4 +21,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

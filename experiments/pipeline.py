@@ -128,10 +128,31 @@ class TrainConfig:
     def __post_init__(self):
         method_spec(self.method, self.ablation)  # validates both names
         budget(self.task)
+        if self.task not in envs.TASKS:  # in Table II, but no simulation of it yet
+            raise ValueError(f"task {self.task!r} is not implemented in simulation; implemented: {sorted(envs.TASKS)}")
         if self.robot_minutes < 0:
             raise ValueError(f"robot_minutes must be >= 0, got {self.robot_minutes}")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
+        for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
+                          ("warmup_steps", 0), ("n_pub", 1), ("eval_trials", 0), ("max_decisions", 1)):
+            v = getattr(self, name)
+            if v is not None and v < low:
+                raise ValueError(f"{name} must be >= {low}, got {v}")
+        if not self.il_lr > 0 or (self.updates_per_robot_s is not None and not self.updates_per_robot_s > 0):
+            raise ValueError(f"il_lr and updates_per_robot_s must be > 0, got {self.il_lr} and "
+                             f"{self.updates_per_robot_s}")
+
+    @classmethod
+    def load(cls, path: str) -> TrainConfig:
+        """A run's config.json, checked (the file's path names any problem)."""
+        try:
+            with open(path) as f:
+                return cls(**json.load(f))
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: no such file (is this a run directory of experiments.train?)") from None
+        except (ValueError, TypeError, KeyError) as e:
+            raise ValueError(f"{path}: {e}") from None
 
     @property
     def use_images(self) -> bool:
@@ -287,8 +308,11 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
     """Stage I, Stage-I evaluation, Stage II (unless bc_only), final evaluation, results.json."""
     os.makedirs(out, exist_ok=True)
     cfg_path = os.path.join(out, "config.json")
+    if tc.demos is not None and not os.path.exists(os.path.join(tc.demos, "meta.json")):
+        raise FileNotFoundError(f"--demos={tc.demos}: no demonstrations there (no meta.json); record them with "
+                                f"python -m experiments.collect_demos --task={tc.task} --out={tc.demos}")
     if os.path.exists(cfg_path):
-        prev = TrainConfig(**_read_json(cfg_path))
+        prev = TrainConfig.load(cfg_path)
         if prev != tc:
             raise ValueError(f"{out} holds a run with a different config; use a new --out or the same flags\n"
                              f"  existing: {prev}\n  given:    {tc}")
@@ -357,7 +381,7 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int = 2, video: int = 0, r
     if not os.path.exists(os.path.join(run, "config.json")):
         raise FileNotFoundError(f"{run} is not a training run directory (no config.json); pass the --out of "
                                 f"experiments.train")
-    tc = TrainConfig(**_read_json(os.path.join(run, "config.json")))
+    tc = TrainConfig.load(os.path.join(run, "config.json"))
     r = _setup(run, tc, log, collect=False)
     spec, env, io, graphs, il = r.spec, r.env, r.io, r.graphs, r.il
     if spec.stage1:
@@ -393,7 +417,7 @@ def stage1_fit(run: str, demos: str | None = None, *, max_samples: int = 1024) -
     is also written to ``<run>/stage1_fit_<basename of demos>.json``."""
     if not os.path.exists(os.path.join(run, "config.json")):
         raise FileNotFoundError(f"{run} is not a training run directory (no config.json)")
-    tc = TrainConfig(**_read_json(os.path.join(run, "config.json")))
+    tc = TrainConfig.load(os.path.join(run, "config.json"))
     r = _setup(run, tc, print, collect=False)
     il = restore_stage1(os.path.join(run, "stage1"), r.il)
     demos = demos or r.demos
@@ -430,7 +454,7 @@ def _record_videos(run: str, env, policy, n: int, seed: int) -> list[str]:
 
 def summarize(run: str) -> dict:
     """results.json from the run's files (training episodes, evaluations)."""
-    tc = TrainConfig(**_read_json(os.path.join(run, "config.json")))
+    tc = TrainConfig.load(os.path.join(run, "config.json"))
     rows = stage2_episodes(os.path.join(run, "stream")) if os.path.isdir(os.path.join(run, "stream")) else []
     ev = _read_json(os.path.join(run, "eval.json")) if os.path.exists(os.path.join(run, "eval.json")) else {}
     ev1 = (_read_json(os.path.join(run, "eval_stage1.json"))

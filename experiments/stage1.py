@@ -23,6 +23,7 @@ from jax.tree_util import Partial
 
 import envs
 from acob import policy
+from acob.checkpoint import restore
 from acob.learner import make_learner
 from acob.metrics import wilson_interval
 from acob.state import Graphs, ILState
@@ -85,7 +86,7 @@ def restore_stage1(ckpt_dir: str, il: ILState) -> ILState:
     latest = mgr.latest_step()
     if latest is None:
         raise FileNotFoundError(f"no Stage-I checkpoint in {ckpt_dir}")
-    il = mgr.restore(latest, args=ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, il)))
+    il = restore(mgr, latest, il, ckpt_dir)
     mgr.close()
     return il
 
@@ -98,7 +99,7 @@ def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, s
     mgr = _manager(ckpt_dir, save_every)
     latest = mgr.latest_step()
     if latest is not None:
-        il = mgr.restore(latest, args=ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, il)))
+        il = restore(mgr, latest, il, ckpt_dir)
     learner = make_learner(graphs, acob)
     n = len(data["actions"])
     rng = np.random.default_rng(seed + int(il.step))

@@ -10,7 +10,9 @@ Prints JSON and writes it to ``<run>/stage1_fit_<name of the demo dir>.json``.
 import json
 import os
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 from experiments.logs import quiet_library_logs
 from experiments.pipeline import stage1_fit
@@ -27,4 +29,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -38,7 +38,9 @@ import os
 import time
 
 import numpy as np
-from absl import app, flags, logging
+from absl import flags, logging
+
+from experiments import cli
 
 from robots import so3
 from robots.interface import Representation, SafeCommander
@@ -402,4 +404,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -12,7 +12,9 @@ Rerunning the same command continues an interrupted run. Writes results.json
 
 import json
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 from acob.config import PRESETS
 
@@ -59,4 +61,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -28,6 +28,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from acob.atomic import atomic_write
+from acob.checkpoint import restore
 from acob.config import ACoBConfig, get_preset
 from acob.lora import from_pure
 from acob.state import ILState, init_acob, init_il
@@ -127,8 +128,8 @@ def load_run(run_dir: str) -> Run:
     graphs, il = init_il(cfg, acob, jax.random.key(spec["seed"]), use_images=spec["use_images"])
     with ocp.StandardCheckpointer() as ckpt:
         target = {"params": il.params, "lora": il.lora}
-        restored = ckpt.restore(os.path.abspath(os.path.join(run_dir, "stage1")),
-                                jax.tree.map(ocp.utils.to_shape_dtype_struct, target))
+        restored = restore(ckpt, os.path.abspath(os.path.join(run_dir, "stage1")), target,
+                           os.path.join(run_dir, "stage1"))
     il = il.replace(params=restored["params"], lora=restored["lora"])
     store_dtype = np.dtype("float32") if spec["store_dtype"] == "float32" else None
     if store_dtype is None:

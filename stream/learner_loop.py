@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from acob.checkpoint import restore
 from acob.learner import make_learner
 from acob.lora import to_pure
 from acob.state import ACoBState, Graphs
@@ -241,8 +242,7 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
     state = init_state()
     latest = mgr.latest_step()
     if latest is not None:
-        state = mgr.restore(latest, args=ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct,
-                                                                                state)))
+        state = restore(mgr, latest, state, paths["checkpoints"])
         log(f"learner: resumed from checkpoint at update {latest}")
     learner = learner or make_learner(graphs, acob)
     publisher = PolicyPublisher(FileTransport(paths["policy"]))

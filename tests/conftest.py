@@ -1,4 +1,14 @@
-"""Shared tiny-model fixtures: every compiled function here is built once per session."""
+"""Shared tiny-model fixtures: every compiled function here is built once per session.
+
+Compiled XLA executables are also shared across the suite's processes (the xdist workers and
+the actor/learner subprocesses the stream tests start) through JAX's persistent compilation
+cache: many modules compile the same env step or model update, and on two cores compiling is
+most of the suite's time. The cache lives in .pytest_cache/jax unless JAX_COMPILATION_CACHE_DIR
+says otherwise; it never changes a result (entries are keyed by the computation, the compile
+options and the jax version).
+"""
+
+import os
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +20,17 @@ from acob.critic import correction_flags_of
 from acob.learner import make_learner
 from acob.state import init_acob, init_il, merge_vla
 from acob.types import Observation, Transition
+
+# Set in the environment too, so that child processes (stream.launch roles) use the same cache.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache", "jax"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+jax.config.update("jax_persistent_cache_min_entry_size_bytes",
+                  int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
 
 
 @pytest.fixture(scope="session")

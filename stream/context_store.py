@@ -307,10 +307,23 @@ class ContextStore:
         self._verify(uniq, data)
         return data[inverse]
 
+    def _mismatched(self, ids, data) -> list[int]:
+        return [i for i, (rid, rec) in enumerate(zip(ids.tolist(), data))
+                if hashlib.blake2b(np.ascontiguousarray(rec).tobytes(), digest_size=16).digest()
+                != self._digest[rid].tobytes()]
+
     def _verify(self, ids: np.ndarray, data: np.ndarray) -> None:
-        """Each record's bytes against the hash its index entry holds."""
-        for rid, rec in zip(ids.tolist(), data):
-            digest = hashlib.blake2b(np.ascontiguousarray(rec).tobytes(), digest_size=16).digest()
-            if digest != self._digest[rid].tobytes():
-                raise ContextStoreError(f"context id {rid} in {self.path} is corrupt: its record does not match "
-                                        f"the hash in {_LOG} (a deleted or altered chunk)")
+        """Each record's bytes against the hash its index entry holds. A mismatch first rereads
+        the index (the writer may have reclaimed and reused an orphan id since this reader last
+        looked); a record that still does not match is corrupt."""
+        bad = self._mismatched(ids, data)
+        if not bad:
+            return
+        self.refresh()
+        fresh = self._array[ids[bad].tolist()].read().result()
+        data[bad] = fresh
+        still = self._mismatched(ids[bad], fresh)
+        if still:
+            rid = int(ids[bad][still[0]])
+            raise ContextStoreError(f"context id {rid} in {self.path} is corrupt: its record does not match "
+                                    f"the hash in {_LOG} (a deleted or altered chunk)")

@@ -180,7 +180,8 @@ def test_reclaim_drops_unreferenced_tail_ids_and_readers_follow(tmp_path):
     new = np.full((2, 8), 7.0, np.float32) + np.arange(2, dtype=np.float32)[:, None]
     assert store.put(new).tolist() == [3, 4]                         # the reclaimed capacity is used again
     assert store.put(recs[4:5]).tolist() == [5]                      # forgotten content is new content
-    reader.refresh()                                                 # a new log file: read from the start
+    # The reader still holds the old entries of ids 3 and 4: the hash mismatch makes it reread the
+    # (replaced) log, and it returns the new records rather than calling them corrupt.
     np.testing.assert_array_equal(reader.get([3, 4, 0]), np.concatenate([new, recs[:1]]))
     assert store.reclaim(10) == 0
     with pytest.raises(Exception, match="writer"):

@@ -103,6 +103,7 @@ class Obs:
     q: np.ndarray            # arm joint angles
     done: bool
     success: bool
+    stop_reason: str | None = None   # why the safety layer stopped the arm (the episode ends)
 
 
 class PlainSim:
@@ -125,7 +126,8 @@ class PlainSim:
 
     def observe(self) -> Obs:
         p, R = self.slave.tcp()
-        return Obs(self.slave.state(), self.slave.privileged(), p, R, self.slave.q(), False, False)
+        why = self.slave.stopped
+        return Obs(self.slave.state(), self.slave.privileged(), p, R, self.slave.q(), why is not None, False, why)
 
     def policy_chunk(self, obs: Obs, t: int) -> np.ndarray:
         step = np.clip(self.goal - obs.p, -0.002, 0.002)
@@ -147,7 +149,7 @@ class MjxSim:
         import mujoco
 
         import envs
-        self.jax, self.mujoco = jax, mujoco
+        self.jax, self.mujoco, self.envs = jax, mujoco, envs
         self.env = envs.make(task)
         self.name, self.instruction = task, self.env.instruction
         self.action_size = self.env.action_size
@@ -176,7 +178,8 @@ class MjxSim:
         # Eq. 21 x_rel is the base-frame delta from the episode start: undo it for the absolute pose
         p, R = p0 + x[:3], so3.exp(x[3:6]) @ R0
         q = np.asarray(s.data.qpos)[self.slot.qadr].astype(float)
-        return Obs(x, np.asarray(s.obs["privileged"], float), p, R, q, bool(s.done > 0), bool(s.success > 0))
+        return Obs(x, np.asarray(s.obs["privileged"], float), p, R, q, bool(s.done > 0), bool(s.success > 0),
+                   self.envs.stop_reason(s))
 
     def policy_chunk(self, obs: Obs, t: int) -> np.ndarray:
         return np.asarray(self._policy(self.s, self.jax.random.fold_in(self.key, t)), float)
@@ -351,7 +354,7 @@ def record_episode(cfg: Config, sim, ep: int, live: Live | None = None, hw=None)
             break
     return {"state": np.array(states), "privileged": np.array(privs), "actions": np.array(rec["actions"]),
             "proposal": np.array(rec["proposal"]), "intervened": np.array(rec["intervened"]),
-            "success": obs.success}
+            "success": obs.success, "stop_reason": obs.stop_reason}
 
 
 def record(cfg: Config) -> dict:
@@ -367,9 +370,13 @@ def record(cfg: Config) -> dict:
     try:
         for ep in range(cfg.episodes):
             e = record_episode(cfg, sim, ep, live, hw)
+            why = e.pop("stop_reason")
             idx = writer.add_episode(**e)
             summary["episodes"].append({"index": idx, "steps": len(e["actions"]),
-                                        "intervened_steps": int(e["intervened"].sum()), "success": bool(e["success"])})
+                                        "intervened_steps": int(e["intervened"].sum()), "success": bool(e["success"]),
+                                        "stop_reason": why})
+            if why is not None:
+                logging.warning("episode %d: the safety layer stopped the arm: %s", idx, why)
     finally:
         if live is not None:
             live.close()

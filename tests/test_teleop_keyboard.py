@@ -136,3 +136,23 @@ def test_actions_match_the_motion_of_the_force_controlled_arm():
     run(kb, "END," + "+".join(["UP"] * 4) + "*10,_*3", slave)
     d_fine = slave.tcp()[0] - p1
     assert 0.07 < d_fine[0] / d[0] < 0.13
+
+
+def test_the_mujoco_slave_goes_through_the_safety_layer():
+    from robots.interface import SafetyLimits, UnsafeCommand
+
+    slave = MjSlave(limits=SafetyLimits(max_force=-1.0))        # any reading is "over the limit"
+    p0, _ = slave.tcp()
+    with pytest.raises(UnsafeCommand, match="non-finite"):
+        slave.step(np.array([np.nan, 0, 0, 0, 0, 0, 0.0]))      # refused before anything moves
+    np.testing.assert_array_equal(slave.tcp()[0], p0)
+    for _ in range(3):
+        slave.step(np.array([0.01, 0, 0, 0, 0, 0, 1.0]))
+    assert slave.stopped and "force" in slave.stopped
+    assert np.linalg.norm(slave.tcp()[0] - p0) < 1e-3 and slave.g.tolist() == [0.0]   # held, gripper as it was
+    slave.reset()
+    assert slave.stopped is None
+    box = MjSlave(limits=SafetyLimits(workspace_lo=tuple(p0 - 0.002), workspace_hi=tuple(p0 + 0.002)))
+    for _ in range(5):
+        box.step(np.array([0.01, 0, 0, 0, 0, 0, 0.0]))
+    assert box.stopped is None and box.tcp()[0][0] - p0[0] < 0.003     # the box clipped the targets

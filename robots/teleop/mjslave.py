@@ -56,6 +56,7 @@ class MjSlave:
         self.arm.set_ee(self.d, self.g)
         mujoco.mj_forward(self.m, self.d)
         self.p0, self.R0 = self.tcp()
+        self.commander.reset()          # a new episode clears a latched force stop
 
     def tcp(self) -> tuple[np.ndarray, np.ndarray]:
         p, R, *_ = self.arm.tcp_state(self.d)
@@ -73,12 +74,24 @@ class MjSlave:
         """TCP position in the world frame (what envs' privileged vector starts with)."""
         return self.d.site_xpos[self.arm.tcp].copy()
 
+    @property
+    def stopped(self) -> str | None:
+        """Why the force/torque stop latched (the arm holds until reset()), or None."""
+        return self.commander.stopped
+
     def step(self, u) -> None:
+        """One control period through the safety layer (SafeCommander): a malformed or non-finite
+        command raises before anything moves; a wrist wrench over the limit latches the force
+        stop, after which the arm holds its pose; targets are clipped per step and to the box."""
         u = self.commander.check_action(u)
         p, R = self.tcp()
-        p_des = p + _clip(u[:3], self.limits.max_translation)
-        R_des = so3.exp(_clip(u[3:6], self.limits.max_rotation)) @ R
-        self.g = np.clip(u[6:], 0.0, 1.0)
+        if self.commander.monitor(*self.arm.wrench(self.d)):
+            p_des, R_des = p, R                      # protective stop: hold, gripper as it was
+        else:
+            p_des = np.clip(p + _clip(u[:3], self.limits.max_translation), self.limits.workspace_lo,
+                            self.limits.workspace_hi)
+            R_des = so3.exp(_clip(u[3:6], self.limits.max_rotation)) @ R
+            self.g = np.clip(u[6:], 0.0, 1.0)
         self.arm.set_ee(self.d, self.g)
         for _ in range(self.substeps):     # the env's controller law and gains (robots/control.py)
             pc, Rc, v, w, J = self.arm.tcp_state(self.d)

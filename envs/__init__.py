@@ -23,9 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.tree_util import Partial
 
+import robots  # noqa: F401  (first: it silences mujoco-mjx's Warp probe before .core imports mjx)
+from robots.mjx_arm import FAULTS
+
 from .core import Env, EnvConfig, State, batch_map, tree_where  # noqa: F401
 from .core import jit as core_jit
-from robots.mjx_arm import FAULTS
 
 _MODULES = {
     "rubber_stopper_insertion": "rubber_stopper_insertion",

@@ -14,7 +14,11 @@
 
 from __future__ import annotations
 
-from .chain import ArmSpec
+from .quiet import quiet_mjx
+
+quiet_mjx()  # before anything imports mujoco.mjx: its Warp probe prints on every command
+
+from .chain import ArmSpec  # noqa: E402
 from .fr3 import fr3
 from .linker_l20 import LinkerL20
 from .pgi import PGI14080

@@ -57,3 +57,15 @@ def _imported_packages(package):
 def test_layers_import_only_downwards(package, forbidden):
     bad = [(os.path.relpath(p, ROOT), m) for p, m in _imported_packages(package) if m in forbidden]
     assert not bad
+
+
+def test_importing_the_packages_prints_nothing():
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = "import envs, stream.task_io, experiments.pipeline"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=300,
+                       env=dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "warp" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr     # mujoco-mjx's Warp probe is quiet

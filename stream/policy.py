@@ -129,7 +129,8 @@ class FileTransport:
         self.keep = keep
         os.makedirs(directory, exist_ok=True)
 
-    def _path(self, version: PolicyVersion) -> str:
+    def path(self, version: PolicyVersion) -> str:
+        """The file of ``version``."""
         return os.path.join(self.dir, f"policy_{version.epoch:06d}_{version.step:010d}.npz")
 
     def publish(self, version: PolicyVersion, flat: dict[str, np.ndarray]) -> None:
@@ -137,17 +138,18 @@ class FileTransport:
         if _CHECKSUM in flat:
             raise ValueError(f"{_CHECKSUM!r} is a reserved policy array name")
         tag = f"{version.epoch:06d}_{version.step:010d}_{os.getpid()}"
-        with atomic_open(self._path(version), "wb", tmp_name=f".tmp_{tag}.npz") as f:
+        with atomic_open(self.path(version), "wb", tmp_name=f".tmp_{tag}.npz") as f:
             np.savez(f, **flat, **{_CHECKSUM: checksum(flat)})
         # The pointer last: LATEST only ever names a complete file.
         atomic_write(os.path.join(self.dir, "LATEST"), f"{version.epoch} {version.step}", tmp_name=f".LATEST.{tag}")
-        for old in sorted(self._versions())[: -self.keep]:  # (epoch, step) order: the newest is always kept
+        for old in sorted(self.versions())[: -self.keep]:  # (epoch, step) order: the newest is always kept
             try:
-                os.remove(self._path(old))
+                os.remove(self.path(old))
             except FileNotFoundError:
                 pass
 
-    def _versions(self) -> list[PolicyVersion]:
+    def versions(self) -> list[PolicyVersion]:
+        """The versions whose files are present (pruning keeps the newest ``keep``)."""
         return [PolicyVersion(int(m.group(1)), int(m.group(2))) for f in os.listdir(self.dir) if (m := _VER.match(f))]
 
     def latest_version(self) -> PolicyVersion | None:
@@ -161,7 +163,7 @@ class FileTransport:
     def fetch(self, version: PolicyVersion) -> dict[str, np.ndarray]:
         """The arrays of ``version``; FileNotFoundError if pruned, CorruptPolicy if unreadable or
         its checksum does not match."""
-        path = self._path(PolicyVersion(*version))
+        path = self.path(PolicyVersion(*version))
         try:
             with np.load(path, allow_pickle=False) as z:
                 flat = {k: z[k] for k in z.files}

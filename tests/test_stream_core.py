@@ -15,8 +15,8 @@ from stream.access import AccessStats, Prefetcher, Sampler, observation_batch, r
 from stream.buffers import EpisodeSteps, ExperienceLog, ReplayBuffer, commit_episode, open_writer
 from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
-from stream.policy import (CorruptPolicy, FileTransport, PolicyPublisher, PolicySubscriber, PolicyVersion, flatten,
-                           unflatten)
+from stream.policy import (CorruptPolicy, FileTransport, PolicyPublisher, PolicySubscriber, PolicyVersion, checksum,
+                           flatten, unflatten)
 
 CFG = get_preset("tiny")
 
@@ -274,7 +274,7 @@ def test_a_resumed_learner_supersedes_what_it_published_before(tmp_path):
     assert again.epoch == 1
     v = again.publish(10, _lora(-10), block=True)
     assert v == PolicyVersion(1, 10) and transport.latest_version() == v
-    assert PolicyVersion(1, 10) in transport._versions()        # pruning kept the newest, not the highest step
+    assert PolicyVersion(1, 10) in transport.versions()        # pruning kept the newest, not the highest step
     assert sub.poll_once() and sub.active()[0] == v and sub.active()[1]["blocks"]["q_lora_b"][0, 0] == -10
     again.publish(20, _lora(-20), block=True)
     assert sub.poll_once() and sub.active()[0] == PolicyVersion(1, 20)
@@ -292,15 +292,14 @@ def test_corrupt_or_non_finite_publications_are_skipped_and_a_later_one_arrives(
     assert sub.active()[0] == PolicyVersion(0, 0)
     # The newest file is truncated garbage.
     pub.publish(1, _lora(1.0), block=True)
-    with open(transport._path(PolicyVersion(0, 1)), "wb") as f:
+    with open(transport.path(PolicyVersion(0, 1)), "wb") as f:
         f.write(b"PK\x03\x04 not a zip")
     assert sub.poll_once() is False and sub.active()[0] == PolicyVersion(0, 0)
     assert "skipped policy version 0:1" in said[-1] and "unreadable" in said[-1]
     # A well-formed file whose arrays were changed after its checksum was taken.
     flat = flatten(_lora(2.0))
     pub.publish(2, _lora(2.0), block=True)
-    np.savez(transport._path(PolicyVersion(0, 2)), **flatten(_lora(2.5)), __blake2b__=__import__(
-        "stream.policy", fromlist=["checksum"]).checksum(flat))
+    np.savez(transport.path(PolicyVersion(0, 2)), **flatten(_lora(2.5)), __blake2b__=checksum(flat))
     with pytest.raises(CorruptPolicy, match="checksum mismatch"):
         transport.fetch(PolicyVersion(0, 2))
     assert sub.poll_once() is False and sub.active()[0] == PolicyVersion(0, 0)

@@ -18,9 +18,11 @@ store; readers see new ids after ``refresh()`` (``get`` refreshes on a miss).
 The writer holds an exclusive lock (``writer.lock``, released by the kernel if
 it dies), so a second writer gets a clear error instead of reusing ids.
 
-The store checks itself: ``get`` verifies every record against the hash in the
-log (a deleted or altered chunk raises, naming the id, rather than returning
-zeros); a complete index entry that fails its CRC, or names an id out of
+The store checks itself: ``get`` verifies each record against the hash in the
+log the first time a reader reads it (a deleted or altered chunk raises, naming
+the id, rather than returning zeros; later reads of a verified id are not
+hashed again, which at pi0.5's context size would cost a core-second a batch);
+a complete index entry that fails its CRC, or names an id out of
 sequence, is an error rather than a silent truncation (only a short torn tail,
 what a killed append leaves, is cut). The default records location is stored
 relative to the store directory, so a copied or moved run reads and writes its
@@ -85,6 +87,10 @@ class ContextStore:
         self._hash_to_id: dict[bytes, int] = {}
         self._digest = np.zeros((self.capacity, 16), np.uint8)  # each valid id's blake2b-128
         self._valid = np.zeros((self.capacity,), bool)
+        # Ids whose record this reader has checked against its hash. Each id is verified on its
+        # first read only: a learner reads the same contexts many times, and hashing every read
+        # would cost a core-second per batch at pi0.5's context size.
+        self._verified = np.zeros((self.capacity,), bool)
         self._count = 0  # next id to allocate
         self._log_offset = 0
         self._log_file: tuple[int, int] | None = None  # (device, inode) of the log last read
@@ -192,6 +198,7 @@ class ContextStore:
     def _reset_index(self) -> None:
         self._hash_to_id.clear()
         self._valid[:] = False
+        self._verified[:] = False
         self._count = self._log_offset = 0
 
     def refresh(self) -> None:
@@ -307,23 +314,24 @@ class ContextStore:
         self._verify(uniq, data)
         return data[inverse]
 
-    def _mismatched(self, ids, data) -> list[int]:
-        return [i for i, (rid, rec) in enumerate(zip(ids.tolist(), data))
-                if hashlib.blake2b(np.ascontiguousarray(rec).tobytes(), digest_size=16).digest()
-                != self._digest[rid].tobytes()]
+    def _matches(self, rid: int, rec: np.ndarray) -> bool:
+        digest = hashlib.blake2b(np.ascontiguousarray(rec).tobytes(), digest_size=16).digest()
+        return digest == self._digest[rid].tobytes()
 
     def _verify(self, ids: np.ndarray, data: np.ndarray) -> None:
-        """Each record's bytes against the hash its index entry holds. A mismatch first rereads
-        the index (the writer may have reclaimed and reused an orphan id since this reader last
-        looked); a record that still does not match is corrupt."""
-        bad = self._mismatched(ids, data)
-        if not bad:
+        """Each record read for the first time against the hash its index entry holds (``data``
+        rows are replaced if reread). A mismatch first rereads the index (the writer may have
+        reclaimed and reused an orphan id since this reader last looked); a record that still
+        does not match is corrupt."""
+        todo = np.flatnonzero(~self._verified[ids])
+        if todo.size == 0:
             return
-        self.refresh()
-        fresh = self._array[ids[bad].tolist()].read().result()
-        data[bad] = fresh
-        still = self._mismatched(ids[bad], fresh)
-        if still:
-            rid = int(ids[bad][still[0]])
-            raise ContextStoreError(f"context id {rid} in {self.path} is corrupt: its record does not match "
-                                    f"the hash in {_LOG} (a deleted or altered chunk)")
+        bad = [i for i in todo.tolist() if not self._matches(int(ids[i]), data[i])]
+        if bad:
+            self.refresh()
+            data[bad] = self._array[ids[bad].tolist()].read().result()
+            still = [i for i in bad if not self._matches(int(ids[i]), data[i])]
+            if still:
+                raise ContextStoreError(f"context id {int(ids[still[0]])} in {self.path} is corrupt: its record "
+                                        f"does not match the hash in {_LOG} (a deleted or altered chunk)")
+        self._verified[ids[todo]] = True

@@ -219,3 +219,13 @@ def test_concurrent_readers_of_one_store_object_agree(tmp_path):
     assert not errors, errors[0]
     r.refresh()
     assert len(r) == 600
+
+
+def test_each_id_is_hashed_on_its_first_read_only(tmp_path, monkeypatch):
+    store, recs, ids = _filled(tmp_path)
+    calls = []
+    real = ContextStore._matches
+    monkeypatch.setattr(ContextStore, "_matches", lambda self, rid, rec: calls.append(rid) or real(self, rid, rec))
+    store.get([1, 3, 1])
+    store.get([3, 4])
+    assert sorted(calls) == [1, 3, 4]

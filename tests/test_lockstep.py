@@ -12,14 +12,17 @@ import pytest
 
 from stream.buffers import ExperienceLog
 from stream.learner_loop import READY_MARKER, LockstepGate, StreamConfig, paced_updates, robot_steps_of
+from stream.policy import PolicyVersion
 
 
 class _Subscriber:
+    """The actor's subscriber as the gate sees it: (PolicyVersion, params); ``version`` is the step."""
+
     def __init__(self, version=None):
         self.version = version
 
     def active(self):
-        return None if self.version is None else (self.version, None)
+        return None if self.version is None else (PolicyVersion(0, self.version), None)
 
 
 def _episode(log: ExperienceLog, n_exec):

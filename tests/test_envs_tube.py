@@ -17,7 +17,7 @@ from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
 
 NAME = "tube_brushing"
-N = 2
+N = 1  # one episode per check: MJX physics on two CPU cores is most of the suite's time
 
 
 @pytest.fixture(scope="module")

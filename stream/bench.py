@@ -53,8 +53,9 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
             obs = Observation(tokens=np.repeat(ids[None], n, 0), token_mask=np.repeat(mask[None], n, 0),
                               state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32))
             if spec["use_images"]:
-                obs = obs.replace(images=rng.uniform(-1, 1, (n, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)).astype(
-                    np.float32), image_mask=np.ones((n, cfg.num_cameras), bool))
+                shape = (n, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)
+                obs = obs.replace(images=rng.uniform(-1, 1, shape).astype(np.float32),
+                                  image_mask=np.ones((n, cfg.num_cameras), bool))
             else:
                 obs = obs.replace(privileged=rng.normal(size=(n, cfg.privileged_dim)).astype(np.float32))
             ctx, feat = encode(il.params["prefix"], jax.tree.map(jnp.asarray, obs))

@@ -118,13 +118,19 @@ def init_run(run_dir: str, *, preset: str, env_factory: str, model_overrides: di
 def load_run(run_dir: str) -> Run:
     """The run directory's models and configs, identical in both roles."""
     path = os.path.join(run_dir, "run.json")
-    with open(path) as f:
-        spec = json.load(f)
-    if spec.get("env_factory") not in ENV_FACTORIES:
-        raise ValueError(f"{path}: env_factory {spec.get('env_factory')!r} is not registered; known: "
-                         f"{sorted(ENV_FACTORIES)} (a run file names a factory, it never imports code)")
-    cfg = get_preset(spec["preset"], **_tuplify(spec["model_overrides"]))
-    acob = ACoBConfig(**_tuplify(spec["acob"]))
+    try:
+        with open(path) as f:
+            spec = json.load(f)
+        if spec.get("env_factory") not in ENV_FACTORIES:
+            raise ValueError(f"env_factory {spec.get('env_factory')!r} is not registered; known: "
+                             f"{sorted(ENV_FACTORIES)} (a run file names a factory, it never imports code)")
+        cfg = get_preset(spec["preset"], **_tuplify(spec["model_overrides"]))
+        acob = ACoBConfig(**_tuplify(spec["acob"]))
+        stream, actor = StreamConfig(**spec["stream"]), ActorConfig(**spec["actor"])
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such file (make the run with stream.launch.init_run)") from None
+    except (ValueError, TypeError, KeyError) as e:  # a hand-edited or foreign run file
+        raise ValueError(f"{path}: {e}") from None
     graphs, il = init_il(cfg, acob, jax.random.key(spec["seed"]), use_images=spec["use_images"])
     with ocp.StandardCheckpointer() as ckpt:
         target = {"params": il.params, "lora": il.lora}
@@ -137,8 +143,7 @@ def load_run(run_dir: str) -> Run:
 
         store_dtype = np.dtype(ml_dtypes.bfloat16)
     codec = ContextCodec(cfg, np.asarray(spec["schema"], bool), store_dtype)
-    return Run(spec=spec, cfg=cfg, acob=acob, stream=StreamConfig(**spec["stream"]), actor=ActorConfig(**spec["actor"]),
-               graphs=graphs, il=il, codec=codec)
+    return Run(spec=spec, cfg=cfg, acob=acob, stream=stream, actor=actor, graphs=graphs, il=il, codec=codec)
 
 
 def learner_main(run_dir: str, *, max_cycles=None, max_seconds=None, stop=None, log=print, on_metrics=None,

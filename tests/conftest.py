@@ -99,3 +99,16 @@ def make_batch(cfg, vla, batch=8, seed=0, corrections=True):
         done=jnp.asarray((rng.uniform(size=batch) < 0.2).astype(np.float32)),
         rl_mask=jnp.ones((batch,), jnp.float32),
         success=jnp.asarray((rng.uniform(size=batch) < 0.5).astype(np.float32)))
+
+
+# The modules that take longest on two CPU cores (make test's --durations lists them), handed
+# out first: with `-n 2 --dist loadfile` a long module collected last (test_pipeline*.py sort
+# late) would otherwise run alone at the end while the other worker idles.
+LONG_FIRST = ("test_pipeline.py", "test_pipeline_images.py", "test_learner.py", "test_envs_tube.py",
+              "test_envs_render.py", "test_envs_vial.py", "test_envs_bulb.py", "test_envs_stopper.py",
+              "test_vla.py", "test_sharding.py", "test_stream_processes.py", "test_stream_soak.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FIRST)))  # stable: order within a module kept

@@ -113,8 +113,11 @@ def test_raw_observations_round_trip_for_the_no_kv_cache_mode(run):
     raw = Observation(tokens=rng.integers(0, 9, (6, CFG.max_text_tokens)).astype(np.int32),
                       token_mask=rng.uniform(size=(6, CFG.max_text_tokens)) < 0.5,
                       state=obs["state"], privileged=rng.normal(size=(6, CFG.privileged_dim)).astype(np.float32))
-    commit = lambda o: commit_episode(log, store, codec, contexts=_contexts(6, 3), steps=steps, observations=obs,  # noqa
-                                      success=True, critic_dims=range(CFG.action_dim), eps=1e-3, extra_obs=o)
+
+    def commit(o):
+        return commit_episode(log, store, codec, contexts=_contexts(6, 3), steps=steps, observations=obs,
+                              success=True, critic_dims=range(CFG.action_dim), eps=1e-3, extra_obs=o)
+
     with pytest.raises(TypeError, match="Observation"):
         commit(raw.arrays())
     with pytest.raises(ValueError, match="extra_obs.state"):

@@ -66,3 +66,22 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys, args, message):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert message in err[-1] and "Traceback" not in "\n".join(err)
+
+
+def test_a_hand_edited_run_file_is_named_in_the_error(tmp_path):
+    import json
+
+    from stream.launch import load_run
+
+    run_dir = str(tmp_path / "run")
+    init_run(run_dir, preset="tiny", env_factory="reach")
+    path = tmp_path / "run" / "run.json"
+    spec = json.loads(path.read_text())
+    for edit, msg in ((lambda s: s["stream"].update(batchsize=8), "batchsize"),
+                      (lambda s: s.update(env_factory="tests.evil:make"), "not registered"),
+                      (lambda s: s.update(preset="huge"), "huge")):
+        bad = json.loads(json.dumps(spec))
+        edit(bad)
+        path.write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match=f"{path}: .*{msg}"):
+            load_run(run_dir)

@@ -111,10 +111,9 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             ks, vs, masks, feats, states, steps = [], [], [], [], [], {k: [] for k in (
                 "a_exec", "a_prop", "intervened", "rewards", "done", "n_exec")}
             raw, versions, intervention_steps, low_level = [], set(), 0, 0
-            for t in range(ac.max_decisions):
-                obs = obs_fn(state)
-                ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, e * 100_003 + t))
-                versions.add(version)
+
+            def keep(obs, ctx, feat):
+                """One observation's context, critic inputs and (no_kv_cache) raw observation."""
                 ks.append(np.asarray(ctx.k))
                 vs.append(np.asarray(ctx.v))
                 masks.append(np.asarray(ctx.mask))
@@ -122,6 +121,12 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 states.append(np.asarray(obs.state)[0])
                 if ac.keep_observations:
                     raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
+
+            for t in range(ac.max_decisions):
+                obs = obs_fn(state)
+                ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, e * 100_003 + t))
+                versions.add(version)
+                keep(obs, ctx, feat)
                 if not np.all(np.isfinite(np.asarray(a_prop))):  # nothing moves on a broken policy
                     raise FloatingPointError(f"actor: policy version {version} proposed a non-finite chunk at "
                                              f"episode {e}, decision {t}; nothing of it was executed")
@@ -149,14 +154,7 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 if done:
                     break
             obs = obs_fn(state)  # the final successor context z_{T}
-            ctx, feat = core.encode(obs)
-            ks.append(np.asarray(ctx.k))
-            vs.append(np.asarray(ctx.v))
-            masks.append(np.asarray(ctx.mask))
-            feats.append(np.asarray(feat)[0])
-            states.append(np.asarray(obs.state)[0])
-            if ac.keep_observations:
-                raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
+            keep(obs, *core.encode(obs))
             success = bool(state.success)
             extra = jax.tree.map(lambda *x: np.stack(x), *raw) if raw else None  # one Observation [T+1, ...]
             index = commit_episode(

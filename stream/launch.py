@@ -245,27 +245,20 @@ def main(argv=None) -> int:
     [--max_seconds S] [--wait_s S]``; returns the exit code."""
     import argparse
 
-    def count(name):
+    def checked(name, kind, what, ok, bound):
+        """An argparse type: ``kind(text)`` satisfying ``ok``, else one line naming the flag."""
         def parse(text):
             try:
-                v = int(text)
+                v = kind(text)
             except ValueError:
-                raise argparse.ArgumentTypeError(f"--{name} must be an integer, got {text!r}") from None
-            if v < 0:
-                raise argparse.ArgumentTypeError(f"--{name} must be >= 0, got {v}")
+                raise argparse.ArgumentTypeError(f"--{name} must be {what}, got {text!r}") from None
+            if not ok(v):
+                raise argparse.ArgumentTypeError(f"--{name} must be {bound}, got {v}")
             return v
         return parse
 
-    def seconds(name):
-        def parse(text):
-            try:
-                v = float(text)
-            except ValueError:
-                raise argparse.ArgumentTypeError(f"--{name} must be a number of seconds, got {text!r}") from None
-            if not v > 0:
-                raise argparse.ArgumentTypeError(f"--{name} must be > 0, got {v}")
-            return v
-        return parse
+    count = lambda name: checked(name, int, "an integer", lambda v: v >= 0, ">= 0")  # noqa: E731
+    seconds = lambda name: checked(name, float, "a number of seconds", lambda v: v > 0, "> 0")  # noqa: E731
 
     p = argparse.ArgumentParser(prog="python -m stream.launch", description=main.__doc__)
     p.add_argument("--run_dir", required=True, help="run directory made by stream.launch.init_run")

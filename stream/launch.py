@@ -168,12 +168,12 @@ def wait_for_first_policy(subscriber: PolicySubscriber, stop: threading.Event, *
     t0 = last = time.monotonic()
     while subscriber.active() is None and not stop.is_set():  # the learner publishes at start
         now = time.monotonic()
+        if now - last >= say_every_s:  # said before giving up, however late this check runs
+            log(f"actor: waiting for the learner's first policy in {where} ({now - t0:.0f} s)")
+            last = now
         if wait_s is not None and now - t0 > wait_s:
             raise TimeoutError(f"actor: no policy was published in {where} within {wait_s:g} s; "
                                f"is the learner running? (python -m stream.launch --role=learner)")
-        if now - last >= say_every_s:
-            log(f"actor: waiting for the learner's first policy in {where} ({now - t0:.0f} s)")
-            last = now
         stop.wait(0.05)
 
 

@@ -13,6 +13,7 @@ contexts, and the learner recomputes them with the frozen prefix.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import jax
@@ -23,6 +24,7 @@ import optax
 from acob import losses, policy
 from acob.config import ACoBConfig
 from acob.critic import critic_action_repr, polyak
+from acob.sharding import all_committed, committed
 from acob.state import ACoBState, Graphs, ILState, il_optimizer, make_optimizer, merge_expert, merge_vla
 from acob.types import ILBatch, Transition
 from acob.vla import Context, sample_flow_time
@@ -51,6 +53,16 @@ class Learner:
 
 def _global_norm(tree):
     return optax.global_norm(tree)
+
+
+def _commit_state(fn):
+    """``fn(state, ...)`` with the state committed to a device first (acob.sharding.committed): a
+    fresh or restored state would otherwise compile every update once more than a stepped one."""
+    @functools.wraps(fn)
+    def call(state, *args):
+        return fn(state if all_committed(state) else committed(state), *args)
+    call.lower = lambda state, *args: fn.lower(committed(state), *args)  # AOT (benchmarks' FLOP counts)
+    return call
 
 
 def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: bool = True) -> Learner:
@@ -230,6 +242,6 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
                target_update=target_update, cta_cycle=cta_cycle, critic_warmup=critic_warmup, il_step=il_step)
     if jit:
         kw = {"donate_argnums": (0,)} if donate else {}
-        fns = {k: jax.jit(f, **kw) for k, f in fns.items()}
+        fns = {k: _commit_state(jax.jit(f, **kw)) for k, f in fns.items()}
         sample = jax.jit(sample)
     return Learner(**fns, sample=sample)

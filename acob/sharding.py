@@ -21,7 +21,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 
-__all__ = ["make_mesh", "replicate", "batch_sharding", "shard_batch"]
+__all__ = ["make_mesh", "replicate", "batch_sharding", "shard_batch", "committed"]
 
 
 def make_mesh(num_devices: int | None = None) -> Mesh:
@@ -30,6 +30,20 @@ def make_mesh(num_devices: int | None = None) -> Mesh:
     if not 0 < n <= len(devices):
         raise ValueError(f"asked for {n} devices, {len(devices)} are visible")
     return Mesh(np.asarray(devices[:n]), ("data",))
+
+
+def committed(tree):
+    """``tree`` with every array not yet committed to a device put on the default device.
+
+    XLA compiles a jitted function once per argument placement: a state fresh from numpy or an
+    initialiser (uncommitted) and the same state returned by a jitted step (committed) each
+    compile the whole program. Committing before the first call makes it one compile."""
+    dev = jax.devices()[0]
+    return jax.tree.map(lambda x: x if getattr(x, "committed", False) else jax.device_put(x, dev), tree)
+
+
+def all_committed(tree) -> bool:
+    return all(getattr(x, "committed", False) for x in jax.tree.leaves(tree))
 
 
 def replicate(tree, mesh: Mesh):

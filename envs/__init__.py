@@ -165,7 +165,10 @@ def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: i
         if record or operator is not None:
             records.append({"intervened": bool(intervened), "proposal": np.asarray(proposal if operator else chunk),
                             "executed": np.asarray(executed)})
-        s = env.jit_execute(s, executed)
+        for a in executed:  # the compiled control period every host loop shares (demos, actor)
+            s = env.jit_step(s, a)
+            if float(s.done) > 0:
+                break
         t += 1
     return s, t, records
 

@@ -54,6 +54,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from acob.sharding import all_committed, committed
 from robots import mjx_arm, so3
 from robots.control import Gains
 from robots.interface import SafetyLimits, state_vector
@@ -158,22 +159,28 @@ def jit(fn, **kwargs):
 
     XLA takes compiler options only for a top-level computation, so inside another trace (a
     user's jit, vmap or eval_shape of ``env.jit_step``) the function is jitted without them.
+
+    Top-level calls commit their arguments to the default device first (acob.sharding.committed):
+    else a state fresh from a reset and one returned by a step would each compile the whole MJX
+    step, about 35 s on two CPU cores. ``call.eval_shape`` traces through the same cache as the call.
     """
     opts = _compiler_options()
-    if not opts:
-        return jax.jit(fn, **kwargs)
-    top, nested = jax.jit(fn, compiler_options=opts, **kwargs), jax.jit(fn, **kwargs)
+    top = jax.jit(fn, compiler_options=opts, **kwargs) if opts else jax.jit(fn, **kwargs)
+    nested = jax.jit(fn, **kwargs) if opts else top
 
     @functools.wraps(fn)
     def call(*args, **kw):
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kw))):
             return nested(*args, **kw)
+        if not all_committed((args, kw)):
+            args, kw = committed((args, kw))
         try:
             return top(*args, **kw)
         except ValueError as e:  # inside a trace with concrete arguments only
             if "compiler_options" not in str(e):
                 raise
             return nested(*args, **kw)
+    call.eval_shape = top.eval_shape
     return call
 
 
@@ -211,7 +218,7 @@ class _Shared:
 
     def __init__(self, env: Env):
         self.reset, self.step, self.execute = jit(env.reset), jit(env.step), jit(env.execute)
-        self.privileged_size = int(jax.eval_shape(env.reset, jax.random.key(0)).obs["privileged"].shape[0])
+        self.privileged_size = int(self.reset.eval_shape(jax.random.key(0)).obs["privileged"].shape[0])
 
 
 _SHARED: dict = {}

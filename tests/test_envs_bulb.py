@@ -138,8 +138,9 @@ def test_liquid_and_hold_failure_modes(env, run):
     assert m["v_tgt"][0] == 0 and early["decision_steps"][0] < env.max_decisions
     # opening the holding fingers drops the dropper
     s = env.jit_reset(jax.random.key(0))
-    open_hand = jnp.zeros((3, env.action_size)).at[:, 6:].set(jnp.array([1.0, bdt.HOLD[1], 0.5, 0.0, 0.0, 0.0]))
-    s = env.jit_execute(s, open_hand)
+    open_hand = jnp.zeros(env.action_size).at[6:].set(jnp.array([1.0, bdt.HOLD[1], 0.5, 0.0, 0.0, 0.0]))
+    for _ in range(3):
+        s = env.jit_step(s, open_hand)
     assert float(s.metrics["dropped"]) == 1 and float(s.metrics["failed"]) == 1 and float(s.done) == 1
 
 

@@ -34,6 +34,10 @@ quantities), and a geometric success predicate.
 An env is a value of its type and config: envs built alike compare equal and
 share one set of compiled functions (``jit_reset``/``jit_step``/``jit_execute``),
 so building another env is cheap and nothing mutable is shared between users.
+The compiled reset and step leave the cameras out: an env that renders adds
+obs["images"] on the host after them (inside a user's trace, ``reset``/``step``
+render through a host callback), so the physics compiles once whatever the
+camera options.
 
 CPU note: XLA on CPU runs ``vmap`` over MJX data far slower per env than a
 sequential ``lax.map`` (about 10x here); ``batch_map`` picks ``lax.map`` on
@@ -211,13 +215,16 @@ def yaw_quat(yaw):
 
 
 class _Shared:
-    """What every env of one type and config has in common, made once per process: the compiled
-    reset/step/execute, and the privileged vector's size (learnt by tracing reset, which takes far
-    longer than building the env). They close over the first env built with that config; any
-    other such env would trace to the same program."""
+    """What every env of one type and physics config has in common, made once per process: the
+    compiled reset and control period without cameras, and the privileged vector's size (learnt
+    by tracing reset, which takes far longer than building the env). An env that renders adds
+    its images on the host after them (``Env.jit_step``): rendering and non-rendering envs then
+    share one compile, and that compile, free of host callbacks, can enter JAX's persistent
+    cache. They close over the first env built with that config; any other such env would trace
+    to the same program."""
 
     def __init__(self, env: Env):
-        self.reset, self.step, self.execute = jit(env.reset), jit(env.step), jit(env.execute)
+        self.reset, self.step = jit(env._reset), jit(env._step)
         self.privileged_size = int(self.reset.eval_shape(jax.random.key(0)).obs["privileged"].shape[0])
 
 
@@ -225,12 +232,35 @@ _SHARED: dict = {}
 _SHARED_LOCK = threading.Lock()
 
 
-def _shared(env: Env) -> _Shared:
+def _cached(key, make):
     with _SHARED_LOCK:
-        key = (type(env), env.config)
         if key not in _SHARED:
-            _SHARED[key] = _Shared(env)
+            _SHARED[key] = make()
         return _SHARED[key]
+
+
+def _shared(env: Env) -> _Shared:
+    cfg = env.config.replace(render=False, image_size=type(env.config)().image_size)
+    return _cached((type(env), cfg), lambda: _Shared(env))
+
+
+def _strip_images(x):
+    if isinstance(x, State) and "images" in x.obs:
+        return x.replace(obs={k: v for k, v in x.obs.items() if k != "images"})
+    return x
+
+
+def _rendered(env: Env, plain, traced):
+    """``plain`` (a compiled reset or step without cameras) followed by the env's images rendered
+    on the host; inside a trace, ``traced`` (the env's own reset or step, a host callback
+    rendering in it)."""
+    @functools.wraps(traced)
+    def call(*args):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
+            return traced(*args)
+        return env.with_host_images(plain(*map(_strip_images, args)))
+    call.physics = plain
+    return call
 
 
 class Env:
@@ -414,8 +444,24 @@ class Env:
             return mjx.step(self.mx, d.replace(ctrl=ctrl)), None
         return jax.lax.scan(sub, d, None, length=self.substeps)[0]
 
-    # -- reset ---------------------------------------------------------------
+    # -- reset and step: pure functions (the physics, then the cameras) ------------------------
     def reset(self, rng) -> State:
+        return self._with_images(self._reset(rng))
+
+    def step(self, state: State, action) -> State:
+        return self._with_images(self._step(state, action))
+
+    def _with_images(self, s: State) -> State:
+        if not self.render_images:
+            return s
+        return s.replace(obs={**s.obs, "images": camera_images(self.renderer, s.data)})
+
+    def with_host_images(self, s: State) -> State:
+        """``s`` with obs["images"] rendered here on the host (what the callback in ``step`` renders)."""
+        imgs = self.renderer(s.data)
+        return s.replace(obs={**s.obs, "images": jnp.asarray(np.stack([imgs[c] for c in self.renderer.cameras]))})
+
+    def _reset(self, rng) -> State:
         k_arm, k_task, k_ep = jax.random.split(rng, 3)
         qpos = jnp.asarray(self._home_q)
         off0 = self.start_tcp_offset()
@@ -440,8 +486,7 @@ class Env:
         info = self.task_update(d, info)
         return self._finish(d, info, first=True)
 
-    # -- step -----------------------------------------------------------------
-    def step(self, state: State, action) -> State:
+    def _step(self, state: State, action) -> State:
         d, info = state.data, dict(state.info)
         action = jnp.asarray(action, jnp.float32)
         targets, ctrl, fault = [], d.ctrl, state.info["fault"]
@@ -474,19 +519,21 @@ class Env:
             return tree_where(s.done > 0, s, self.step(s, a)), None
         return jax.lax.scan(one, state, actions)[0]
 
-    # One compiled reset, control period and chunk execution per config, shared by demo recording,
-    # the actor, evaluation and tests (they nest in a user's jit/vmap too: see ``jit``).
+    # One compiled reset and control period per physics config, shared by demo recording, the
+    # actor, evaluation and tests (they nest in a user's jit/vmap too: see ``jit``).
     @property
     def jit_reset(self):
-        return _shared(self).reset
+        sh = _shared(self)
+        return _rendered(self, sh.reset, self.reset) if self.render_images else sh.reset
 
     @property
     def jit_step(self):
-        return _shared(self).step
+        sh = _shared(self)
+        return _rendered(self, sh.step, self.step) if self.render_images else sh.step
 
     @property
     def jit_execute(self):
-        return _shared(self).execute
+        return _cached((type(self), self.config, "execute"), lambda: jit(self.execute))
 
     def _finish(self, d, info, first: bool = False) -> State:
         succ = self.success(d, info).astype(jnp.float32)
@@ -494,8 +541,6 @@ class Env:
         timeout = info["steps"] >= self.max_control_steps
         done = ((succ > 0) | fail | timeout | (info["fault"] != mjx_arm.FAULT_NONE)).astype(jnp.float32)
         obs = {"state": self.state_vector(d, info), "privileged": self.privileged_vector(d, info)}
-        if self.render_images:
-            obs["images"] = camera_images(self.renderer, d)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in self.task_metrics(d, info).items()}
         metrics["failed"] = fail.astype(jnp.float32)
         metrics["fault"] = info["fault"].astype(jnp.float32)  # robots.mjx_arm.FAULTS: why the arm was stopped

@@ -19,7 +19,7 @@ import pytest
 
 import envs
 from acob.config import get_preset
-from envs.render import select_gl
+from envs.render import camera_images, select_gl
 
 SIZE = 64
 PROBE = """
@@ -67,9 +67,12 @@ def test_images_through_jitted_reset_and_step(gl_backend):
     s = env.jit_reset(jax.random.key(0))
     imgs0 = np.asarray(s.obs["images"])
     _check_images(env, imgs0, tiny)
-    # the callback renders the state it is given
+    # the images are the state's, and the host callback inside a trace renders the same
     host = env.render(s.data)
     np.testing.assert_array_equal(imgs0, np.stack([host[c] for c in env.scene.cameras]))
+    np.testing.assert_array_equal(imgs0, np.asarray(jax.jit(lambda d: camera_images(env.renderer, d))(s.data)))
+    plain = envs.make("rubber_stopper_insertion", max_decisions=60)   # the physics compiled once
+    assert env.jit_step.physics is plain.jit_step and env.jit_reset.physics is plain.jit_reset
     # lift and turn the tool for a few control periods: the wrist camera's view changes
     a = jnp.zeros(env.action_size).at[2].set(0.01).at[5].set(0.05)
     for _ in range(6):

@@ -6,7 +6,7 @@ os.environ["JAX_NUM_CPU_DEVICES"] = "4"
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 from acob.config import ACoBConfig, get_preset  # noqa: E402
 from acob.learner import make_learner  # noqa: E402
@@ -32,9 +32,11 @@ def main():
     for i in range(3):
         single, m1 = learner.cta_cycle(single, batch, jax.random.key(10 + i))
         sharded, m4 = learner.cta_cycle(sharded, sbatch, jax.random.key(10 + i))
-    diffs = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(sharded))]
-    moved = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
-        jax.tree.leaves(single.lora), jax.tree.leaves(init_acob(graphs, il, acob, jax.random.key(1)).lora)))
+    # compared on the host: the single-device state is committed to device 0, the sharded one spans four
+    gap = lambda x, y: max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))  # noqa: E731
+                           for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
+    diffs = [gap(single, sharded)]
+    moved = gap(single.lora, init_acob(graphs, il, acob, jax.random.key(1)).lora)
     print("max_param_diff", max(diffs), "lora_moved", moved,
           "td", float(m1["td_loss"]), float(m4["td_loss"]))
     assert moved > 1e-4

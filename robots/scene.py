@@ -149,8 +149,12 @@ def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
         # facing the arms from across the table
         cameras = (Camera("external", (0.0, 1.05, table.height + 0.6), (0.0, 0.0, table.height + 0.2)),)
     world += "".join(f"    {c.mjcf()}\n" for c in cameras)
+    # Shadow map 1024 (MuJoCo's default 4096): with software rendering (OSMesa, CPU) a frame then
+    # costs about 35 ms instead of 110 ms per camera; at policy image sizes (up to 224 px) the
+    # two render the same shadows, only softer-edged.
     xml = mjcf_document(name, world, arm_parts + parts, timestep=timestep,
-                        head='\n  <visual><global offwidth="640" offheight="480"/></visual>')
+                        head='\n  <visual><global offwidth="640" offheight="480"/>'
+                             '<quality shadowsize="1024"/></visual>')
     wrist = tuple(a.wrist_camera_name for a in arms if a.ee and a.wrist_camera)
     return Scene(xml, tuple(arms), table, wrist + tuple(c.name for c in cameras))
 

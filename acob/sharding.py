@@ -38,7 +38,9 @@ def committed(tree):
     XLA compiles a jitted function once per argument placement: a state fresh from numpy or an
     initialiser (uncommitted) and the same state returned by a jitted step (committed) each
     compile the whole program. Committing before the first call makes it one compile."""
-    dev = jax.devices()[0]
+    dev = jax.config.jax_default_device or jax.devices()[0]  # a jax.default_device(...) context wins
+    if isinstance(dev, str):
+        dev = jax.devices(dev)[0]
     return jax.tree.map(lambda x: x if getattr(x, "committed", False) else jax.device_put(x, dev), tree)
 
 

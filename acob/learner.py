@@ -24,7 +24,7 @@ import optax
 from acob import losses, policy
 from acob.config import ACoBConfig
 from acob.critic import critic_action_repr, polyak
-from acob.sharding import all_committed, committed
+from acob.sharding import committed
 from acob.state import ACoBState, Graphs, ILState, il_optimizer, make_optimizer, merge_expert, merge_vla
 from acob.types import ILBatch, Transition
 from acob.vla import Context, sample_flow_time
@@ -60,7 +60,7 @@ def _commit_state(fn):
     fresh or restored state would otherwise compile every update once more than a stepped one."""
     @functools.wraps(fn)
     def call(state, *args):
-        return fn(state if all_committed(state) else committed(state), *args)
+        return fn(committed(state), *args)
     call.lower = lambda state, *args: fn.lower(committed(state), *args)  # AOT (benchmarks' FLOP counts)
     return call
 

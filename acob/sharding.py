@@ -21,7 +21,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 
-__all__ = ["make_mesh", "replicate", "batch_sharding", "shard_batch", "committed"]
+__all__ = ["make_mesh", "replicate", "batch_sharding", "shard_batch", "committed", "all_committed"]
 
 
 def make_mesh(num_devices: int | None = None) -> Mesh:
@@ -37,7 +37,10 @@ def committed(tree):
 
     XLA compiles a jitted function once per argument placement: a state fresh from numpy or an
     initialiser (uncommitted) and the same state returned by a jitted step (committed) each
-    compile the whole program. Committing before the first call makes it one compile."""
+    compile the whole program. Committing before the first call makes it one compile. A tree
+    already committed is returned as it is (the fast path of every call after the first)."""
+    if all_committed(tree):
+        return tree
     dev = jax.config.jax_default_device or jax.devices()[0]  # a jax.default_device(...) context wins
     if isinstance(dev, str):
         dev = jax.devices(dev)[0]

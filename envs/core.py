@@ -58,14 +58,14 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from acob.sharding import all_committed, committed
+from acob.sharding import committed
 from robots import mjx_arm, so3
 from robots.control import Gains
 from robots.interface import SafetyLimits, state_vector
 from robots.mjx_arm import ArmSlot
 from robots.scene import MountedArm, Scene, end_effector_contacts_only, platform
 
-from .render import Renderer, camera_images
+from .render import Renderer, camera_images, stacked_images
 
 CONTROL_HZ = 15.0
 # Length scales (m) of the squashed copies of a task's offsets in the privileged vector: the
@@ -176,8 +176,7 @@ def jit(fn, **kwargs):
     def call(*args, **kw):
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kw))):
             return nested(*args, **kw)
-        if not all_committed((args, kw)):
-            args, kw = committed((args, kw))
+        args, kw = committed((args, kw))
         try:
             return top(*args, **kw)
         except ValueError as e:  # inside a trace with concrete arguments only
@@ -458,8 +457,7 @@ class Env:
 
     def with_host_images(self, s: State) -> State:
         """``s`` with obs["images"] rendered here on the host (what the callback in ``step`` renders)."""
-        imgs = self.renderer(s.data)
-        return s.replace(obs={**s.obs, "images": jnp.asarray(np.stack([imgs[c] for c in self.renderer.cameras]))})
+        return s.replace(obs={**s.obs, "images": jnp.asarray(stacked_images(self.renderer, s.data))})
 
     def _reset(self, rng) -> State:
         k_arm, k_task, k_ep = jax.random.split(rng, 3)

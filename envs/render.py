@@ -3,6 +3,7 @@
 - ``select_gl()``: the OpenGL backend, chosen once per process before the first context.
 - ``Renderer``: one model's cameras at one image size; ``renderer(data)`` gives uint8 H x W x 3
   images by camera name for anything with qpos, mocap_pos and mocap_quat (an mjx.Data).
+- ``stacked_images(renderer, data)``: those images stacked in camera order (host side).
 - ``camera_images(renderer, d)``: the same from inside jit/vmap (a host callback), stacked in camera
   order: the env's obs["images"].
 """
@@ -99,11 +100,16 @@ class Renderer:
 _Frame = dataclasses.make_dataclass("Frame", ["qpos", "mocap_pos", "mocap_quat"])
 
 
+def stacked_images(renderer: Renderer, data) -> np.ndarray:
+    """(cameras, H, W, 3) uint8 of one state, in camera order, rendered here on the host."""
+    imgs = renderer(data)
+    return np.stack([imgs[c] for c in renderer.cameras])
+
+
 def camera_images(renderer: Renderer, d):
     """obs["images"]: (cameras, H, W, 3) uint8 of an mjx.Data, in camera order, rendered on the host."""
     shape = jax.ShapeDtypeStruct((len(renderer.cameras), renderer.size, renderer.size, 3), jnp.uint8)
 
     def host(qpos, mocap_pos, mocap_quat):
-        imgs = renderer(_Frame(qpos, mocap_pos, mocap_quat))
-        return np.stack([imgs[c] for c in renderer.cameras])
+        return stacked_images(renderer, _Frame(qpos, mocap_pos, mocap_quat))
     return jax.pure_callback(host, shape, d.qpos, d.mocap_pos, d.mocap_quat, vmap_method="sequential")

@@ -34,6 +34,8 @@ _MODULES = {
     "bulb_dropper_transfer": "bulb_dropper_transfer",
     "tube_brushing": "tube_brushing",
     "vial_transfer": "vial_transfer",
+    "pipette_tip_attachment": "pipette_tip_attachment",
+    "alcohol_lamp_extinguishing": "alcohol_lamp_extinguishing",
 }
 TASKS = tuple(_MODULES)
 # Table II tasks of the first batch that have no env yet.

@@ -187,6 +187,22 @@ def jit(fn, **kwargs):
     return call
 
 
+def box_ring(n: int, r_in: float, wall_t: float, z0: float, height: float, attrs: str, phase: float = 0.0) -> list:
+    """MJCF geoms of a polygonal wall: ``n`` boxes (half thickness ``wall_t``) whose inner faces are
+    tangent to a circle of radius ``r_in`` about the body's z axis, from ``z0`` up ``height``; box
+    i faces the angle 2 pi (i + phase) / n. Neighbours overlap at the corners (5% wider), so no
+    gap opens between them. ``attrs``: contact bits, solver parameters and colour."""
+    half_w = (r_in + 2 * wall_t) * np.tan(np.pi / n) * 1.05
+    r = r_in + wall_t
+    out = []
+    for i in range(n):
+        a = 2 * np.pi * (i + phase) / n
+        out.append(f'<geom type="box" size="{wall_t} {half_w:.6f} {height / 2}" pos="{r * np.cos(a):.6f} '
+                   f'{r * np.sin(a):.6f} {z0 + height / 2}" quat="{np.cos(a / 2):.8f} 0 0 {np.sin(a / 2):.8f}" '
+                   f'{attrs}/>')
+    return out
+
+
 def tree_where(c, a, b):
     """Leafwise where(c, a, b) for a scalar condition c."""
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
@@ -337,6 +353,11 @@ class Env:
     def reset_task(self, rng, qpos: jax.Array, info: dict) -> tuple[jax.Array, dict]:
         return qpos, info
 
+    def place_mocap(self, d: mjx.Data, info: dict) -> mjx.Data:
+        """Set this episode's poses of the task's mocap bodies (fixed fixtures) before the first
+        forward pass, from what ``reset_task`` put in ``info``."""
+        return d
+
     def task_update(self, d: mjx.Data, info: dict) -> dict:
         return info
 
@@ -475,7 +496,8 @@ class Env:
             g = info.get(f"g0_{s.arm.prefix}", jnp.zeros(s.n_g))
             ctrl = ctrl.at[s.ee_act].set(mjx_arm.ee_ctrl(s, g))
             g0.append(g)
-        d = mjx.forward(self.mx, self._data0.replace(qpos=qpos, qvel=jnp.zeros(self.mx.nv), ctrl=ctrl))
+        d = mjx.forward(self.mx, self.place_mocap(self._data0.replace(qpos=qpos, qvel=jnp.zeros(self.mx.nv),
+                                                                      ctrl=ctrl), info))
         for s, g in zip(self.slots, g0):
             p, R, *_ = self.arm_state(d, s)
             info[f"p0_{s.arm.prefix}"], info[f"R0_{s.arm.prefix}"] = p, R

@@ -209,55 +209,69 @@ HOVER = 0.06                  # TCP height over the grasp point while far from i
 LIFT = 0.02                   # plug height over the rim while carrying
 
 
+def pick(env: Env, state, tcp, part, R_part, grasp_z):
+    """The free phase of a pick: (TCP goal, gripper command, speed) towards a grasp ``grasp_z`` above
+    ``part`` (a point on the part's axis, ``R_part`` its orientation) on the table.
+
+    The goal sinks from HOVER over the grasp point to the grasp point as the lateral error falls
+    from 8 mm to 1 mm (rising first when far and low); the gripper closes as the TCP comes within
+    4 mm -> 1.5 mm of the grasp point, and opens again if the part is not there (but not while the
+    part is lifted and within 12 mm of the jaws)."""
+    up = jnp.array([0.0, 0.0, 1.0])
+    grasp_pt = part + R_part @ up * grasp_z
+    to_g = grasp_pt - tcp
+    d_xy = jnp.linalg.norm(to_g[:2])
+    goal = grasp_pt + HOVER * ramp(d_xy, 0.001, 0.008) * up
+    hold_xy = ramp(d_xy, 0.004, 0.008) * (1.0 - ramp(tcp[2], goal[2] - 0.02, goal[2] - 0.01))
+    goal = goal.at[:2].add(hold_xy * (tcp - goal)[:2])
+    near, aloft = jnp.linalg.norm(to_g), ramp(part[2] - env.table_z, 0.003, 0.006)
+    # Close at the grasp point; never let go of a part that is off the table and in the jaws
+    # (one tilted in a slipping grasp would otherwise be dropped onto its target).
+    grip = jnp.maximum(1.0 - ramp(near, 0.0015, 0.004), aloft * (1.0 - ramp(near, 0.012, 0.02)))
+    v = 0.004 + 0.006 * ramp(d_xy, 0.002, 0.008)
+    return goal, grip, v
+
+
+def insert(state, part, rim, depth, lateral, lateral_error_m, sink, lift=LIFT):
+    """The held phase of an insertion: (goal of the held ``part`` point, speed, inside) for putting
+    it ``sink`` below ``rim`` (the target's entry centre), aimed off by the injected lateral error.
+
+    The part's goal height over the rim falls from ``lift`` (lateral error >= 4 mm) to 2 mm at
+    0.3 mm, holds there down to 0.15 mm and sinks below 0.1 mm (a part must not reach the rim
+    before it is aligned, and the push must be firm once it is, where a proportional command
+    would stall against friction); a part that lands on the rim misaligned is lifted off it by the
+    same law, one that is 1 mm in (``inside``, 0 to 1) is pushed on whatever its lateral error (the
+    walls hold it: a nudge at entry is no reason to pull it out again); far and low it rises first.
+    ``depth``/``lateral``: the part below the rim and off its axis."""
+    target = rim + lateral_offset(state, lateral_error_m)
+    en = jnp.linalg.norm((target - part)[:2])
+    h = -sink + (sink + 0.002) * ramp(en, 0.0001, 0.00015) + (lift - 0.002) * ramp(en, 0.0003, 0.004)
+    inside = ramp(depth, 0.0, 0.001) * (1.0 - ramp(lateral, 0.001, 0.002))   # below the rim, over the axis
+    h = inside * -sink + (1.0 - inside) * h
+    goal = jnp.array([target[0], target[1], rim[2] + h])
+    hold_xy = ramp(en, 0.004, 0.008) * (1.0 - ramp(part[2], rim[2] + lift - 0.01, rim[2] + lift - 0.005))
+    goal = goal.at[:2].add(hold_xy * (part - goal)[:2])
+    v = 0.0015 + 0.0085 * ramp(en, 0.002, 0.004)
+    return goal, v, inside
+
+
 def expert(env: RubberStopperInsertion, params, state, rng, horizon: int = 10):
     """Grasp at ``grasp_z`` (TCP above the plug bottom), carry, align the plug over the neck plus the
-    injected lateral error, insert.
+    injected lateral error, insert down to the neck's floor.
 
     A feedback law of what the policy observes (the TCP-to-grasp-point and plug-to-rim offsets and
     the grasp phase), without thresholds: goals, speeds and the gripper blend smoothly (``ramp``)
-    with the lateral error, so that nearby states get nearby chunks. Its parts:
-    - free: the goal sinks from HOVER over the grasp point to the grasp point as the lateral error
-      falls from 8 mm to 1 mm (rising first when far and low); the gripper closes as the TCP comes
-      within 4 mm -> 1.5 mm of the grasp point, and opens again if the stopper is not there (but
-      not while the stopper is lifted and within 12 mm of the jaws).
-    - held: the plug's goal height over the rim falls from LIFT (lateral error >= 4 mm) to 2 mm at
-      0.3 mm, holds there down to 0.15 mm and sinks to the neck's floor below 0.1 mm (the neck's
-      clearance is 0.3 mm: a plug must not reach the rim before it is aligned, and the push must
-      be firm once it is, where a proportional command would stall against friction); a plug
-      that lands on the rim misaligned is lifted off it by the same law, one that is 1 mm into
-      the neck is pushed on whatever its lateral error; far and low it rises first.
+    with the lateral error, so that nearby states get nearby chunks: ``pick`` while free,
+    ``insert`` once held (the neck's clearance is 0.3 mm).
     """
     d = state.data
     s = env.slots[0]
     g = env.geometry(d)
-    tcp, plug, rim = g["tcp"], g["plug"], g["rim"]
+    tcp, plug = g["tcp"], g["plug"]
     grasped = state.info["phase"] >= 1
-    up = jnp.array([0.0, 0.0, 1.0])
-    # free: over the stopper, down, close
-    grasp_pt = plug + g["Rs"] @ up * params["grasp_z"]
-    to_g = grasp_pt - tcp
-    d_xy = jnp.linalg.norm(to_g[:2])
-    goal_free = grasp_pt + HOVER * ramp(d_xy, 0.001, 0.008) * up
-    hold_xy = ramp(d_xy, 0.004, 0.008) * (1.0 - ramp(tcp[2], goal_free[2] - 0.02, goal_free[2] - 0.01))
-    goal_free = goal_free.at[:2].add(hold_xy * (tcp - goal_free)[:2])
-    near, aloft = jnp.linalg.norm(to_g), ramp(plug[2] - env.table_z, 0.003, 0.006)
-    # Close at the grasp point; never let go of a stopper that is off the table and in the jaws
-    # (one tilted in a slipping grasp would otherwise be dropped onto the neck).
-    grip_free = jnp.maximum(1.0 - ramp(near, 0.0015, 0.004), aloft * (1.0 - ramp(near, 0.012, 0.02)))
-    v_free = 0.004 + 0.006 * ramp(d_xy, 0.002, 0.008)
-    # held: carry, align the plug over the rim + error, insert
-    target = rim + lateral_offset(state, params["lateral_error_m"])
-    en = jnp.linalg.norm((target - plug)[:2])
-    sink = FLOOR_DEPTH + 0.002
-    h = -sink + (sink + 0.002) * ramp(en, 0.0001, 0.00015) + (LIFT - 0.002) * ramp(en, 0.0003, 0.004)
-    # Once the plug is in the neck the walls hold it: push on (a lateral nudge at entry is no reason
-    # to pull it out again).
-    inside = ramp(g["depth"], 0.0, 0.001) * (1.0 - ramp(g["lateral"], 0.001, 0.002))   # below the rim, over the neck
-    h = inside * -sink + (1.0 - inside) * h
-    plug_goal = jnp.array([target[0], target[1], rim[2] + h])
-    hold_xy = ramp(en, 0.004, 0.008) * (1.0 - ramp(plug[2], rim[2] + LIFT - 0.01, rim[2] + LIFT - 0.005))
-    plug_goal = plug_goal.at[:2].add(hold_xy * (plug - plug_goal)[:2])
-    v_held = 0.0015 + 0.0085 * ramp(en, 0.002, 0.004)
+    goal_free, grip_free, v_free = pick(env, state, tcp, plug, g["Rs"], params["grasp_z"])
+    plug_goal, v_held, _ = insert(state, plug, g["rim"], g["depth"], g["lateral"], params["lateral_error_m"],
+                                  sink=FLOOR_DEPTH + 0.002)
     goal = jnp.where(grasped, tcp + (plug_goal - plug), goal_free)
     vmax = jnp.where(grasped, v_held, v_free)
     grip = jnp.where(grasped, 1.0, grip_free)

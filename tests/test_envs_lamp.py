@@ -141,15 +141,22 @@ def test_twice_the_tolerance_jams_on_the_collar(env):
 
 
 def test_keyboard_operator_rescues_a_jamming_policy(env):
+    """Two episodes: in one (seed 1) the operator hands back once the cap is over the collar and the
+    policy seats it; in the other it is still in control when the cap seats."""
     bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)          # jams on its own (above)
-    op = SimulatedOperator(env)
-    s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
-    assert float(s.success) == 1.0, jax.tree.map(float, s.metrics)
-    assert float(s.metrics["jammed"]) == 0
-    iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
-    assert np.argmax(iv) > 10                                   # nothing to correct while fetching the cap
-    assert op.intervention_steps == 3 * iv.sum()
-    for r in rec:
-        if not r["intervened"]:
-            np.testing.assert_array_equal(r["executed"], r["proposal"][:3])
+    handed_back = []
+    for seed in range(2):
+        op = SimulatedOperator(env)
+        s, T, rec = envs.run_episode(env, bad, jax.random.key(seed), operator=op,
+                                     np_rng=np.random.default_rng(seed))
+        assert float(s.success) == 1.0, jax.tree.map(float, s.metrics)
+        assert float(s.metrics["jammed"]) == 0
+        iv = np.array([r["intervened"] for r in rec])
+        assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
+        assert np.argmax(iv) > 10                               # nothing to correct while fetching the cap
+        assert op.intervention_steps == 3 * iv.sum()
+        for r in rec:
+            if not r["intervened"]:
+                np.testing.assert_array_equal(r["executed"], r["proposal"][:3])
+        handed_back.append(bool(np.sum(iv[:-1] & ~iv[1:])))
+    assert handed_back[1]

@@ -187,18 +187,20 @@ def jit(fn, **kwargs):
     return call
 
 
-def box_ring(n: int, r_in: float, wall_t: float, z0: float, height: float, attrs: str, phase: float = 0.0) -> list:
+def box_ring(n: int, r_in: float, wall_t: float, z0: float, height: float, attrs: str, phase: float = 0.0,
+             center=(0.0, 0.0)) -> list:
     """MJCF geoms of a polygonal wall: ``n`` boxes (half thickness ``wall_t``) whose inner faces are
-    tangent to a circle of radius ``r_in`` about the body's z axis, from ``z0`` up ``height``; box
-    i faces the angle 2 pi (i + phase) / n. Neighbours overlap at the corners (5% wider), so no
-    gap opens between them. ``attrs``: contact bits, solver parameters and colour."""
+    tangent to a circle of radius ``r_in`` about a vertical axis through ``center`` (body frame),
+    from ``z0`` up ``height``; box i faces the angle 2 pi (i + phase) / n. Neighbours overlap at
+    the corners (5% wider), so no gap opens between them. ``attrs``: contact bits, solver
+    parameters and colour. The walls of every socket, neck, bore and skirt of the tasks."""
     half_w = (r_in + 2 * wall_t) * np.tan(np.pi / n) * 1.05
     r = r_in + wall_t
     out = []
     for i in range(n):
         a = 2 * np.pi * (i + phase) / n
-        out.append(f'<geom type="box" size="{wall_t} {half_w:.6f} {height / 2}" pos="{r * np.cos(a):.6f} '
-                   f'{r * np.sin(a):.6f} {z0 + height / 2}" quat="{np.cos(a / 2):.8f} 0 0 {np.sin(a / 2):.8f}" '
+        out.append(f'<geom type="box" size="{wall_t} {half_w:.6f} {height / 2}" pos="{center[0] + r * np.cos(a):.6f} '
+                   f'{center[1] + r * np.sin(a):.6f} {z0 + height / 2}" quat="{np.cos(a / 2):.8f} 0 0 {np.sin(a / 2):.8f}" '
                    f'{attrs}/>')
     return out
 

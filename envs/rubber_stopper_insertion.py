@@ -32,7 +32,7 @@ import numpy as np
 
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_PAD, Env, quat_to_mat, ramp, yaw_quat
+from .core import BIT_A, BIT_B, BIT_PAD, Env, box_ring, quat_to_mat, ramp, yaw_quat
 
 R_PLUG = 0.004
 RHO = 0.00025
@@ -72,16 +72,8 @@ def bottle_xml() -> str:
     bx, by, bz = BODY_HALF
     g = [f'<geom name="bottle_body" type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" contype="{BIT_PAD | BIT_B}" '
          f'conaffinity="0" {CONTACT} rgba="0.6 0.4 0.2 0.6"/>']
-    rin, th = R_PLUG + CLEARANCE, 0.002
-    half_w = (rin + 2 * th) * np.tan(np.pi / N_NECK) * 1.05
-    zc = RIM_Z - NECK_DEPTH / 2
-    for i in range(N_NECK):
-        a = 2 * np.pi * i / N_NECK
-        r = rin + th
-        q = (np.cos(a / 2), 0, 0, np.sin(a / 2))
-        g.append(f'<geom type="box" size="{th} {half_w:.6f} {NECK_DEPTH / 2}" pos="{r * np.cos(a):.6f} '
-                 f'{r * np.sin(a):.6f} {zc}" quat="{q[0]:.8f} 0 0 {q[3]:.8f}" contype="0" conaffinity="{BIT_A}" '
-                 f'{CONTACT} rgba="0.6 0.4 0.2 0.8"/>')
+    g += box_ring(N_NECK, R_PLUG + CLEARANCE, 0.002, RIM_Z - NECK_DEPTH, NECK_DEPTH,
+                  f'contype="0" conaffinity="{BIT_A}" {CONTACT} rgba="0.6 0.4 0.2 0.8"')
     g.append(f'<geom type="box" size="0.006 0.006 0.003" pos="0 0 {RIM_Z - FLOOR_DEPTH - 0.003}" contype="0" '
              f'conaffinity="{BIT_A}" {CONTACT} rgba="0.3 0.3 0.3 1"/>')
     I = 0.25 * (bx ** 2 + bz ** 2) / 3 * 4

@@ -64,7 +64,7 @@ import numpy as np
 
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, yaw_quat
+from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, box_ring, yaw_quat
 from .rubber_stopper_insertion import lateral_offset
 
 VIAL_R = 0.0058
@@ -119,17 +119,8 @@ def vial_xml(name: str, bit: int, rgba: str) -> str:
 
 def _ring(cx, cy, z0, height, affinity, rgba):
     """Socket wall: boxes with faces tangent to a circle CLEARANCE outside the vial."""
-    rin = VIAL_R + CLEARANCE
-    half_w = (rin + 2 * WALL_T) * np.tan(np.pi / N_SOCKET) * 1.05
-    out = []
-    for i in range(N_SOCKET):
-        a = 2 * np.pi * i / N_SOCKET
-        r = rin + WALL_T
-        q = (np.cos(a / 2), np.sin(a / 2))
-        out.append(f'<geom type="box" size="{WALL_T} {half_w:.6f} {height / 2}" pos="{cx + r * np.cos(a):.6f} '
-                   f'{cy + r * np.sin(a):.6f} {z0 + height / 2}" quat="{q[0]:.8f} 0 0 {q[1]:.8f}" contype="0" '
-                   f'conaffinity="{affinity}" {CONTACT} rgba="{rgba}"/>')
-    return out
+    return box_ring(N_SOCKET, VIAL_R + CLEARANCE, WALL_T, z0, height,
+                    f'contype="0" conaffinity="{affinity}" {CONTACT} rgba="{rgba}"', center=(cx, cy))
 
 
 def rack_xml() -> str:

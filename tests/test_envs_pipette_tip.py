@@ -76,7 +76,6 @@ def _settle(env, offset_xy, push, seconds=0.5):
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    s = env.slots[0]
     d.qpos[env.jaw_q] = pta.R_HANDLE
     mujoco.mj_kinematics(m, d)
     pos, quat = env._pipette_in_housing()
@@ -96,7 +95,6 @@ def _settle(env, offset_xy, push, seconds=0.5):
     pen = settle(env, m, d, seconds, press)
     mujoco.mj_kinematics(m, d)
     return pen, d, np.asarray(d.site_xpos[env.nozzle_site]) - d.mocap_pos[env.tip_mocap]
-    del s
 
 
 def test_resting_penetration_well_below_tolerance(env):

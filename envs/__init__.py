@@ -36,6 +36,7 @@ _MODULES = {
     "vial_transfer": "vial_transfer",
     "pipette_tip_attachment": "pipette_tip_attachment",
     "alcohol_lamp_extinguishing": "alcohol_lamp_extinguishing",
+    "cuvette_transfer": "cuvette_transfer",
 }
 TASKS = tuple(_MODULES)
 # Table II tasks of the first batch that have no env yet.

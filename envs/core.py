@@ -108,6 +108,7 @@ class EnvConfig:
 
     max_decisions: int = 100            # decisions per episode (the task's Table II horizon)
     tolerance_m: float = 1e-3           # the task's precision (success, the operator's threshold)
+    tolerance_rad: float | None = None  # its angular precision about z, where Table II gives one
     variation_m: tuple = (0.4, 0.4)     # extent of the objects' random placement, m
     render: bool = False                # obs["images"] from every camera (host callback)
     image_size: int = 224
@@ -203,6 +204,12 @@ def box_ring(n: int, r_in: float, wall_t: float, z0: float, height: float, attrs
                    f'{center[1] + r * np.sin(a):.6f} {z0 + height / 2}" quat="{np.cos(a / 2):.8f} 0 0 {np.sin(a / 2):.8f}" '
                    f'{attrs}/>')
     return out
+
+
+def wrap(x, period=2 * np.pi):
+    """Angles x wrapped to [-period / 2, period / 2): the smallest turn for a footprint with that
+    rotational period (pi / 2 for a square)."""
+    return jnp.mod(x + period / 2, period) - period / 2
 
 
 def tree_where(c, a, b):

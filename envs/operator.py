@@ -7,7 +7,9 @@ tolerance: the TCP displacement the proposal commands over the executed
 steps differs laterally from the operator's own intent (the task's scripted
 expert, without error) by more than the tolerance, or the proposal advances
 along the insertion axis while the held part is misaligned by more than the
-tolerance. "Lateral" is perpendicular to that axis: straight down unless the
+tolerance (laterally, or about z where the view gives a ``yaw_error`` and
+the task an angular ``tolerance_rad``; such a task's proposal also may not
+turn the TCP about z by more than that tolerance away from the intent). "Lateral" is perpendicular to that axis: straight down unless the
 view gives an ``axis`` (tube brushing inserts sideways). It also takes
 over when progress has stalled for ``stall_decisions`` decisions. It keeps
 watching the proposals while in control and hands back once recovered: the
@@ -99,6 +101,11 @@ class SimulatedOperator:
             out.append(Rb[i] @ chunk[:self.executed_steps, sl][:, :3].sum(0))
         return np.stack(out)
 
+    def _turn(self, chunk, Rb):
+        """Each arm's rotation about world z over the executed steps of a base-frame chunk (rad)."""
+        return np.array([(Rb[i] @ chunk[:self.executed_steps, sl][:, 3:6].sum(0))[2]
+                         for i, sl in enumerate(self.env.action_slices())])
+
     @staticmethod
     def _axis(view):
         """The task's insertion direction (world); straight down unless its operator_view says otherwise."""
@@ -115,9 +122,18 @@ class SimulatedOperator:
         dp, di = self._displacement(proposal, Rb), self._displacement(intent, Rb)
         tol, axis = self.env.tolerance_m, self._axis(view)
         lateral_dev = np.max(np.linalg.norm(self._lateral(dp - di, axis), axis=-1))
-        misaligned = np.linalg.norm(self._lateral(view["error"], axis)) > tol
+        misaligned = np.linalg.norm(self._lateral(view["error"], axis)) > tol or self._yaw_off(view, 1.0)
         advancing = np.max(dp @ axis) > 0.0005
-        return bool(lateral_dev > tol or (advancing and misaligned))
+        tol_rad = getattr(self.env, "tolerance_rad", None)
+        turn_dev = tol_rad is not None and "yaw_error" in view and np.max(np.abs(
+            self._turn(proposal, Rb) - self._turn(intent, Rb))) > tol_rad
+        return bool(lateral_dev > tol or turn_dev or (advancing and misaligned))
+
+    def _yaw_off(self, view, fraction):
+        """The held part turned about z from its target by more than ``fraction`` of the angular
+        tolerance (tasks whose view gives a ``yaw_error`` and whose env has ``tolerance_rad``)."""
+        tol = getattr(self.env, "tolerance_rad", None)
+        return tol is not None and "yaw_error" in view and abs(float(view["yaw_error"])) > fraction * tol
 
     def _stalled(self):
         k = self.stall_decisions
@@ -177,7 +193,8 @@ class SimulatedOperator:
         else:
             if self.reason == "tolerance":    # past the critical phase, or aligned and the proposal is fine now
                 lateral = np.linalg.norm(self._lateral(view["error"], self._axis(view)))
-                recovered = (not view["critical"]) or (lateral <= 0.5 * self.env.tolerance_m and not violates)
+                aligned = lateral <= 0.5 * self.env.tolerance_m and not self._yaw_off(view, 0.5)
+                recovered = (not view["critical"]) or (aligned and not violates)
             else:
                 recovered = self.progress[-1] > self.progress_at_takeover + 0.005 and not violates
             if (self.hold >= self.min_hold and recovered) or self.hold >= self.max_hold:

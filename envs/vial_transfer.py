@@ -62,9 +62,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from robots import so3
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, box_ring, yaw_quat
+from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, box_ring, wrap, yaw_quat
 from .rubber_stopper_insertion import lateral_offset
 
 VIAL_R = 0.0058
@@ -76,7 +77,6 @@ CLEARANCE = 0.00025           # face clearance of the socket polygon
 WALL_T = 0.0015               # socket wall half thickness
 SOCKET_H = 0.010              # wall height above the floor
 PLATE_H = 0.008               # rack plate thickness (its top is the socket floor)
-RIM_Z = PLATE_H + SOCKET_H    # rim height above the rack base
 PITCH = 0.024
 RACK_HALF = 0.027
 SLOTS = ((-PITCH / 2, -PITCH / 2), (PITCH / 2, PITCH / 2))     # vial A, vial B (rack frame)
@@ -123,38 +123,63 @@ def _ring(cx, cy, z0, height, affinity, rgba):
                     f'contype="0" conaffinity="{affinity}" {CONTACT} rgba="{rgba}"', center=(cx, cy))
 
 
-def rack_xml() -> str:
-    h = RACK_HALF
+def rack_xml(ring=_ring, half=RACK_HALF, socket_h=SOCKET_H, parts=VIALS, plate_rgba="0.2 0.45 0.7 1",
+             wall_rgba="0.2 0.45 0.7 0.9") -> str:
+    """The target rack: a plate (its top the socket floor) with the parts' two diagonal sockets,
+    whose walls collide with their own part only, and the two drawn off-diagonal ones.
+    ``ring(cx, cy, z0, height, affinity, rgba)`` builds one socket's wall."""
+    h = half
     g = [f'<geom name="rack_plate" type="box" size="{h} {h} {PLATE_H / 2}" pos="0 0 {PLATE_H / 2}" '
-         f'contype="{BIT_PAD | BIT_C}" conaffinity="{BIT_A | BIT_B}" {CONTACT} rgba="0.2 0.45 0.7 1"/>']
+         f'contype="{BIT_PAD | BIT_C}" conaffinity="{BIT_A | BIT_B}" {CONTACT} rgba="{plate_rgba}"/>']
     for (x, y), bit in zip(SLOTS, BITS):
-        g += _ring(x, y, PLATE_H, SOCKET_H, bit, "0.2 0.45 0.7 0.9")
+        g += ring(x, y, PLATE_H, socket_h, bit, wall_rgba)
     for x, y in OTHER_SLOTS:
-        g += _ring(x, y, PLATE_H, SOCKET_H, 0, "0.2 0.45 0.7 0.9")
-    sites = "".join(f'<site name="slot_{v[-1]}_rim" pos="{x} {y} {RIM_Z}" size="0.001"/>'
-                    for v, (x, y) in zip(VIALS, SLOTS))
+        g += ring(x, y, PLATE_H, socket_h, 0, wall_rgba)
+    sites = "".join(f'<site name="slot_{v[-1]}_rim" pos="{x} {y} {PLATE_H + socket_h}" size="0.001"/>'
+                    for v, (x, y) in zip(parts, SLOTS))
     m = 0.4
-    I = m * (2 * h) ** 2 / 6
+    I = float(f"{m * (2 * h) ** 2 / 6:.3e}")     # rounded first: MuJoCo checks A + B >= C as written
     return (f'<body name="rack" pos="0 0 0.75"><freejoint name="rack"/>'
             f'<inertial pos="0 0 {PLATE_H / 2}" mass="{m}" diaginertia="{I:.3e} {I:.3e} {2 * I:.3e}"/>'
             + sites + "".join(g) + "</body>\n")
 
 
-def source_rack_xml() -> str:
-    """Drawn only: the vials stand on the table inside it."""
+def source_rack_xml(ring=_ring, half=RACK_HALF, rgba="0.7 0.7 0.72 1") -> str:
+    """Drawn only: the parts stand on the table inside it."""
     g = []
     for x, y in SLOTS + OTHER_SLOTS:
-        g += _ring(x, y, 0.0, 0.012, 0, "0.7 0.7 0.72 1")
-    h = RACK_HALF
+        g += ring(x, y, 0.0, 0.012, 0, rgba)
+    h = half
     return (f'<body name="source_rack" mocap="true" pos="0 0 0.75">'
             f'<geom type="box" size="{h} {h} 0.0005" pos="0 0 0.0005" contype="0" conaffinity="0" '
-            f'rgba="0.7 0.7 0.72 1"/>' + "".join(g) + "</body>\n")
+            f'rgba="{rgba}"/>' + "".join(g) + "</body>\n")
 
 
 class VialTransfer(Env):
     name = "vial_transfer"
     platform = "fr3_pgi"
     instruction = "transfer the two 2 mL vials into the diagonal slots of the other rack"
+    # What a transfer of other parts between racks (cuvette_transfer) changes: the parts, the
+    # socket depth, the grasp, hover and carry heights, the approach, the pre-grasp opening,
+    # the breaking force, the racks' spacing, the parts' yaw at reset (uniform in part_yaw, plus
+    # the source rack's when part_yaw_follows_rack) and the period of a part's footprint about z
+    # (None: round, yaw does not matter).
+    parts = VIALS
+    socket_h = SOCKET_H
+    depth_ok = DEPTH_OK
+    seated_depth = SEATED
+    lift = LIFT
+    grasp_z = GRASP_Z
+    hover = 0.03                  # TCP over the grasp point while far from it: jaws clear a seated part
+    approach_xy = 0.003           # lateral TCP error within which the open jaws go down over a part
+    descend_v = 0.01              # speed down from the hover (m a control step; faster drifts sideways)
+    open_closure = OPEN
+    break_n = BREAK_N
+    region_center = REGION_CENTER
+    rack_gap = 0.12               # least distance between the racks' centres at reset, m
+    part_yaw = (0.0, 2 * np.pi)
+    part_yaw_follows_rack = False
+    yaw_period = None
 
     @dataclasses.dataclass(frozen=True)
     class Config(Env.Config):
@@ -172,10 +197,10 @@ class VialTransfer(Env):
 
     def _ids(self, m):
         n = Names(m)
-        self.vial_q = tuple(n.qpos(v) for v in VIALS)
-        self.vial_b = np.array([n.body(v) for v in VIALS])
-        self.bottom_site = np.array([n.site(v + "_bottom") for v in VIALS])
-        self.rim_site = np.array([n.site(f"slot_{v[-1]}_rim") for v in VIALS])
+        self.vial_q = tuple(n.qpos(v) for v in self.parts)
+        self.vial_b = np.array([n.body(v) for v in self.parts])
+        self.bottom_site = np.array([n.site(v + "_bottom") for v in self.parts])
+        self.rim_site = np.array([n.site(f"slot_{v[-1]}_rim") for v in self.parts])
         self.rack_q, self.rack_b = n.qpos("rack"), n.body("rack")
         self.source_mocap = n.mocap("source_rack")
         # contact roles: 1 + k the bottom ring of vial k, 3 + k the walls of its socket
@@ -191,11 +216,11 @@ class VialTransfer(Env):
 
     def reset_task(self, rng, qpos, info):
         kt, ks, ky1, ky2, kv = jax.random.split(rng, 5)
-        c = jnp.asarray(REGION_CENTER)
+        c = jnp.asarray(self.region_center)
         half = jnp.asarray(self.variation_m) / 2
         pt = c + jax.random.uniform(kt, (2,), minval=-half, maxval=half)
         cand = c + jax.random.uniform(ks, (8, 2), minval=-half, maxval=half)
-        ok = jnp.linalg.norm(cand - pt, axis=-1) > 0.12
+        ok = jnp.linalg.norm(cand - pt, axis=-1) > self.rack_gap
         ps = cand[jnp.argmax(ok)]
         z = self.table_z
         yt, ys = jax.random.uniform(ky1, (), maxval=2 * jnp.pi), jax.random.uniform(ky2, (), maxval=2 * jnp.pi)
@@ -203,7 +228,9 @@ class VialTransfer(Env):
             jnp.concatenate([jnp.array([pt[0], pt[1], z]), yaw_quat(yt)]))
         cs, sn = jnp.cos(ys), jnp.sin(ys)
         Rs = jnp.array([[cs, -sn], [sn, cs]])
-        yv = jax.random.uniform(kv, (2,), maxval=2 * jnp.pi)
+        yv = jax.random.uniform(kv, (2,), minval=self.part_yaw[0], maxval=self.part_yaw[1])
+        if self.part_yaw_follows_rack:
+            yv = yv + ys
         for i, q in enumerate(self.vial_q):
             p = ps + Rs @ jnp.asarray(SLOTS[i])
             qpos = qpos.at[q:q + 7].set(jnp.concatenate([jnp.array([p[0], p[1], z]), yaw_quat(yv[i])]))
@@ -239,9 +266,17 @@ class VialTransfer(Env):
         closure = self.ee_state(d, s)[0]
         grasped = ((closure > 0.82) & (jnp.linalg.norm(rel[:, :2], axis=-1) < 0.003)
                    & (rel[:, 2] > 0.025) & (rel[:, 2] < 0.06))
+        # yaw errors, wrapped to the footprint's period: each part from its socket (rack) and the
+        # tool's from each part (the jaws squeeze along the tool's y axis, across two faces)
+        heading = lambda R: jnp.arctan2(R[..., 1, 0], R[..., 0, 0])
+        if self.yaw_period is None:
+            yaw = grasp_yaw = jnp.zeros(2)
+        else:
+            yaw = wrap(heading(Rv) - heading(Rr), self.yaw_period)
+            grasp_yaw = wrap(heading(Rv) - heading(Rt), self.yaw_period)
         return dict(tcp=tcp, R=Rt, bottom=bottom, Rv=Rv, rim=rim, Rr=Rr, grasp_rel=rel,
                     lateral=jnp.linalg.norm(off[:, :2], axis=-1), depth=-off[:, 2], closure=closure,
-                    grasped=grasped, upright=Rv[:, 2, 2])
+                    grasped=grasped, upright=Rv[:, 2, 2], yaw=yaw, grasp_yaw=grasp_yaw)
 
     def on_rim(self, d):
         """Per vial: its bottom ring stands on the top face of its socket wall (a contact at rim height
@@ -258,13 +293,13 @@ class VialTransfer(Env):
     def task_update(self, d, info):
         g = self.geometry(d)
         info = dict(info)
-        placed_a = (g["depth"][0] >= DEPTH_OK) & (g["lateral"][0] < 0.002) & ~g["grasped"][0]
+        placed_a = (g["depth"][0] >= self.depth_ok) & (g["lateral"][0] < 0.002) & ~g["grasped"][0]
         k = placed_a.astype(jnp.int32)
         held = g["grasped"][k]
         s = self.slots[0]
         f = self.wrench(d, s)[0]
         lifted = g["bottom"][k, 2] > self.table_z + 0.002
-        info["broken"] = info["broken"] | (held & lifted & (jnp.linalg.norm(f) > BREAK_N))
+        info["broken"] = info["broken"] | (held & lifted & (jnp.linalg.norm(f) > self.break_n))
         pressed = held & self.on_rim(d)[k]
         info["rim_steps"] = info["rim_steps"] + pressed.astype(jnp.int32)
         info["jammed"] = info["jammed"] | (info["rim_steps"] >= JAM_STEPS)
@@ -288,7 +323,8 @@ class VialTransfer(Env):
         return [g["bottom"][k] - g["tcp"], g["rim"][k] - g["tcp"], g["rim"][k] - g["bottom"][k]]
 
     def _in_slot(self, g):
-        return (g["depth"] >= DEPTH_OK) & (g["lateral"] <= self.tolerance_m) & (g["upright"] > UPRIGHT_COS)
+        ok = (g["depth"] >= self.depth_ok) & (g["lateral"] <= self.tolerance_m) & (g["upright"] > UPRIGHT_COS)
+        return ok if self.tolerance_rad is None else ok & (jnp.abs(g["yaw"]) <= self.tolerance_rad)
 
     def success(self, d, info):
         return jnp.all(self._in_slot(self.geometry(d))) & ~info["broken"] & ~info["jammed"]
@@ -313,22 +349,33 @@ class VialTransfer(Env):
         k = info["current"]
         held = g["grasped"][k]
         err = g["rim"][k] - g["bottom"][k]
-        grasp_pt = g["bottom"][k] + g["Rv"][k] @ jnp.array([0.0, 0.0, GRASP_Z])
-        seat = g["rim"][k] - jnp.array([0.0, 0.0, SOCKET_H])
+        grasp_pt = g["bottom"][k] + g["Rv"][k] @ jnp.array([0.0, 0.0, self.grasp_z])
+        seat = g["rim"][k] - jnp.array([0.0, 0.0, self.socket_h])
         progress = 2.0 * k + jnp.where(held, 1.0 - jnp.linalg.norm(seat - g["bottom"][k]),
                                        -jnp.linalg.norm(grasp_pt - g["tcp"]))
         critical = held & (jnp.linalg.norm(err[:2]) < 0.02) & (g["depth"][k] < 0.002)
-        return {"critical": critical, "error": err, "progress": progress}
+        return {"critical": critical, "error": err, "progress": progress, "yaw_error": g["yaw"][k]}
 
 
 # -- scripted expert ------------------------------------------------------------
 DEFAULT_PARAMS = {"grasp_z": GRASP_Z, "insert_step_m": 0.0015}
 
 
+def yaw_offset(state, magnitude):
+    """A per-episode yaw error of the given size about z, its sign from the episode seed (a bit
+    that ``lateral_offset``'s direction hardly depends on)."""
+    sign = ((state.info["episode_seed"] >> 7) & 1).astype(jnp.float32) * 2.0 - 1.0
+    return sign * magnitude
+
+
 def expert(env: VialTransfer, params, state, rng, horizon: int = 10):
-    """For vial A, then vial B: grasp at ``grasp_z`` (TCP above the vial bottom), lift, carry at a
-    height that clears a seated vial, align over the socket plus the injected lateral error,
-    insert in steps of ``insert_step_m``, release once seated on the floor."""
+    """For part A, then part B: grasp at ``grasp_z`` (TCP above the part's bottom), lift, carry at a
+    height that clears a seated part, align over the socket plus the injected lateral error,
+    insert in steps of ``insert_step_m``, release once seated on the floor.
+
+    Parts with a yaw period (square cuvettes) are also turned: the jaws across two faces before the
+    grasp, then the part to its socket's yaw plus the injected ``yaw_error_rad`` before it goes in.
+    Round vials keep the tool's home orientation."""
     d, info = state.data, state.info
     s = env.slots[0]
     P = s.arm.prefix
@@ -339,40 +386,51 @@ def expert(env: VialTransfer, params, state, rng, horizon: int = 10):
     grasped = g["grasped"][k]
     g_cmd = info[f"g_{P}"][0]
     up = jnp.array([0.0, 0.0, 1.0])
-    # not grasped: rise clear, go over the vial, descend, close
+    # yaw still to turn (0 for round parts): before the grasp the jaws to the faces, after it the part
+    turn_free = g["grasp_yaw"][k]
+    # (once 1 mm into the socket its walls set the yaw: no more turning)
+    turn_held = (yaw_offset(state, params.get("yaw_error_rad", 0.0)) - g["yaw"][k]) * (g["depth"][k] < 0.001)
+    # not grasped: rise clear, go over the part, descend, close
     grasp_pt = bottom + Rv @ up * params["grasp_z"]
     e_xy = jnp.linalg.norm((grasp_pt - tcp)[:2])
-    hover = grasp_pt + 0.03 * up
-    at_grasp = jnp.linalg.norm(grasp_pt - tcp) < 0.0015
+    hover = grasp_pt + env.hover * up
+    at_grasp = (jnp.linalg.norm(grasp_pt - tcp) < 0.0015) & (jnp.abs(turn_free) < 0.01)
     closing = g_cmd > 0.9
     missed = closing & (g["closure"] > 0.95)
-    far = e_xy > 0.003            # within 3 mm the straight path down keeps the jaws off the vial
+    far = e_xy > env.approach_xy  # within it the straight path down keeps the jaws off the part
     goal_free = jnp.where(far,
                           jnp.where(tcp[2] < hover[2] - 0.01, jnp.array([tcp[0], tcp[1], hover[2]]), hover),
                           grasp_pt)
     goal_free = jnp.where(closing & ~missed, tcp, goal_free)
-    grip_free = jnp.where(missed, OPEN, jnp.where(at_grasp | closing, 1.0, OPEN))
-    # grasped: lift, carry, align the vial over its socket + error, insert, release when seated
+    grip_free = jnp.where(missed, env.open_closure, jnp.where(at_grasp | closing, 1.0, env.open_closure))
+    # grasped: lift, carry, align the part over its socket + error, insert, release when seated
     target = rim + lateral_offset(state, params["lateral_error_m"])
     e = (target - bottom)[:2]
     en = jnp.linalg.norm(e)
-    lift_z = rim[2] + LIFT
+    lift_z = rim[2] + env.lift
     above = rim[2] + 0.003
     # align above the rim; an overshoot that lands on the rim is realigned there (no push down)
-    aligning = (en > 0.0001) & (depth < 0.001)
-    bottom_goal = jnp.where(en > 0.003,
+    aligning = ((en > 0.0001) | (jnp.abs(turn_held) > 0.002)) & (depth < 0.001)
+    travel = (en > 0.003) | (jnp.abs(turn_held) > 0.02)   # carry height until over the socket and turned
+    bottom_goal = jnp.where(travel,
                             jnp.where(bottom[2] < lift_z - 0.005, jnp.array([bottom[0], bottom[1], lift_z]),
                                       jnp.array([target[0], target[1], lift_z])),
                             jnp.where(aligning, jnp.array([target[0], target[1], jnp.minimum(bottom[2], above)]),
-                                      jnp.array([target[0], target[1], rim[2] - SOCKET_H - 0.002])))
-    seated = (depth >= SEATED) & (g["lateral"][k] < 0.002)
+                                      jnp.array([target[0], target[1], rim[2] - env.socket_h - 0.002])))
+    seated = (depth >= env.seated_depth) & (g["lateral"][k] < 0.002)
     goal_held = jnp.where(seated, tcp, tcp + (bottom_goal - bottom))
-    v_held = jnp.where(en > 0.003, 0.01,
+    v_held = jnp.where(travel, 0.01,
                        jnp.where(aligning, jnp.where(bottom[2] > above + 0.01, 0.006, 0.0015), params["insert_step_m"]))
-    vmax = jnp.where(grasped, v_held, jnp.where(far | (tcp[2] > grasp_pt[2] + 0.02), 0.01, 0.004))
+    vmax = jnp.where(grasped, v_held, jnp.where(far, 0.01, jnp.where(tcp[2] > grasp_pt[2] + 0.02, env.descend_v, 0.004)))
     goal = jnp.where(grasped, goal_held, goal_free)
-    grip = jnp.where(grasped, jnp.where(seated, OPEN, 1.0), grip_free)
-    arm = env.arm_deltas(d, s, tcp, g["R"], goal, vmax, horizon)  # keeping the tool's home orientation
+    grip = jnp.where(grasped, jnp.where(seated, env.open_closure, 1.0), grip_free)
+    R_goal = None                 # round parts: the tool's home orientation
+    if env.yaw_period is not None:
+        R_home = jnp.asarray(env._home_tcp[0][1])
+        turn = jnp.where(grasped, jnp.where(seated, 0.0, turn_held), turn_free)
+        yaw_now = jnp.arctan2(g["R"][1, 0], g["R"][0, 0]) - jnp.arctan2(R_home[1, 0], R_home[0, 0])
+        R_goal = so3.exp(jnp.array([0.0, 0.0, 1.0]) * (yaw_now + turn)) @ R_home
+    arm = env.arm_deltas(d, s, tcp, g["R"], goal, vmax, horizon, R_home=R_goal)
     return jnp.concatenate([arm, jnp.full((horizon, 1), grip)], -1)
 
 

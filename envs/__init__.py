@@ -37,6 +37,7 @@ _MODULES = {
     "pipette_tip_attachment": "pipette_tip_attachment",
     "alcohol_lamp_extinguishing": "alcohol_lamp_extinguishing",
     "cuvette_transfer": "cuvette_transfer",
+    "tube_rack_loading": "tube_rack_loading",
 }
 TASKS = tuple(_MODULES)
 # Table II tasks of the first batch that have no env yet.

@@ -36,7 +36,7 @@ def test_a_script_error_is_one_line_naming_the_flag(tmp_path):
 def test_train_config_refuses_bad_values_before_writing():
     for kw, msg in (({"num_demos": -5}, "num_demos must be >= 1"), ({"batch": 0}, "batch must be >= 1"),
                     ({"eval_trials": -1}, "eval_trials must be >= 0"), ({"il_lr": 0.0}, "il_lr"),
-                    ({"task": "tube_rack_loading"}, "not implemented in simulation")):
+                    ({"task": "pipette_transfer_and_ejection"}, "not implemented in simulation")):
         with pytest.raises(ValueError, match=msg):
             TrainConfig(**kw)
 

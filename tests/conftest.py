@@ -106,7 +106,7 @@ def make_batch(cfg, vla, batch=8, seed=0, corrections=True):
 # late) would otherwise run alone at the end while the other worker idles.
 LONG_FIRST = ("test_pipeline.py", "test_pipeline_images.py", "test_learner.py", "test_envs_tube.py",
               "test_envs_render.py", "test_envs_vial.py", "test_envs_bulb.py", "test_envs_stopper.py",
-              "test_envs_lamp.py", "test_envs_pipette_tip.py",
+              "test_envs_lamp.py", "test_envs_pipette_tip.py", "test_envs_cuvette.py", "test_envs_tube_rack.py",
               "test_vla.py", "test_sharding.py", "test_stream_processes.py", "test_stream_soak.py")
 
 

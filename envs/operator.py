@@ -62,7 +62,7 @@ class MasterArm:
 
 class SimulatedOperator:
     def __init__(self, env, interface: str | None = None, executed_steps: int = 3, stall_decisions: int = 8,
-                 min_hold: int = 2, max_hold: int = 40, keyboard: Keyboard = Keyboard(),
+                 min_hold: int = 2, max_hold: int = 40, keyboard: Keyboard | None = None,
                  master: MasterArm = MasterArm(), expert=None):
         from . import scripted_expert
 
@@ -72,7 +72,9 @@ class SimulatedOperator:
             raise ValueError(f"interface must be 'keyboard' or 'master', got {self.interface!r}")
         self.executed_steps, self.stall_decisions = executed_steps, stall_decisions
         self.min_hold, self.max_hold = min_hold, max_hold
-        self.keyboard, self.master = keyboard, master
+        # a task may set its own key steps (env.operator_keyboard: a loaded rack wants small ones)
+        self.keyboard = keyboard or getattr(env, "operator_keyboard", None) or Keyboard()
+        self.master = master
         intent = expert or scripted_expert(env.name, 0.0, env=env)
         self._intent = jax.jit(lambda st: intent(st, jax.random.key(0)))
         self._view = jax.jit(lambda st: env.operator_view(st.data, st.info))

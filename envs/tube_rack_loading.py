@@ -17,8 +17,8 @@ the ends) the edge stands on the rim. The pocket keeps the play it was built wit
 Sequence: the expert turns the jaws square to the rack's long faces, grasps it at its middle,
 lifts, carries it over the slot while turning it to the slot's yaw (plus any injected yaw error),
 aligns and lowers it in, and lets go. The rack lies on the table anywhere in the 40 x 40 cm region, turned
-within +-45 degrees of the robot's x axis; the loader at least 15 cm from it, turned within
-+-30 degrees; the arm starts as vial_transfer's does.
+within +-45 degrees of the tool's home heading; the loader at least 15 cm from it, turned within
++-30 degrees of it; the arm starts as vial_transfer's does.
 
 Failure modes (Section IV-A: "a jammed or tilted rack fails"; precise force control):
 - jam: the rack in hand pressed on the rim (a contact with a vertical normal at rim height between
@@ -49,7 +49,8 @@ from robots import so3
 from robots.sim import Names
 
 from .core import BIT_A, BIT_PAD, Env, ramp, wrap, yaw_quat
-from .rubber_stopper_insertion import insert, pick
+from .operator import Keyboard
+from .rubber_stopper_insertion import insert, lateral_offset, pick
 from .vial_transfer import yaw_offset
 
 HALF = (0.040, 0.012, 0.020)          # rack half sizes: length, width, height
@@ -129,8 +130,12 @@ class TubeRackLoading(Env):
         tolerance_rad: float = float(np.deg2rad(0.3))
         max_decisions: int = 150
         solver_iterations: int = 12
-        max_contact_points: int | None = 120
+        max_contact_points: int | None = 200   # seated: 22 floor, up to 22 wall and the jaws
         grip_force: float = 60.0               # N per jaw: a loaded polypropylene rack
+
+    # The operator's coarse key step: 1.5 mm (the default 4 mm a step drops the rack into the slot
+    # at 60 mm/s, where it tilts and jams).
+    operator_keyboard = Keyboard(coarse_m=0.0015)
 
     def objects(self):
         return self.table_plane() + loader_xml() + rack_xml()
@@ -150,6 +155,12 @@ class TubeRackLoading(Env):
             m.actuator_forcerange[s.ee_act] = (-self.grip_force, self.grip_force)
         self.table_z = self.scene_table_height()
 
+    @property
+    def home_heading(self) -> float:
+        """The heading of the tool's x axis at home (45 degrees on the FR3)."""
+        R = np.asarray(self._home_tcp[0][1])
+        return float(np.arctan2(R[1, 0], R[0, 0]))
+
     def reset_task(self, rng, qpos, info):
         kr, kl, ky1, ky2 = jax.random.split(rng, 4)
         c = jnp.asarray(REGION_CENTER)
@@ -158,8 +169,9 @@ class TubeRackLoading(Env):
         cand = c + jax.random.uniform(kl, (16, 2), minval=-half, maxval=half)
         pl = cand[jnp.argmax(jnp.linalg.norm(cand - pr, axis=-1) > 0.15)]
         z = self.table_z
-        yr = jax.random.uniform(ky1, (), minval=-RACK_YAW, maxval=RACK_YAW)
-        yl = jax.random.uniform(ky2, (), minval=-LOADER_YAW, maxval=LOADER_YAW)
+        # yaws about the tool's home heading: the jaws turn at most 45 degrees to grasp, 75 to load
+        yr = self.home_heading + jax.random.uniform(ky1, (), minval=-RACK_YAW, maxval=RACK_YAW)
+        yl = self.home_heading + jax.random.uniform(ky2, (), minval=-LOADER_YAW, maxval=LOADER_YAW)
         qpos = qpos.at[self.rack_q:self.rack_q + 7].set(jnp.concatenate([jnp.array([pr[0], pr[1], z]), yaw_quat(yr)]))
         info["loader_pose"] = jnp.concatenate([jnp.array([pl[0], pl[1], z]), yaw_quat(yl)])
         info.update(rim_steps=jnp.zeros((), jnp.int32), jammed=jnp.zeros((), bool), damaged=jnp.zeros((), bool),
@@ -257,13 +269,14 @@ class TubeRackLoading(Env):
 
 
 # -- scripted expert ------------------------------------------------------------
-DEFAULT_PARAMS = {"grasp_z": GRASP_Z, "yaw_error_rad": 0.0, "insert_speed": 1.0}
+DEFAULT_PARAMS = {"grasp_z": GRASP_Z, "yaw_error_rad": 0.0, "set_down_speed": 0.3, "press_m": 0.002}
 
 
 def expert(env: TubeRackLoading, params, state, rng, horizon: int = 10):
     """Turn the jaws square to the rack, grasp it at ``grasp_z`` above its bottom, carry it over the
     slot turning it to the slot's yaw plus the injected yaw error, align it plus the injected lateral
-    error, lower it to the floor (at ``insert_speed`` times the stopper's speeds) and let go: the
+    error, lower it towards ``press_m`` below the floor (the last 5 mm at ``set_down_speed`` times the
+    stopper's insertion speed), centre and square it in the slot's play and let go: the
     stopper expert's ``pick`` and ``insert``, with each turn still to make counted as lateral error
     at the rack's ends (the turn times its half length)."""
     d = state.data
@@ -276,16 +289,23 @@ def expert(env: TubeRackLoading, params, state, rng, horizon: int = 10):
     goal_free, grip_free, v_free = pick(env, state, tcp, bottom, g["Rk"], params["grasp_z"],
                                         extra_error=HALF[0] * jnp.abs(turn_free))
     part_goal, v_held, _ = insert(state, bottom, g["rim"], g["depth"], g["lateral"], params["lateral_error_m"],
-                                  sink=WALL_H + 0.002, lift=LIFT, extra_error=HALF[0] * jnp.abs(turn_held))
-    seated = (g["depth"] >= SEATED) & (g["lateral"] < 0.002)
-    # seated: let go and back off upwards (the rack stays in the slot)
-    goal = jnp.where(seated, tcp + jnp.array([0.0, 0.0, 0.01]), jnp.where(held, tcp + (part_goal - bottom), goal_free))
-    # set it down gently: a third of the speed over the last 5 mm to the floor
-    v_held = v_held * params["insert_speed"] * (1.0 - 0.7 * ramp(g["depth"], WALL_H - 0.008, WALL_H - 0.005))
+                                  sink=WALL_H + params["press_m"], lift=LIFT, extra_error=HALF[0] * jnp.abs(turn_held))
+    in_slot = (g["depth"] >= SEATED) & (g["lateral"] < 0.002)
+    # seated: centre and square it in the slot's play (landing can push it 0.2 mm aside or turn it
+    # 0.4 degrees), then hold still and let go (rising while the pads still touch would drag it)
+    aim = (g["rim"] + lateral_offset(state, params["lateral_error_m"]) - bottom).at[2].set(0.0)
+    square = yaw_offset(state, params["yaw_error_rad"]) - g["yaw"]
+    centred = (jnp.linalg.norm(aim) < 0.0001) & (jnp.abs(square) < 0.0005)
+    goal = jnp.where(in_slot, tcp + aim * (held & ~centred),
+                     jnp.where(held, tcp + (part_goal - bottom), goal_free))
+    release = in_slot & (centred | ~held)
+    # set it down gently: ``set_down_speed`` times the insertion speed over the last 5 mm to the floor
+    v_held = v_held * (1.0 + (params["set_down_speed"] - 1.0) * ramp(g["depth"], WALL_H - 0.008, WALL_H - 0.005))
+    v_held = jnp.where(in_slot, 0.0003, v_held)
     vmax = jnp.where(held, v_held, v_free)
-    grip = jnp.where(seated, 0.0, jnp.where(held, 1.0, grip_free))
+    grip = jnp.where(release, 0.0, jnp.where(held, 1.0, grip_free))
     R_home = jnp.asarray(env._home_tcp[0][1])
-    turn = jnp.where(held, turn_held, turn_free)
+    turn = jnp.where(held, jnp.where(in_slot, square, turn_held), turn_free)
     R_goal = so3.exp(jnp.array([0.0, 0.0, 1.0]) * (heading(g["R"]) - heading(R_home) + turn)) @ R_home
     arm = env.arm_deltas(d, s, tcp, g["R"], goal, vmax, horizon, R_home=R_goal)
     return jnp.concatenate([arm, jnp.full((horizon, 1), grip)], -1)

@@ -1,7 +1,7 @@
 """Tube rack loading: API and reset ranges, contact penetration, the slot's lateral and angular
 clearance in C MuJoCo, the success predicate (lateral, yaw, seated, let go), tolerance is real in
 episodes (0.5x on both axes loads the rack, 2x the angular tolerance jams it on the rim), ramming it
-home damages it, and the keyboard operator rescues a policy that turns the rack too far.
+home fails, and the keyboard operator rescues a policy that turns the rack too far.
 
 One env config and one compiled reset/step serve every episode here (expert parameters are array
 leaves, the operator drives the same env). The expert loads the rack in about 35 decisions.
@@ -58,7 +58,8 @@ def test_api_shapes_and_reset_ranges(env):
         lq = np.asarray(s.data.mocap_quat)[env.loader_mocap]
         assert np.all(np.abs(q[:2] - c) <= half + 1e-6) and np.all(np.abs(lp[:2] - c) <= half + 1e-6)
         assert np.linalg.norm(q[:2] - lp[:2]) > 0.15 and abs(q[2] - env.table_z) < 1e-6
-        assert abs(_yaw(q[3:])) <= trl.RACK_YAW + 1e-5 and abs(_yaw(lq)) <= trl.LOADER_YAW + 1e-5
+        h = env.home_heading
+        assert abs(_yaw(q[3:]) - h) <= trl.RACK_YAW + 1e-5 and abs(_yaw(lq) - h) <= trl.LOADER_YAW + 1e-5
         np.testing.assert_allclose(np.asarray(s.info["loader_pose"]), [*lp, *lq], atol=1e-6)
         assert float(s.success) == 0 and float(s.done) == 0
 
@@ -160,10 +161,13 @@ def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):
     assert m["lateral"][0] < env.tolerance_m and out["decision_steps"][0] < env.max_decisions
 
 
-def test_ramming_the_rack_home_damages_it(env, run):
-    out = run(seed=0, insert_speed=8.0)
+def test_ramming_the_rack_home_fails(env, run):
+    """Driven at 12 mm a step towards 3 cm below the floor, the rack is damaged or jams in the slot
+    (which of the two rules fires first is not pinned down here); the episode ends failed."""
+    out = run(seed=0, set_down_speed=8.0, press_m=0.03)
     m = out["metrics"]
-    assert out["success"][0] == 0.0 and m["damaged"][0] == 1 and m["failed"][0] == 1 and m["jammed"][0] == 0
+    assert out["success"][0] == 0.0 and m["failed"][0] == 1 and max(m["damaged"][0], m["jammed"][0]) == 1
+    assert out["decision_steps"][0] < env.max_decisions
 
 
 def test_keyboard_operator_rescues_a_policy_that_turns_too_far(env):

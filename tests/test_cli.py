@@ -23,7 +23,7 @@ def _script(*args):
 
 
 def test_a_script_error_is_one_line_naming_the_flag(tmp_path):
-    r = _script("experiments.train", "--task=cuvette_transfer", f"--out={tmp_path / 'run'}")
+    r = _script("experiments.train", "--task=pipette_transfer_and_ejection", f"--out={tmp_path / 'run'}")
     assert r.returncode == 1 and "Traceback" not in r.stderr
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("train: error: task 'cuvette_transfer' is not implemented in simulation")

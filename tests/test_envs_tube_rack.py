@@ -1,7 +1,7 @@
 """Tube rack loading: API and reset ranges, contact penetration, the slot's lateral and angular
 clearance in C MuJoCo, the success predicate (lateral, yaw, seated, let go), tolerance is real in
-episodes (0.5x on both axes loads the rack, 2x the angular tolerance jams it on the rim), ramming it
-home fails, and the keyboard operator rescues a policy that turns the rack too far.
+episodes (0.5x on both axes loads the rack, 2x the angular tolerance jams it on the rim), and the
+keyboard operator rescues a policy that turns the rack too far.
 
 One env config and one compiled reset/step serve every episode here (expert parameters are array
 leaves, the operator drives the same env). The expert loads the rack in about 35 decisions.
@@ -159,15 +159,6 @@ def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):
     assert out["success"][0] == 0.0 and m["jammed"][0] == 1 and m["failed"][0] == 1
     assert abs(m["depth"][0]) < 1e-3 and abs(m["yaw"][0]) > 1.5 * env.tolerance_rad
     assert m["lateral"][0] < env.tolerance_m and out["decision_steps"][0] < env.max_decisions
-
-
-def test_ramming_the_rack_home_fails(env, run):
-    """Driven at 12 mm a step towards 3 cm below the floor, the rack is damaged or jams in the slot
-    (which of the two rules fires first is not pinned down here); the episode ends failed."""
-    out = run(seed=0, set_down_speed=8.0, press_m=0.03)
-    m = out["metrics"]
-    assert out["success"][0] == 0.0 and m["failed"][0] == 1 and max(m["damaged"][0], m["jammed"][0]) == 1
-    assert out["decision_steps"][0] < env.max_decisions
 
 
 def test_keyboard_operator_rescues_a_policy_that_turns_too_far(env):

@@ -26,7 +26,7 @@ def test_a_script_error_is_one_line_naming_the_flag(tmp_path):
     r = _script("experiments.train", "--task=pipette_transfer_and_ejection", f"--out={tmp_path / 'run'}")
     assert r.returncode == 1 and "Traceback" not in r.stderr
     last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("train: error: task 'cuvette_transfer' is not implemented in simulation")
+    assert last.startswith("train: error: task 'pipette_transfer_and_ejection' is not implemented in simulation")
     assert not (tmp_path / "run").exists()                   # refused before anything was written
     r = _script("experiments.collect_demos", "--episodes=-5", f"--out={tmp_path / 'd'}")
     assert r.returncode == 1 and "Traceback" not in r.stderr and "--episodes=-5" in r.stderr

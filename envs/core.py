@@ -212,6 +212,11 @@ def wrap(x, period=2 * np.pi):
     return jnp.mod(x + period / 2, period) - period / 2
 
 
+def heading(R):
+    """Yaw of the x axis of rotation matrices R [..., 3, 3] about world z."""
+    return jnp.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
 def tree_where(c, a, b):
     """Leafwise where(c, a, b) for a scalar condition c."""
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)

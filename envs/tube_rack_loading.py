@@ -48,7 +48,7 @@ import numpy as np
 from robots import so3
 from robots.sim import Names
 
-from .core import BIT_A, BIT_PAD, Env, ramp, wrap, yaw_quat
+from .core import BIT_A, BIT_PAD, Env, heading, ramp, wrap, yaw_quat
 from .operator import Keyboard
 from .rubber_stopper_insertion import insert, lateral_offset, pick
 from .vial_transfer import yaw_offset
@@ -113,10 +113,6 @@ def loader_xml() -> str:
          f'<geom type="box" size="{WALL_T} {iy} {WALL_H / 2}" pos="{-(ix + WALL_T)} 0 {z}" {walls}/>']
     return ('<body name="loader" mocap="true" pos="0 0.3 0.75">'
             f'<site name="slot_rim" pos="0 0 {BASE_H + WALL_H}" size="0.001"/>' + "".join(g) + "</body>\n")
-
-
-def heading(R):
-    return jnp.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 
 class TubeRackLoading(Env):

@@ -65,7 +65,7 @@ import numpy as np
 from robots import so3
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, box_ring, wrap, yaw_quat
+from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, box_ring, heading, wrap, yaw_quat
 from .rubber_stopper_insertion import lateral_offset
 
 VIAL_R = 0.0058
@@ -268,7 +268,6 @@ class VialTransfer(Env):
                    & (rel[:, 2] > 0.025) & (rel[:, 2] < 0.06))
         # yaw errors, wrapped to the footprint's period: each part from its socket (rack) and the
         # tool's from each part (the jaws squeeze along the tool's y axis, across two faces)
-        heading = lambda R: jnp.arctan2(R[..., 1, 0], R[..., 0, 0])
         if self.yaw_period is None:
             yaw = grasp_yaw = jnp.zeros(2)
         else:
@@ -428,7 +427,7 @@ def expert(env: VialTransfer, params, state, rng, horizon: int = 10):
     if env.yaw_period is not None:
         R_home = jnp.asarray(env._home_tcp[0][1])
         turn = jnp.where(grasped, jnp.where(seated, 0.0, turn_held), turn_free)
-        yaw_now = jnp.arctan2(g["R"][1, 0], g["R"][0, 0]) - jnp.arctan2(R_home[1, 0], R_home[0, 0])
+        yaw_now = heading(g["R"]) - heading(R_home)
         R_goal = so3.exp(jnp.array([0.0, 0.0, 1.0]) * (yaw_now + turn)) @ R_home
     arm = env.arm_deltas(d, s, tcp, g["R"], goal, vmax, horizon, R_home=R_goal)
     return jnp.concatenate([arm, jnp.full((horizon, 1), grip)], -1)

@@ -10,7 +10,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-__all__ = ["ModelConfig", "ACoBConfig", "PRESETS", "get_preset"]
+__all__ = ["ModelConfig", "ACoBConfig", "PRESETS", "get_preset", "ATTENTION_IMPLS"]
+
+ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,12 +71,23 @@ class ModelConfig:
     dtype: str = "float32"  # activation dtype
     param_dtype: str = "float32"
     remat: bool = False  # rematerialise expert layers (for backprop through the sampler)
+    # How a decode is built (issue 15). Each switch computes the same function; benchmarks turn
+    # them off to measure what each one buys.
+    fuse_projections: bool = True  # q/k/v in one matmul and gate/up in one (their LoRA A's likewise)
+    attention_impl: str = "einsum"  # einsum softmax, or jax.nn.dot_product_attention: "xla", "cudnn"
+    decode_unroll: int = 1  # lax.scan unroll over the Euler steps
+    layer_unroll: int = 1  # lax.scan unroll over the expert's layers
 
     def __post_init__(self):
         for name in ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim", "expert_width",
                      "expert_mlp_dim", "action_dim", "horizon", "num_sample_steps", "num_critics", "lora_rank"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.attention_impl not in ATTENTION_IMPLS:
+            raise ValueError(f"ModelConfig.attention_impl must be one of {ATTENTION_IMPLS}, got {self.attention_impl!r}")
+        if self.decode_unroll < 1 or self.layer_unroll < 1:
+            raise ValueError(f"ModelConfig.decode_unroll and layer_unroll must be >= 1, got {self.decode_unroll}, "
+                             f"{self.layer_unroll}")
         if self.num_heads % self.num_kv_heads:
             raise ValueError(f"num_heads={self.num_heads} must be a multiple of num_kv_heads={self.num_kv_heads}")
         if self.image_size % self.patch_size:
@@ -133,6 +146,12 @@ class ACoBConfig:
     weight_decay: float = 0.0
     max_grad_norm: float = 1.0
     critic_updates: int = 2  # N_c of Algorithm 1: critic updates per CTA cycle (the last joint with the actor)
+    # theta does not move during a cycle's critic updates, so their bootstrap actions at z_{t+1}
+    # (Eq. 6) can come from one decode with one noise draw instead of N_c decodes.
+    share_bootstrap_decode: bool = True
+    # The actor update's theta and reference decodes (same noise, Eq. 11) as one decode over 2H
+    # action tokens per sample: one pass over the expert's weights and the cached prefix for both.
+    pair_reference_decode: bool = False
     # Ablation switches (Section IV-D) live here so one loss path serves every variant.
     paired_comparison: Literal["advantage", "aggregated_q"] = "advantage"  # what Eq. 11 differences
     policy_signal: Literal["relative_advantage", "q_max"] = "relative_advantage"

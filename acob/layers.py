@@ -17,7 +17,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 __all__ = [
-    "rms_norm", "layer_norm", "rope", "attention", "dense", "GemmaBlocks", "ViTBlocks", "sinusoidal_embedding",
+    "rms_norm", "layer_norm", "rope", "attention", "dense", "fuse_projections", "pair_lora", "GemmaBlocks",
+    "ViTBlocks", "sinusoidal_embedding",
 ]
 
 _NEG = -2.3819763e38  # large negative (not -inf) so a fully masked row stays finite
@@ -48,8 +49,14 @@ def rope(x, positions, max_wavelength: float = 10_000.0):
     return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
 
 
-def attention(q, k, v, mask):
-    """Grouped-query attention. q[B,T,Hq,Dh], k/v[B,S,Hkv,Dh], mask[B,T,S] bool -> [B,T,Hq,Dh]."""
+def attention(q, k, v, mask, impl: str = "einsum"):
+    """Grouped-query attention. q[B,T,Hq,Dh], k/v[B,S,Hkv,Dh], mask[B,T,S] bool -> [B,T,Hq,Dh].
+
+    ``impl`` "einsum" is the plain softmax below; "xla" and "cudnn" go through
+    ``jax.nn.dot_product_attention`` (cuDNN's fused kernel on a GPU, bf16/fp16 only).
+    """
+    if impl != "einsum":
+        return jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], implementation=impl)
     b, t, hq, dh = q.shape
     hkv = k.shape[2]
     qg = q.reshape(b, t, hkv, hq // hkv, dh)
@@ -61,14 +68,62 @@ def attention(q, k, v, mask):
 
 
 def dense(p: dict, name: str, x, lora_scale: float = 1.0):
-    """x @ W (+ lora_scale * x @ A @ B when the layer has LoRA factors)."""
+    """x @ W (+ lora_scale * x @ A @ B when the layer has LoRA factors).
+
+    Paired LoRA factors (A [G, in, r], B [G, r, out], from ``pair_lora``) apply factor g to the
+    g-th of G equal blocks of x's token axis x[B, G*T, in]: G LoRAs share one pass over W.
+    """
     w = p[name]
     y = jnp.einsum("...i,io->...o", x, w.astype(x.dtype))
     if name + "_lora_a" in p:
         a = p[name + "_lora_a"].astype(x.dtype)
         bm = p[name + "_lora_b"].astype(x.dtype)
+        if a.ndim == 3:
+            g = a.shape[0]
+            xg = x.reshape(x.shape[0], g, x.shape[1] // g, x.shape[2])
+            lo = jnp.einsum("bgtr,gro->bgto", jnp.einsum("bgti,gir->bgtr", xg, a), bm)
+            return y + lora_scale * lo.reshape(y.shape)
         y = y + lora_scale * jnp.einsum("...r,ro->...o", jnp.einsum("...i,ir->...r", x, a), bm)
     return y
+
+
+def _block_diag(bs):
+    """[L, r_i, o_i] blocks -> [L, sum r_i, sum o_i] with the blocks on the diagonal."""
+    total = sum(b.shape[-1] for b in bs)
+    rows, off = [], 0
+    for b in bs:
+        pad = [(0, 0)] * (b.ndim - 1) + [(off, total - off - b.shape[-1])]
+        rows.append(jnp.pad(b, pad))
+        off += b.shape[-1]
+    return jnp.concatenate(rows, axis=-2)
+
+
+FUSED = (("qkv", ("q", "k", "v")), ("gateup", ("gate", "up")))
+
+
+def fuse_projections(p: dict) -> dict:
+    """q/k/v -> one ``qkv`` and gate/up -> one ``gateup`` weight (and LoRA: A's side by side, B's
+    block-diagonal, so x @ A_qkv @ B_qkv is exactly the three LoRA terms). Same function, fewer and
+    larger matmuls; built once per forward or decode, outside the scans."""
+    p = dict(p)
+    for fused, parts in FUSED:
+        if not all(n in p for n in parts):
+            continue
+        p[fused] = jnp.concatenate([p.pop(n) for n in parts], axis=-1)
+        if parts[0] + "_lora_a" in p:
+            p[fused + "_lora_a"] = jnp.concatenate([p.pop(n + "_lora_a") for n in parts], axis=-1)
+            p[fused + "_lora_b"] = _block_diag([p.pop(n + "_lora_b") for n in parts])
+    return p
+
+
+def pair_lora(p: dict, other: dict) -> dict:
+    """Stacked weights whose LoRA factors are [L, 2, ...]: this LoRA and ``other``'s (same names),
+    for a forward whose token axis holds two blocks (see ``dense``)."""
+    out = dict(p)
+    for name, a in p.items():
+        if name.endswith(("_lora_a", "_lora_b")):
+            out[name] = jnp.stack([a, other[name].astype(a.dtype)], axis=1)
+    return out
 
 
 def sinusoidal_embedding(t, dim: int, min_period: float = 4e-3, max_period: float = 4.0):
@@ -141,13 +196,19 @@ class GemmaBlocks(nnx.Module):
         return h * (1.0 + scale) + shift, gate
 
     def pre_attention(self, p, x, positions, cond=None):
-        """Returns (q, k, v, gate) with RoPE applied to q and k."""
+        """Returns (q, k, v, gate) with RoPE applied to q and k (p: ``stacked()`` sliced to one
+        layer, plain or through ``fuse_projections``)."""
         b, t, _ = x.shape
         h, gate = self._norm(p, "attn_norm", "mod_attn", x, cond)
         s = self.lora_scale
-        q = dense(p, "q", h, s).reshape(b, t, self.num_heads, self.head_dim)
-        k = dense(p, "k", h, s).reshape(b, t, self.num_kv_heads, self.head_dim)
-        v = dense(p, "v", h, s).reshape(b, t, self.num_kv_heads, self.head_dim)
+        nq, nkv = self.num_heads * self.head_dim, self.num_kv_heads * self.head_dim
+        if "qkv" in p:
+            q, k, v = jnp.split(dense(p, "qkv", h, s), [nq, nq + nkv], axis=-1)
+        else:
+            q, k, v = dense(p, "q", h, s), dense(p, "k", h, s), dense(p, "v", h, s)
+        q = q.reshape(b, t, self.num_heads, self.head_dim)
+        k = k.reshape(b, t, self.num_kv_heads, self.head_dim)
+        v = v.reshape(b, t, self.num_kv_heads, self.head_dim)
         return rope(q, positions), rope(k, positions), v, gate
 
     def post_attention(self, p, x, att, gate, cond=None):
@@ -155,7 +216,11 @@ class GemmaBlocks(nnx.Module):
         s = self.lora_scale
         x = x + gate * dense(p, "o", att.reshape(b, t, -1), s)
         h, gate_m = self._norm(p, "mlp_norm", "mod_mlp", x, cond)
-        y = jax.nn.gelu(dense(p, "gate", h, s), approximate=True) * dense(p, "up", h, s)
+        if "gateup" in p:
+            g, u = jnp.split(dense(p, "gateup", h, s), 2, axis=-1)
+        else:
+            g, u = dense(p, "gate", h, s), dense(p, "up", h, s)
+        y = jax.nn.gelu(g, approximate=True) * u
         return x + gate_m * dense(p, "down", y, s)
 
 

@@ -92,13 +92,16 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         return jax.tree.map(jax.lax.stop_gradient, ctx)
 
     # ---- critic (Eqs. 6-10) ------------------------------------------------
-    def critic_terms(critic_params, state: ACoBState, batch: Transition, rng):
-        _check_batch(batch, Transition, "critic")
+    def bootstrap_action(state: ACoBState, batch: Transition, rng):
+        """The bootstrap action decoded by the *current* theta at z_{t+1} (Eq. 6)."""
         ctx_next: Context = contexts(state, batch, "ctx_next")
         noise = jax.random.normal(rng, batch.a_exec.shape, jnp.float32)
-        # Bootstrap action decoded by the *current* theta at z_{t+1} (Eq. 6).
-        a_next = policy.sample(graphs, state.expert, state.lora, ctx_next, noise)
-        a_next = jax.lax.stop_gradient(a_next)
+        return jax.lax.stop_gradient(policy.sample(graphs, state.expert, state.lora, ctx_next, noise))
+
+    def critic_terms(critic_params, state: ACoBState, batch: Transition, rng, a_next=None):
+        _check_batch(batch, Transition, "critic")
+        if a_next is None:
+            a_next = bootstrap_action(state, batch, rng)
         q_next = critic_of(state.target_critic)(batch.feat_next, batch.state_next, rep(a_next)).q
         y = losses.td_target(batch.rewards, batch.done, jax.lax.stop_gradient(q_next), acob.gamma)
         critic = critic_of(critic_params)
@@ -122,8 +125,8 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
             "correction_fraction": jnp.sum(c) / jnp.maximum(jnp.sum(rl), 1.0)}
         return loss, metrics
 
-    def critic_update(state: ACoBState, batch: Transition, rng):
-        grads, m = jax.grad(critic_terms, has_aux=True)(state.critic, state, batch, rng)
+    def critic_update(state: ACoBState, batch: Transition, rng, a_next=None):
+        grads, m = jax.grad(critic_terms, has_aux=True)(state.critic, state, batch, rng, a_next)
         updates, opt = critic_opt.update(grads, state.critic_opt, state.critic)
         m["critic_grad_norm"] = _global_norm(grads)
         return state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=opt), m
@@ -139,8 +142,12 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         a_exec = batch.a_exec
         eps = jax.random.normal(k_dec, a_exec.shape, jnp.float32)
         # Current theta and frozen reference decode with the same noise (Eq. 11).
-        a_theta = policy.sample(graphs, state.expert, lora, ctx, eps)
-        a_ref = jax.lax.stop_gradient(policy.sample(graphs, state.expert, state.lora_ref, ctx, eps))
+        if acob.pair_reference_decode:
+            a_theta, a_ref = policy.sample_pair(graphs, state.expert, lora, state.lora_ref, ctx, eps)
+        else:
+            a_theta = policy.sample(graphs, state.expert, lora, ctx, eps)
+            a_ref = policy.sample(graphs, state.expert, state.lora_ref, ctx, eps)
+        a_ref = jax.lax.stop_gradient(a_ref)
         # Critic parameters are held fixed: theta is reached only through a_hat_theta.
         critic = critic_of(jax.lax.stop_gradient(state.critic))
         omega = jax.lax.stop_gradient(critic.omega(batch.feat, batch.state))
@@ -182,10 +189,10 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         m["actor_grad_norm"] = _global_norm(grads)
         return state.replace(lora=optax.apply_updates(state.lora, updates), actor_opt=opt, step=state.step + 1), m
 
-    def joint_update(state: ACoBState, batch: Transition, rng):
+    def joint_update(state: ACoBState, batch: Transition, rng, a_next=None):
         """Critic and actor gradients from the same state, applied together."""
         k_c, k_a = jax.random.split(rng)
-        with_critic, mc = critic_update(state, batch, k_c)
+        with_critic, mc = critic_update(state, batch, k_c, a_next)
         with_actor, ma = actor_update(state, batch, k_a)  # the actor sees the pre-update critic
         merged = with_critic.replace(lora=with_actor.lora, actor_opt=with_actor.actor_opt, step=with_actor.step)
         return merged, {**mc, **ma}
@@ -193,14 +200,19 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
     n_c = int(acob.critic_updates)
 
     def cta_cycle(state: ACoBState, batch: Transition, rng):
-        """N_c - 1 critic-only updates, then one joint critic-actor update, targets after each."""
-        keys = jax.random.split(rng, n_c)
+        """N_c - 1 critic-only updates, then one joint critic-actor update, targets after each.
+
+        theta is the same in all N_c critic updates (the actor steps last), so with
+        ``share_bootstrap_decode`` they share one bootstrap decode (one noise draw) of the batch.
+        """
+        keys = jax.random.split(rng, n_c + 1)
+        a_next = bootstrap_action(state, batch, keys[n_c]) if acob.share_bootstrap_decode else None
         first = None
-        for k in keys[:-1]:
-            state, m1 = critic_update(state, batch, k)
+        for k in keys[:n_c - 1]:
+            state, m1 = critic_update(state, batch, k, a_next)
             state, _ = target_update(state)
             first = m1["td_loss"] if first is None else first
-        state, m2 = joint_update(state, batch, keys[-1])
+        state, m2 = joint_update(state, batch, keys[n_c - 1], a_next)
         state, _ = target_update(state)
         m = dict(m2)
         m["td_loss_first"] = m2["td_loss"] if first is None else first
@@ -209,8 +221,10 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
     def critic_warmup(state: ACoBState, batch: Transition, rng):
         """Algorithm 1's warm-up body: N_c critic updates (with target updates), theta untouched."""
         m = {}
-        for k in jax.random.split(rng, n_c):
-            state, m = critic_update(state, batch, k)
+        keys = jax.random.split(rng, n_c + 1)
+        a_next = bootstrap_action(state, batch, keys[n_c]) if acob.share_bootstrap_decode else None
+        for k in keys[:n_c]:
+            state, m = critic_update(state, batch, k, a_next)
             state, _ = target_update(state)
         return state, m
 

@@ -20,9 +20,9 @@ from jaxtyping import Array, Float
 
 from acob.state import Graphs, merge_expert, merge_prefix
 from acob.types import Context, Observation
-from acob.vla import sample_actions
+from acob.vla import sample_actions, sample_actions_pair
 
-__all__ = ["PolicyOutput", "encode", "sample", "noise", "act", "jit_policy"]
+__all__ = ["PolicyOutput", "encode", "sample", "sample_pair", "noise", "act", "jit_policy"]
 
 
 @struct.dataclass
@@ -44,6 +44,15 @@ def sample(graphs: Graphs, expert: nnx.State, lora: nnx.State, ctx: Context,
     """A chunk from z_t with the expert base ``expert`` and LoRA ``lora``, from noise ``eps``
     (differentiable in ``lora``: the relative-advantage loss backpropagates through it)."""
     return sample_actions(merge_expert(graphs, expert, lora), ctx, eps, graphs.model.num_sample_steps)
+
+
+def sample_pair(graphs: Graphs, expert: nnx.State, lora: nnx.State, other: nnx.State, ctx: Context,
+                eps: Float[Array, "B H D"]) -> tuple[Float[Array, "B H D"], Float[Array, "B H D"]]:
+    """(sample(.., lora, ..), sample(.., other, ..)) from the same noise, as one decode (Eq. 11's
+    theta and reference chunks: the expert's weights and z_t are read once for both)."""
+    other_lora = merge_expert(graphs, expert, other).blocks.stacked()
+    return sample_actions_pair(merge_expert(graphs, expert, lora), other_lora, ctx, eps,
+                               graphs.model.num_sample_steps)
 
 
 def noise(graphs: Graphs, rng: jax.Array, batch: int) -> Float[Array, "B H D"]:

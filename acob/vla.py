@@ -24,11 +24,12 @@ from flax import nnx
 from jaxtyping import Array, Float
 
 from acob.config import ModelConfig
-from acob.layers import GemmaBlocks, ViTBlocks, attention, layer_norm, rms_norm, sinusoidal_embedding
+from acob.layers import (GemmaBlocks, ViTBlocks, attention, fuse_projections, layer_norm, pair_lora, rms_norm,
+                         sinusoidal_embedding)
 from acob.types import Context, Observation
 
-__all__ = ["Context", "PrefixEncoder", "ActionExpert", "VLA", "sample_actions", "joint_velocity",
-           "sample_flow_time"]
+__all__ = ["Context", "PrefixEncoder", "ActionExpert", "VLA", "sample_actions", "sample_actions_pair",
+           "joint_velocity", "sample_flow_time"]
 
 
 def _dtype(name):
@@ -129,13 +130,15 @@ class PrefixEncoder(nnx.Module):
         positions = jnp.cumsum(mask, axis=1) - 1
         attn_mask = mask[:, None, :] & mask[:, :, None] | jnp.eye(mask.shape[1], dtype=bool)[None]
         blocks = self.blocks
+        impl = self.cfg.attention_impl
+        params = fuse_projections(blocks.stacked()) if self.cfg.fuse_projections else blocks.stacked()
 
         def layer(x, lp):
             q, k, v, gate = blocks.pre_attention(lp, x, positions)
-            x = blocks.post_attention(lp, x, attention(q, k, v, attn_mask), gate)
+            x = blocks.post_attention(lp, x, attention(q, k, v, attn_mask, impl), gate)
             return x, (k, v)
 
-        _, (ks, vs) = jax.lax.scan(layer, x, blocks.stacked())
+        _, (ks, vs) = jax.lax.scan(layer, x, params)
         return Context(k=ks, v=vs, mask=mask), feat
 
 
@@ -160,12 +163,12 @@ class ActionExpert(nnx.Module):
         self.action_out = n((we, cfg.action_dim), 1.0 / we**0.5)
         self.action_out_bias = nnx.Param(jnp.zeros((cfg.action_dim,), pd))
 
-    def embed(self, x_eta, eta):
-        """Action tokens [B, H, We] and the time condition [B, We]."""
+    def embed(self, x_eta, eta, group: int = 1):
+        """Action tokens [B, group*H, We] and the time condition [B, We]."""
         cfg = self.cfg
         dt = _dtype(cfg.dtype)
-        if x_eta.shape[1:] != (cfg.horizon, cfg.action_dim):
-            raise ValueError(f"x_eta must be [B, {cfg.horizon}, {cfg.action_dim}], got {x_eta.shape}")
+        if x_eta.shape[1:] != (group * cfg.horizon, cfg.action_dim):
+            raise ValueError(f"x_eta must be [B, {group * cfg.horizon}, {cfg.action_dim}], got {x_eta.shape}")
         tok = x_eta.astype(dt) @ self.action_in.value.astype(dt) + self.action_in_bias.value.astype(dt)
         temb = sinusoidal_embedding(jnp.broadcast_to(eta, x_eta.shape[:1]), cfg.expert_width).astype(dt)
         cond = jax.nn.swish(temb @ self.time_mlp_1.value.astype(dt))
@@ -179,29 +182,49 @@ class ActionExpert(nnx.Module):
         out = h @ self.action_out.value.astype(h.dtype) + self.action_out_bias.value.astype(h.dtype)
         return out.astype(jnp.float32)
 
-    def __call__(self, ctx: Context, x_eta, eta) -> Float[Array, "B H D"]:
-        """v(x_eta, z, eta) from the cached prefix."""
+    def decode_params(self, other_lora: dict | None = None) -> dict:
+        """The stacked layer weights as every step of a decode reads them, built once per decode:
+        q/k/v and gate/up fused (``cfg.fuse_projections``) and, with ``other_lora`` (another LoRA's
+        stacked factors), each LoRA factor paired with it for a two-block decode (``layers.dense``)."""
+        p = self.blocks.stacked()
+        if other_lora is not None:
+            p = pair_lora(p, other_lora)
+        return fuse_projections(p) if self.cfg.fuse_projections else p
+
+    def __call__(self, ctx: Context, x_eta, eta, params: dict | None = None, group: int = 1
+                 ) -> Float[Array, "B H D"]:
+        """v(x_eta, z, eta) from the cached prefix.
+
+        ``group`` > 1: x_eta holds ``group`` chunks per sample [B, group*H, D], each seeing the
+        prefix and only its own tokens, with the LoRA of its block (``params`` from
+        ``decode_params(other_lora)``): several policies decoded in one pass.
+        """
         cfg = self.cfg
-        x, cond = self.embed(x_eta, eta)
-        b, h = x.shape[:2]
+        x, cond = self.embed(x_eta, eta, group)
+        b, gh = x.shape[:2]
+        h = gh // group
         if ctx.k.shape[1] != b:
             raise ValueError(f"context batch {ctx.k.shape[1]} does not match action batch {b}")
         # Action tokens continue the prefix's RoPE positions after its valid tokens.
-        positions = ctx.positions_used[:, None] + jnp.arange(h)[None, :]
-        suffix_mask = jnp.concatenate([jnp.broadcast_to(ctx.mask[:, None, :], (b, h, ctx.mask.shape[1])),
-                                       jnp.ones((b, h, h), bool)], axis=-1)
+        positions = ctx.positions_used[:, None] + jnp.tile(jnp.arange(h), group)[None, :]
+        blk = jnp.arange(gh) // h
+        own = blk[:, None] == blk[None, :]
+        suffix_mask = jnp.concatenate([jnp.broadcast_to(ctx.mask[:, None, :], (b, gh, ctx.mask.shape[1])),
+                                       jnp.broadcast_to(own[None], (b, gh, gh))], axis=-1)
         blocks = self.blocks
+        impl = cfg.attention_impl
 
         def layer(x, inputs):
             lp, pk, pv = inputs
             q, k, v, gate = blocks.pre_attention(lp, x, positions, cond)
             kk = jnp.concatenate([pk.astype(k.dtype), k], axis=1)
             vv = jnp.concatenate([pv.astype(v.dtype), v], axis=1)
-            return blocks.post_attention(lp, x, attention(q, kk, vv, suffix_mask), gate, cond), None
+            return blocks.post_attention(lp, x, attention(q, kk, vv, suffix_mask, impl), gate, cond), None
 
         if cfg.remat:
             layer = jax.checkpoint(layer, policy=jax.checkpoint_policies.nothing_saveable)
-        x, _ = jax.lax.scan(layer, x, (blocks.stacked(), ctx.k, ctx.v))
+        params = self.decode_params() if params is None else params
+        x, _ = jax.lax.scan(layer, x, (params, ctx.k, ctx.v), unroll=cfg.layer_unroll)
         return self.head(x, cond)
 
 
@@ -220,20 +243,37 @@ class VLA(nnx.Module):
         return sample_actions(self.expert, ctx, noise, num_steps or self.cfg.num_sample_steps)
 
 
-def sample_actions(expert: ActionExpert, ctx: Context, noise: Float[Array, "B H D"], num_steps: int):
-    """Euler integration of dx/deta = v from eta = 1 (noise) to 0 (action) in ``num_steps``.
-
-    A ``scan`` (not openpi's ``while_loop``), so reverse-mode gradients flow
-    through every step, as the relative-advantage loss needs.
-    """
+def _euler(expert: ActionExpert, ctx: Context, x0, num_steps: int, params: dict, group: int):
     dt = -1.0 / num_steps
 
     def step(x, i):
         eta = 1.0 - i.astype(jnp.float32) / num_steps
-        return x + dt * expert(ctx, x, eta), None
+        return x + dt * expert(ctx, x, eta, params, group), None
 
-    x, _ = jax.lax.scan(step, noise.astype(jnp.float32), jnp.arange(num_steps))
+    x, _ = jax.lax.scan(step, x0.astype(jnp.float32), jnp.arange(num_steps), unroll=expert.cfg.decode_unroll)
     return x
+
+
+def sample_actions(expert: ActionExpert, ctx: Context, noise: Float[Array, "B H D"], num_steps: int):
+    """Euler integration of dx/deta = v from eta = 1 (noise) to 0 (action) in ``num_steps``.
+
+    A ``scan`` (not openpi's ``while_loop``), so reverse-mode gradients flow
+    through every step, as the relative-advantage loss needs. The layer weights
+    are prepared once (``decode_params``) and shared by every step.
+    """
+    return _euler(expert, ctx, noise, num_steps, expert.decode_params(), 1)
+
+
+def sample_actions_pair(expert: ActionExpert, other_lora: dict, ctx: Context, noise: Float[Array, "B H D"],
+                        num_steps: int):
+    """(expert's chunk, the chunk of the same base with ``other_lora``), both from ``noise``: one
+    decode over 2H tokens per sample, each chunk seeing the prefix and itself only, so each equals
+    its own ``sample_actions`` (tests hold them together) while the weights and the cached prefix
+    are read once for both."""
+    h = noise.shape[1]
+    x = _euler(expert, ctx, jnp.concatenate([noise, noise], axis=1), num_steps,
+               expert.decode_params(other_lora), 2)
+    return x[:, :h], x[:, h:]
 
 
 def joint_velocity(prefix: PrefixEncoder, expert: ActionExpert, obs: Observation, x_eta, eta):

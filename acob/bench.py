@@ -19,11 +19,44 @@ import jax.numpy as jnp
 from acob.config import ACoBConfig, get_preset
 from acob.critic import correction_flags_of
 from acob.learner import make_learner
-from acob.state import critic_feature_dim, init_acob, init_il
+from acob.profiling import profile_calls
+from acob.state import critic_feature_dim, init_acob, init_il, rebuild
 from acob.types import Observation, Transition
 from acob.vla import Context
 
-__all__ = ["PEAK_BF16_TFLOPS", "peak_tflops", "random_obs", "bench_learner"]
+__all__ = ["PEAK_BF16_TFLOPS", "peak_tflops", "random_obs", "bench_learner", "VARIANT_TOKENS", "variant_configs"]
+
+# How a cycle is built, as "+"-joined tokens over the plain build ("base": every switch off, the
+# build before issue 15); "default" is the configs' defaults. E.g. "fused+shared+cudnn".
+VARIANT_TOKENS = {
+    "fused": ({"fuse_projections": True}, {}),
+    "shared": ({}, {"share_bootstrap_decode": True}),
+    "paired": ({}, {"pair_reference_decode": True}),
+    "xla_attention": ({"attention_impl": "xla"}, {}),
+    "cudnn": ({"attention_impl": "cudnn"}, {}),
+    "unroll_layers": ({"layer_unroll": "depth"}, {}),
+    "unroll_steps": ({"decode_unroll": "steps"}, {}),
+}
+_BASE = ({"fuse_projections": False, "attention_impl": "einsum", "decode_unroll": 1, "layer_unroll": 1},
+         {"share_bootstrap_decode": False, "pair_reference_decode": False})
+
+
+def variant_configs(name: str, cfg, acob):
+    """(ModelConfig, ACoBConfig) of a variant name (see ``VARIANT_TOKENS``)."""
+    if name == "default":
+        return cfg, acob
+    m, a = dict(_BASE[0]), dict(_BASE[1])
+    for tok in name.split("+"):
+        if tok == "base":
+            continue
+        if tok not in VARIANT_TOKENS:
+            raise ValueError(f"unknown variant token {tok!r} in {name!r}; use 'default', 'base' or "
+                             f"{'+'.join(VARIANT_TOKENS)}")
+        m.update(VARIANT_TOKENS[tok][0])
+        a.update(VARIANT_TOKENS[tok][1])
+    m = {k: {"depth": cfg.depth, "steps": cfg.num_sample_steps}.get(v, v) if isinstance(v, str) and k.endswith(
+        "unroll") else v for k, v in m.items()}
+    return cfg.replace(**m), acob.replace(**a)
 
 # Dense bf16 tensor-core peaks (no sparsity), TFLOP/s.
 PEAK_BF16_TFLOPS = {"H100": 989.4, "H200": 989.4, "A100": 312.0, "A800": 312.0, "L40S": 362.0}
@@ -74,12 +107,15 @@ def prefix_forward_flops(cfg, batch: int, use_images: bool) -> float:
     return float(batch * (llm + vis))
 
 
-def analytic_flops(cfg, batch: int, *, use_images: bool, recompute_prefix: bool) -> dict:
+def analytic_flops(cfg, batch: int, *, use_images: bool, recompute_prefix: bool, shared_bootstrap: bool = False,
+                   n_critic: int = 2) -> dict:
     """FLOPs of a CTA cycle and of one actor update, counting the decodes each makes.
 
     critic update: 1 decode (bootstrap at z_{t+1}); actor update: decode theta with backprop
     (forward + 2x backward, + 1 forward recomputed under remat), decode reference, BC forward
-    and backward. CTA cycle = 2 critic updates + 1 actor update. Critic MLPs are negligible.
+    and backward. CTA cycle = N_c critic updates (one shared bootstrap decode with
+    ``shared_bootstrap``) + 1 actor update. Critic MLPs are negligible. A paired theta/reference
+    decode does the same useful work and is counted the same.
     With prefix recomputation a cycle encodes its two distinct context sets (z_{t+1} for the
     critic updates, z_t for the actor): identical encodes inside one jitted cycle are shared by
     XLA, so they are counted once (the conservative count).
@@ -88,10 +124,10 @@ def analytic_flops(cfg, batch: int, *, use_images: bool, recompute_prefix: bool)
     f = expert_forward_flops(cfg, batch, t)
     n = cfg.num_sample_steps
     bwd = 2.0 + (1.0 if cfg.remat else 0.0)
-    critic = n * f
+    critic = n * f * (1 if shared_bootstrap else n_critic)
     actor = n * f * (1 + bwd) + n * f + f * (1 + 2)
     p = prefix_forward_flops(cfg, batch, use_images) if recompute_prefix else 0.0
-    return {"cta": 2 * critic + actor + 2 * p, "actor": actor + p}
+    return {"cta": critic + actor + 2 * p, "actor": actor + p}
 
 
 def _peak_memory() -> int | None:
@@ -153,45 +189,62 @@ def _time(fn, state, batch, iters, key):
 
 
 def bench_learner(preset: str, *, batch: int, horizon: int, modes, iters: int = 10, use_images: bool = True,
-                  num_cameras: int = 2, seed: int = 0, remat: bool | None = None) -> list[dict]:
+                  num_cameras: int = 2, seed: int = 0, remat: bool | None = None, variants=("default",),
+                  profile: bool = False) -> list[dict]:
+    """One row per (variant, mode): CTA cycles/s, actor-update time, FLOPs, MFU, memory, and with
+    ``profile`` a kernel summary of three traced cycles (``acob.profiling``)."""
     overrides = {"horizon": horizon, "num_cameras": num_cameras}
     if remat is not None:
         overrides["remat"] = remat
-    cfg = get_preset(preset, **overrides)
-    acob = ACoBConfig()
+    base_cfg = get_preset(preset, **overrides)
+    for variant in variants:  # a bad name fails before anything is allocated
+        variant_configs(variant, base_cfg, ACoBConfig())
     key = jax.random.key(seed)
-    graphs, il = init_il(cfg, acob, key, use_images=use_images, with_optimizer=False)
-    learner = make_learner(graphs, acob)
+    graphs0, il = init_il(base_cfg, ACoBConfig(), key, use_images=use_images, with_optimizer=False)
     kind = jax.devices()[0].device_kind
     peak = peak_tflops(kind)
     results = []
-    for mode in modes:
-        if mode not in ("acob_stream", "no_kv_cache"):
-            raise ValueError(f"bench_learner modes are acob_stream and no_kv_cache, got {mode!r}")
-        recompute = mode == "no_kv_cache"
-        state = init_acob(graphs, il, acob, jax.random.fold_in(key, 1), keep_prefix=recompute)
-        data = _batch(cfg, batch, jax.random.fold_in(key, 2), use_images=use_images, with_obs=recompute)
-        t0 = time.perf_counter()
-        cta, xla_cta = _compile(learner.cta_cycle, state, data, key)
-        actor, xla_actor = _compile(learner.actor_update, state, data, key)
-        counted = analytic_flops(cfg, batch, use_images=use_images, recompute_prefix=recompute)
-        cta_flops, actor_flops = counted["cta"], counted["actor"]
-        compile_s = time.perf_counter() - t0
-        state, cta_t = _time(cta, state, data, iters, key)
-        state, actor_t = _time(actor, state, data, iters, key)
-        row = {"mode": mode, "preset": preset, "batch": batch, "horizon": horizon,
-               "prefix_tokens": cfg.prefix_len(use_images), "cta_per_s": 1.0 / statistics.fmean(cta_t),
-               "latency_mean_s": statistics.fmean(cta_t), "latency_median_s": statistics.median(cta_t),
-               "cta_tflop": cta_flops / 1e12, "achieved_tflops": cta_flops / statistics.median(cta_t) / 1e12,
-               "actor_update_s": statistics.median(actor_t),
-               "actor_achieved_tflops": actor_flops / statistics.median(actor_t) / 1e12,
-               "peak_device_memory_bytes": _peak_memory(), "device": kind, "remat": cfg.remat,
-               "flops_source": "analytic matmul count (acob.bench.analytic_flops)",
-               "xla_cost_analysis_tflop": xla_cta / 1e12,  # XLA counts a scan body once, not per trip
-               "compile_s": compile_s}
-        if peak:
-            row["mfu"] = row["achieved_tflops"] / peak
-            row["actor_mfu"] = row["actor_achieved_tflops"] / peak
-        results.append(row)
-        del state, data
+    for variant in variants:
+        cfg, acob = variant_configs(variant, base_cfg, ACoBConfig())
+        graphs = rebuild(graphs0, cfg)
+        learner = make_learner(graphs, acob)
+        for mode in modes:
+            if mode not in ("acob_stream", "no_kv_cache"):
+                raise ValueError(f"bench_learner modes are acob_stream and no_kv_cache, got {mode!r}")
+            recompute = mode == "no_kv_cache"
+            state = init_acob(graphs, il, acob, jax.random.fold_in(key, 1), keep_prefix=recompute)
+            data = _batch(cfg, batch, jax.random.fold_in(key, 2), use_images=use_images, with_obs=recompute)
+            t0 = time.perf_counter()
+            cta, xla_cta = _compile(learner.cta_cycle, state, data, key)
+            actor, xla_actor = _compile(learner.actor_update, state, data, key)
+            counted = analytic_flops(cfg, batch, use_images=use_images, recompute_prefix=recompute,
+                                     shared_bootstrap=acob.share_bootstrap_decode, n_critic=acob.critic_updates)
+            cta_flops, actor_flops = counted["cta"], counted["actor"]
+            compile_s = time.perf_counter() - t0
+            state, cta_t = _time(cta, state, data, iters, key)
+            state, actor_t = _time(actor, state, data, iters, key)
+            row = {"variant": variant, "mode": mode, "preset": preset, "batch": batch, "horizon": horizon,
+                   "prefix_tokens": cfg.prefix_len(use_images), "cta_per_s": 1.0 / statistics.fmean(cta_t),
+                   "latency_mean_s": statistics.fmean(cta_t), "latency_median_s": statistics.median(cta_t),
+                   "cta_tflop": cta_flops / 1e12, "achieved_tflops": cta_flops / statistics.median(cta_t) / 1e12,
+                   "actor_update_s": statistics.median(actor_t),
+                   "actor_achieved_tflops": actor_flops / statistics.median(actor_t) / 1e12,
+                   "peak_device_memory_bytes": _peak_memory(), "device": kind, "remat": cfg.remat,
+                   "flops_source": "analytic matmul count (acob.bench.analytic_flops)",
+                   "xla_cost_analysis_tflop": xla_cta / 1e12,  # XLA counts a scan body once, not per trip
+                   "compile_s": compile_s}
+            if peak:
+                row["mfu"] = row["achieved_tflops"] / peak
+                row["actor_mfu"] = row["actor_achieved_tflops"] / peak
+            if profile:
+                cell = [state]
+
+                def one_cycle():
+                    cell[0], m = cta(cell[0], data, key)
+                    return m
+
+                row["profile"] = profile_calls(one_cycle, iters=3)
+                state = cell[0]
+            results.append(row)
+            del state, data
     return results

@@ -23,7 +23,7 @@ from acob.lora import split_trainable, zero_lora_b
 from acob.vla import VLA, ActionExpert, PrefixEncoder
 
 __all__ = ["Graphs", "ILState", "ACoBState", "make_optimizer", "il_schedule", "il_optimizer", "init_il", "init_acob", "critic_feature_dim",
-           "merge_vla", "merge_expert"]
+           "merge_vla", "merge_expert", "rebuild"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +91,19 @@ def critic_feature_dim(cfg: ModelConfig, use_images: bool) -> int:
 def _graphs(cfg: ModelConfig, vla: VLA, critic: CriticEnsemble, feature_dim: int) -> Graphs:
     return Graphs(model=cfg, vla=nnx.graphdef(vla), prefix=nnx.graphdef(vla.prefix),
                   expert=nnx.graphdef(vla.expert), critic=nnx.graphdef(critic), feature_dim=feature_dim)
+
+
+def rebuild(graphs: Graphs, cfg: ModelConfig) -> Graphs:
+    """The same parameters under another build of the model (``cfg`` may change only how a forward is
+    built: fusion, attention kernel, unrolling); graphdefs from an abstract init, nothing allocated."""
+    vla = nnx.eval_shape(lambda: VLA(cfg, rngs=nnx.Rngs(0)))
+    critic = nnx.eval_shape(lambda: CriticEnsemble(cfg, graphs.feature_dim, rngs=nnx.Rngs(0)))
+    new = _graphs(cfg, vla, critic, graphs.feature_dim)
+    same = jax.tree.structure(nnx.state(vla)) == jax.tree.structure(
+        nnx.state(nnx.eval_shape(lambda: VLA(graphs.model, rngs=nnx.Rngs(0)))))
+    if not same:
+        raise ValueError("rebuild: the new ModelConfig changes the parameters, not only how a forward is built")
+    return new
 
 
 def merge_vla(graphs: Graphs, params: nnx.State, lora: nnx.State) -> VLA:

@@ -2,6 +2,7 @@
 policy refresh (publish -> active) of the LoRA subspace against a full-model sync.
 
     python -m experiments.bench_actor --preset=pi05
+    python -m experiments.bench_actor --preset=pi05 --cameras=2 --variants=base,fused+cudnn --profile
 """
 
 import json
@@ -14,11 +15,16 @@ from stream.bench import bench_actor
 
 _PRESET = flags.DEFINE_string("preset", "pi05", "Model preset.")
 _ITERS = flags.DEFINE_integer("iters", 50, "Timed inferences per configuration.")
+_CAMERAS = flags.DEFINE_list("cameras", ["2", "3"], "Camera slots to time.")
+_VARIANTS = flags.DEFINE_list("variants", ["default"], "Decode builds side by side (acob.bench.variant_configs: "
+                              "'default', 'base', or '+'-joined tokens such as fused+cudnn).")
+_PROFILE = flags.DEFINE_bool("profile", False, "Add a kernel summary of five traced inferences.")
 
 
 def main(argv):
     del argv
-    print(json.dumps(bench_actor(_PRESET.value, iters=_ITERS.value)), flush=True)
+    print(json.dumps(bench_actor(_PRESET.value, iters=_ITERS.value, cameras=tuple(int(c) for c in _CAMERAS.value),
+                                 variants=tuple(_VARIANTS.value), profile=_PROFILE.value)), flush=True)
 
 
 if __name__ == "__main__":

@@ -22,19 +22,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from acob import policy
-from acob.bench import random_obs
+from acob.bench import random_obs, variant_configs
+from acob.profiling import profile_calls
 from acob.config import ACoBConfig, get_preset
 from acob.learner import make_learner
 from acob.lora import from_pure, to_pure
-from acob.state import init_acob, init_il
+from acob.state import init_acob, init_il, rebuild
 from acob.tokenizer import ByteTokenizer
 from acob.types import Observation
 from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.launch import init_run, load_run
 from stream.learner_loop import StreamConfig, run_learner, run_paths
-from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber
+from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber, make_placer
 
-__all__ = ["fill_synthetic", "bench_modes", "bench_actor"]
+__all__ = ["fill_synthetic", "bench_modes", "bench_actor", "bench_refresh"]
 
 
 def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: float = 0.4, seed: int = 0) -> int:
@@ -113,43 +114,65 @@ def _percentiles(xs):
     return {"p50_ms": float(np.percentile(xs, 50) * 1e3), "p99_ms": float(np.percentile(xs, 99) * 1e3)}
 
 
-def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0) -> dict:
-    """Latency of prefix encoding and of N-step sampling for one observation, and of a policy refresh."""
+def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0, variants=("default",),
+                profile: bool = False) -> dict:
+    """Latency of prefix encoding and of N-step sampling for one observation (per decode build in
+    ``variants``, see ``acob.bench.variant_configs``), and of a policy refresh."""
     out = {"preset": preset, "device": jax.devices()[0].device_kind}
     key = jax.random.key(seed)
+    for variant in variants:  # a bad name fails before anything is allocated
+        variant_configs(variant, get_preset(preset), ACoBConfig())
     for n_cams in cameras:
-        cfg = get_preset(preset, num_cameras=n_cams)
-        graphs, il = init_il(cfg, ACoBConfig(), key, use_images=True, with_optimizer=False)
+        cfg0 = get_preset(preset, num_cameras=n_cams)
+        graphs0, il = init_il(cfg0, ACoBConfig(), key, use_images=True, with_optimizer=False)
         prefix, expert, lora = il.params["prefix"], il.params["expert"], il.lora["expert"]
-        encode_both, sample_expert, _ = policy.jit_policy(graphs)
-        encode = lambda p, o: encode_both(p, o)[0]  # noqa: E731
-        sample = lambda lo, base, ctx, eps: sample_expert(base, lo, ctx, eps)  # noqa: E731
-        obs = random_obs(cfg, 1, key, True)
-        noise = policy.noise(graphs, key, 1)
-        ctx = jax.block_until_ready(encode(prefix, obs))
-        jax.block_until_ready(sample(lora, expert, ctx, noise))
-        t_enc, t_smp, t_all = [], [], []
-        for _ in range(iters):
-            t0 = time.perf_counter()
+        for variant in variants:
+            cfg, _ = variant_configs(variant, cfg0, ACoBConfig())
+            graphs = rebuild(graphs0, cfg)
+            encode_both, sample_expert, _ = policy.jit_policy(graphs)
+            encode = lambda p, o, f=encode_both: f(p, o)[0]  # noqa: E731
+            obs = random_obs(cfg, 1, key, True)
+            noise = policy.noise(graphs, key, 1)
             ctx = jax.block_until_ready(encode(prefix, obs))
-            t1 = time.perf_counter()
-            jax.block_until_ready(sample(lora, expert, ctx, noise))
-            t2 = time.perf_counter()
-            t_enc.append(t1 - t0)
-            t_smp.append(t2 - t1)
-            t_all.append(t2 - t0)
-        out[f"cams{n_cams}"] = {"prefix_tokens": cfg.prefix_len(True), "encode": _percentiles(t_enc),
-                                f"sample_{cfg.num_sample_steps}_steps": _percentiles(t_smp),
-                                "encode_plus_sample": _percentiles(t_all)}
-    # Policy refresh, publish -> active on device: the LoRA subspace vs the whole model.
+            jax.block_until_ready(sample_expert(expert, lora, ctx, noise))
+            t_enc, t_smp, t_all = [], [], []
+            for _ in range(iters):
+                t0 = time.perf_counter()
+                ctx = jax.block_until_ready(encode(prefix, obs))
+                t1 = time.perf_counter()
+                jax.block_until_ready(sample_expert(expert, lora, ctx, noise))
+                t2 = time.perf_counter()
+                t_enc.append(t1 - t0)
+                t_smp.append(t2 - t1)
+                t_all.append(t2 - t0)
+            row = {"variant": variant, "prefix_tokens": cfg.prefix_len(True), "encode": _percentiles(t_enc),
+                   f"sample_{cfg.num_sample_steps}_steps": _percentiles(t_smp), "encode_plus_sample": _percentiles(t_all)}
+            if profile:
+                row["profile"] = profile_calls(
+                    lambda f=encode, s=sample_expert: s(expert, lora, f(prefix, obs), noise), iters=5)
+            out[f"cams{n_cams}" if variants == ("default",) else f"cams{n_cams}/{variant}"] = row
+    out.update(bench_refresh(il, cfg0))
+    return out
+
+
+def bench_refresh(il, cfg, versions: int = 6) -> dict:
+    """Policy refresh, publish -> active on device, side by side: the LoRA as the system sends it
+    (in the model's activation dtype, one flat host-to-device copy: ``make_placer``), the LoRA in
+    float32 placed leaf by leaf (the build before issue 15), and the whole model (the baseline)."""
+    lora = il.lora["expert"]
+    out = {}
+    cases = (("lora", to_pure(lora), cfg.dtype, make_placer(lora)),
+             ("lora_f32_per_leaf", to_pure(lora), None,
+              lambda pure: jax.device_put(from_pure(lora, pure))),
+             ("full_model", to_pure(il.params), None, lambda pure: jax.device_put(from_pure(il.params, pure))))
     with tempfile.TemporaryDirectory(dir="/dev/shm" if _has_shm() else None) as d:
-        for name, tree, like in (("lora", to_pure(lora), lora), ("full_model", to_pure(il.params), il.params)):
+        for name, tree, dtype, place in cases:
             transport = FileTransport(f"{d}/{name}")
-            pub = PolicyPublisher(transport)
-            place = (lambda pure, like=like: jax.block_until_ready(jax.device_put(from_pure(like, pure))))
-            sub = PolicySubscriber(transport, place, poll_s=0.001)
+            pub = PolicyPublisher(transport, dtype=dtype)
+            sub = PolicySubscriber(transport, lambda pure, place=place: jax.block_until_ready(place(pure)),
+                                   poll_s=0.001)
             lat = []
-            for v in range(1, 6):
+            for v in range(1, versions + 1):
                 t0 = time.perf_counter()
                 pub.publish(v, tree)
                 deadline = time.perf_counter() + 120
@@ -160,7 +183,8 @@ def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0) 
                 lat.append(time.perf_counter() - t0)
             sub.close()
             pub.close()
-            nbytes = int(sum(np.asarray(x).nbytes for x in jax.tree.leaves(tree)))
+            lat = lat[1:]  # the first version pays the unpack's compile
+            nbytes = int(sum(np.asarray(x).nbytes for x in jax.tree.leaves(transport.fetch(pub.last_published))))
             out[f"refresh_{name}"] = {"bytes": nbytes, **_percentiles(lat), "mean_ms": float(np.mean(lat) * 1e3)}
     return out
 

@@ -30,13 +30,12 @@ import orbax.checkpoint as ocp
 from acob.atomic import atomic_write
 from acob.checkpoint import restore
 from acob.config import ACoBConfig, get_preset
-from acob.lora import from_pure
 from acob.state import ILState, init_acob, init_il
 from stream.actor_loop import ActorConfig, ActorCore, run_actor
 from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
 from stream.learner_loop import LockstepGate, StreamConfig, run_learner, run_paths
-from stream.policy import FileTransport, PolicySubscriber
+from stream.policy import FileTransport, PolicySubscriber, make_placer
 
 __all__ = ["ENV_FACTORIES", "Run", "init_run", "load_run", "wait_for_first_policy", "actor_main", "learner_main",
            "spawn", "supervise", "main"]
@@ -187,8 +186,7 @@ def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=
         raise ValueError(f"{run_dir}/run.json: env_factory 'none' has no env to act in")
     ae = factory(r.cfg, r.spec)
     lora_like = r.il.lora["expert"]
-    place = lambda pure: jax.device_put(from_pure(lora_like, pure))  # noqa: E731
-    subscriber = PolicySubscriber(FileTransport(run_paths(run_dir)["policy"]), place, log=log)
+    subscriber = PolicySubscriber(FileTransport(run_paths(run_dir)["policy"]), make_placer(lora_like), log=log)
     stop = stop or threading.Event()
     try:
         wait_for_first_policy(subscriber, stop, wait_s=wait_s, where=run_paths(run_dir)["policy"], log=log)

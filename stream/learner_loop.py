@@ -245,7 +245,7 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
         state = restore(mgr, latest, state, paths["checkpoints"])
         log(f"learner: resumed from checkpoint at update {latest}")
     learner = learner or make_learner(graphs, acob)
-    publisher = PolicyPublisher(FileTransport(paths["policy"]))
+    publisher = PolicyPublisher(FileTransport(paths["policy"]), dtype=graphs.model.dtype)
     publisher.publish(int(state.step), to_pure(state.lora), block=True)
     rng = jax.random.key(sc.seed)
     t_start = time.perf_counter()

@@ -34,7 +34,7 @@ import numpy as np
 from acob.atomic import atomic_open, atomic_write
 
 __all__ = ["PolicyVersion", "PolicyTransport", "FileTransport", "CorruptPolicy", "flatten", "unflatten", "checksum",
-           "PolicyPublisher", "PolicySubscriber"]
+           "PolicyPublisher", "PolicySubscriber", "make_placer"]
 
 
 class PolicyVersion(NamedTuple):
@@ -184,8 +184,12 @@ class PolicyPublisher:
     restarted learner publishes supersedes what it published before, whatever step it resumed at.
     """
 
-    def __init__(self, transport: PolicyTransport):
+    def __init__(self, transport: PolicyTransport, dtype: str | None = None):
+        """``dtype`` (e.g. the model's activation dtype "bfloat16"): floating-point leaves are cast to it
+        on the device before they are copied out, so fewer bytes cross to the actor. The expert casts
+        its LoRA factors to the activation dtype anyway, so publishing in it loses nothing it uses."""
         self.transport = transport
+        self.dtype = None if dtype is None else np.dtype(jax.numpy.dtype(dtype))
         newest = transport.latest_version()
         self.epoch = 0 if newest is None else newest.epoch + 1
         self._thread: threading.Thread | None = None
@@ -194,6 +198,9 @@ class PolicyPublisher:
     def publish(self, step: int, pure_lora: dict, *, block: bool = False) -> PolicyVersion:
         """Publishes the LoRA state of update ``step``; raises FloatingPointError (publishing
         nothing) if any parameter is NaN or inf."""
+        if self.dtype is not None:
+            pure_lora = jax.tree.map(
+                lambda x: x.astype(self.dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x, pure_lora)
         flat = flatten(jax.device_get(pure_lora))  # host copy now; the learner may donate its buffers next
         bad = nonfinite_leaves(flat)
         if bad:
@@ -270,3 +277,40 @@ class PolicySubscriber:
     def close(self):
         self._stop.set()
         self._thread.join(timeout=5)
+
+
+def make_placer(like) -> Callable[[dict], object]:
+    """The actor's ``place`` for ``PolicySubscriber``: a received ``{path: array}`` tree (any float
+    dtype) -> a state shaped and typed like ``like`` on the device, through one host-to-device copy
+    of one flat buffer per dtype and one jitted unpack (split, reshape, cast), instead of one copy
+    per leaf."""
+    from flax import nnx
+
+    from acob.lora import from_pure, to_pure
+
+    pure_like = to_pure(like) if isinstance(like, nnx.State) else like
+    leaves_like, tree = jax.tree.flatten(pure_like)
+    shapes = [tuple(x.shape) for x in leaves_like]
+    sizes = [int(np.prod(s)) for s in shapes]
+
+    def _unpack(bufs, groups):
+        out, cursor = [], {}
+        for shape, size, ref, g in zip(shapes, sizes, leaves_like, groups):
+            start = cursor.get(g, 0)
+            out.append(jax.lax.slice_in_dim(bufs[g], start, start + size).reshape(shape).astype(ref.dtype))
+            cursor[g] = start + size
+        return out
+
+    unpack = jax.jit(_unpack, static_argnums=1)  # one compile per dtype layout (one in practice)
+
+    def place(pure: dict):
+        leaves = jax.tree.leaves(pure)
+        if len(leaves) != len(leaves_like) or any(np.shape(a) != s for a, s in zip(leaves, shapes)):
+            raise CorruptPolicy("received policy does not match the actor's LoRA shapes")
+        groups = tuple(np.asarray(a).dtype.name for a in leaves)
+        bufs = {g: np.concatenate([np.asarray(a).reshape(-1) for a, gg in zip(leaves, groups) if gg == g])
+                for g in dict.fromkeys(groups)}
+        placed = jax.tree.unflatten(tree, unpack(jax.device_put(bufs), groups))
+        return from_pure(like, placed) if isinstance(like, nnx.State) else placed
+
+    return place

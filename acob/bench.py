@@ -190,9 +190,11 @@ def _time(fn, state, batch, iters, key):
 
 def bench_learner(preset: str, *, batch: int, horizon: int, modes, iters: int = 10, use_images: bool = True,
                   num_cameras: int = 2, seed: int = 0, remat: bool | None = None, variants=("default",),
-                  profile: bool = False) -> list[dict]:
+                  profile=False) -> list[dict]:
     """One row per (variant, mode): CTA cycles/s, actor-update time, FLOPs, MFU, memory, and with
-    ``profile`` a kernel summary of three traced cycles (``acob.profiling``)."""
+    ``profile`` (True, or the variant names to profile) a kernel summary of three traced cycles
+    (``acob.profiling``). A variant that fails to build or compile (a kernel this device lacks)
+    gives a row with its ``error`` and the others still run."""
     overrides = {"horizon": horizon, "num_cameras": num_cameras}
     if remat is not None:
         overrides["remat"] = remat
@@ -208,43 +210,52 @@ def bench_learner(preset: str, *, batch: int, horizon: int, modes, iters: int = 
         cfg, acob = variant_configs(variant, base_cfg, ACoBConfig())
         graphs = rebuild(graphs0, cfg)
         learner = make_learner(graphs, acob)
+        traced = profile is True or (not isinstance(profile, bool) and variant in profile)
         for mode in modes:
-            if mode not in ("acob_stream", "no_kv_cache"):
-                raise ValueError(f"bench_learner modes are acob_stream and no_kv_cache, got {mode!r}")
-            recompute = mode == "no_kv_cache"
-            state = init_acob(graphs, il, acob, jax.random.fold_in(key, 1), keep_prefix=recompute)
-            data = _batch(cfg, batch, jax.random.fold_in(key, 2), use_images=use_images, with_obs=recompute)
-            t0 = time.perf_counter()
-            cta, xla_cta = _compile(learner.cta_cycle, state, data, key)
-            actor, xla_actor = _compile(learner.actor_update, state, data, key)
-            counted = analytic_flops(cfg, batch, use_images=use_images, recompute_prefix=recompute,
-                                     shared_bootstrap=acob.share_bootstrap_decode, n_critic=acob.critic_updates)
-            cta_flops, actor_flops = counted["cta"], counted["actor"]
-            compile_s = time.perf_counter() - t0
-            state, cta_t = _time(cta, state, data, iters, key)
-            state, actor_t = _time(actor, state, data, iters, key)
-            row = {"variant": variant, "mode": mode, "preset": preset, "batch": batch, "horizon": horizon,
-                   "prefix_tokens": cfg.prefix_len(use_images), "cta_per_s": 1.0 / statistics.fmean(cta_t),
-                   "latency_mean_s": statistics.fmean(cta_t), "latency_median_s": statistics.median(cta_t),
-                   "cta_tflop": cta_flops / 1e12, "achieved_tflops": cta_flops / statistics.median(cta_t) / 1e12,
-                   "actor_update_s": statistics.median(actor_t),
-                   "actor_achieved_tflops": actor_flops / statistics.median(actor_t) / 1e12,
-                   "peak_device_memory_bytes": _peak_memory(), "device": kind, "remat": cfg.remat,
-                   "flops_source": "analytic matmul count (acob.bench.analytic_flops)",
-                   "xla_cost_analysis_tflop": xla_cta / 1e12,  # XLA counts a scan body once, not per trip
-                   "compile_s": compile_s}
-            if peak:
+            try:
+                row = _bench_one(learner, graphs, il, cfg, acob, mode, batch=batch, use_images=use_images,
+                                 iters=iters, key=key, traced=traced)
+            except Exception as e:  # noqa: BLE001 - reported in the row; the other variants still run
+                row = {"variant": variant, "mode": mode, "error": f"{type(e).__name__}: {str(e)[:2000]}"}
+            row.update({"variant": variant, "preset": preset, "device": kind})
+            if peak and "achieved_tflops" in row:
                 row["mfu"] = row["achieved_tflops"] / peak
                 row["actor_mfu"] = row["actor_achieved_tflops"] / peak
-            if profile:
-                cell = [state]
-
-                def one_cycle():
-                    cell[0], m = cta(cell[0], data, key)
-                    return m
-
-                row["profile"] = profile_calls(one_cycle, iters=3)
-                state = cell[0]
             results.append(row)
-            del state, data
     return results
+
+
+def _bench_one(learner, graphs, il, cfg, acob, mode, *, batch, use_images, iters, key, traced) -> dict:
+    if mode not in ("acob_stream", "no_kv_cache"):
+        raise ValueError(f"bench_learner modes are acob_stream and no_kv_cache, got {mode!r}")
+    recompute = mode == "no_kv_cache"
+    state = init_acob(graphs, il, acob, jax.random.fold_in(key, 1), keep_prefix=recompute)
+    data = _batch(cfg, batch, jax.random.fold_in(key, 2), use_images=use_images, with_obs=recompute)
+    t0 = time.perf_counter()
+    cta, xla_cta = _compile(learner.cta_cycle, state, data, key)
+    actor, xla_actor = _compile(learner.actor_update, state, data, key)
+    counted = analytic_flops(cfg, batch, use_images=use_images, recompute_prefix=recompute,
+                             shared_bootstrap=acob.share_bootstrap_decode, n_critic=acob.critic_updates)
+    cta_flops, actor_flops = counted["cta"], counted["actor"]
+    compile_s = time.perf_counter() - t0
+    state, cta_t = _time(cta, state, data, iters, key)
+    state, actor_t = _time(actor, state, data, iters, key)
+    row = {"mode": mode, "batch": batch, "horizon": cfg.horizon,
+           "prefix_tokens": cfg.prefix_len(use_images), "cta_per_s": 1.0 / statistics.fmean(cta_t),
+           "latency_mean_s": statistics.fmean(cta_t), "latency_median_s": statistics.median(cta_t),
+           "cta_tflop": cta_flops / 1e12, "achieved_tflops": cta_flops / statistics.median(cta_t) / 1e12,
+           "actor_update_s": statistics.median(actor_t),
+           "actor_achieved_tflops": actor_flops / statistics.median(actor_t) / 1e12,
+           "peak_device_memory_bytes": _peak_memory(), "remat": cfg.remat,
+           "flops_source": "analytic matmul count (acob.bench.analytic_flops)",
+           "xla_cost_analysis_tflop": xla_cta / 1e12,  # XLA counts a scan body once, not per trip
+           "compile_s": compile_s}
+    if traced:
+        cell = [state]
+
+        def one_cycle():
+            cell[0], m = cta(cell[0], data, key)
+            return m
+
+        row["profile"] = profile_calls(one_cycle, iters=3)
+    return row

@@ -1,7 +1,7 @@
 """Learner compute throughput per mode (device-resident batches); one JSON line per mode.
 
     python -m experiments.bench_learner --preset=pi05 --batch=32 --horizon=10 --modes=acob_stream,no_kv_cache
-    python -m experiments.bench_learner --preset=pi05 --modes=acob_stream --variants=base,fused+shared --profile
+    python -m experiments.bench_learner --preset=pi05 --modes=acob_stream --variants=base,fused+shared --profile=all
 """
 
 import json
@@ -22,7 +22,8 @@ _IMAGES = flags.DEFINE_bool("images", True, "Image prefix (else privileged token
 _REMAT = flags.DEFINE_enum("remat", "preset", ["preset", "true", "false"], "Rematerialise expert layers.")
 _VARIANTS = flags.DEFINE_list("variants", ["default"], "Cycle builds to compare side by side: 'default', or "
                               "'base' / '+'-joined tokens of acob.bench.VARIANT_TOKENS (e.g. fused+shared+cudnn).")
-_PROFILE = flags.DEFINE_bool("profile", False, "Add a kernel summary of three traced cycles to each row.")
+_PROFILE = flags.DEFINE_list("profile", [], "Variants whose rows get a kernel summary of three traced cycles "
+                             "('all' for every variant).")
 
 
 def main(argv):
@@ -30,7 +31,8 @@ def main(argv):
     for row in bench_learner(_PRESET.value, batch=_BATCH.value, horizon=_HORIZON.value, modes=_MODES.value,
                              iters=_ITERS.value, use_images=_IMAGES.value, num_cameras=_CAMERAS.value,
                              remat=None if _REMAT.value == "preset" else _REMAT.value == "true",
-                             variants=_VARIANTS.value, profile=_PROFILE.value):
+                             variants=_VARIANTS.value,
+                             profile=True if _PROFILE.value == ["all"] else tuple(_PROFILE.value)):
         print(json.dumps(row), flush=True)
 
 

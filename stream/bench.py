@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import resource
 import shutil
 import tempfile
 import time
@@ -41,7 +42,7 @@ __all__ = ["fill_synthetic", "bench_modes", "bench_actor", "bench_refresh"]
 def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: float = 0.4, seed: int = 0) -> int:
     """Commits ``episodes`` episodes of ``steps`` decisions with real prefix contexts; returns transitions."""
     r = load_run(run_dir)
-    spec, cfg, graphs, il, codec = r.spec, r.cfg, r.graphs, r.il, r.codec
+    spec, cfg, acob, graphs, il, codec = r.spec, r.cfg, r.acob, r.graphs, r.il, r.codec
     encode, _, _ = policy.jit_policy(graphs)
     log = ExperienceLog(run_dir)
     store = open_writer(run_paths(run_dir)["contexts"], log)
@@ -100,6 +101,9 @@ def bench_modes(preset: str, modes, *, minutes: float, batch: int = 32, episodes
                               max_seconds=minutes * 60.0, log=log, learner=learner)
             out.pop("state", None)
             out["device"] = str(jax.devices()[0].device_kind)
+            out["bytes_read_per_cycle"] = out["bytes_read"] / max(out["cta_cycles"], 1)
+            # Peak resident host memory of this process so far (Linux reports KiB).
+            out["host_peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
             out["preset"], out["batch"] = preset, batch
             results.append(out)
             log(f"bench: {mode} done")

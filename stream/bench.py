@@ -129,34 +129,41 @@ def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0, 
     for n_cams in cameras:
         cfg0 = get_preset(preset, num_cameras=n_cams)
         graphs0, il = init_il(cfg0, ACoBConfig(), key, use_images=True, with_optimizer=False)
-        prefix, expert, lora = il.params["prefix"], il.params["expert"], il.lora["expert"]
         for variant in variants:
-            cfg, _ = variant_configs(variant, cfg0, ACoBConfig())
-            graphs = rebuild(graphs0, cfg)
-            encode_both, sample_expert, _ = policy.jit_policy(graphs)
-            encode = lambda p, o, f=encode_both: f(p, o)[0]  # noqa: E731
-            obs = random_obs(cfg, 1, key, True)
-            noise = policy.noise(graphs, key, 1)
-            ctx = jax.block_until_ready(encode(prefix, obs))
-            jax.block_until_ready(sample_expert(expert, lora, ctx, noise))
-            t_enc, t_smp, t_all = [], [], []
-            for _ in range(iters):
-                t0 = time.perf_counter()
-                ctx = jax.block_until_ready(encode(prefix, obs))
-                t1 = time.perf_counter()
-                jax.block_until_ready(sample_expert(expert, lora, ctx, noise))
-                t2 = time.perf_counter()
-                t_enc.append(t1 - t0)
-                t_smp.append(t2 - t1)
-                t_all.append(t2 - t0)
-            row = {"variant": variant, "prefix_tokens": cfg.prefix_len(True), "encode": _percentiles(t_enc),
-                   f"sample_{cfg.num_sample_steps}_steps": _percentiles(t_smp), "encode_plus_sample": _percentiles(t_all)}
-            if profile:
-                row["profile"] = profile_calls(
-                    lambda f=encode, s=sample_expert: s(expert, lora, f(prefix, obs), noise), iters=5)
-            out[f"cams{n_cams}" if variants == ("default",) else f"cams{n_cams}/{variant}"] = row
+            name = f"cams{n_cams}" if variants == ("default",) else f"cams{n_cams}/{variant}"
+            try:
+                out[name] = _time_inference(graphs0, il, cfg0, variant, key, iters, profile)
+            except Exception as e:  # noqa: BLE001 - a kernel this device lacks: reported, the rest still run
+                out[name] = {"variant": variant, "error": f"{type(e).__name__}: {str(e)[:2000]}"}
     out.update(bench_refresh(il, cfg0))
     return out
+
+
+def _time_inference(graphs0, il, cfg0, variant, key, iters, profile) -> dict:
+    prefix, expert, lora = il.params["prefix"], il.params["expert"], il.lora["expert"]
+    cfg, _ = variant_configs(variant, cfg0, ACoBConfig())
+    graphs = rebuild(graphs0, cfg)
+    encode_both, sample_expert, _ = policy.jit_policy(graphs)
+    encode = lambda p, o: encode_both(p, o)[0]  # noqa: E731
+    obs = random_obs(cfg, 1, key, True)
+    noise = policy.noise(graphs, key, 1)
+    ctx = jax.block_until_ready(encode(prefix, obs))
+    jax.block_until_ready(sample_expert(expert, lora, ctx, noise))
+    t_enc, t_smp, t_all = [], [], []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        ctx = jax.block_until_ready(encode(prefix, obs))
+        t1 = time.perf_counter()
+        jax.block_until_ready(sample_expert(expert, lora, ctx, noise))
+        t2 = time.perf_counter()
+        t_enc.append(t1 - t0)
+        t_smp.append(t2 - t1)
+        t_all.append(t2 - t0)
+    row = {"variant": variant, "prefix_tokens": cfg.prefix_len(True), "encode": _percentiles(t_enc),
+           f"sample_{cfg.num_sample_steps}_steps": _percentiles(t_smp), "encode_plus_sample": _percentiles(t_all)}
+    if profile:
+        row["profile"] = profile_calls(lambda: sample_expert(expert, lora, encode(prefix, obs), noise), iters=5)
+    return row
 
 
 def bench_refresh(il, cfg, versions: int = 6) -> dict:

@@ -20,8 +20,10 @@ target to its workspace box. A blocked arm therefore presses with about
 K_p |delta| and never winds up; in free space it covers about 80% of each
 delta within the period (tau = K_v/K_p). Every command passes that safety
 layer (robots.mjx_arm.guarded_target) before anything moves: a non-finite
-command is refused and a wrist wrench over the force/torque limit is a
-protective stop; either holds the arms and ends the episode, and
+command is refused and a wrist wrench over the force/torque limit (averaged
+over the last control period, as a robot's force monitor filters its F/T
+signal: one contact-solver substep is no collision) is a protective stop;
+either holds the arms and ends the episode, and
 ``info["fault"]`` (``metrics["fault"]``, ``envs.stop_reason``) says why.
 
 Where the parts live: the arms' ids, readings (TCP state, wrist wrench,
@@ -471,12 +473,19 @@ class Env:
         return mjx_arm.ee_state(d, s)
 
     def _physics(self, d, targets):
-        def sub(d, _):
+        """``substeps`` physics steps towards ``targets``; -> (data, each arm's wrist (force, torque)
+        averaged over the substeps: what the safety layer monitors)."""
+        def sub(carry, _):
+            d, acc = carry
             ctrl = d.ctrl
             for s, (p_des, R_des) in zip(self.slots, targets):
                 ctrl = ctrl.at[s.motors].set(mjx_arm.torque(self.mx, d, s, p_des, R_des))
-            return mjx.step(self.mx, d.replace(ctrl=ctrl)), None
-        return jax.lax.scan(sub, d, None, length=self.substeps)[0]
+            d = mjx.step(self.mx, d.replace(ctrl=ctrl))
+            acc = [(f + w[0], t + w[1]) for (f, t), w in zip(acc, (self.wrench(d, s) for s in self.slots))]
+            return (d, acc), None
+        zero = [(jnp.zeros(3), jnp.zeros(3)) for _ in self.slots]
+        (d, acc), _ = jax.lax.scan(sub, (d, zero), None, length=self.substeps)
+        return d, [(f / self.substeps, t / self.substeps) for f, t in acc]
 
     # -- reset and step: pure functions (the physics, then the cameras) ------------------------
     def reset(self, rng) -> State:
@@ -517,6 +526,7 @@ class Env:
             info[f"p0_{s.arm.prefix}"], info[f"R0_{s.arm.prefix}"] = p, R
             info[f"pt_{s.arm.prefix}"], info[f"Rt_{s.arm.prefix}"] = p, R
             info[f"g_{s.arm.prefix}"] = g
+            info[f"fmon_{s.arm.prefix}"], info[f"tmon_{s.arm.prefix}"] = self.wrench(d, s)
         info = self.task_update(d, info)
         return self._finish(d, info, first=True)
 
@@ -529,8 +539,9 @@ class Env:
         checked = []
         for s, sl in zip(self.slots, self.action_slices()):
             p, R, *_ = self.arm_state(d, s)
-            f, t = self.wrench(d, s)
-            p_des, R_des, why = mjx_arm.guarded_target(p, R, action[sl], f, t, self.limits)
+            P = s.arm.prefix
+            p_des, R_des, why = mjx_arm.guarded_target(p, R, action[sl], info[f"fmon_{P}"], info[f"tmon_{P}"],
+                                                       self.limits)
             fault = jnp.maximum(fault, why)
             checked.append((p, R, p_des, R_des))
         hold = fault != mjx_arm.FAULT_NONE
@@ -542,7 +553,9 @@ class Env:
             info[f"pt_{P}"], info[f"Rt_{P}"], info[f"g_{P}"] = p_des, R_des, g
             targets.append((p_des, R_des))
         info["fault"] = fault
-        d = self._physics(d.replace(ctrl=ctrl), targets)
+        d, monitored = self._physics(d.replace(ctrl=ctrl), targets)
+        for s, (f, t) in zip(self.slots, monitored):
+            info[f"fmon_{s.arm.prefix}"], info[f"tmon_{s.arm.prefix}"] = f, t
         info["steps"] = state.info["steps"] + 1
         info = self.task_update(d, info)
         return self._finish(d, info)

@@ -110,6 +110,7 @@ def cap_xml() -> str:
 
 class AlcoholLampExtinguishing(Env):
     name = "alcohol_lamp_extinguishing"
+    view_object, view_target = ('cap',), ('lamp',)   # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
     instruction = "put out the alcohol lamp with its cap"
 

@@ -171,6 +171,7 @@ def flask_xml() -> str:
 
 class BulbDropperTransfer(Env):
     name = "bulb_dropper_transfer"
+    view_object, view_target = ('dropper',), ('beaker', 'flask')   # what its cameras must show (envs/cameras.py)
     platform = "ur5e_l20"
     instruction = "aspirate liquid from the beaker with the bulb dropper and dispense it into the flask"
     keep_robot_geoms = ("thumb_dist",)   # the only hand geom that touches anything: the bulb wall

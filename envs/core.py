@@ -304,6 +304,9 @@ class Env:
     # objects that must not touch the robot's arm links: arm-link and housing collisions are off
     keep_robot_geoms = ("pad",)
     operator_interface = "keyboard"        # how the simulated operator corrects (envs/operator.py)
+    view_object: tuple[str, ...] = ()      # bodies of the manipulated object, and of its target
+    view_target: tuple[str, ...] = ()      # (envs/cameras.py: what the cameras must show)
+    work_area = (-0.06, 0.09, 0.05)        # where the external camera looks: m from the table top's centre
     Config = EnvConfig                     # the task's options, with its defaults
 
     @classmethod
@@ -315,7 +318,8 @@ class Env:
         cfg = self.config
         self.render_images = cfg.render
         self.limits = SafetyLimits()
-        self.scene: Scene = platform(self.platform, objects=self.objects(), timestep=cfg.timestep)
+        self.scene: Scene = platform(self.platform, objects=self.objects(), timestep=cfg.timestep,
+                                     work_area=self.work_area)
         xml = self.scene.xml
         if cfg.max_contact_points is not None:
             xml = xml.replace("</mujoco>", f'  <custom><numeric name="max_contact_points" '

@@ -101,6 +101,7 @@ def _square(cx, cy, z0, height, affinity, rgba):
 
 class CuvetteTransfer(VialTransfer):
     name = "cuvette_transfer"
+    view_object, view_target = ('cuvette_a', 'cuvette_b'), ('rack',)   # what its cameras must show (envs/cameras.py)
     instruction = "transfer the two glass cuvettes into the diagonal slots of the other rack"
     parts = CUVETTES
     socket_h = SOCKET_H

@@ -138,6 +138,7 @@ def tip_box_xml() -> str:
 
 class PipetteTipAttachment(Env):
     name = "pipette_tip_attachment"
+    view_object, view_target = ('pipette',), ('tip', 'tip_box')   # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
     instruction = "attach a pipette tip from the tip box to the pipette"
     keep_robot_geoms = ()                  # the welded pipette's nozzle is the only tool contact

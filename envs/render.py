@@ -69,8 +69,10 @@ class Renderer:
         self.model, self.size, self.cameras = model, size, tuple(cameras)
         self._renderer = self._data = None
 
-    def __call__(self, data, cameras=None) -> dict:
-        """Images (uint8 H x W x 3) of one env's state by camera name; host-side, not jittable."""
+    def __call__(self, data, cameras=None, segmentation: bool = False) -> dict:
+        """Images (uint8 H x W x 3) of one env's state by camera name; host-side, not jittable.
+        ``segmentation``: instead, each pixel's (object id, object type) as MuJoCo's segmentation
+        rendering gives them (int32 H x W x 2; type mjOBJ_GEOM for geoms)."""
         m = self.model
         if self._renderer is None:
             select_gl()
@@ -86,15 +88,33 @@ class Renderer:
             md.mocap_quat[:] = np.asarray(data.mocap_quat)
         mujoco.mj_forward(m, md)
         out = {}
-        for c in cameras or self.cameras:
-            self._renderer.update_scene(md, camera=c)
-            out[c] = self._renderer.render().copy()
+        if segmentation:
+            self._renderer.enable_segmentation_rendering()
+        try:
+            for c in cameras or self.cameras:
+                self._renderer.update_scene(md, camera=c)
+                out[c] = self._renderer.render().copy()
+        finally:
+            if segmentation:
+                self._renderer.disable_segmentation_rendering()
         return out
 
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def body_shares(model: mujoco.MjModel, seg: np.ndarray) -> dict[str, float]:
+    """Share of a segmentation frame (``Renderer(.., segmentation=True)``) covered by each body's
+    geoms, by body name (the world's geoms, table and floor, under "world")."""
+    geom = seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM
+    ids, counts = np.unique(seg[..., 0][geom], return_counts=True)
+    out: dict[str, float] = {}
+    for g, n in zip(ids, counts):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.geom_bodyid[g])) or "world"
+        out[name] = out.get(name, 0.0) + float(n) / seg[..., 0].size
+    return out
 
 
 _Frame = dataclasses.make_dataclass("Frame", ["qpos", "mocap_pos", "mocap_quat"])

@@ -84,6 +84,7 @@ def bottle_xml() -> str:
 
 class RubberStopperInsertion(Env):
     name = "rubber_stopper_insertion"
+    view_object, view_target = ('stopper',), ('bottle',)   # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
     instruction = "insert the rubber stopper into the reagent bottle"
 

@@ -128,6 +128,7 @@ def brush_xml() -> str:
 
 class TubeBrushing(Env):
     name = "tube_brushing"
+    view_object, view_target = ('brush',), ('tube',)   # what its cameras must show (envs/cameras.py)
     platform = "dual_ur5e_pgi"
     instruction = "hold the test tube with the left arm and brush its inside with the right arm"
     operator_interface = "master"                   # long bimanual sequence (Section III-D)

@@ -117,6 +117,7 @@ def loader_xml() -> str:
 
 class TubeRackLoading(Env):
     name = "tube_rack_loading"
+    view_object, view_target = ('rack',), ('loader',)   # what its cameras must show (envs/cameras.py)
     platform = "fr3_pgi"
     instruction = "load the tube rack into the slot"
 

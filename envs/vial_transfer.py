@@ -157,6 +157,7 @@ def source_rack_xml(ring=_ring, half=RACK_HALF, rgba="0.7 0.7 0.72 1") -> str:
 
 class VialTransfer(Env):
     name = "vial_transfer"
+    view_object, view_target = ('vial_a', 'vial_b'), ('rack',)   # what its cameras must show (envs/cameras.py)
     platform = "fr3_pgi"
     instruction = "transfer the two 2 mL vials into the diagonal slots of the other rack"
     # What a transfer of other parts between racks (cuvette_transfer) changes: the parts, the

@@ -114,23 +114,68 @@ class Scene:
     cameras: tuple[str, ...] = field(default_factory=tuple)   # every camera, wrist cameras first
 
 
+@dataclass(frozen=True)
+class WristMount:
+    """A wrist camera on a bracket at the flange, as a RealSense D405 is mounted (87 x 58 deg field).
+
+    ``offset_mm``: the optical centre in flange coordinates (x, y off the tool axis; z along it,
+    towards the fingertips). ``pitch_deg``: the optical axis tilted from the tool axis towards it,
+    so the camera looks past the fingertips at what they approach (rim, socket, neck, slot) and
+    the housing stays behind and beside it. The same mount is meant for a real robot's camera.
+    """
+
+    offset_mm: tuple[float, float, float]
+    pitch_deg: float
+    fovy: float = 58.0
+
+    def camera(self, name: str) -> str:
+        pos = np.asarray(self.offset_mm, float) / 1000.0
+        a = np.deg2rad(self.pitch_deg)
+        out = np.array([pos[0], pos[1], 0.0]) / max(np.hypot(pos[0], pos[1]), 1e-9)   # away from the axis
+        target = pos + np.cos(a) * np.array([0.0, 0.0, 1.0]) - np.sin(a) * out
+        # image "up" = away from the tool axis, so the fingertips appear in the lower half
+        return Camera(name, tuple(pos), tuple(target), self.fovy).mjcf(up=tuple(out))
+
+
+# Per end effector: the bracket puts the camera 25 mm outside the housing's face that the jaws do
+# not move across (so it sees between them), near the housing's tip, pitched so the fingertips
+# sit in the lower part of the frame.
+WRIST_MOUNTS = {
+    "pgi_140_80": WristMount(offset_mm=(57.0, 0.0, 125.0), pitch_deg=30.0),
+    "linker_l20": WristMount(offset_mm=(0.0, 75.0, 60.0), pitch_deg=30.0),
+}
+
+
 def _wrist_camera(arm: MountedArm) -> str:
-    """A camera on the end-effector mount, beside the tool, looking at the TCP (in flange coordinates)."""
-    tcp = np.asarray(arm.end_effector.tcp.xyz) if arm.ee else np.array([0.0, 0.0, 0.1])
-    pos = (0.0, 0.075, 0.04)
-    # image "up" = flange +y (away from the tool), so the jaws appear at the bottom of the image
-    return Camera(arm.wrist_camera_name, pos, tuple(tcp + np.array([0.0, 0.0, 0.05]))).mjcf(up=(0.0, 1.0, 0.0))
+    """The wrist camera of ``arm`` on its end effector's bracket (``WRIST_MOUNTS``), flange coordinates."""
+    return WRIST_MOUNTS[arm.ee].camera(arm.wrist_camera_name)
+
+
+def external_camera(target, distance: float = 0.6, azimuth_deg: float = 35.0, elevation_deg: float = 45.0,
+                    fovy: float = 42.0, name: str = "external") -> Camera:
+    """A fixed lab camera ``distance`` m from ``target`` (world), across the table from the arms
+    (azimuth from +y towards +x, elevation above the table plane): the task's objects and the TCP
+    together, not the whole arm."""
+    az, el = np.deg2rad(azimuth_deg), np.deg2rad(elevation_deg)
+    t = np.asarray(target, float)
+    pos = t + distance * np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
+    return Camera(name, tuple(np.round(pos, 4)), tuple(t), fovy)
 
 
 def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
                 cameras: Sequence[Camera] | None = None, table: Table = Table(),
-                timestep: float = 0.002, name: str = "scene") -> Scene:
-    """One MJCF scene. ``objects`` is MJCF for the task (worldbody elements, or a Fragment with sections)."""
+                timestep: float = 0.002, name: str = "scene", work_area=(0.0, 0.1, 0.05)) -> Scene:
+    """One MJCF scene. ``objects`` is MJCF for the task (worldbody elements, or a Fragment with sections);
+    ``work_area`` (m, relative to the table top's centre) is where the external camera looks."""
     prefixes = [a.prefix for a in arms]
     if len(set(prefixes)) != len(prefixes):
         raise ValueError(f"arms need distinct prefixes, got {prefixes}")
     parts = objects if isinstance(objects, Fragment) else Fragment(objects)
-    world = ('    <light name="key" pos="0 -1 2.5" dir="0 0.4 -1" directional="true"/>\n'
+    # A soft key light from above and behind the arms (its shadow falls away from the work area)
+    # and a shadowless fill from the camera side: no hard black shadow over the objects.
+    world = ('    <light name="key" pos="0 -1 2.5" dir="0 0.4 -1" directional="true" diffuse="0.6 0.6 0.6" castshadow="false"/>\n'
+             '    <light name="fill" pos="0.6 1.2 2.0" dir="-0.3 -0.5 -1" directional="true" castshadow="false" '
+             'diffuse="0.45 0.45 0.45"/>\n'
              f'    <geom name="floor" type="plane" size="3 3 0.1" rgba="0.8 0.8 0.8 1" {WORLD_CONTACT}/>\n'
              + table.mjcf())
     arm_parts = Fragment()
@@ -146,14 +191,15 @@ def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
                          f'<torque name="{a.torque_sensor}" site="{a.ft_site}"/>']
         arm_parts = arm_parts + f
     if cameras is None:
-        # facing the arms from across the table
-        cameras = (Camera("external", (0.0, 1.05, table.height + 0.6), (0.0, 0.0, table.height + 0.2)),)
+        wx, wy, wz = work_area
+        cameras = (external_camera((wx, wy, table.height + wz)),)
     world += "".join(f"    {c.mjcf()}\n" for c in cameras)
     # Shadow map 1024 (MuJoCo's default 4096): with software rendering (OSMesa, CPU) a frame then
     # costs about 35 ms instead of 110 ms per camera; at policy image sizes (up to 224 px) the
     # two render the same shadows, only softer-edged.
     xml = mjcf_document(name, world, arm_parts + parts, timestep=timestep,
                         head='\n  <visual><global offwidth="640" offheight="480"/>'
+                             '<headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3"/>'
                              '<quality shadowsize="1024"/></visual>')
     wrist = tuple(a.wrist_camera_name for a in arms if a.ee and a.wrist_camera)
     return Scene(xml, tuple(arms), table, wrist + tuple(c.name for c in cameras))
@@ -168,7 +214,7 @@ PLATFORMS = {
 }
 
 
-def platform(name: str, objects: str | Fragment = "", **kwargs) -> Scene:
+def platform(name: str, objects: str | Fragment = "", **kwargs) -> Scene:  # kwargs: build_scene's
     """The paper's platforms by name: ur5e_pgi, ur5e_l20, fr3_pgi, dual_ur5e_pgi."""
     if name not in PLATFORMS:
         raise KeyError(f"unknown platform {name!r}; known: {sorted(PLATFORMS)}")

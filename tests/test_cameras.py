@@ -1,0 +1,46 @@
+"""The cameras see the task: pixel shares from MuJoCo's segmentation rendering at 64 px.
+
+At reset, every task's wrist camera shows little of its own gripper and the external camera
+shows the task's objects and the end effector; at the stopper's critical phase (the scripted
+expert three decisions before it ends) the wrist frame shows the held stopper and the bottle.
+"""
+
+import numpy as np
+import pytest
+
+import envs
+from envs.cameras import camera_report, critical_phase
+
+SIZE = 64
+IMPLEMENTED = []
+for _t in envs.TASKS:
+    try:
+        envs.make(_t)
+        IMPLEMENTED.append(_t)
+    except NotImplementedError:
+        pass
+
+
+@pytest.mark.parametrize("task", IMPLEMENTED)
+def test_cameras_at_reset_show_the_task_not_the_gripper(task):
+    env = envs.make(task, image_size=SIZE)
+    import jax
+
+    rep = camera_report(env, env.jit_reset(jax.random.key(0)))
+    wrist = [c for c in env.scene.cameras if c.endswith("wrist_cam")]
+    assert wrist and "external" in rep
+    for c in wrist:
+        sh = rep[c]["shares"]
+        assert sh["gripper"] <= 0.25, (c, sh)                      # was 55-60% (the housing)
+        assert rep[c]["bodies"].get("world", 0.0) > 0.3, (c, sh)    # the table and what is ahead
+    ext = rep["external"]["shares"]
+    assert ext["object"] > 0.0005 and ext["target"] > 0.0005 and ext["gripper"] > 0.0005, ext
+    img = np.asarray(rep["external"]["rgb"], float)
+    assert img.mean() > 60                                           # lit, no black frame
+
+
+def test_wrist_camera_sees_the_stopper_and_the_bottle_at_the_critical_phase():
+    env = envs.make("rubber_stopper_insertion", image_size=SIZE)
+    _, s = critical_phase(env, seed=0, before_end=3)
+    sh = camera_report(env, s)["wrist_cam"]["shares"]
+    assert sh["object"] >= 0.02 and sh["target"] >= 0.02 and sh["gripper"] <= 0.25, sh

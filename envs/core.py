@@ -306,7 +306,7 @@ class Env:
     operator_interface = "keyboard"        # how the simulated operator corrects (envs/operator.py)
     view_object: tuple[str, ...] = ()      # bodies of the manipulated object, and of its target
     view_target: tuple[str, ...] = ()      # (envs/cameras.py: what the cameras must show)
-    work_area = (-0.06, 0.09, 0.05)        # where the external camera looks: m from the table top's centre
+    work_area = (-0.06, 0.09, 0.14)        # where the external camera looks: m from the table top's centre
     Config = EnvConfig                     # the task's options, with its defaults
 
     @classmethod

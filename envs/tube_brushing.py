@@ -129,6 +129,7 @@ def brush_xml() -> str:
 class TubeBrushing(Env):
     name = "tube_brushing"
     view_object, view_target = ('brush',), ('tube',)   # what its cameras must show (envs/cameras.py)
+    work_area = (-0.08, 0.12, 0.14)                     # between the two arms' tools
     platform = "dual_ur5e_pgi"
     instruction = "hold the test tube with the left arm and brush its inside with the right arm"
     operator_interface = "master"                   # long bimanual sequence (Section III-D)

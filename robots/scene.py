@@ -151,8 +151,8 @@ def _wrist_camera(arm: MountedArm) -> str:
     return WRIST_MOUNTS[arm.ee].camera(arm.wrist_camera_name)
 
 
-def external_camera(target, distance: float = 0.6, azimuth_deg: float = 35.0, elevation_deg: float = 45.0,
-                    fovy: float = 42.0, name: str = "external") -> Camera:
+def external_camera(target, distance: float = 0.7, azimuth_deg: float = 35.0, elevation_deg: float = 40.0,
+                    fovy: float = 48.0, name: str = "external") -> Camera:
     """A fixed lab camera ``distance`` m from ``target`` (world), across the table from the arms
     (azimuth from +y towards +x, elevation above the table plane): the task's objects and the TCP
     together, not the whole arm."""
@@ -164,9 +164,11 @@ def external_camera(target, distance: float = 0.6, azimuth_deg: float = 35.0, el
 
 def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
                 cameras: Sequence[Camera] | None = None, table: Table = Table(),
-                timestep: float = 0.002, name: str = "scene", work_area=(0.0, 0.1, 0.05)) -> Scene:
+                timestep: float = 0.002, name: str = "scene", work_area=(-0.06, 0.09, 0.14),
+                external_distance: float | None = None) -> Scene:
     """One MJCF scene. ``objects`` is MJCF for the task (worldbody elements, or a Fragment with sections);
-    ``work_area`` (m, relative to the table top's centre) is where the external camera looks."""
+    ``work_area`` (m, relative to the table top's centre) is where the external camera looks, from
+    ``external_distance`` m (default 0.7, 0.9 for two arms: both TCPs in view)."""
     prefixes = [a.prefix for a in arms]
     if len(set(prefixes)) != len(prefixes):
         raise ValueError(f"arms need distinct prefixes, got {prefixes}")
@@ -192,7 +194,8 @@ def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
         arm_parts = arm_parts + f
     if cameras is None:
         wx, wy, wz = work_area
-        cameras = (external_camera((wx, wy, table.height + wz)),)
+        dist = external_distance or (0.9 if len(arms) > 1 else 0.7)
+        cameras = (external_camera((wx, wy, table.height + wz), distance=dist),)
     world += "".join(f"    {c.mjcf()}\n" for c in cameras)
     # Shadow map 1024 (MuJoCo's default 4096): with software rendering (OSMesa, CPU) a frame then
     # costs about 35 ms instead of 110 ms per camera; at policy image sizes (up to 224 px) the

@@ -77,7 +77,10 @@ def test_cameras_look_at_the_work(name):
 
     for a in s.arms:
         tcp = d.site_xpos[_id(m, mujoco.mjtObj.mjOBJ_SITE, a.tcp_site)]
-        assert np.all(np.abs(image_xy(a.wrist_camera_name, tcp)) < 0.4)   # near the wrist image centre
+        # The wrist camera looks past the fingertips (robots.scene.WRIST_MOUNTS): the TCP sits
+        # centred left-right in the lower part of the wrist image, inside the frame.
+        wx, wy = image_xy(a.wrist_camera_name, tcp)
+        assert abs(wx) < 0.2 and -0.95 < wy < -0.2, (wx, wy)
         assert np.all(np.abs(image_xy("external", tcp)) < 0.8)             # well inside the external view
 
 

@@ -151,7 +151,7 @@ def _wrist_camera(arm: MountedArm) -> str:
     return WRIST_MOUNTS[arm.ee].camera(arm.wrist_camera_name)
 
 
-def external_camera(target, distance: float = 0.7, azimuth_deg: float = 35.0, elevation_deg: float = 40.0,
+def external_camera(target, distance: float = 0.7, azimuth_deg: float = 35.0, elevation_deg: float = 45.0,
                     fovy: float = 48.0, name: str = "external") -> Camera:
     """A fixed lab camera ``distance`` m from ``target`` (world), across the table from the arms
     (azimuth from +y towards +x, elevation above the table plane): the task's objects and the TCP
@@ -178,7 +178,7 @@ def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
     world = ('    <light name="key" pos="0 -1 2.5" dir="0 0.4 -1" directional="true" diffuse="0.6 0.6 0.6" castshadow="false"/>\n'
              '    <light name="fill" pos="0.6 1.2 2.0" dir="-0.3 -0.5 -1" directional="true" castshadow="false" '
              'diffuse="0.45 0.45 0.45"/>\n'
-             f'    <geom name="floor" type="plane" size="3 3 0.1" rgba="0.8 0.8 0.8 1" {WORLD_CONTACT}/>\n'
+             f'    <geom name="floor" type="plane" size="8 8 0.1" rgba="0.8 0.8 0.8 1" {WORLD_CONTACT}/>\n'
              + table.mjcf())
     arm_parts = Fragment()
     for a in arms:

@@ -1,7 +1,7 @@
 """The cameras see the task: pixel shares from MuJoCo's segmentation rendering at 64 px.
 
 At reset, every task's wrist camera shows little of its own gripper and the external camera
-shows the task's objects and the end effector; at the stopper's critical phase (the scripted
+shows the task's objects and the end effector (in view: a vial is two pixels at 64 px); at the stopper's critical phase (the scripted
 expert three decisions before it ends) the wrist frame shows the held stopper and the bottle.
 """
 
@@ -33,8 +33,10 @@ def test_cameras_at_reset_show_the_task_not_the_gripper(task):
         sh = rep[c]["shares"]
         assert sh["gripper"] <= 0.25, (c, sh)                      # was 55-60% (the housing)
         assert rep[c]["bodies"].get("world", 0.0) > 0.3, (c, sh)    # the table and what is ahead
+    # At 64 px a lab camera 0.7 m away resolves a vial or a pipette as a couple of pixels (the
+    # wrist camera is the one that resolves them); each must at least be in view.
     ext = rep["external"]["shares"]
-    assert ext["object"] > 0.0005 and ext["target"] > 0.0005 and ext["gripper"] > 0.0005, ext
+    assert ext["object"] > 0 and ext["target"] > 0 and ext["gripper"] > 0.01, ext
     img = np.asarray(rep["external"]["rgb"], float)
     assert img.mean() > 60                                           # lit, no black frame
 

@@ -13,13 +13,14 @@ import sys
 from types import SimpleNamespace
 
 import jax
+import mujoco
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import envs
 from acob.config import get_preset
-from envs.render import camera_images, select_gl
+from envs.render import Renderer, camera_images, select_gl
 
 SIZE = 64
 PROBE = """
@@ -96,7 +97,8 @@ def _home(env):
 @pytest.mark.parametrize("task", ["vial_transfer", "rubber_stopper_insertion"])
 def test_cameras_host_side(gl_backend, task):
     """Each platform's cameras at 64 px (the FR3 and UR5e scenes; the jitted path is the same
-    code as above): turning the arm moves the wrist view more than the external one."""
+    code as above): turning the arm moves the wrist view, while the external camera stays put
+    (its table and floor pixels, where neither frame shows anything else, do not change)."""
     env = envs.make(task, render=True, image_size=SIZE)
     home = _home(env)
     imgs0 = np.stack([v for v in env.render(home).values()])
@@ -108,5 +110,11 @@ def test_cameras_host_side(gl_backend, task):
     moved.qpos[sl.qadr[5]] += 0.3
     imgs1 = np.stack([v for v in env.render(moved).values()])
     assert _diff(imgs1[0], imgs0[0]) > 2.0
-    assert _diff(imgs1[0], imgs0[0]) > _diff(imgs1[1], imgs0[1])
+    seg = Renderer(env.mj_model, SIZE, env.scene.cameras)
+    world = [np.isin(seg(st, segmentation=True)["external"][..., 0], np.flatnonzero(env.mj_model.geom_bodyid == 0))
+             & (seg(st, segmentation=True)["external"][..., 1] == mujoco.mjtObj.mjOBJ_GEOM) for st in (home, moved)]
+    seg.close()
+    still = world[0] & world[1]
+    assert still.mean() > 0.3
+    assert np.abs(imgs1[1].astype(float) - imgs0[1].astype(float))[still].mean() < 1.0   # edge anti-aliasing only
 

@@ -14,13 +14,12 @@ import jax
 import numpy as np
 from jax.tree_util import Partial
 
+from robots.scene import is_end_effector_body
+
 from .core import Env, State
 from .render import Renderer, body_shares
 
 __all__ = ["camera_report", "critical_phase", "gripper_bodies"]
-
-_TOOL_PREFIXES = ("pgi_", "l20_", "ee_mount")
-
 
 def gripper_bodies(env: Env) -> set[str]:
     """The end effectors' bodies (housing, jaws, fingers, mount) of every arm."""
@@ -28,7 +27,7 @@ def gripper_bodies(env: Env) -> set[str]:
 
     m = env.mj_model
     names = (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(m.nbody))
-    return {n for n in names for a in env.scene.arms if n.startswith(tuple(a.prefix + p for p in _TOOL_PREFIXES))}
+    return {n for n in names for a in env.scene.arms if is_end_effector_body(a, n)}
 
 
 def camera_report(env: Env, state: State, size: int | None = None) -> dict:

@@ -224,6 +224,12 @@ def platform(name: str, objects: str | Fragment = "", **kwargs) -> Scene:  # kwa
     return build_scene(PLATFORMS[name], objects=objects, name=name, **kwargs)
 
 
+def is_end_effector_body(arm: MountedArm, body_name: str) -> bool:
+    """Whether a body of the built model belongs to ``arm``'s end effector (its mount, the PGI's
+    housing and jaws, the L20's palm and fingers)."""
+    return body_name.startswith((arm.prefix + "pgi_", arm.prefix + "l20_")) or body_name == arm.prefix + "ee_mount"
+
+
 def end_effector_contacts_only(m, arms: Sequence[MountedArm], keep: Sequence[str] = ("pad",)) -> None:
     """In a compiled scene ``m``, turn off the contacts of the arms' links, bases, end-effector
     bodies and mounts except geoms whose name contains one of ``keep`` (e.g. the gripper pads),
@@ -236,8 +242,7 @@ def end_effector_contacts_only(m, arms: Sequence[MountedArm], keep: Sequence[str
         for b in range(m.nbody):
             nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or ""
             if nm.startswith(a.prefix) and (nm in a.spec.link_names or nm == a.spec.base_name
-                                             or nm.startswith(a.prefix + "pgi_") or nm.startswith(a.prefix + "l20_")
-                                             or nm == a.prefix + "ee_mount"):
+                                             or is_end_effector_body(a, nm)):
                 robot_bodies.add(b)
     for g in range(m.ngeom):
         nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""

@@ -119,6 +119,7 @@ class TrainConfig:
     eval_trials: int = 20
     max_decisions: int | None = None  # cap episodes below Table II's max horizon (quick runs, tests)
     obs: str = "privileged"  # or "images": the rendered wrist and external cameras
+    image_shift: int = 4  # Stage-I random-shift augmentation of the images, pixels (stage1.random_shift)
     seed: int = 0
 
     @property
@@ -135,7 +136,8 @@ class TrainConfig:
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
-                          ("warmup_steps", 0), ("n_pub", 1), ("eval_trials", 0), ("max_decisions", 1)):
+                          ("warmup_steps", 0), ("n_pub", 1), ("eval_trials", 0), ("max_decisions", 1),
+                          ("image_shift", 0)):
             v = getattr(self, name)
             if v is not None and v < low:
                 raise ValueError(f"{name} must be >= {low}, got {v}")
@@ -330,6 +332,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
             prog = Progress("stage I", steps, " steps")
             il = train_stage1(graphs, il, spec.acob, data, io, steps=steps, batch=tc.il_batch,
                               ckpt_dir=os.path.join(out, "stage1"), seed=tc.seed, progress=prog,
+                              image_shift=tc.image_shift,
                               on_metrics=lambda s, m: scalars.write(s, {f"stage1/{k}": float(v) for k, v in m.items()}))
             prog.close()
             fit_path = os.path.join(out, "stage1_fit.json")

@@ -31,8 +31,8 @@ from acob.types import ILBatch
 from stream.demos import action_chunks, load_demos
 from stream.task_io import TaskIO
 
-__all__ = ["demo_dataset", "action_fit", "restore_stage1", "train_stage1", "PolicyFn", "make_policy",
-           "evaluate_policy"]
+__all__ = ["demo_dataset", "random_shift", "action_fit", "restore_stage1", "train_stage1", "PolicyFn",
+           "make_policy", "evaluate_policy"]
 
 
 def demo_dataset(demos_dir: str, io: TaskIO, horizon: int, max_episodes: int | None = None,
@@ -75,6 +75,25 @@ def demo_dataset(demos_dir: str, io: TaskIO, horizon: int, max_episodes: int | N
     return out
 
 
+def random_shift(images: np.ndarray, pad: int, rng: np.random.Generator) -> np.ndarray:
+    """Random-shift augmentation (DrQ; robomimic's and Diffusion Policy's random crop): every
+    image of ``images`` [B, C, h, w, 3] padded by ``pad`` edge pixels and cropped back to h x w at
+    an independent random offset in [0, 2 pad]. With 80 demonstrations a vision tower trained
+    from scratch otherwise fits each episode's exact pixels; shifts of a few pixels keep what
+    locates the object (its place relative to the fingertips and the target) and vary the rest."""
+    if pad < 0:
+        raise ValueError(f"random_shift: pad must be >= 0, got {pad}")
+    if pad == 0:
+        return images
+    b, c, h, w, _ = images.shape
+    padded = np.pad(images, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    dy, dx = rng.integers(0, 2 * pad + 1, (2, b, c))
+    rows = dy[..., None] + np.arange(h)  # [B, C, h]
+    cols = dx[..., None] + np.arange(w)  # [B, C, w]
+    bi, ci = np.arange(b)[:, None, None, None], np.arange(c)[None, :, None, None]
+    return padded[bi, ci, rows[..., :, None], cols[..., None, :]]
+
+
 def _manager(path: str, save_every: int) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(os.path.abspath(path), options=ocp.CheckpointManagerOptions(
         max_to_keep=2, save_interval_steps=save_every))
@@ -92,10 +111,16 @@ def restore_stage1(ckpt_dir: str, il: ILState) -> ILState:
 
 
 def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, steps: int, batch: int,
-                 ckpt_dir: str, seed: int = 0, save_every: int = 500, on_metrics=None, progress=None) -> ILState:
-    """Runs Stage I to ``steps`` total updates (resuming from ``ckpt_dir``); returns the trained state."""
+                 ckpt_dir: str, seed: int = 0, save_every: int = 500, on_metrics=None, progress=None,
+                 image_shift: int = 0) -> ILState:
+    """Runs Stage I to ``steps`` total updates (resuming from ``ckpt_dir``); returns the trained state.
+
+    ``image_shift``: pixels of random-shift augmentation (``random_shift``) on every training
+    image; 0 trains on the recorded frames."""
     if batch < 1:
         raise ValueError(f"batch must be positive, got {batch}")
+    if image_shift < 0:
+        raise ValueError(f"image_shift must be >= 0, got {image_shift}")
     mgr = _manager(ckpt_dir, save_every)
     latest = mgr.latest_step()
     if latest is not None:
@@ -108,8 +133,8 @@ def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, s
     every = max(1, min(50, steps // 10))
     while step < steps:
         idx = rng.integers(0, n, batch)
-        b = ILBatch(obs=io.obs_from(data["state"][idx], data["privileged"][idx],
-                                    data["images"][idx] if "images" in data else None),
+        images = random_shift(data["images"][idx], image_shift, rng) if "images" in data else None
+        b = ILBatch(obs=io.obs_from(data["state"][idx], data["privileged"][idx], images),
                     actions=jnp.asarray(data["actions"][idx]))
         il, m = learner.il_step(il, b, jax.random.fold_in(key, step))
         step += 1

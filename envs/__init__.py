@@ -145,8 +145,8 @@ def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: i
 
     ``operator(state, proposal [H, A] numpy, np_rng) -> (intervened, command [H, A])`` may replace
     the policy's chunk. Returns (final State, decisions, records) where records (if ``record`` or an
-    operator is given) hold per decision ``intervened``, ``proposal`` and ``executed`` (the H_e
-    actions sent to the robot).
+    operator is given) hold per decision the ``state`` it was taken in, ``intervened``,
+    ``proposal`` and ``executed`` (the H_e actions sent to the robot).
     """
     if not isinstance(policy, Partial):
         policy = Partial(policy)
@@ -167,7 +167,7 @@ def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: i
             chunk = jnp.asarray(command, jnp.float32)
         executed = chunk[:executed_steps]
         if record or operator is not None:
-            records.append({"intervened": bool(intervened), "proposal": np.asarray(proposal if operator else chunk),
+            records.append({"state": s, "intervened": bool(intervened), "proposal": np.asarray(proposal if operator else chunk),
                             "executed": np.asarray(executed)})
         for a in executed:  # the compiled control period every host loop shares (demos, actor)
             s = env.jit_step(s, a)

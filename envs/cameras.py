@@ -3,12 +3,15 @@
 ``camera_report(env, state)`` renders every camera of one (unbatched) state in colour and in
 MuJoCo's segmentation mode and returns, per camera, the image and the shares of the frame that
 the task's ``view_object`` bodies, its ``view_target`` bodies and the end effectors cover.
-``critical_phase`` runs the task's scripted expert and returns the reset state and the state a
-few decisions before the episode ends (the object at its target). tests/test_cameras.py and
+``expert_episode`` runs the task's scripted expert (the episode ``envs.rollout`` runs from the
+same seed) and keeps the state of every decision; its ``critical`` state is the one a few
+decisions before the episode ends (the object at its target). The camera and env tests and
 ``experiments.camera_sheet`` (docs/figures/cameras.png) use both.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import numpy as np
@@ -19,7 +22,8 @@ from robots.scene import is_end_effector_body
 from .core import Env, State
 from .render import Renderer, body_shares
 
-__all__ = ["camera_report", "critical_phase", "gripper_bodies"]
+__all__ = ["ExpertEpisode", "camera_report", "expert_episode", "gripper_bodies"]
+
 
 def gripper_bodies(env: Env) -> set[str]:
     """The end effectors' bodies (housing, jaws, fingers, mount) of every arm."""
@@ -49,21 +53,44 @@ def camera_report(env: Env, state: State, size: int | None = None) -> dict:
     return out
 
 
-def critical_phase(env: Env, seed: int = 0, before_end: int = 4) -> tuple[State, State]:
-    """(reset state, the scripted expert's state ``before_end`` decisions before its episode ends)."""
+@dataclasses.dataclass(frozen=True)
+class ExpertEpisode:
+    """One scripted-expert episode: the state at each decision, then the final state."""
+
+    states: list
+    decisions: int
+
+    @property
+    def reset(self) -> State:
+        return self.states[0]
+
+    @property
+    def final(self) -> State:
+        return self.states[-1]
+
+    def critical(self, before_end: int = 3) -> State:
+        """The state ``before_end`` decisions before the episode ended."""
+        return self.states[max(0, len(self.states) - 1 - before_end)]
+
+    @staticmethod
+    def as_rollout(episodes: list[ExpertEpisode]) -> dict:
+        """What ``envs.rollout(..., num_envs=len(episodes))`` returns for these episodes (numpy)."""
+        fin = [e.final for e in episodes]
+        return {"success": np.stack([np.asarray(s.success) for s in fin]),
+                "decision_steps": np.asarray([e.decisions for e in episodes]),
+                "metrics": {k: np.stack([np.asarray(s.metrics[k]) for s in fin]) for k in fin[0].metrics}}
+
+
+def expert_episode(env: Env, seed: int = 0, executed_steps: int = 3, *, num_envs: int = 1, index: int = 0,
+                   **expert_kw) -> ExpertEpisode:
+    """The task's scripted expert (``expert_kw``: its error and failure knobs) for one episode:
+    episode ``index`` of ``envs.rollout(env, expert, jax.random.key(seed), num_envs)``, so an env
+    test checks the same episode's outcome and what its cameras saw."""
+    if not 0 <= index < num_envs:
+        raise ValueError(f"expert_episode: index {index} is not in [0, num_envs={num_envs})")
     import envs
 
-    policy = Partial(envs.scripted_expert(env.name, env=env))
-    k_reset, k_pol = jax.random.split(jax.random.key(seed))
-    s = env.jit_reset(k_reset)
-    states = [s]
-    for _ in range(env.max_decisions):
-        k_pol, sub = jax.random.split(k_pol)
-        for a in envs.call_policy(policy, s, sub)[: env.executed_steps]:
-            s = env.jit_step(s, a)
-            if float(s.done) > 0:
-                break
-        states.append(s)
-        if float(s.done) > 0:
-            break
-    return states[0], states[max(0, len(states) - 1 - before_end)]
+    policy = Partial(envs.scripted_expert(env.name, env=env, **expert_kw))
+    key = jax.random.split(jax.random.key(seed), num_envs)[index]
+    final, t, records = envs.run_episode(env, policy, key, executed_steps, record=True)
+    return ExpertEpisode(states=[r["state"] for r in records] + [final], decisions=t)

@@ -24,7 +24,7 @@ _SEED = flags.DEFINE_integer("seed", 0, "Reset seed.")
 def main(argv):
     del argv
     import envs
-    from envs.cameras import camera_report, critical_phase
+    from envs.cameras import camera_report, expert_episode
 
     rows = []
     for task in _TASKS.value or envs.TASKS:
@@ -32,7 +32,8 @@ def main(argv):
             env = envs.make(task, image_size=_SIZE.value)
         except NotImplementedError:
             continue
-        s0, s1 = critical_phase(env, _SEED.value, _BEFORE_END.value)
+        ep = expert_episode(env, _SEED.value)
+        s0, s1 = ep.reset, ep.critical(_BEFORE_END.value)
         for label, s in (("reset", s0), ("critical", s1)):
             rep = camera_report(env, s)
             rows.append((task, label, rep))

@@ -1,15 +1,17 @@
 """The cameras see the task: pixel shares from MuJoCo's segmentation rendering at 64 px.
 
 At reset, every task's wrist camera shows little of its own gripper and the external camera
-shows the task's objects and the end effector (in view: a vial is two pixels at 64 px); at the stopper's critical phase (the scripted
-expert three decisions before it ends) the wrist frame shows the held stopper and the bottle.
+shows the task's objects and the end effector (in view: a vial is two pixels at 64 px). The
+critical phase (the scripted expert three decisions before its episode ends: the wrist frame
+shows the object and its target) is checked in each task's env test, on the episode of its
+half-tolerance expert test (tests/camera_checks.py).
 """
 
 import numpy as np
 import pytest
 
 import envs
-from envs.cameras import camera_report, critical_phase
+from envs.cameras import camera_report
 
 SIZE = 64
 IMPLEMENTED = []
@@ -40,9 +42,3 @@ def test_cameras_at_reset_show_the_task_not_the_gripper(task):
     img = np.asarray(rep["external"]["rgb"], float)
     assert img.mean() > 60                                           # lit, no black frame
 
-
-def test_wrist_camera_sees_the_stopper_and_the_bottle_at_the_critical_phase():
-    env = envs.make("rubber_stopper_insertion", image_size=SIZE)
-    _, s = critical_phase(env, seed=0, before_end=3)
-    sh = camera_report(env, s)["wrist_cam"]["shares"]
-    assert sh["object"] >= 0.02 and sh["target"] >= 0.02 and sh["gripper"] <= 0.25, sh

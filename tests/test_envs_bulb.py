@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 import envs
+from envs.cameras import ExpertEpisode, expert_episode
+from tests.camera_checks import assert_wrist_sees_the_task
 from envs import bulb_dropper_transfer as bdt
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -112,13 +114,15 @@ def test_resting_penetration_well_below_tolerance(env):
     assert d.qpos[env.bulb_q] < 0.02 * bdt.STROKE
 
 
-def test_expert_dispenses_within_half_tolerance(env, run):
-    out = run(seed=0, lateral_error_m=0.5 * env.tolerance_m)
+def test_expert_dispenses_within_half_tolerance(env):
+    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
+    out = ExpertEpisode.as_rollout(eps)
     m = out["metrics"]
     assert out["success"].tolist() == [1.0] * N, m
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= bdt.DEPTH_OK)
     assert np.all(m["v_tgt"] >= bdt.V_OK) and np.all(m["v_spill"] <= bdt.SPILL_MAX)
     assert np.all(out["decision_steps"] < env.max_decisions)
+    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_hits_the_rim(env):

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 
 import envs
+from envs.cameras import ExpertEpisode, expert_episode
+from tests.camera_checks import assert_wrist_sees_the_task
 from envs import alcohol_lamp_extinguishing as ale
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -115,12 +117,14 @@ def test_success_is_geometric(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_seats_the_cap_within_half_tolerance(env, run):
-    out = run(seed=0, lateral_error_m=0.5 * env.tolerance_m)
+def test_expert_seats_the_cap_within_half_tolerance(env):
+    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
+    out = ExpertEpisode.as_rollout(eps)
     m = out["metrics"]
     assert out["success"].tolist() == [1.0] * N, m
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= ale.DEPTH_OK)
     assert np.all(m["lamp_upright"] > 0.999) and np.all(out["decision_steps"] < env.max_decisions)
+    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_jams_on_the_collar(env):

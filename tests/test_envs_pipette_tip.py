@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 
 import envs
+from envs.cameras import ExpertEpisode, expert_episode
+from tests.camera_checks import assert_wrist_sees_the_task
 from envs import pipette_tip_attachment as pta
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -138,13 +140,15 @@ def test_success_is_geometric(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_attaches_within_half_tolerance(env, run):
-    out = run(seed=0, lateral_error_m=0.5 * env.tolerance_m)
+def test_expert_attaches_within_half_tolerance(env):
+    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
+    out = ExpertEpisode.as_rollout(eps)
     m = out["metrics"]
     assert out["success"].tolist() == [1.0] * N, m
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= pta.DEPTH_OK)
     assert np.all(m["peak_force"] >= pta.F_ATTACH) and np.all(m["peak_force"] <= pta.F_CRUSH)
     assert np.all(out["decision_steps"] < 30)
+    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_strikes_the_rim_and_jams(env, run):

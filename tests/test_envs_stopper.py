@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 import envs
+from envs.cameras import ExpertEpisode, expert_episode
+from tests.camera_checks import assert_wrist_sees_the_task
 from envs import rubber_stopper_insertion as rsi
 from tests.mj_settle import settle
 
@@ -116,12 +118,14 @@ def test_resting_penetration_well_below_tolerance(env):
     assert abs(d.qpos[env.stopper_q + 2] - 0.75) < 1e-4           # upright, not sunk
 
 
-def test_expert_inserts_within_half_tolerance(env, run):
-    out = run(seed=0, lateral_error_m=0.5 * env.tolerance_m)
+def test_expert_inserts_within_half_tolerance(env):
+    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
+    out = ExpertEpisode.as_rollout(eps)
     assert out["success"].tolist() == [1.0] * N, out["metrics"]
     assert np.all(out["metrics"]["lateral"] <= env.tolerance_m)
     assert np.all(out["metrics"]["depth"] >= rsi.DEPTH_OK)
     assert np.all(out["decision_steps"] < env.max_decisions)
+    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_jams(env, run):

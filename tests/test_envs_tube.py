@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 import envs
+from envs.cameras import ExpertEpisode, expert_episode
+from tests.camera_checks import assert_wrist_sees_the_task
 from envs import tube_brushing as tb
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -107,13 +109,15 @@ def test_resting_penetration_well_below_tolerance(env):
     assert 0 < pen_wall < 0.05 * tol and abs(np.linalg.norm(rel[1:]) - tb.CLEARANCE) < 0.05 * tol
 
 
-def test_expert_brushes_within_half_tolerance(env, run):
-    out = run(seed=0, lateral_error_m=0.5 * env.tolerance_m)
+def test_expert_brushes_within_half_tolerance(env):
+    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
+    out = ExpertEpisode.as_rollout(eps)
     assert out["success"].tolist() == [1.0] * N, out["metrics"]
     m = out["metrics"]
     assert np.all(m["strokes"] >= tb.N_STROKES) and np.all(m["depth"] >= tb.DEEP) and not m["rim_hit"].any()
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["slip"] < tb.SLIP_FAIL)
     assert np.all(out["decision_steps"] < env.max_decisions)
+    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_hits_the_rim(env):

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 
 import envs
+from envs.cameras import ExpertEpisode, expert_episode
+from tests.camera_checks import assert_wrist_sees_the_task
 from envs import tube_rack_loading as trl
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -144,13 +146,15 @@ def test_success_is_geometric_in_position_and_yaw(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_loads_the_rack_within_half_tolerance(env, run):
-    out = run(seed=0, lateral_error_m=0.5 * env.tolerance_m, yaw_error_rad=0.5 * env.tolerance_rad)
+def test_expert_loads_the_rack_within_half_tolerance(env):
+    ep = expert_episode(env, 0, lateral_error_m=0.5 * env.tolerance_m, yaw_error_rad=0.5 * env.tolerance_rad)
+    out = ExpertEpisode.as_rollout([ep])
     m = out["metrics"]
     assert out["success"][0] == 1.0, m
     assert m["lateral"][0] <= env.tolerance_m and abs(m["yaw"][0]) <= env.tolerance_rad
     assert m["rim_steps"][0] < trl.JAM_STEPS and m["damaged"][0] == 0 and m["depth"][0] >= trl.DEPTH_OK
     assert out["decision_steps"][0] < env.max_decisions
+    assert_wrist_sees_the_task(env, ep)  # the same episode's cameras (tests/camera_checks.py)
 
 
 def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):

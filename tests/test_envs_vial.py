@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 
 import envs
+from envs.cameras import ExpertEpisode, expert_episode
+from tests.camera_checks import assert_wrist_sees_the_task
 from envs import vial_transfer as vt
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -132,14 +134,16 @@ def test_success_is_geometric_for_both_vials(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_transfers_both_within_half_tolerance(env, run):
-    out = run(seed=0, lateral_error_m=0.5 * env.tolerance_m)
+def test_expert_transfers_both_within_half_tolerance(env):
+    ep = expert_episode(env, 0, lateral_error_m=0.5 * env.tolerance_m)
+    out = ExpertEpisode.as_rollout([ep])
     m = out["metrics"]
     assert out["success"][0] == 1.0, m
     assert m["lateral_a"][0] <= env.tolerance_m and m["lateral_b"][0] <= env.tolerance_m
     assert m["depth_a"][0] >= vt.DEPTH_OK and m["depth_b"][0] >= vt.DEPTH_OK
     assert m["rim_steps"][0] < vt.JAM_STEPS and m["broken"][0] == 0
     assert out["decision_steps"][0] < env.max_decisions
+    assert_wrist_sees_the_task(env, ep)  # the same episode's cameras (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_jams_on_the_rim(env, run):

@@ -120,6 +120,7 @@ class TrainConfig:
     max_decisions: int | None = None  # cap episodes below Table II's max horizon (quick runs, tests)
     obs: str = "privileged"  # or "images": the rendered wrist and external cameras
     image_shift: int = 4  # Stage-I random-shift augmentation of the images, pixels (stage1.random_shift)
+    image_size: int | None = None  # camera resolution with obs="images" (default: the preset's; see image_overrides)
     seed: int = 0
 
     @property
@@ -137,7 +138,7 @@ class TrainConfig:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
                           ("warmup_steps", 0), ("n_pub", 1), ("eval_trials", 0), ("max_decisions", 1),
-                          ("image_shift", 0)):
+                          ("image_shift", 0), ("image_size", 8)):
             v = getattr(self, name)
             if v is not None and v < low:
                 raise ValueError(f"{name} must be >= {low}, got {v}")
@@ -276,7 +277,8 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
     spec = dataclasses.replace(spec, acob=spec.acob.replace(
         il_lr=tc.il_lr, il_warmup_steps=tc.il_warmup, il_decay_steps=_il_steps(tc)))
     preset = spec.preset_override or tc.preset
-    image_size = get_preset(preset).image_size
+    image_kw = image_overrides(get_preset(preset), tc.image_size) if tc.use_images else {}
+    image_size = image_kw.get("image_size", get_preset(preset).image_size)
     env = envs.make(tc.task, **tc.env_overrides, **(
         {"render": True, "image_size": image_size} if tc.use_images else {}))
     demos = tc.demos or os.path.join(out, "demos")
@@ -292,13 +294,27 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
         else:
             collect_demos(tc.task, demos, want, seed=tc.seed + 7919, env_overrides=tc.env_overrides,
                           render=tc.use_images, image_size=image_size, log=log)
-    overrides = model_overrides(env, get_preset(preset), use_images=tc.use_images)
+    overrides = {**model_overrides(env, get_preset(preset), use_images=tc.use_images), **image_kw}
     cfg = get_preset(preset, **overrides)
     stats = load_stats(os.path.join(demos, "norm_stats.json"))
     io = TaskIO(env, cfg, stats, use_images=tc.use_images)
     graphs, il = init_il(cfg, spec.acob, jax.random.key(tc.seed), use_images=tc.use_images)
     return RunSetup(spec=spec, preset=preset, env=env, demos=demos, overrides=overrides, cfg=cfg, io=io,
                     graphs=graphs, il=il)
+
+
+def image_overrides(cfg, image_size: int | None) -> dict:
+    """ModelConfig fields for cameras rendered at ``image_size`` instead of ``cfg.image_size``: the
+    patch grows with the image, so the prefix keeps the preset's tokens per image (its cost) and
+    each token sees more pixels (at the small preset, 128 px in 16 px patches: a 2.5 cm stopper
+    0.7 m from the external camera covers about 5 px instead of 2-3)."""
+    if image_size is None or image_size == cfg.image_size:
+        return {}
+    patch, rem = divmod(cfg.patch_size * image_size, cfg.image_size)
+    if rem or patch < 1:
+        raise ValueError(f"--image_size={image_size}: must be a multiple of {cfg.image_size // cfg.patch_size} "
+                         f"(the preset's {cfg.image_size // cfg.patch_size} patches a side)")
+    return {"image_size": int(image_size), "patch_size": int(patch)}
 
 
 def _il_steps(tc: TrainConfig) -> int:

@@ -170,3 +170,17 @@ def test_bad_names_are_rejected():
         TrainConfig(method="bc_only", ablation="no_actor_bc")
     with pytest.raises(KeyError, match="Table II"):
         TrainConfig(task="nope")
+
+
+def test_image_size_keeps_the_prefix_tokens_and_rejects_a_size_off_the_patch_grid():
+    from experiments.pipeline import image_overrides
+
+    small = get_preset("small")
+    kw = image_overrides(small, 128)
+    assert kw == {"image_size": 128, "patch_size": 16}
+    assert small.replace(**kw).tokens_per_image == small.tokens_per_image
+    assert image_overrides(small, None) == {} and image_overrides(small, small.image_size) == {}
+    with pytest.raises(ValueError, match="--image_size=100"):
+        image_overrides(small, 100)
+    with pytest.raises(ValueError, match="image_size must be >= 8"):
+        TrainConfig(obs="images", image_size=4)

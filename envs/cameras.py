@@ -22,7 +22,11 @@ from robots.scene import is_end_effector_body
 from .core import Env, State
 from .render import Renderer, body_shares
 
-__all__ = ["ExpertEpisode", "camera_report", "expert_episode", "gripper_bodies"]
+__all__ = ["CRITICAL_BEFORE_END", "ExpertEpisode", "camera_report", "expert_episode", "gripper_bodies"]
+
+# The critical phase: this many decisions before the expert's episode ends (the object at or in
+# its target, the last millimetres of the insertion or placement).
+CRITICAL_BEFORE_END = 3
 
 
 def gripper_bodies(env: Env) -> set[str]:
@@ -68,7 +72,7 @@ class ExpertEpisode:
     def final(self) -> State:
         return self.states[-1]
 
-    def critical(self, before_end: int = 3) -> State:
+    def critical(self, before_end: int = CRITICAL_BEFORE_END) -> State:
         """The state ``before_end`` decisions before the episode ended."""
         return self.states[max(0, len(self.states) - 1 - before_end)]
 

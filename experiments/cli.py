@@ -3,7 +3,9 @@
 ``run(main)`` is ``absl.app.run(main)`` with one difference: an error about the input (a bad
 flag value, a missing or malformed file, a run directory that does not fit the command, a
 deadline, a refused command) is printed as one line naming the problem and exits with status 1.
-With ``--verbosity=1`` or higher the full traceback is shown instead, for debugging.
+With ``--verbosity=1`` or higher the full traceback is shown instead, for debugging. Library
+INFO lines (JAX's backend probes, orbax's per-checkpoint notes) are hidden unless the command
+line sets ``--verbosity`` (``experiments.logs.quiet_library_logs``).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import sys
 from absl import app, flags
 
 from experiments import cli
+from experiments.logs import quiet_library_logs
 
 from robots.interface import UnsafeCommand
 from stream.context_store import ContextStoreError
@@ -37,6 +40,7 @@ def _verbose() -> bool:
 
 def run(main) -> None:
     def guarded(argv):
+        quiet_library_logs()
         try:
             return main(argv)
         except USER_ERRORS as e:

@@ -5,7 +5,7 @@ Each task's half-tolerance expert test runs its episode through ``envs.cameras.e
 episode. Measured shares at 64 px are in docs/figures/cameras.jsonl.
 """
 
-from envs.cameras import camera_report
+from envs.cameras import CRITICAL_BEFORE_END, camera_report
 
 SIZE = 64
 SHARE = 0.02     # the issue's bar: object and target each >= 2% of a wrist frame
@@ -16,7 +16,7 @@ GRIPPER = 0.25   # the gripper's own geoms cover at most this much of any wrist 
 THIN_OBJECT = {"bulb_dropper_transfer": 0.006, "pipette_tip_attachment": 0.006}
 
 
-def assert_wrist_sees_the_task(env, episode, before_end: int = 3) -> dict:
+def assert_wrist_sees_the_task(env, episode, before_end: int = CRITICAL_BEFORE_END) -> dict:
     """``before_end`` decisions before the expert's episode ends, some wrist camera shows the
     object and its target (each at least its share) and no wrist camera is mostly gripper."""
     rep = camera_report(env, episode.critical(before_end), size=SIZE)

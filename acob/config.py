@@ -10,9 +10,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-__all__ = ["ModelConfig", "ACoBConfig", "PRESETS", "get_preset", "ATTENTION_IMPLS"]
+__all__ = ["ModelConfig", "ACoBConfig", "PRESETS", "get_preset", "ATTENTION_IMPLS", "VARIANTS"]
 
 ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
+# pi05: the state discretised into the prefix, flow time through adaRMSNorm (pi0.5).
+# pi0: the state as one continuous token at the head of the expert's suffix, flow time fused
+# into each action token by an MLP, plain RMSNorm (pi0, as openpi builds it).
+VARIANTS = ("pi05", "pi0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,7 +47,8 @@ class ModelConfig:
     # Privileged-feature path: replaces image tokens when nothing is rendered.
     privileged_dim: int = 32
     num_privileged_tokens: int = 8
-    # Robot state, discretised into the prefix as in pi0.5.
+    # Robot state, discretised into the prefix as in pi0.5 (variant "pi0": a suffix token).
+    variant: str = "pi05"
     state_dim: int = 19
     state_bins: int = 256
     # Action expert G (Gemma-300M-shaped).
@@ -83,6 +88,8 @@ class ModelConfig:
                      "expert_mlp_dim", "action_dim", "horizon", "num_sample_steps", "num_critics", "lora_rank"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"ModelConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.attention_impl not in ATTENTION_IMPLS:
             raise ValueError(f"ModelConfig.attention_impl must be one of {ATTENTION_IMPLS}, got {self.attention_impl!r}")
         if self.decode_unroll < 1 or self.layer_unroll < 1:
@@ -106,7 +113,7 @@ class ModelConfig:
 
     def prefix_len(self, use_images: bool) -> int:
         obs = self.num_cameras * self.tokens_per_image if use_images else self.num_privileged_tokens
-        return obs + self.max_text_tokens + self.state_dim
+        return obs + self.max_text_tokens + (self.state_dim if self.variant == "pi05" else 0)
 
     def critic_dims(self) -> tuple[int, ...]:
         return tuple(range(self.action_dim)) if self.critic_action_dims is None else tuple(self.critic_action_dims)

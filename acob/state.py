@@ -134,6 +134,10 @@ def init_il(cfg: ModelConfig, acob: ACoBConfig, rng: jax.Array, *, use_images: b
 def init_acob(graphs: Graphs, il: ILState, acob: ACoBConfig, rng: jax.Array, *, keep_prefix: bool = False
               ) -> ACoBState:
     """Stage II from a Stage-I state: freeze (F, psi), fresh zero-effect LoRA theta = theta_0, new critics."""
+    if graphs.model.variant != "pi05":
+        # The stream stores only the prefix cache as z_t; pi0's expert also reads the state.
+        raise ValueError(f"Stage II trains the pi0.5 expert; variant {graphs.model.variant!r} is Stage I only "
+                         f"(the pi0_bc baseline)")
     k_lora, k_critic = jax.random.split(rng)
     # Own copies: the learner donates its state, which must not free the Stage-I buffers.
     copy = lambda t: jax.tree.map(jnp.array, t)  # noqa: E731

@@ -26,11 +26,15 @@ __all__ = ["Context", "Observation", "Transition", "ILBatch"]
 
 @struct.dataclass
 class Context:
-    """Prefix KV cache z_t: k, v [L, B, T, kv_heads, head_dim] (after RoPE) and mask [B, T]."""
+    """Prefix KV cache z_t: k, v [L, B, T, kv_heads, head_dim] (after RoPE) and mask [B, T].
+
+    ``state`` q_t [B, S] only for the pi0 variant, whose expert reads the state as a suffix token
+    (pi0.5 has it in the prefix, so its cache is the whole context)."""
 
     k: Float[Array, "L B T Hkv Dh"]
     v: Float[Array, "L B T Hkv Dh"]
     mask: Bool[Array, "B T"]
+    state: Float[Array, "B S"] | None = None
 
     @property
     def positions_used(self):

@@ -78,8 +78,9 @@ class PrefixEncoder(nnx.Module):
         self.priv_proj = n((cfg.privileged_dim, cfg.num_privileged_tokens * cfg.width), std(cfg.privileged_dim))
         # Token embeddings (instruction; discretised state, one learned offset per state dim).
         self.text_embed = n((cfg.vocab_size, cfg.width), 1.0)
-        self.state_embed = n((cfg.state_bins, cfg.width), 1.0)
-        self.state_dim_embed = n((cfg.state_dim, cfg.width), 0.02)
+        if cfg.variant == "pi05":  # pi0 reads the state in the expert's suffix instead
+            self.state_embed = n((cfg.state_bins, cfg.width), 1.0)
+            self.state_dim_embed = n((cfg.state_dim, cfg.width), 0.02)
         self.blocks = GemmaBlocks(depth=cfg.depth, width=cfg.width, mlp_dim=cfg.mlp_dim, num_heads=cfg.num_heads,
                                   num_kv_heads=cfg.num_kv_heads, head_dim=cfg.head_dim, param_dtype=pd, rngs=rngs)
 
@@ -116,12 +117,14 @@ class PrefixEncoder(nnx.Module):
             obs_mask = jnp.ones((b, cfg.num_privileged_tokens), bool)
             critic_feat = obs.privileged.astype(jnp.float32)
         text = jnp.take(self.text_embed.value, obs.tokens, axis=0).astype(dt)
-        # pi0.5 discretises the state into 256 bins so the prefix depends on proprioception.
-        bins = jnp.clip(((obs.state + 1.0) * 0.5 * cfg.state_bins).astype(jnp.int32), 0, cfg.state_bins - 1)
-        state_tok = (jnp.take(self.state_embed.value, bins, axis=0) + self.state_dim_embed.value[None]).astype(dt)
-        tokens = jnp.concatenate([obs_tok.astype(dt), text, state_tok], axis=1) * jnp.sqrt(cfg.width).astype(dt)
-        mask = jnp.concatenate([obs_mask, jnp.asarray(obs.token_mask, bool), jnp.ones(bins.shape, bool)], axis=1)
-        return tokens, mask, critic_feat
+        parts, masks = [obs_tok.astype(dt), text], [obs_mask, jnp.asarray(obs.token_mask, bool)]
+        if cfg.variant == "pi05":
+            # pi0.5 discretises the state into 256 bins so the prefix depends on proprioception.
+            bins = jnp.clip(((obs.state + 1.0) * 0.5 * cfg.state_bins).astype(jnp.int32), 0, cfg.state_bins - 1)
+            parts.append((jnp.take(self.state_embed.value, bins, axis=0) + self.state_dim_embed.value[None]).astype(dt))
+            masks.append(jnp.ones(bins.shape, bool))
+        tokens = jnp.concatenate(parts, axis=1) * jnp.sqrt(cfg.width).astype(dt)
+        return tokens, jnp.concatenate(masks, axis=1), critic_feat
 
     # --- the cache --------------------------------------------------------
     def encode(self, obs: Observation) -> tuple[Context, Float[Array, "B F"]]:
@@ -139,11 +142,17 @@ class PrefixEncoder(nnx.Module):
             return x, (k, v)
 
         _, (ks, vs) = jax.lax.scan(layer, x, params)
-        return Context(k=ks, v=vs, mask=mask), feat
+        state = obs.state.astype(jnp.float32) if self.cfg.variant == "pi0" else None
+        return Context(k=ks, v=vs, mask=mask, state=state), feat
 
 
 class ActionExpert(nnx.Module):
-    """G: a transformer over the H action tokens, time-conditioned by adaRMSNorm, with LoRA."""
+    """G: a transformer over the H action tokens, time-conditioned by adaRMSNorm, with LoRA.
+
+    Variant "pi0": the suffix is [state token, H action tokens] per chunk (the state token sees
+    the prefix and itself, the action tokens also see it), flow time is concatenated to each
+    action token and mixed by a two-layer MLP, and the norms are plain RMSNorm.
+    """
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs, lora: bool = True):
         self.cfg = cfg
@@ -152,33 +161,75 @@ class ActionExpert(nnx.Module):
         n = lambda shape, s: nnx.Param((s * jax.random.normal(rngs.params(), shape)).astype(pd))  # noqa: E731
         self.action_in = n((cfg.action_dim, we), 1.0 / cfg.action_dim**0.5)
         self.action_in_bias = nnx.Param(jnp.zeros((we,), pd))
-        self.time_mlp_1 = n((we, we), 1.0 / we**0.5)
-        self.time_mlp_2 = n((we, we), 1.0 / we**0.5)
+        pi0 = cfg.variant == "pi0"
+        if pi0:
+            self.state_proj = n((cfg.state_dim, we), 1.0 / cfg.state_dim**0.5)
+            self.state_proj_bias = nnx.Param(jnp.zeros((we,), pd))
+            self.action_time_mlp_in = n((2 * we, we), 1.0 / (2 * we)**0.5)
+            self.action_time_mlp_in_bias = nnx.Param(jnp.zeros((we,), pd))
+            self.action_time_mlp_out = n((we, we), 1.0 / we**0.5)
+            self.action_time_mlp_out_bias = nnx.Param(jnp.zeros((we,), pd))
+        else:
+            self.time_mlp_1 = n((we, we), 1.0 / we**0.5)
+            self.time_mlp_2 = n((we, we), 1.0 / we**0.5)
         self.blocks = GemmaBlocks(depth=cfg.depth, width=we, mlp_dim=cfg.expert_mlp_dim, num_heads=cfg.num_heads,
                                   num_kv_heads=cfg.num_kv_heads, head_dim=cfg.head_dim,
                                   lora_rank=cfg.lora_rank if lora else 0, lora_alpha=cfg.lora_alpha,
-                                  cond_dim=we, param_dtype=pd, rngs=rngs)
+                                  cond_dim=0 if pi0 else we, param_dtype=pd, rngs=rngs)
         self.final_norm = nnx.Param(jnp.zeros((we,), pd))
-        self.final_mod = nnx.Param(jnp.zeros((we, 2 * we), pd))
+        if not pi0:
+            self.final_mod = nnx.Param(jnp.zeros((we, 2 * we), pd))
         self.action_out = n((we, cfg.action_dim), 1.0 / we**0.5)
         self.action_out_bias = nnx.Param(jnp.zeros((cfg.action_dim,), pd))
 
-    def embed(self, x_eta, eta, group: int = 1):
-        """Action tokens [B, group*H, We] and the time condition [B, We]."""
+    @property
+    def suffix_len(self) -> int:
+        """Suffix tokens per chunk: H action tokens, after a state token in the pi0 variant."""
+        return self.cfg.horizon + (self.cfg.variant == "pi0")
+
+    def embed(self, x_eta, eta, group: int = 1, state=None):
+        """Suffix tokens [B, group*suffix_len, We] and the time condition [B, We] (None for pi0,
+        whose tokens carry the time themselves and which needs ``state`` [B, S])."""
         cfg = self.cfg
         dt = _dtype(cfg.dtype)
         if x_eta.shape[1:] != (group * cfg.horizon, cfg.action_dim):
             raise ValueError(f"x_eta must be [B, {group * cfg.horizon}, {cfg.action_dim}], got {x_eta.shape}")
         tok = x_eta.astype(dt) @ self.action_in.value.astype(dt) + self.action_in_bias.value.astype(dt)
         temb = sinusoidal_embedding(jnp.broadcast_to(eta, x_eta.shape[:1]), cfg.expert_width).astype(dt)
-        cond = jax.nn.swish(temb @ self.time_mlp_1.value.astype(dt))
-        cond = jax.nn.swish(cond @ self.time_mlp_2.value.astype(dt))
-        return tok, cond
+        if cfg.variant == "pi05":
+            cond = jax.nn.swish(temb @ self.time_mlp_1.value.astype(dt))
+            cond = jax.nn.swish(cond @ self.time_mlp_2.value.astype(dt))
+            return tok, cond
+        if state is None:
+            raise ValueError("the pi0 variant's expert needs the state (Context.state, set by its prefix)")
+        b, we = tok.shape[0], cfg.expert_width
+        at = jnp.concatenate([tok, jnp.broadcast_to(temb[:, None], tok.shape)], axis=-1)
+        at = jax.nn.swish(at @ self.action_time_mlp_in.value.astype(dt) + self.action_time_mlp_in_bias.value.astype(dt))
+        at = at @ self.action_time_mlp_out.value.astype(dt) + self.action_time_mlp_out_bias.value.astype(dt)
+        st = state.astype(dt) @ self.state_proj.value.astype(dt) + self.state_proj_bias.value.astype(dt)
+        st = jnp.broadcast_to(st[:, None, None], (b, group, 1, we))
+        return jnp.concatenate([st, at.reshape(b, group, cfg.horizon, we)], axis=2).reshape(b, -1, we), None
+
+    def suffix_mask(self, group: int = 1):
+        """[group*suffix_len]^2: which suffix token sees which. Each chunk sees only its own block;
+        in pi0 a block's state token (its first) does not see the block's action tokens."""
+        n = self.suffix_len
+        i = jnp.arange(group * n)
+        own = (i[:, None] // n) == (i[None, :] // n)
+        if self.cfg.variant == "pi0":
+            own = own & ((i[None, :] % n == 0) | (i[:, None] % n > 0))
+        return own
 
     def head(self, x, cond):
+        """Velocities [B, group*H, D] from the suffix's last hidden states (state tokens dropped)."""
+        cfg = self.cfg
+        if cfg.variant == "pi0":
+            b, t, we = x.shape
+            x = x.reshape(b, t // self.suffix_len, self.suffix_len, we)[:, :, 1:].reshape(b, -1, we)
         h = rms_norm(x, self.final_norm.value)
-        scale, shift = jnp.split(cond @ self.final_mod.value.astype(cond.dtype), 2, axis=-1)
-        h = h * (1.0 + scale[:, None]) + shift[:, None]
+        if cond is not None:
+            scale, shift = jnp.split(cond @ self.final_mod.value.astype(cond.dtype), 2, axis=-1)
+            h = h * (1.0 + scale[:, None]) + shift[:, None]
         out = h @ self.action_out.value.astype(h.dtype) + self.action_out_bias.value.astype(h.dtype)
         return out.astype(jnp.float32)
 
@@ -200,15 +251,13 @@ class ActionExpert(nnx.Module):
         ``decode_params(other_lora)``): several policies decoded in one pass.
         """
         cfg = self.cfg
-        x, cond = self.embed(x_eta, eta, group)
+        x, cond = self.embed(x_eta, eta, group, ctx.state)
         b, gh = x.shape[:2]
-        h = gh // group
         if ctx.k.shape[1] != b:
             raise ValueError(f"context batch {ctx.k.shape[1]} does not match action batch {b}")
-        # Action tokens continue the prefix's RoPE positions after its valid tokens.
-        positions = ctx.positions_used[:, None] + jnp.tile(jnp.arange(h), group)[None, :]
-        blk = jnp.arange(gh) // h
-        own = blk[:, None] == blk[None, :]
+        # Suffix tokens continue the prefix's RoPE positions after its valid tokens.
+        positions = ctx.positions_used[:, None] + jnp.tile(jnp.arange(self.suffix_len), group)[None, :]
+        own = self.suffix_mask(group)
         suffix_mask = jnp.concatenate([jnp.broadcast_to(ctx.mask[:, None, :], (b, gh, ctx.mask.shape[1])),
                                        jnp.broadcast_to(own[None], (b, gh, gh))], axis=-1)
         blocks = self.blocks
@@ -284,15 +333,17 @@ def joint_velocity(prefix: PrefixEncoder, expert: ActionExpert, obs: Observation
     ``expert(prefix.encode(obs)[0], x_eta, eta)``; tests hold the two together.
     """
     xp, pmask, _ = prefix.embed(obs)
-    xs, cond = expert.embed(x_eta, eta)
+    xs, cond = expert.embed(x_eta, eta, 1, obs.state if expert.cfg.variant == "pi0" else None)
     b, t = pmask.shape
     h = xs.shape[1]
     pos_p = jnp.cumsum(pmask, axis=1) - 1
     pos_s = jnp.sum(pmask, axis=1, keepdims=True) + jnp.arange(h)[None]
     valid = jnp.concatenate([pmask, jnp.ones((b, h), bool)], axis=1)
     is_prefix = jnp.arange(t + h) < t
-    # Row i may see column j if j is valid and (j is prefix, or i is an action token).
-    mask = valid[:, None, :] & (is_prefix[None, None, :] | ~is_prefix[None, :, None])
+    # Row i may see column j if j is valid and (j is prefix, or i and j are suffix tokens that
+    # the expert's own suffix mask lets i see).
+    suffix = jnp.zeros((t + h, t + h), bool).at[t:, t:].set(expert.suffix_mask(1))
+    mask = valid[:, None, :] & (is_prefix[None, None, :] | suffix[None])
     mask = mask | jnp.eye(t + h, dtype=bool)[None]
     pb, eb = prefix.blocks, expert.blocks
 

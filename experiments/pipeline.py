@@ -50,7 +50,8 @@ from stream.learner_loop import StreamConfig, run_paths
 from stream.task_io import TaskIO, model_overrides, preload_demos, preloaded_episodes
 from stream.policy import FileTransport, unflatten
 
-__all__ = ["collect_demos", "TrainConfig", "train", "evaluate_run", "stage1_fit", "stage2_episodes", "RESULT_KEYS"]
+__all__ = ["collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run", "stage1_fit",
+           "stage2_episodes", "RESULT_KEYS"]
 
 OBS_KINDS = ("privileged", "images")
 RESULT_KEYS = ("task", "method", "ablation", "autonomous_success_rate", "effective_success_rate", "interventions",
@@ -106,8 +107,8 @@ class TrainConfig:
     ablation: str = "none"
     robot_minutes: float = 45.0
     demos: str | None = None  # a demo directory; default <out>/demos, collected if missing
-    num_demos: int | None = None  # default: Table II (Stage-I demos, or SFT demos for bc_only)
-    il_steps: int | None = None  # default: Table II (Stage-I steps, or SFT steps for bc_only)
+    num_demos: int | None = None  # default: Table II (Stage-I demos, or SFT demos for bc_only and pi0_bc)
+    il_steps: int | None = None  # default: Table II (Stage-I steps, or SFT steps for bc_only and pi0_bc)
     il_batch: int = 32
     il_lr: float = 1e-3  # Stage-I peak rate (warm-up, then cosine decay over the Stage-I steps)
     il_warmup: int = 100  # Stage-I warm-up steps
@@ -275,14 +276,14 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
     spec = method_spec(tc.method, tc.ablation)
     b = budget(tc.task)
     spec = dataclasses.replace(spec, acob=spec.acob.replace(
-        il_lr=tc.il_lr, il_warmup_steps=tc.il_warmup, il_decay_steps=_il_steps(tc)))
+        il_lr=tc.il_lr, il_warmup_steps=tc.il_warmup, il_decay_steps=il_steps_for(tc)))
     preset = spec.preset_override or tc.preset
     image_kw = image_overrides(get_preset(preset), tc.image_size) if tc.use_images else {}
     image_size = image_kw.get("image_size", get_preset(preset).image_size)
     env = envs.make(tc.task, **tc.env_overrides, **(
         {"render": True, "image_size": image_size} if tc.use_images else {}))
     demos = tc.demos or os.path.join(out, "demos")
-    want = tc.num_demos or (b.sft_demos if tc.method == "bc_only" else b.stage1_demos)
+    want = tc.num_demos or (b.sft_demos if spec.sft_budget else b.stage1_demos)
     if not os.path.exists(os.path.join(demos, "meta.json")) or _read_json(
             os.path.join(demos, "meta.json"))["episodes"] < want:
         if not collect:
@@ -294,7 +295,8 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
         else:
             collect_demos(tc.task, demos, want, seed=tc.seed + 7919, env_overrides=tc.env_overrides,
                           render=tc.use_images, image_size=image_size, log=log)
-    overrides = {**model_overrides(env, get_preset(preset), use_images=tc.use_images), **image_kw}
+    overrides = {**model_overrides(env, get_preset(preset), use_images=tc.use_images), **image_kw,
+                 **dict(spec.model)}
     cfg = get_preset(preset, **overrides)
     stats = load_stats(os.path.join(demos, "norm_stats.json"))
     io = TaskIO(env, cfg, stats, use_images=tc.use_images)
@@ -317,9 +319,11 @@ def image_overrides(cfg, image_size: int | None) -> dict:
     return {"image_size": int(image_size), "patch_size": int(patch)}
 
 
-def _il_steps(tc: TrainConfig) -> int:
+def il_steps_for(tc: TrainConfig) -> int:
+    """Stage-I steps of a run: --il_steps, else Table II's (SFT steps for the BC baselines)."""
     b = budget(tc.task)
-    return tc.il_steps or (b.sft_steps if tc.method == "bc_only" else b.stage1_steps)
+    sft = method_spec(tc.method, tc.ablation).sft_budget
+    return tc.il_steps or (b.sft_steps if sft else b.stage1_steps)
 
 
 def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
@@ -343,7 +347,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
     try:
         # Stage I: full-parameter flow-matching imitation (hil_serl starts from scratch instead).
         if spec.stage1:
-            steps = _il_steps(tc)
+            steps = il_steps_for(tc)
             data = demo_dataset(demos, io, cfg.horizon)
             prog = Progress("stage I", steps, " steps")
             il = train_stage1(graphs, il, spec.acob, data, io, steps=steps, batch=tc.il_batch,
@@ -483,7 +487,7 @@ def summarize(run: str) -> dict:
     res = {
         "task": tc.task, "method": tc.method, "ablation": tc.ablation,
         "autonomous_success_rate": ev.get("autonomous_success_rate", nan),
-        # Without online training (bc_only) there are no assisted episodes: effective = autonomous.
+        # Without online training (bc_only, pi0_bc) there are no assisted episodes: effective = autonomous.
         "effective_success_rate": last.get("effective_success_rolling", ev.get("autonomous_success_rate", nan)),
         "interventions": int(last.get("cumulative_interventions", 0)),
         "intervention_rate": last.get("intervention_rate_rolling", 0.0),

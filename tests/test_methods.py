@@ -29,3 +29,17 @@ def test_switches_follow_the_paper():
     assert not method_spec("bc_only").online
     h = method_spec("hil_serl")
     assert not h.stage1 and h.demo_fraction == 0.5
+
+
+def test_the_bc_baselines_take_the_sft_budget_and_pi0_bc_the_pi0_model(tmp_path):
+    from acob.config import get_preset
+    from experiments.pipeline import TrainConfig, il_steps_for
+    from experiments.tasks import budget
+
+    for m in ("bc_only", "pi0_bc"):
+        s = method_spec(m)
+        assert not s.online and s.stage1 and s.sft_budget
+        assert il_steps_for(TrainConfig(method=m)) == budget("rubber_stopper_insertion").sft_steps
+    assert dict(method_spec("pi0_bc").model) == {"variant": "pi0"} and method_spec("bc_only").model == ()
+    assert il_steps_for(TrainConfig()) == budget("rubber_stopper_insertion").stage1_steps
+    assert get_preset("small", **dict(method_spec("pi0_bc").model)).variant == "pi0"

@@ -62,6 +62,11 @@ def make(name: str, **overrides) -> Env:
     return _module(name).ENV(**overrides)
 
 
+def default_config(name: str):
+    """Task ``name``'s ``default_config()`` (what ``make(name)`` builds from), without building it."""
+    return _module(name).ENV.default_config()
+
+
 def _expert_policy(name, params, state, rng, env=None, horizon=10):
     return _module(name).expert(env, params, state, rng, horizon=horizon)
 
@@ -207,4 +212,4 @@ def stop_reason(state: State) -> str | None:
 
 
 __all__ = ["TASKS", "Env", "EnvConfig", "State",
-           "call_policy", "episode", "make", "rollout", "run_episode", "scripted_expert", "stop_reason"]
+           "call_policy", "default_config", "episode", "make", "rollout", "run_episode", "scripted_expert", "stop_reason"]

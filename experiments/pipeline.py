@@ -122,11 +122,20 @@ class TrainConfig:
     obs: str = "privileged"  # or "images": the rendered wrist and external cameras
     image_shift: int = 4  # Stage-I random-shift augmentation of the images, pixels (stage1.random_shift)
     image_size: int | None = None  # camera resolution with obs="images" (default: the preset's; see image_overrides)
+    executed_steps: int | None = None  # H_e, the steps of each chunk executed (default: the task's; the horizon study)
     seed: int = 0
 
     @property
     def env_overrides(self) -> dict:
-        return {} if self.max_decisions is None else {"max_decisions": int(self.max_decisions)}
+        out = {}
+        if self.executed_steps is not None:
+            # Another H_e keeps the task's episode length in control steps (its time limit).
+            d = envs.default_config(self.task)
+            out = {"executed_steps": int(self.executed_steps),
+                   "max_decisions": -(-d.max_decisions * d.executed_steps // int(self.executed_steps))}
+        if self.max_decisions is not None:
+            out["max_decisions"] = int(self.max_decisions)
+        return out
 
     def __post_init__(self):
         method_spec(self.method, self.ablation)  # validates both names
@@ -135,11 +144,14 @@ class TrainConfig:
             raise ValueError(f"task {self.task!r} is not implemented in simulation; implemented: {sorted(envs.TASKS)}")
         if self.robot_minutes < 0:
             raise ValueError(f"robot_minutes must be >= 0, got {self.robot_minutes}")
+        if self.executed_steps is not None and self.executed_steps > get_preset(self.preset).horizon:
+            raise ValueError(f"executed_steps={self.executed_steps} exceeds the {self.preset} preset's chunk of "
+                             f"{get_preset(self.preset).horizon} actions")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
                           ("warmup_steps", 0), ("n_pub", 1), ("eval_trials", 0), ("max_decisions", 1),
-                          ("image_shift", 0), ("image_size", 8)):
+                          ("image_shift", 0), ("image_size", 8), ("executed_steps", 1)):
             v = getattr(self, name)
             if v is not None and v < low:
                 raise ValueError(f"{name} must be >= {low}, got {v}")

@@ -161,7 +161,9 @@ def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_sampl
 
     Samples each chunk with the policy (prefix once, Euler steps, fresh noise) and compares it
     with the label: per action dimension the MSE, the MSE of predicting the dataset mean, and
-    R^2 = 1 - MSE / MSE_mean. Returns lists over dims plus the first executed action's figures.
+    R^2 = 1 - MSE / MSE_mean. Returns lists over dims plus the first executed action's figures,
+    and ``rel_rmse_executed``: over the H_e steps a decision executes and every dim, the RMSE
+    against the labels relative to that of predicting the mean (the horizon study's figure).
     """
     n = min(len(data["actions"]), max_samples)
     rows = np.random.default_rng(seed).choice(len(data["actions"]), n, replace=False)
@@ -181,10 +183,13 @@ def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_sampl
     mse_mean = ((target - mean) ** 2).mean((0, 1))
     first = ((pred[:, 0] - target[:, 0]) ** 2).mean(0)
     first_mean = ((target[:, 0] - mean) ** 2).mean(0)
+    he = int(io.env.executed_steps)
+    rel_exec = float(np.sqrt(((pred[:, :he] - target[:, :he]) ** 2).mean()
+                             / max(((target[:, :he] - mean) ** 2).mean(), 1e-12)))
     r2 = lambda a, b: (1.0 - a / np.maximum(b, 1e-12)).tolist()  # noqa: E731
     return {"samples": int(n), "mse": mse.tolist(), "mse_predict_mean": mse_mean.tolist(), "r2": r2(mse, mse_mean),
             "r2_first_step": r2(first, first_mean), "chunk_mse": float(mse.mean()),
-            "chunk_mse_predict_mean": float(mse_mean.mean())}
+            "chunk_mse_predict_mean": float(mse_mean.mean()), "executed_steps": he, "rel_rmse_executed": rel_exec}
 
 
 class PolicyFn:

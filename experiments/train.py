@@ -49,6 +49,8 @@ _SHIFT = flags.DEFINE_integer("image_shift", D.image_shift, "With --obs=images: 
                               "augmentation, pixels (0: none).", lower_bound=0)
 _IMAGE_SIZE = flags.DEFINE_integer("image_size", None, "With --obs=images: camera resolution (default: the "
                                    "preset's); the patch grows with it, keeping the preset's tokens.")
+_HE = flags.DEFINE_integer("executed_steps", None, "H_e: steps of each chunk executed (default: the task's); "
+                           "episodes keep the task's length in control steps.", lower_bound=1)
 _SEED = flags.DEFINE_integer("seed", D.seed, "Random seed.")
 
 
@@ -60,7 +62,8 @@ def main(argv):
                      il_steps=_IL_STEPS.value, il_batch=_IL_BATCH.value, il_lr=_IL_LR.value, il_warmup=_IL_WARMUP.value, batch=_BATCH.value,
                      warmup_steps=_WARMUP.value, updates_per_robot_s=_PACE.value or None, lockstep=_LOCKSTEP.value,
                      eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
-                     image_shift=_SHIFT.value, image_size=_IMAGE_SIZE.value, seed=_SEED.value)
+                     image_shift=_SHIFT.value, image_size=_IMAGE_SIZE.value,
+                     executed_steps=_HE.value, seed=_SEED.value)
     print(json.dumps(train(_OUT.value, tc), indent=1))
 
 

@@ -184,3 +184,15 @@ def test_image_size_keeps_the_prefix_tokens_and_rejects_a_size_off_the_patch_gri
         image_overrides(small, 100)
     with pytest.raises(ValueError, match="image_size must be >= 8"):
         TrainConfig(obs="images", image_size=4)
+
+
+def test_executed_horizon_keeps_the_episode_length_in_control_steps():
+    d = envs.default_config("rubber_stopper_insertion")
+    for he in (1, 2, 4):
+        ov = TrainConfig(executed_steps=he).env_overrides
+        assert ov["executed_steps"] == he and ov["max_decisions"] * he >= d.max_decisions * d.executed_steps
+        assert (ov["max_decisions"] - 1) * he < d.max_decisions * d.executed_steps
+    assert TrainConfig().env_overrides == {}
+    assert TrainConfig(executed_steps=2, max_decisions=7).env_overrides["max_decisions"] == 7
+    with pytest.raises(ValueError, match="exceeds the tiny preset's chunk"):
+        TrainConfig(executed_steps=get_preset("tiny").horizon + 1)

@@ -47,7 +47,8 @@ from stream.buffers import ExperienceLog
 from stream.collect import record_demos
 from stream.launch import actor_main, init_run, learner_main, load_run
 from stream.learner_loop import StreamConfig, run_paths
-from stream.task_io import TaskIO, model_overrides, preload_demos, preloaded_episodes
+from stream.task_io import (ACTION_FRAMES, TaskIO, chunk_frame_stats, model_overrides, preload_demos,
+                            preloaded_episodes)
 from stream.policy import FileTransport, unflatten
 
 __all__ = ["collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run", "stage1_fit",
@@ -123,6 +124,7 @@ class TrainConfig:
     image_shift: int = 4  # Stage-I random-shift augmentation of the images, pixels (stage1.random_shift)
     image_size: int | None = None  # camera resolution with obs="images" (default: the preset's; see image_overrides)
     executed_steps: int | None = None  # H_e, the steps of each chunk executed (default: the task's; the horizon study)
+    action_frame: str = "step"  # or "chunk": arm deltas relative to the chunk's start (Stage I only; horizon study)
     seed: int = 0
 
     @property
@@ -147,6 +149,11 @@ class TrainConfig:
         if self.executed_steps is not None and self.executed_steps > get_preset(self.preset).horizon:
             raise ValueError(f"executed_steps={self.executed_steps} exceeds the {self.preset} preset's chunk of "
                              f"{get_preset(self.preset).horizon} actions")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
+        if self.action_frame == "chunk" and self.robot_minutes > 0:
+            raise ValueError("action_frame='chunk' is Stage I only (the horizon study): the stream's actor and "
+                             "learner act in step-wise deltas; use --robot_minutes=0")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
@@ -311,7 +318,13 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
                  **dict(spec.model)}
     cfg = get_preset(preset, **overrides)
     stats = load_stats(os.path.join(demos, "norm_stats.json"))
-    io = TaskIO(env, cfg, stats, use_images=tc.use_images)
+    chunk_stats = None
+    if tc.action_frame == "chunk":
+        path = os.path.join(out, "chunk_norm_stats.json")
+        if not os.path.exists(path):
+            _write_json(path, chunk_frame_stats(demos, cfg))
+        chunk_stats = _read_json(path)
+    io = TaskIO(env, cfg, stats, use_images=tc.use_images, action_frame=tc.action_frame, chunk_stats=chunk_stats)
     graphs, il = init_il(cfg, spec.acob, jax.random.key(tc.seed), use_images=tc.use_images)
     return RunSetup(spec=spec, preset=preset, env=env, demos=demos, overrides=overrides, cfg=cfg, io=io,
                     graphs=graphs, il=il)
@@ -381,7 +394,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
             _write_json(stage1_eval_path, ev)
             log(f"stage I: autonomous success {ev['autonomous_success_rate']:.2f} over {ev['trials']} trials")
         stream_dir = os.path.join(out, "stream")
-        if spec.online:
+        if spec.online and tc.action_frame == "step":
             ac = ActorConfig(executed_steps=env.executed_steps, max_decisions=env.max_decisions, seed=tc.seed)
             sc = StreamConfig(batch=tc.batch, warmup_steps=tc.warmup_steps, n_pub=tc.n_pub,
                               checkpoint_every=100, updates_per_robot_s=tc.updates_per_robot_s, seed=tc.seed,

@@ -51,6 +51,8 @@ _IMAGE_SIZE = flags.DEFINE_integer("image_size", None, "With --obs=images: camer
                                    "preset's); the patch grows with it, keeping the preset's tokens.")
 _HE = flags.DEFINE_integer("executed_steps", None, "H_e: steps of each chunk executed (default: the task's); "
                            "episodes keep the task's length in control steps.", lower_bound=1)
+_FRAME = flags.DEFINE_enum("action_frame", D.action_frame, ["step", "chunk"], "The model's chunk: step-wise "
+                           "deltas, or arm deltas relative to the chunk's start (Stage I only).")
 _SEED = flags.DEFINE_integer("seed", D.seed, "Random seed.")
 
 
@@ -63,7 +65,7 @@ def main(argv):
                      warmup_steps=_WARMUP.value, updates_per_robot_s=_PACE.value or None, lockstep=_LOCKSTEP.value,
                      eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
                      image_shift=_SHIFT.value, image_size=_IMAGE_SIZE.value,
-                     executed_steps=_HE.value, seed=_SEED.value)
+                     executed_steps=_HE.value, action_frame=_FRAME.value, seed=_SEED.value)
     print(json.dumps(train(_OUT.value, tc), indent=1))
 
 

@@ -36,7 +36,7 @@ from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_wri
 from stream.demos import load_demos
 from stream.learner_loop import run_paths
 
-__all__ = ["TaskIO", "instruction_tokens", "model_overrides", "autonomous", "OperatorAdapter",
+__all__ = ["ACTION_FRAMES", "TaskIO", "chunk_frame_stats", "instruction_tokens", "model_overrides", "autonomous", "OperatorAdapter",
            "task_env", "preload_demos", "preloaded_episodes", "ACTION_MARGIN", "MIN_SPAN", "PRIV_MIN_STD"]
 
 
@@ -85,18 +85,50 @@ def _quantile_map(stats: NormStats):
     return lo, span
 
 
-def _action_map(stats: NormStats):
-    if stats.min is None or stats.max is None:      # statistics written before min/max existed
-        return _quantile_map(stats)
-    lo, hi = jnp.asarray(stats.min, jnp.float32), jnp.asarray(stats.max, jnp.float32)
+def _range_map(lo, hi):
+    lo, hi = jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
     pad = ACTION_MARGIN * (hi - lo)
     return lo - pad, jnp.maximum(hi - lo + 2 * pad, MIN_SPAN)
 
 
-class TaskIO:
-    """Observation and action maps of one task for one model config (jnp, jittable)."""
+def _action_map(stats: NormStats):
+    if stats.min is None or stats.max is None:      # statistics written before min/max existed
+        return _quantile_map(stats)
+    return _range_map(stats.min, stats.max)
 
-    def __init__(self, env, cfg: ModelConfig, stats: dict[str, NormStats], use_images: bool = False):
+
+ACTION_FRAMES = ("step", "chunk")
+
+
+def chunk_frame_stats(demos_dir: str, cfg: ModelConfig) -> dict:
+    """{"min", "max"} [H, D] of the demonstrations' chunks in the chunk frame (``TaskIO``'s
+    ``action_frame="chunk"``): every chunk a_{t:t+H} with its arm deltas summed from its start."""
+    from stream.demos import action_chunks
+
+    delta = np.asarray(cfg.body_dims_mask())
+    lo = hi = None
+    for e in load_demos(demos_dir):
+        c, _ = action_chunks(np.asarray(e["actions"], np.float32), cfg.horizon)
+        c = np.where(delta, np.cumsum(c, axis=1), c)
+        lo = c.min(0) if lo is None else np.minimum(lo, c.min(0))
+        hi = c.max(0) if hi is None else np.maximum(hi, c.max(0))
+    if lo is None:
+        raise ValueError(f"{demos_dir}: no demonstrations to take chunk-frame statistics from")
+    return {"min": lo.tolist(), "max": hi.tolist()}
+
+
+class TaskIO:
+    """Observation and action maps of one task for one model config (jnp, jittable).
+
+    ``action_frame``: "step" (the model's chunk is the env's step-wise deltas) or "chunk" (each
+    arm delta of the chunk is relative to the chunk's start, the sum of the steps before it;
+    the gripper stays absolute), normalised by ``chunk_stats`` (``chunk_frame_stats``). The
+    env still receives step-wise deltas: ``to_env`` differences the chunk and clips each step
+    to the demonstrations' step range.
+    """
+
+    def __init__(self, env, cfg: ModelConfig, stats: dict[str, NormStats], use_images: bool = False,
+                 action_frame: str = "step", chunk_stats: dict | None = None):
         want = model_overrides(env)
         got = {k: getattr(cfg, k) for k in want}
         if cfg.max_text_tokens < instruction_tokens(env):
@@ -124,6 +156,17 @@ class TaskIO:
         ids, mask = ByteTokenizer(cfg.max_text_tokens).encode(env.instruction)
         self.tokens, self.token_mask = jnp.asarray(ids)[None], jnp.asarray(mask)[None]
         self.a_lo, self.a_span = _action_map(stats["actions"])
+        if action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {action_frame!r}")
+        if (action_frame == "chunk") != (chunk_stats is not None):
+            raise ValueError("chunk_stats (stream.task_io.chunk_frame_stats) go with action_frame='chunk' only")
+        self.action_frame = action_frame
+        self.delta_dims = jnp.asarray(cfg.body_dims_mask())
+        if chunk_stats is not None:
+            self.c_lo, self.c_span = _range_map(chunk_stats["min"], chunk_stats["max"])
+            if self.c_lo.shape != (cfg.horizon, cfg.action_dim):
+                raise ValueError(f"chunk_stats are {self.c_lo.shape}, the model's chunk is "
+                                 f"{(cfg.horizon, cfg.action_dim)}")
         self.s_lo, self.s_span = _quantile_map(stats["state"])
         self.p_mean = jnp.asarray(stats["privileged"].mean, jnp.float32)
         std = jnp.asarray(stats["privileged"].std, jnp.float32)
@@ -181,10 +224,20 @@ class TaskIO:
     def to_env(self, a_model):
         """Model chunk [..., H, D] in [-1, 1] -> env actions u_t (clipped to the demonstrations' range)."""
         a = jnp.clip(jnp.asarray(a_model, jnp.float32), -1.0, 1.0)
-        return (a + 1.0) * 0.5 * self.a_span + self.a_lo
+        if self.action_frame == "step":
+            return (a + 1.0) * 0.5 * self.a_span + self.a_lo
+        c = (a + 1.0) * 0.5 * self.c_span + self.c_lo
+        prev = jnp.concatenate([jnp.zeros_like(c[..., :1, :]), c[..., :-1, :]], axis=-2)
+        steps = jnp.where(self.delta_dims, c - prev, c)
+        return jnp.clip(steps, self.a_lo, self.a_lo + self.a_span)
 
     def to_model(self, a_env):
-        return (jnp.asarray(a_env, jnp.float32) - self.a_lo) / self.a_span * 2.0 - 1.0
+        """Env chunk [..., H, D] (step-wise) -> the model's chunk in [-1, 1] (in its action frame)."""
+        a = jnp.asarray(a_env, jnp.float32)
+        if self.action_frame == "step":
+            return (a - self.a_lo) / self.a_span * 2.0 - 1.0
+        c = jnp.where(self.delta_dims, jnp.cumsum(a, axis=-2), a)
+        return (c - self.c_lo) / self.c_span * 2.0 - 1.0
 
 
 def autonomous(state, proposal, rng):

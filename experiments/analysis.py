@@ -2,6 +2,8 @@
 
     runs = load_runs("runs")           # every directory below with a results.json
     table = results_table(runs)        # one row per run, the results.json keys
+    rows = table_one(runs)             # Table I's layout: seeds pooled per task and method
+    print(markdown(rows))
     bench = load_bench("bench.jsonl")  # experiments.bench_stream --out lines
 """
 
@@ -14,7 +16,10 @@ import os
 
 import numpy as np
 
-__all__ = ["load_runs", "results_table", "label", "load_bench", "throughput_curve", "trial_times", "plot_training"]
+from acob.metrics import wilson_interval
+
+__all__ = ["load_runs", "results_table", "table_one", "markdown", "minutes_to_success", "label", "load_bench",
+           "throughput_curve", "trial_times", "plot_training"]
 
 
 def _json(path):
@@ -49,6 +54,61 @@ def results_table(runs: list[dict]) -> list[dict]:
             "effective_success_rate", "interventions", "intervention_rate", "mean_success_time_s",
             "train_robot_minutes", "trials")
     return [{k: run["results"].get(k) for k in keys} for run in runs]
+
+
+def minutes_to_success(run: dict, level: float = 0.95, key: str = "autonomous_success_rolling") -> float | None:
+    """Robot minutes of Stage II until the rolling success first reaches ``level`` (None: never)."""
+    for row in run["episodes"]:
+        if row.get(key, float("nan")) >= level:
+            return float(row["robot_minutes"])
+    return None
+
+
+def _successes(ev: dict | None) -> tuple[int, int]:
+    return (0, 0) if not ev else (int(ev["successes"]), int(ev["trials"]))
+
+
+def table_one(runs: list[dict], level: float = 0.95) -> list[dict]:
+    """Table I's layout: one row per (task, method / ablation, preset, observations), the seeds'
+    evaluation trials pooled. Final and Stage-I success with Wilson 95% intervals, the Stage-I to final gain,
+    mean successful-trial time, and per seed the robot minutes until the rolling autonomous
+    success first reached ``level`` (None where it never did)."""
+    groups: dict[tuple, list[dict]] = {}
+    for run in runs:
+        r = run["results"]
+        groups.setdefault((r["task"], label(run), r.get("preset", ""), r.get("obs", "")), []).append(run)
+    rows = []
+    for (task, name, preset, obs), rs in sorted(groups.items()):
+        k, n = map(sum, zip(*(_successes(r["eval"]) for r in rs)))
+        k1, n1 = map(sum, zip(*(_successes(r["eval_stage1"]) for r in rs)))
+        times = np.concatenate([trial_times(r) for r in rs])
+        row = {"task": task, "method": name, "preset": preset, "obs": obs, "seeds": len(rs), "successes": k, "trials": n,
+               "success_rate": k / n if n else None, "wilson": wilson_interval(k, n) if n else None,
+               "stage1_successes": k1, "stage1_trials": n1, "stage1_success_rate": k1 / n1 if n1 else None,
+               "stage1_wilson": wilson_interval(k1, n1) if n1 else None,
+               "mean_success_time_s": float(times.mean()) if times.size else None,
+               "minutes_to_level": [minutes_to_success(r, level) for r in rs],
+               "robot_minutes": [r["results"].get("train_robot_minutes") for r in rs]}
+        online = any((m or 0) > 0 for m in row["robot_minutes"])
+        row["gain"] = row["success_rate"] - row["stage1_success_rate"] if n and n1 and online else None
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    """``table_one`` rows as a Markdown table (rates in %, Wilson 95% in brackets)."""
+    pct = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
+    ci = lambda w: "" if w is None else f" [{pct(w[0])}, {pct(w[1])}]"  # noqa: E731
+    out = ["| task | method | preset, obs | seeds | success % [95% CI] | Stage I % [95% CI] | gain (points) | "
+           "mean time (s) | robot min to 95% |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        mins = ", ".join("never" if m is None else f"{m:.1f}" for m in r["minutes_to_level"])
+        t = "-" if r["mean_success_time_s"] is None else f"{r['mean_success_time_s']:.1f}"
+        gain = "-" if r["gain"] is None else f"{100 * r['gain']:+.0f}"
+        out.append(f"| {r['task']} | {r['method']} | {r['preset']}, {r['obs']} | {r['seeds']} | {r['successes']}/{r['trials']} = "
+                   f"{pct(r['success_rate'])}{ci(r['wilson'])} | {pct(r['stage1_success_rate'])}"
+                   f"{ci(r['stage1_wilson'])} | {gain} | {t} | {mins} |")
+    return "\n".join(out)
 
 
 def trial_times(run: dict, executed_steps: int = 3, control_hz: float = 15.0) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""ACoB loss math (paper Section III-B, Eqs. 6-15), as pure jnp functions.
+"""ACoB loss math (paper Section III-B, Eqs. 6-15), as pure jnp functions, and the calibrated
+conservative penalty of the ConRFT baseline's offline stage (``cal_ql_penalty``).
 
 Shape letters: K critics, B batch, H chunk (or executed) steps, D action dims,
 Dc critic action-representation dims. Every function checks the shapes it is
@@ -30,6 +31,7 @@ __all__ = [
     "flow_matching_bc_loss",
     "reference_loss",
     "actor_loss",
+    "cal_ql_penalty",
 ]
 
 
@@ -238,3 +240,35 @@ def actor_loss(
         raise ValueError(f"weights must be non-negative, got {weights}")
     w_bc, w_rel, w_ref = weights
     return w_bc * bc + w_rel * rel + w_ref * ref
+
+
+def cal_ql_penalty(
+    q_data: Float[Array, "K B"],
+    q_policy: Float[Array, "N K B"],
+    mc_return: Float[Array, "B"],
+    mask: Float[Array, "B"],
+    temperature: float = 1.0,
+) -> Float[Array, ""]:
+    """Calibrated conservative penalty (Cal-QL, Nakamoto et al. 2023; ConRFT's offline stage).
+
+        R = E_s[ tau log (1/N) sum_i exp( max(Q(s, a_i), V_mu(s)) / tau ) ] - E_{(s,a)~D}[ Q(s, a) ],
+        a_i ~ pi(.|s),
+
+    averaged over the K critics: CQL's soft maximum over N policy actions pushes their values
+    down and the data's up, and the calibration max(., V_mu) (V_mu the demonstrations' Monte
+    Carlo return) stops it from pushing a policy action's value below what the behaviour
+    policy reached from s. The log N keeps R = V_mu - Q(s, a) when every policy action sits
+    at the floor; tau -> 0 gives the hard maximum.
+    """
+    _assert_rank("q_data", q_data, 2)
+    k, b = q_data.shape
+    _assert_rank("q_policy", q_policy, 3)
+    if q_policy.shape[1:] != (k, b):
+        raise ValueError(f"q_policy must have shape (N, {k}, {b}), got {q_policy.shape}")
+    _assert_shape("mc_return", mc_return, (b,))
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    n = q_policy.shape[0]
+    cal = jnp.maximum(q_policy, jax.lax.stop_gradient(mc_return)[None, None])
+    soft = temperature * (jax.nn.logsumexp(cal / temperature, axis=0) - jnp.log(n))
+    return masked_mean(jnp.mean(soft - q_data, axis=0), mask)

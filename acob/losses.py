@@ -1,5 +1,7 @@
 """ACoB loss math (paper Section III-B, Eqs. 6-15), as pure jnp functions, and the calibrated
-conservative penalty of the ConRFT baseline's offline stage (``cal_ql_penalty``).
+conservative penalty of the ConRFT baseline's offline stage (``cal_ql_penalty``) and the SAC
+terms of the HIL-SERL baseline (``tanh_gaussian_log_prob``, ``sac_actor_loss``,
+``sac_temperature_loss``; its soft TD target is ``td_target`` on Q - alpha log pi).
 
 Shape letters: K critics, B batch, H chunk (or executed) steps, D action dims,
 Dc critic action-representation dims. Every function checks the shapes it is
@@ -32,6 +34,9 @@ __all__ = [
     "reference_loss",
     "actor_loss",
     "cal_ql_penalty",
+    "tanh_gaussian_log_prob",
+    "sac_actor_loss",
+    "sac_temperature_loss",
 ]
 
 
@@ -272,3 +277,50 @@ def cal_ql_penalty(
     cal = jnp.maximum(q_policy, jax.lax.stop_gradient(mc_return)[None, None])
     soft = temperature * (jax.nn.logsumexp(cal / temperature, axis=0) - jnp.log(n))
     return masked_mean(jnp.mean(soft - q_data, axis=0), mask)
+
+
+def tanh_gaussian_log_prob(
+    mean: Float[Array, "B A"],
+    log_std: Float[Array, "B A"],
+    pre_tanh: Float[Array, "B A"],
+) -> Float[Array, "B"]:
+    """log pi(a | s) of a = tanh(u), u ~ N(mean, exp(log_std)^2) (SAC's squashed Gaussian):
+
+        log pi(a) = sum_j [ log N(u_j; mean_j, std_j) - log(1 - tanh(u_j)^2) ],
+
+    with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), exact where tanh saturates.
+    """
+    _assert_rank("mean", mean, 2)
+    _assert_shape("log_std", log_std, mean.shape)
+    _assert_shape("pre_tanh", pre_tanh, mean.shape)
+    z = (pre_tanh - mean) * jnp.exp(-log_std)
+    gauss = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
+    log_det = 2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+    return jnp.sum(gauss - log_det, axis=-1)
+
+
+def sac_actor_loss(
+    q: Float[Array, "K B"],
+    log_prob: Float[Array, "B"],
+    alpha: Float[Array, ""],
+    mask: Float[Array, "B"],
+) -> Float[Array, ""]:
+    """SAC's policy loss, E_s[ alpha log pi(a|s) - min_k Q_k(s, a) ], a ~ pi reparameterised;
+    alpha is held fixed here (``sac_temperature_loss`` moves it)."""
+    _assert_rank("q", q, 2)
+    _assert_shape("log_prob", log_prob, (q.shape[1],))
+    return masked_mean(jax.lax.stop_gradient(alpha) * log_prob - jnp.min(q, axis=0), mask)
+
+
+def sac_temperature_loss(
+    log_alpha: Float[Array, ""],
+    log_prob: Float[Array, "B"],
+    target_entropy: float,
+    mask: Float[Array, "B"],
+) -> Float[Array, ""]:
+    """SAC's automatic temperature, E_s[ -alpha (log pi(a|s) + H_target) ] in log alpha: alpha
+    grows while the policy's entropy -log pi is below the target, and shrinks above it."""
+    _assert_rank("log_alpha", log_alpha, 0)
+    _assert_rank("log_prob", log_prob, 1)
+    gap = jax.lax.stop_gradient(log_prob + target_entropy)
+    return masked_mean(-jnp.exp(log_alpha) * gap, mask)

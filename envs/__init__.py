@@ -172,8 +172,8 @@ def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: i
             chunk = jnp.asarray(command, jnp.float32)
         executed = chunk[:executed_steps]
         if record or operator is not None:
-            records.append({"state": s, "intervened": bool(intervened), "proposal": np.asarray(proposal if operator else chunk),
-                            "executed": np.asarray(executed)})
+            records.append({"state": s, "intervened": bool(intervened),
+                            "proposal": np.asarray(proposal if operator else chunk), "executed": np.asarray(executed)})
         for a in executed:  # the compiled control period every host loop shares (demos, actor)
             s = env.jit_step(s, a)
             if float(s.done) > 0:
@@ -212,4 +212,5 @@ def stop_reason(state: State) -> str | None:
 
 
 __all__ = ["TASKS", "Env", "EnvConfig", "State",
-           "call_policy", "default_config", "episode", "make", "rollout", "run_episode", "scripted_expert", "stop_reason"]
+           "call_policy", "default_config", "episode", "make", "rollout", "run_episode", "scripted_expert",
+           "stop_reason"]

@@ -70,8 +70,8 @@ def _successes(ev: dict | None) -> tuple[int, int]:
 
 def table_one(runs: list[dict], level: float = 0.95) -> list[dict]:
     """Table I's layout: one row per (task, method / ablation, preset, observations), the seeds'
-    evaluation trials pooled. Final and Stage-I success with Wilson 95% intervals, the Stage-I to final gain,
-    mean successful-trial time, and per seed the robot minutes until the rolling autonomous
+    evaluation trials pooled. Final and Stage-I success with Wilson 95% intervals, the Stage-I
+    to final gain, mean successful-trial time, and per seed the robot minutes until the rolling autonomous
     success first reached ``level`` (None where it never did)."""
     groups: dict[tuple, list[dict]] = {}
     for run in runs:
@@ -82,8 +82,8 @@ def table_one(runs: list[dict], level: float = 0.95) -> list[dict]:
         k, n = map(sum, zip(*(_successes(r["eval"]) for r in rs)))
         k1, n1 = map(sum, zip(*(_successes(r["eval_stage1"]) for r in rs)))
         times = np.concatenate([trial_times(r) for r in rs])
-        row = {"task": task, "method": name, "preset": preset, "obs": obs, "seeds": len(rs), "successes": k, "trials": n,
-               "success_rate": k / n if n else None, "wilson": wilson_interval(k, n) if n else None,
+        row = {"task": task, "method": name, "preset": preset, "obs": obs, "seeds": len(rs), "successes": k,
+               "trials": n, "success_rate": k / n if n else None, "wilson": wilson_interval(k, n) if n else None,
                "stage1_successes": k1, "stage1_trials": n1, "stage1_success_rate": k1 / n1 if n1 else None,
                "stage1_wilson": wilson_interval(k1, n1) if n1 else None,
                "mean_success_time_s": float(times.mean()) if times.size else None,
@@ -105,9 +105,9 @@ def markdown(rows: list[dict]) -> str:
         mins = ", ".join("never" if m is None else f"{m:.1f}" for m in r["minutes_to_level"])
         t = "-" if r["mean_success_time_s"] is None else f"{r['mean_success_time_s']:.1f}"
         gain = "-" if r["gain"] is None else f"{100 * r['gain']:+.0f}"
-        out.append(f"| {r['task']} | {r['method']} | {r['preset']}, {r['obs']} | {r['seeds']} | {r['successes']}/{r['trials']} = "
-                   f"{pct(r['success_rate'])}{ci(r['wilson'])} | {pct(r['stage1_success_rate'])}"
-                   f"{ci(r['stage1_wilson'])} | {gain} | {t} | {mins} |")
+        out.append(f"| {r['task']} | {r['method']} | {r['preset']}, {r['obs']} | {r['seeds']} | "
+                   f"{r['successes']}/{r['trials']} = {pct(r['success_rate'])}{ci(r['wilson'])} | "
+                   f"{pct(r['stage1_success_rate'])}{ci(r['stage1_wilson'])} | {gain} | {t} | {mins} |")
     return "\n".join(out)
 
 

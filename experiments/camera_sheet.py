@@ -20,7 +20,8 @@ from experiments.logs import quiet_library_logs
 _SIZE = flags.DEFINE_integer("size", 128, "Image size in pixels.")
 _OUT = flags.DEFINE_string("out", "docs/figures/cameras.png", "Where to save the sheet.")
 _TASKS = flags.DEFINE_list("tasks", [], "Tasks (default: every implemented task).")
-_BEFORE_END = flags.DEFINE_integer("before_end", CRITICAL_BEFORE_END, "Critical phase: decisions before the expert's episode ends.")
+_BEFORE_END = flags.DEFINE_integer("before_end", CRITICAL_BEFORE_END,
+                                   "Critical phase: decisions before the expert's episode ends.")
 _SEED = flags.DEFINE_integer("seed", 0, "Reset seed.")
 
 

@@ -19,7 +19,7 @@ from acob.config import PRESETS
 
 from experiments.logs import quiet_library_logs
 from experiments.analysis import plot_training
-from experiments.pipeline import TrainConfig, collect_demos, stage2_episodes, train
+from experiments.pipeline import DEMO_SEED, TrainConfig, collect_demos, stage2_episodes, train
 
 _TASK = flags.DEFINE_string("task", "rubber_stopper_insertion", "Task name (envs.TASKS).")
 _PRESET = flags.DEFINE_enum("preset", "cpu", sorted(PRESETS), "Model preset.")
@@ -73,7 +73,7 @@ def main(argv):
                      num_demos=_NUM_DEMOS.value, il_steps=_IL_STEPS.value, il_lr=_IL_LR.value,
                      eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value,
                      updates_per_robot_s=_PACE.value or None, seed=_SEED.value)
-    collect_demos(_TASK.value, demos, _NUM_DEMOS.value, seed=_SEED.value + 7919, env_overrides=tc.env_overrides)
+    collect_demos(_TASK.value, demos, _NUM_DEMOS.value, seed=_SEED.value + DEMO_SEED, env_overrides=tc.env_overrides)
     res = train(_OUT.value, tc)
     plot = plot_training(_OUT.value, os.path.join(_OUT.value, "training.png"))
     print()

@@ -28,14 +28,16 @@ _SEED = flags.DEFINE_integer("seed", 0, "Random seed.")
 
 def main(argv):
     del argv
+
     def ints(flag):
         try:
             return [int(h) for h in flag.value]
         except ValueError:
             raise ValueError(f"--{flag.name}={','.join(flag.value)}: expected integers") from None
 
-    rows = horizon_study(_OUT.value, _TASKS.value, ints(_HORIZONS), ints(_CHUNK), preset=_PRESET.value, eval_trials=_TRIALS.value,
-                         il_steps=_IL_STEPS.value, num_demos=_NUM_DEMOS.value, seed=_SEED.value)
+    rows = horizon_study(_OUT.value, _TASKS.value, ints(_HORIZONS), ints(_CHUNK), preset=_PRESET.value,
+                         eval_trials=_TRIALS.value, il_steps=_IL_STEPS.value, num_demos=_NUM_DEMOS.value,
+                         seed=_SEED.value)
     print(json.dumps(rows, indent=1))
 
 

@@ -51,10 +51,12 @@ from stream.task_io import (ACTION_FRAMES, TaskIO, chunk_frame_stats, model_over
                             preloaded_episodes)
 from stream.policy import FileTransport, unflatten
 
-__all__ = ["collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run", "stage1_fit",
-           "stage2_episodes", "RESULT_KEYS"]
+__all__ = ["DEMO_SEED", "collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run",
+           "stage1_fit", "stage2_episodes", "RESULT_KEYS"]
 
 OBS_KINDS = ("privileged", "images")
+# Demonstrations are recorded from seed + DEMO_SEED: resets unlike the evaluation trials' (seed + 1, + 2).
+DEMO_SEED = 7919
 RESULT_KEYS = ("task", "method", "ablation", "autonomous_success_rate", "effective_success_rate", "interventions",
                "intervention_rate", "mean_success_time_s", "train_robot_minutes", "trials", "wilson_low",
                "wilson_high")
@@ -312,7 +314,7 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
         elif tc.demos:
             log(f"train: {demos} holds fewer than {want} demonstrations; using what it has")
         else:
-            collect_demos(tc.task, demos, want, seed=tc.seed + 7919, env_overrides=tc.env_overrides,
+            collect_demos(tc.task, demos, want, seed=tc.seed + DEMO_SEED, env_overrides=tc.env_overrides,
                           render=tc.use_images, image_size=image_size, log=log)
     overrides = {**model_overrides(env, get_preset(preset), use_images=tc.use_images), **image_kw,
                  **dict(spec.model)}

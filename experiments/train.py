@@ -21,6 +21,7 @@ from acob.config import PRESETS
 from experiments.logs import quiet_library_logs
 from experiments.methods import ABLATIONS, METHODS
 from experiments.pipeline import OBS_KINDS, TrainConfig, train
+from stream.task_io import ACTION_FRAMES
 
 D = TrainConfig()
 _TASK = flags.DEFINE_string("task", D.task, "Task name (envs.TASKS).")
@@ -51,7 +52,7 @@ _IMAGE_SIZE = flags.DEFINE_integer("image_size", None, "With --obs=images: camer
                                    "preset's); the patch grows with it, keeping the preset's tokens.")
 _HE = flags.DEFINE_integer("executed_steps", None, "H_e: steps of each chunk executed (default: the task's); "
                            "episodes keep the task's length in control steps.", lower_bound=1)
-_FRAME = flags.DEFINE_enum("action_frame", D.action_frame, ["step", "chunk"], "The model's chunk: step-wise "
+_FRAME = flags.DEFINE_enum("action_frame", D.action_frame, list(ACTION_FRAMES), "The model's chunk: step-wise "
                            "deltas, or arm deltas relative to the chunk's start (Stage I only).")
 _SEED = flags.DEFINE_integer("seed", D.seed, "Random seed.")
 

@@ -33,10 +33,11 @@ from acob.tokenizer import ByteTokenizer
 from acob.types import Observation
 from stream.actor_loop import ActorEnv
 from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
-from stream.demos import load_demos
+from stream.demos import action_chunks, load_demos
 from stream.learner_loop import run_paths
 
-__all__ = ["ACTION_FRAMES", "TaskIO", "chunk_frame_stats", "instruction_tokens", "model_overrides", "autonomous", "OperatorAdapter",
+__all__ = ["ACTION_FRAMES", "TaskIO", "chunk_frame_stats", "instruction_tokens", "model_overrides", "autonomous",
+           "OperatorAdapter",
            "task_env", "preload_demos", "preloaded_episodes", "ACTION_MARGIN", "MIN_SPAN", "PRIV_MIN_STD"]
 
 
@@ -100,16 +101,19 @@ def _action_map(stats: NormStats):
 ACTION_FRAMES = ("step", "chunk")
 
 
+def _to_chunk_frame(a, delta_dims):
+    """Step-wise chunk [..., H, D] -> the chunk frame: the ``delta_dims`` summed from the chunk's start."""
+    return jnp.where(delta_dims, jnp.cumsum(a, axis=-2), a)
+
+
 def chunk_frame_stats(demos_dir: str, cfg: ModelConfig) -> dict:
     """{"min", "max"} [H, D] of the demonstrations' chunks in the chunk frame (``TaskIO``'s
     ``action_frame="chunk"``): every chunk a_{t:t+H} with its arm deltas summed from its start."""
-    from stream.demos import action_chunks
-
-    delta = np.asarray(cfg.body_dims_mask())
+    delta = jnp.asarray(cfg.body_dims_mask())
     lo = hi = None
     for e in load_demos(demos_dir):
         c, _ = action_chunks(np.asarray(e["actions"], np.float32), cfg.horizon)
-        c = np.where(delta, np.cumsum(c, axis=1), c)
+        c = np.asarray(_to_chunk_frame(jnp.asarray(c), delta))
         lo = c.min(0) if lo is None else np.minimum(lo, c.min(0))
         hi = c.max(0) if hi is None else np.maximum(hi, c.max(0))
     if lo is None:
@@ -236,8 +240,7 @@ class TaskIO:
         a = jnp.asarray(a_env, jnp.float32)
         if self.action_frame == "step":
             return (a - self.a_lo) / self.a_span * 2.0 - 1.0
-        c = jnp.where(self.delta_dims, jnp.cumsum(a, axis=-2), a)
-        return (c - self.c_lo) / self.c_span * 2.0 - 1.0
+        return (_to_chunk_frame(a, self.delta_dims) - self.c_lo) / self.c_span * 2.0 - 1.0
 
 
 def autonomous(state, proposal, rng):

@@ -111,9 +111,10 @@ def test_cameras_host_side(gl_backend, task):
     imgs1 = np.stack([v for v in env.render(moved).values()])
     assert _diff(imgs1[0], imgs0[0]) > 2.0
     seg = Renderer(env.mj_model, SIZE, env.scene.cameras)
-    world = [np.isin(seg(st, segmentation=True)["external"][..., 0], np.flatnonzero(env.mj_model.geom_bodyid == 0))
-             & (seg(st, segmentation=True)["external"][..., 1] == mujoco.mjtObj.mjOBJ_GEOM) for st in (home, moved)]
+    frames = [seg(st, segmentation=True)["external"] for st in (home, moved)]
     seg.close()
+    world = [np.isin(f[..., 0], np.flatnonzero(env.mj_model.geom_bodyid == 0)) & (f[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+             for f in frames]
     still = world[0] & world[1]
     assert still.mean() > 0.3
     assert np.abs(imgs1[1].astype(float) - imgs0[1].astype(float))[still].mean() < 1.0   # edge anti-aliasing only

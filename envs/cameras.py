@@ -15,7 +15,6 @@ import dataclasses
 
 import jax
 import numpy as np
-from jax.tree_util import Partial
 
 from robots.scene import is_end_effector_body
 
@@ -94,7 +93,7 @@ def expert_episode(env: Env, seed: int = 0, executed_steps: int = 3, *, num_envs
         raise ValueError(f"expert_episode: index {index} is not in [0, num_envs={num_envs})")
     import envs
 
-    policy = Partial(envs.scripted_expert(env.name, env=env, **expert_kw))
+    policy = envs.scripted_expert(env.name, env=env, **expert_kw)  # a Partial, as envs.rollout takes it
     key = jax.random.split(jax.random.key(seed), num_envs)[index]
     final, t, records = envs.run_episode(env, policy, key, executed_steps, record=True)
     return ExpertEpisode(states=[r["state"] for r in records] + [final], decisions=t)

@@ -1,9 +1,12 @@
-"""The critical-phase pixel check the env tests share (MuJoCo segmentation at 64 px).
+"""The camera pixel checks the env tests share (MuJoCo segmentation at 64 px), at reset and at
+the critical phase.
 
 Each task's half-tolerance expert test runs its episode through ``envs.cameras.expert_episode``
-(the episode ``envs.rollout`` would run) and hands it here, so the check costs a render, not an
-episode. Measured shares at 64 px are in docs/figures/cameras.jsonl.
+(the episode ``envs.rollout`` would run) and hands it here, so the checks cost two renders, not
+an episode or a compile of their own. Measured shares at 64 px are in docs/figures/cameras.jsonl.
 """
+
+import numpy as np
 
 from envs.cameras import CRITICAL_BEFORE_END, camera_report
 
@@ -14,6 +17,29 @@ GRIPPER = 0.25   # the gripper's own geoms cover at most this much of any wrist 
 # 3-5 mm across and cover 0.8-0.9% (about 35 pixels) of the 64 px wrist frame while they enter
 # the neck or the tip; the targets around them cover 9-15%.
 THIN_OBJECT = {"bulb_dropper_transfer": 0.006, "pipette_tip_attachment": 0.006}
+
+
+def assert_cameras_see_the_task(env, episode, before_end: int = CRITICAL_BEFORE_END) -> dict:
+    """Both checks below on one expert episode; returns the critical phase's wrist shares."""
+    assert_cameras_at_reset(env, episode)
+    return assert_wrist_sees_the_task(env, episode, before_end)
+
+
+def assert_cameras_at_reset(env, episode) -> None:
+    """At reset each wrist frame shows little of its own gripper and mostly the table and what
+    is ahead; the external frame shows the task's objects and the end effector, lit. At 64 px a
+    lab camera 0.7 m away resolves a vial or a pipette as a couple of pixels (the wrist camera is
+    the one that resolves them); each must at least be in view."""
+    rep = camera_report(env, episode.reset, size=SIZE)
+    wrist = [c for c in env.scene.cameras if c.endswith("wrist_cam")]
+    assert wrist and "external" in rep
+    for c in wrist:
+        sh = rep[c]["shares"]
+        assert sh["gripper"] <= GRIPPER, (c, sh)                  # was 55-60% (the housing)
+        assert rep[c]["bodies"].get("world", 0.0) > 0.3, (c, sh)  # the table and what is ahead
+    ext = rep["external"]["shares"]
+    assert ext["object"] > 0 and ext["target"] > 0 and ext["gripper"] > 0.01, ext
+    assert np.asarray(rep["external"]["rgb"], float).mean() > 60   # lit, no black frame
 
 
 def assert_wrist_sees_the_task(env, episode, before_end: int = CRITICAL_BEFORE_END) -> dict:

@@ -13,7 +13,7 @@ import pytest
 
 import envs
 from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_wrist_sees_the_task
+from tests.camera_checks import assert_cameras_see_the_task
 from envs import bulb_dropper_transfer as bdt
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -122,7 +122,7 @@ def test_expert_dispenses_within_half_tolerance(env):
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= bdt.DEPTH_OK)
     assert np.all(m["v_tgt"] >= bdt.V_OK) and np.all(m["v_spill"] <= bdt.SPILL_MAX)
     assert np.all(out["decision_steps"] < env.max_decisions)
-    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
+    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_hits_the_rim(env):

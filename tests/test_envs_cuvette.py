@@ -17,7 +17,7 @@ import pytest
 
 import envs
 from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_wrist_sees_the_task
+from tests.camera_checks import assert_cameras_see_the_task
 from envs import cuvette_transfer as ct
 from envs import vial_transfer as vt
 from envs.operator import SimulatedOperator
@@ -177,7 +177,7 @@ def test_expert_transfers_both_within_half_tolerance(env):
     assert max(abs(m["yaw_a"][0]), abs(m["yaw_b"][0])) <= env.tolerance_rad
     assert m["rim_steps"][0] < vt.JAM_STEPS and m["broken"][0] == 0
     assert out["decision_steps"][0] < env.max_decisions
-    assert_wrist_sees_the_task(env, ep)  # the same episode's cameras (tests/camera_checks.py)
+    assert_cameras_see_the_task(env, ep)  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):

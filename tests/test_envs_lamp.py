@@ -17,7 +17,7 @@ import pytest
 
 import envs
 from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_wrist_sees_the_task
+from tests.camera_checks import assert_cameras_see_the_task
 from envs import alcohol_lamp_extinguishing as ale
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -124,7 +124,7 @@ def test_expert_seats_the_cap_within_half_tolerance(env):
     assert out["success"].tolist() == [1.0] * N, m
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= ale.DEPTH_OK)
     assert np.all(m["lamp_upright"] > 0.999) and np.all(out["decision_steps"] < env.max_decisions)
-    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
+    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_jams_on_the_collar(env):

@@ -16,7 +16,7 @@ import pytest
 
 import envs
 from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_wrist_sees_the_task
+from tests.camera_checks import assert_cameras_see_the_task
 from envs import pipette_tip_attachment as pta
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -148,7 +148,7 @@ def test_expert_attaches_within_half_tolerance(env):
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= pta.DEPTH_OK)
     assert np.all(m["peak_force"] >= pta.F_ATTACH) and np.all(m["peak_force"] <= pta.F_CRUSH)
     assert np.all(out["decision_steps"] < 30)
-    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
+    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_strikes_the_rim_and_jams(env, run):

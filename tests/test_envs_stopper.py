@@ -12,7 +12,7 @@ import pytest
 
 import envs
 from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_wrist_sees_the_task
+from tests.camera_checks import assert_cameras_see_the_task
 from envs import rubber_stopper_insertion as rsi
 from tests.mj_settle import settle
 
@@ -125,7 +125,7 @@ def test_expert_inserts_within_half_tolerance(env):
     assert np.all(out["metrics"]["lateral"] <= env.tolerance_m)
     assert np.all(out["metrics"]["depth"] >= rsi.DEPTH_OK)
     assert np.all(out["decision_steps"] < env.max_decisions)
-    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
+    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_jams(env, run):

@@ -13,7 +13,7 @@ import pytest
 
 import envs
 from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_wrist_sees_the_task
+from tests.camera_checks import assert_cameras_see_the_task
 from envs import tube_brushing as tb
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -117,7 +117,7 @@ def test_expert_brushes_within_half_tolerance(env):
     assert np.all(m["strokes"] >= tb.N_STROKES) and np.all(m["depth"] >= tb.DEEP) and not m["rim_hit"].any()
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["slip"] < tb.SLIP_FAIL)
     assert np.all(out["decision_steps"] < env.max_decisions)
-    assert_wrist_sees_the_task(env, eps[0])  # the same episode's cameras (tests/camera_checks.py)
+    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_hits_the_rim(env):

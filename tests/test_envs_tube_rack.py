@@ -17,7 +17,7 @@ import pytest
 
 import envs
 from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_wrist_sees_the_task
+from tests.camera_checks import assert_cameras_see_the_task
 from envs import tube_rack_loading as trl
 from envs.operator import SimulatedOperator
 from tests.mj_settle import settle
@@ -154,7 +154,7 @@ def test_expert_loads_the_rack_within_half_tolerance(env):
     assert m["lateral"][0] <= env.tolerance_m and abs(m["yaw"][0]) <= env.tolerance_rad
     assert m["rim_steps"][0] < trl.JAM_STEPS and m["damaged"][0] == 0 and m["depth"][0] >= trl.DEPTH_OK
     assert out["decision_steps"][0] < env.max_decisions
-    assert_wrist_sees_the_task(env, ep)  # the same episode's cameras (tests/camera_checks.py)
+    assert_cameras_see_the_task(env, ep)  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):

@@ -171,6 +171,9 @@ class ACoBConfig:
     cql_alpha: float = 0.0
     cql_actions: int = 4
     cql_temperature: float = 1.0
+    # The control arm (method stage1_only): every update runs and is logged, but theta is never
+    # changed, so the actor acts with the Stage-I policy through the whole Stage-II loop.
+    freeze_policy: bool = False
 
     def __post_init__(self):
         if not 0.0 < self.gamma <= 1.0:

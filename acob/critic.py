@@ -20,16 +20,26 @@ from acob.config import ModelConfig
 from acob.losses import correction_flags
 from acob.layers import layer_norm
 
-__all__ = ["CriticEnsemble", "CriticOutput", "StackedMLP", "critic_action_repr", "correction_flags_of", "polyak"]
+__all__ = ["CriticEnsemble", "CriticOutput", "StackedMLP", "clip_chunk", "critic_action_repr", "correction_flags_of",
+           "polyak"]
+
+
+def clip_chunk(actions):
+    """A model-space chunk clipped to [-1, 1], the range the policy's actions map into the env
+    (``stream.task_io.TaskIO.to_env`` clips the same way): what the robot would execute."""
+    return jnp.clip(actions, -1.0, 1.0)
 
 
 def critic_action_repr(actions: Float[Array, "B H D"], dims, steps: int | None = None) -> Float[Array, "B HDc"]:
-    """a_hat = vec(P_c a_{0:H}): keep the first ``steps`` steps (the executed part; None: all)
-    and the active dims ``dims``, flattened over the chunk."""
+    """a_hat = vec(P_c clip(a)_{0:H}): keep the first ``steps`` steps (the executed part; None: all)
+    and the active dims ``dims``, flattened over the chunk. Every chunk the critic scores comes
+    through here, data (a_exec, a_prop) and queries (a_theta, a_ref, bootstrap and Cal-QL actions)
+    alike, so each is clipped to what it would execute (``clip_chunk``): a query past the range
+    is scored as the clipped action the robot would run, not extrapolated."""
     if actions.ndim != 3:
         raise ValueError(f"actions must be [B, H, D], got {actions.shape}")
     idx = np.asarray(dims, dtype=np.int32)
-    return actions[:, :steps, idx].reshape(actions.shape[0], -1)
+    return clip_chunk(actions)[:, :steps, idx].reshape(actions.shape[0], -1)
 
 
 def correction_flags_of(a_exec, a_prop, intervened, *, dims, steps: int | None, eps: float) -> np.ndarray:

@@ -186,12 +186,14 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
             delta = jnp.min(adv_theta, axis=0) - jnp.min(adv_ref, axis=0)
             rel = -losses.masked_mean(jnp.mean(v + adv_theta, axis=0), rl)
         # Flow-matching BC on demos, successful executions and effective corrections (Eq. 13).
-        eta = sample_flow_time(k_eta, a_exec.shape[0])
-        eps_bc = jax.random.normal(k_bc, a_exec.shape, jnp.float32)
-        x_eta = eta[:, None, None] * eps_bc + (1.0 - eta[:, None, None]) * a_exec
+        # The critic scores a_exec; BC imitates batch.bc_target (a demonstration's clean labels).
+        a_bc = batch.bc_target
+        eta = sample_flow_time(k_eta, a_bc.shape[0])
+        eps_bc = jax.random.normal(k_bc, a_bc.shape, jnp.float32)
+        x_eta = eta[:, None, None] * eps_bc + (1.0 - eta[:, None, None]) * a_bc
         v_pred = merge_expert(graphs, state.expert, lora)(ctx, x_eta, eta)
         chi = losses.behavior_mask(batch.success, c) if acob.bc_mask == "behavior" else c
-        bc = losses.flow_matching_bc_loss(v_pred, eps_bc, a_exec, chi)
+        bc = losses.flow_matching_bc_loss(v_pred, eps_bc, a_bc, chi)
         ref = losses.reference_loss(a_theta, a_ref, body)
         loss = losses.actor_loss(bc, rel, ref, acob.actor_weights)
         metrics = {"actor_loss": loss, "bc_loss": bc, "rel_loss": rel, "ref_loss": ref,
@@ -202,8 +204,10 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
 
     def actor_update(state: ACoBState, batch: Transition, rng):
         grads, m = jax.grad(actor_terms, has_aux=True)(state.lora, state, batch, rng)
-        updates, opt = actor_opt.update(grads, state.actor_opt, state.lora)
         m["actor_grad_norm"] = _global_norm(grads)
+        if acob.freeze_policy:  # the control arm: the same computation, theta left as it is
+            return state.replace(step=state.step + 1), m
+        updates, opt = actor_opt.update(grads, state.actor_opt, state.lora)
         return state.replace(lora=optax.apply_updates(state.lora, updates), actor_opt=opt, step=state.step + 1), m
 
     def joint_update(state: ACoBState, batch: Transition, rng, a_next=None):

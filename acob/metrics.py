@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-__all__ = ["wilson_interval", "episode_metrics", "rolling_mean", "training_curves"]
+__all__ = ["wilson_interval", "mcnemar_p", "paired_counts", "episode_metrics", "rolling_mean", "training_curves"]
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -30,6 +30,27 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     lo = 0.0 if successes == 0 else max(0.0, centre - half)
     hi = 1.0 if successes == trials else min(1.0, centre + half)
     return lo, hi
+
+
+def paired_counts(before, after) -> tuple[int, int]:
+    """Discordant pairs of two evaluations on the same resets: (trials only ``after`` succeeded,
+    trials only ``before`` succeeded)."""
+    b, a = np.asarray(before, bool), np.asarray(after, bool)
+    if b.shape != a.shape or b.ndim != 1:
+        raise ValueError(f"paired evaluations need equal 1-D success lists, got shapes {b.shape} and {a.shape}")
+    return int(np.sum(a & ~b)), int(np.sum(b & ~a))
+
+
+def mcnemar_p(before, after) -> float:
+    """Exact one-sided McNemar test that ``after`` succeeds more often than ``before`` on the same
+    trials: with n01 trials won only by ``after`` and n10 only by ``before``, the probability of
+    at least n01 wins in n01 + n10 fair coin flips (the concordant trials carry no information).
+    1.0 when no trial differs."""
+    gained, lost = paired_counts(before, after)
+    n = gained + lost
+    if n == 0:
+        return 1.0
+    return float(sum(math.comb(n, k) for k in range(gained, n + 1)) / 2.0 ** n)
 
 
 def episode_metrics(success: bool, intervention_steps: int, low_level_steps: int) -> dict:

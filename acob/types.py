@@ -108,10 +108,17 @@ class Transition:
     # The Monte Carlo return from o_t of the episode that holds it (stream.buffers.chunk_returns):
     # the calibration floor of a Cal-QL critic (ACoBConfig.cql_alpha > 0).
     mc_return: Float[Array, "B"] | None = None
+    # What behaviour cloning imitates (Eq. 13) where it differs from a_exec: a DART
+    # demonstration's clean labels beside its noisy executed commands (None: a_exec).
+    a_bc: Float[Array, "B H D"] | None = None
 
     @property
     def size(self) -> int:
         return self.a_exec.shape[0]
+
+    @property
+    def bc_target(self):
+        return self.a_exec if self.a_bc is None else self.a_bc
 
 
 @struct.dataclass

@@ -599,6 +599,9 @@ class Env:
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in self.task_metrics(d, info).items()}
         metrics["failed"] = fail.astype(jnp.float32)
         metrics["fault"] = info["fault"].astype(jnp.float32)  # robots.mjx_arm.FAULTS: why the arm was stopped
+        # Ended by the time limit alone (a truncation: the task neither succeeded nor failed).
+        metrics["truncated"] = (timeout & (succ <= 0) & ~fail & (info["fault"] == mjx_arm.FAULT_NONE)).astype(
+            jnp.float32)
         return State(d, obs, succ, done, succ, metrics, info)
 
     # -- observations ---------------------------------------------------------

@@ -138,16 +138,22 @@ def throughput_curve(result: dict, window_s: float = 5.0) -> tuple[np.ndarray, n
     return grid, rate
 
 
-def plot_training(run_dir: str, path: str) -> str:
+def plot_training(run_dir: str, path: str, control: str | None = None) -> str:
     """The run's Stage-II curves over robot minutes (intervention rate per episode and its
     rolling mean; autonomous and effective success, rolling) beside both stages' evaluated
-    success with Wilson intervals; saved as a PNG at ``path``."""
+    success with Wilson intervals; saved as a PNG at ``path``. ``control``: the run directory
+    of the same Stage I's control arm (``--method=stage1_only``), drawn beside it (grey):
+    its rolling autonomous success and intervention rate, and its final evaluation."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    run = next(r for r in load_runs(run_dir) if os.path.samefile(r["dir"], run_dir))
+    def one(d):
+        return next(r for r in load_runs(d) if os.path.samefile(r["dir"], d))
+
+    run = one(run_dir)
+    ctrl = one(control) if control else None
     rows, res = run["episodes"], run["results"]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [2.2, 1]})
     if rows:
@@ -158,19 +164,31 @@ def plot_training(run_dir: str, path: str) -> str:
                  label="autonomous success (rolling)")
         ax1.plot(t, [r["effective_success_rolling"] for r in rows], "--", color="tab:blue",
                  label="effective success (rolling)")
+    if ctrl is not None and ctrl["episodes"]:
+        t = [r["robot_minutes"] for r in ctrl["episodes"]]
+        ax1.plot(t, [r["autonomous_success_rolling"] for r in ctrl["episodes"]], "-", color="0.45",
+                 label="control: autonomous success (rolling)")
+        ax1.plot(t, [r["intervention_rate_rolling"] for r in ctrl["episodes"]], ":", color="0.45",
+                 label="control: intervention rate (rolling)")
     ax1.set(xlabel="robot minutes (Stage II)", ylim=(-0.05, 1.05), title="Stage II training")
     ax1.legend(fontsize=7, loc="best")
-    names, vals, lo, hi = [], [], [], []
-    for name, key, k_lo, k_hi in (("Stage I", "stage1_autonomous_success_rate", "stage1_wilson_low",
-                                   "stage1_wilson_high"),
-                                  ("Stage II", "autonomous_success_rate", "wilson_low", "wilson_high")):
-        if res.get(key) is not None:
+    names, vals, lo, hi, colors = [], [], [], [], []
+    bars = [("Stage I", res, "stage1_autonomous_success_rate", "stage1_wilson_low", "stage1_wilson_high",
+             "tab:gray")]
+    if ctrl is not None:
+        bars.append(("control", ctrl["results"], "autonomous_success_rate", "wilson_low", "wilson_high", "0.7"))
+    bars.append(("Stage II", res, "autonomous_success_rate", "wilson_low", "wilson_high", "tab:green"))
+    for name, r, key, k_lo, k_hi, color in bars:
+        if r.get(key) is not None:
             names.append(name)
-            vals.append(res[key])
-            lo.append(res[key] - res[k_lo])
-            hi.append(res[k_hi] - res[key])
-    ax2.bar(names, vals, yerr=[lo, hi], capsize=6, color=["tab:gray", "tab:green"][:len(names)])
-    ax2.set(ylim=(0, 1), title=f"autonomous success ({res.get('trials', 0)} trials, Wilson 95%)")
+            vals.append(r[key])
+            lo.append(r[key] - r[k_lo])
+            hi.append(r[k_hi] - r[key])
+            colors.append(color)
+    ax2.bar(names, vals, yerr=[lo, hi], capsize=6, color=colors)
+    p = res.get("mcnemar_p")
+    title = f"autonomous success ({res.get('trials', 0)} trials, Wilson 95%)"
+    ax2.set(ylim=(0, 1), title=title + ("" if p is None else f"\nMcNemar p = {p:.3g} vs Stage I"))
     fig.suptitle(f"{res['task']} / {res['method']} / {res['preset']}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -18,7 +18,8 @@ from experiments.pipeline import evaluate_run
 
 _RUN = flags.DEFINE_string("run", None, "Run directory of experiments.train.", required=True)
 _TRIALS = flags.DEFINE_integer("trials", 20, "Autonomous trials.", lower_bound=1)
-_SEED = flags.DEFINE_integer("seed", 2, "Seed of the trial resets.")
+_SEED = flags.DEFINE_integer("seed", None, "Seed of the trial resets (default: the run's seed + 1, the Stage-I "
+                             "evaluation's, so the two are paired).")
 _VIDEO = flags.DEFINE_integer("video", 0, "Record the first N trials' camera frames.", lower_bound=0)
 
 

@@ -1,6 +1,8 @@
 """Methods and ablations as switches on one learner (Section IV-B/D): no copies of any loss.
 
     acob                    the full method (Table III weights)
+    stage1_only             the control arm: the Stage-I policy through the very same Stage-II loop (actor,
+                            operator, store, learner updates, publication, lockstep), theta never changed
     bc_only                 pi0.5 BC: Stage I only, on Table II's SFT budget (more demos, more steps)
     pi0_bc                  pi0 BC: the same, on the pi0 variant of the model (ModelConfig.variant)
     conrft                  ConRFT's two stages on the same VLA: an offline Cal-QL stage on the demos, then
@@ -68,7 +70,7 @@ from acob.config import ACoBConfig
 
 __all__ = ["METHODS", "ABLATIONS", "MethodSpec", "method_spec"]
 
-METHODS = ("acob", "bc_only", "pi0_bc", "conrft", "hil_serl")
+METHODS = ("acob", "stage1_only", "bc_only", "pi0_bc", "conrft", "hil_serl")
 ABLATIONS = ("none", "no_critic_preference", "no_actor_bc", "no_relative_advantage")
 
 
@@ -100,6 +102,8 @@ def method_spec(method: str, ablation: str = "none", base: ACoBConfig = ACoBConf
     if ablation != "none" and method != "acob":
         raise ValueError(f"ablations apply to method 'acob', not {method!r}")
     acob = base
+    if method == "stage1_only":
+        return MethodSpec(acob=acob.replace(freeze_policy=True))
     if method == "bc_only":
         return MethodSpec(acob=acob, online=False, sft_budget=True)
     if method == "pi0_bc":

@@ -34,7 +34,7 @@ import envs
 from acob.atomic import atomic_write
 from acob.config import get_preset
 from acob.lora import from_pure
-from acob.metrics import episode_metrics, rolling_mean
+from acob.metrics import episode_metrics, mcnemar_p, paired_counts, rolling_mean
 from acob.normalize import load_stats
 from acob.state import init_il
 from experiments.hil_serl import make_eval_policy, run_hil_serl
@@ -52,12 +52,15 @@ from stream.task_io import (ACTION_FRAMES, TaskIO, chunk_frame_stats, model_over
                             preloaded_episodes)
 from stream.policy import FileTransport, unflatten
 
-__all__ = ["DEMO_SEED", "collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run",
+__all__ = ["DEMO_SEED", "EVAL_SEED", "collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run",
            "stage1_fit", "stage2_episodes", "RESULT_KEYS"]
 
 OBS_KINDS = ("privileged", "images")
-# Demonstrations are recorded from seed + DEMO_SEED: resets unlike the evaluation trials' (seed + 1, + 2).
+# Demonstrations are recorded from seed + DEMO_SEED: resets unlike the evaluation trials'.
 DEMO_SEED = 7919
+# Both evaluations of a run (Stage I and final) draw their trials from seed + EVAL_SEED: the same
+# resets, so they are paired trial by trial (mcnemar_p in results.json).
+EVAL_SEED = 1
 RESULT_KEYS = ("task", "method", "ablation", "autonomous_success_rate", "effective_success_rate", "interventions",
                "intervention_rate", "mean_success_time_s", "train_robot_minutes", "trials", "wilson_low",
                "wilson_high")
@@ -417,7 +420,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
         stage1_eval_path = os.path.join(out, "eval_stage1.json")
         if tc.eval_trials and spec.stage1 and not os.path.exists(stage1_eval_path):
             ev = evaluate_policy(env, make_policy(fn, graphs, io, il.params, il.lora["expert"]), tc.eval_trials,
-                                 seed=tc.seed + 1, executed_steps=env.executed_steps)
+                                 seed=tc.seed + EVAL_SEED, executed_steps=env.executed_steps)
+            ev["seed"] = tc.seed + EVAL_SEED
             _write_json(stage1_eval_path, ev)
             log(f"stage I: autonomous success {ev['autonomous_success_rate']:.2f} over {ev['trials']} trials")
         stream_dir = os.path.join(out, "stream")
@@ -447,20 +451,23 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
         scalars.close()
     if not tc.eval_trials:
         return summarize(out)
-    return evaluate_run(out, tc.eval_trials, seed=tc.seed + 2, reuse=True, log=log)
+    return evaluate_run(out, tc.eval_trials, reuse=True, log=log)
 
 
 # ---- evaluation and results ---------------------------------------------------------------------------
-def evaluate_run(run: str, trials: int = 20, *, seed: int = 2, video: int = 0, reuse: bool = False,
+def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: int = 0, reuse: bool = False,
                  log=print) -> dict:
     """Autonomous trials of the run's final policy; writes eval.json and results.json.
 
-    ``reuse``: keep an existing eval.json of the same policy version, trials and seed.
+    ``seed``: of the trial resets; default the run's seed + EVAL_SEED, the Stage-I evaluation's,
+    so both are paired. ``reuse``: keep an existing eval.json of the same policy version, trials
+    and seed.
     """
     if not os.path.exists(os.path.join(run, "config.json")):
         raise FileNotFoundError(f"{run} is not a training run directory (no config.json); pass the --out of "
                                 f"experiments.train")
     tc = TrainConfig.load(os.path.join(run, "config.json"))
+    seed = tc.seed + EVAL_SEED if seed is None else int(seed)
     r = _setup(run, tc, log, collect=False)
     spec, env, io, graphs, il = r.spec, r.env, r.io, r.graphs, r.il
     if spec.agent == "sac":
@@ -550,6 +557,19 @@ def _record_videos(run: str, env, policy, n: int, seed: int) -> list[str]:
     return paths
 
 
+def paired_comparison(stage1: dict, final: dict) -> dict:
+    """``mcnemar_p`` (exact, one-sided: the final policy better than Stage I) and the discordant
+    counts, where both evaluations ran the same trials (same seed and count); else nulls."""
+    paired = (bool(stage1) and bool(final) and stage1.get("seed") is not None
+              and stage1.get("seed") == final.get("seed") and stage1.get("trials") == final.get("trials")
+              and "success" in stage1 and "success" in final)
+    if not paired:
+        return {"paired_trials": 0, "mcnemar_p": None, "gained_trials": None, "lost_trials": None}
+    gained, lost = paired_counts(stage1["success"], final["success"])
+    return {"paired_trials": int(final["trials"]), "mcnemar_p": mcnemar_p(stage1["success"], final["success"]),
+            "gained_trials": gained, "lost_trials": lost}
+
+
 def summarize(run: str) -> dict:
     """results.json from the run's files (training episodes, evaluations)."""
     tc = TrainConfig.load(os.path.join(run, "config.json"))
@@ -575,6 +595,7 @@ def summarize(run: str) -> dict:
         "preset": tc.preset, "obs": tc.obs, "training_episodes": len(rows),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
+    res.update(paired_comparison(ev1, ev))
     # Strict JSON: an undefined figure (no successful trial, no evaluation) is null, not NaN.
     res = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in res.items()}
     _write_json(os.path.join(run, "results.json"), res)

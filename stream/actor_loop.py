@@ -21,12 +21,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from acob import policy
+from acob.critic import clip_chunk
 from acob.state import Graphs
 from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.codec import ContextCodec
 from stream.policy import PolicySubscriber
 
-__all__ = ["ActorConfig", "ActorCore", "ActorEnv", "Operator", "run_actor"]
+__all__ = ["ActorConfig", "ActorCore", "ActorEnv", "Operator", "executed_chunks", "run_actor"]
 
 # operator(env_state, proposal [H, D] in env units, rng) -> (intervened, command chunk [H, D])
 Operator = Callable[[object, np.ndarray, np.random.Generator], tuple[bool, np.ndarray]]
@@ -44,6 +45,9 @@ class ActorEnv:
     to_env: Callable
     to_model: Callable
     stop_reason: Callable[[object], str | None] = lambda state: None
+    # Whether a done State ended at the time limit (truncation) rather than in success or failure.
+    truncated: Callable[[object], bool] = lambda state: bool(
+        np.asarray(getattr(state, "metrics", {}).get("truncated", 0.0)) > 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +80,17 @@ class ActorCore:
         return ctx, feat, self._sample(self.expert_params, lora, ctx, eps), version
 
 
+def executed_chunks(executed: np.ndarray, starts: np.ndarray, horizon: int, to_model) -> np.ndarray:
+    """Model-space chunks [T, H, D] of an episode's executed commands ``executed`` [N, D] (env
+    units): chunk t holds the commands of control steps starts[t] .. starts[t] + H - 1, past the
+    episode's end the last one repeated (as ``stream.demos.action_chunks`` pads a
+    demonstration), clipped to [-1, 1] (``acob.critic.clip_chunk``)."""
+    idx = np.minimum(np.asarray(starts)[:, None] + np.arange(horizon)[None], len(executed) - 1)
+    chunks = np.asarray(executed, np.float32)[idx]
+    # One [H, D] chunk per call: the same shape as every other call of a jitted to_model.
+    return np.stack([np.asarray(clip_chunk(np.asarray(to_model(c))), np.float32) for c in chunks])
+
+
 def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: ContextCodec, ac: ActorConfig, *,
               critic_dims, critic_steps: int | None, correction_eps: float,
               episodes: int | None = None, stop: threading.Event | None = None,
@@ -87,6 +102,7 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
     correction flag c_t stored with each transition. ``before_episode`` runs at every episode
     start (lockstep pacing waits there for the learner)."""
     env, obs_fn, operator = actor_env.env, actor_env.obs_fn, actor_env.operator
+    truncated_fn = actor_env.truncated
     to_env, to_model = actor_env.to_env, actor_env.to_model
     exp_log = ExperienceLog(run_dir)
     store = open_writer(f"{run_dir}/contexts", exp_log, say=log)
@@ -109,8 +125,9 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             if hasattr(operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh
                 operator.reset()
             ks, vs, masks, feats, states, steps = [], [], [], [], [], {k: [] for k in (
-                "a_exec", "a_prop", "intervened", "rewards", "done", "n_exec")}
+                "a_prop", "intervened", "rewards", "done", "truncated", "n_exec")}
             raw, versions, intervention_steps, low_level = [], set(), 0, 0
+            executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
 
             def keep(obs, ctx, feat):
                 """One observation's context, critic inputs and (no_kv_cache) raw observation."""
@@ -139,20 +156,30 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 rewards = np.zeros(ac.executed_steps, np.float32)
                 for h in range(ac.executed_steps):
                     state = step_fn(state, jnp.asarray(cmd[h]))
+                    executed.append(cmd[h])
                     rewards[h] = float(state.reward)
                     if bool(state.done):
                         break
                 low_level += h + 1
                 steps["n_exec"].append(float(h + 1))
                 intervention_steps += (h + 1) if intervened else 0
-                steps["a_exec"].append(np.asarray(to_model(cmd), np.float32))
                 steps["a_prop"].append(np.asarray(a_prop)[0])
                 steps["intervened"].append(float(intervened))
                 steps["rewards"].append(rewards)
                 done = bool(state.done)
-                steps["done"].append(float(done))
+                # A time limit ends the episode but not the task: TD bootstraps through it.
+                truncated = done and truncated_fn(state)
+                steps["done"].append(float(done and not truncated))
+                steps["truncated"].append(float(truncated))
                 if done:
                     break
+            # Every stored chunk is built as a demonstration's is: the commands actually executed
+            # at the H control steps from its decision on (padded with the last), not an operator's
+            # open-loop intent for steps that later decisions replaced; clipped to the range the
+            # policy can output.
+            starts = np.concatenate([[0], np.cumsum(steps["n_exec"])[:-1]]).astype(int)
+            horizon = len(steps["a_prop"][0])  # the model's chunk H
+            steps["a_exec"] = list(executed_chunks(np.stack(executed), starts, horizon, to_model))
             obs = obs_fn(state)  # the final successor context z_{T}
             keep(obs, *core.encode(obs))
             success = bool(state.success)

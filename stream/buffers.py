@@ -33,8 +33,15 @@ __all__ = ["EpisodeSteps", "commit_episode", "ExperienceLog", "open_writer", "ch
 class EpisodeSteps:
     """An episode's T decisions as the actor hands them to ``commit_episode`` (model space):
     executed and proposed chunks [T, H, D], i_t [T], the executed periods' rewards [T, He],
-    done [T], and ``n_exec`` [T], the control periods each decision ran (robot time and
-    intervention counts in low-level steps are then exact, also after a restart; None: H_e)."""
+    done [T] (termination: success, failure or a protective stop; Eq. 6's d_t), and
+    ``n_exec`` [T], the control periods each decision ran (robot time and intervention counts
+    in low-level steps are then exact, also after a restart; None: H_e).
+
+    ``truncated`` [T]: 1 where the episode ended at its time limit (not a termination: TD
+    bootstraps through it; None: never). ``a_bc`` [T, H, D]: the chunk behaviour cloning
+    imitates where it differs from the executed one (a DART demonstration executes noisy
+    commands and is labelled with the clean ones; None: ``a_exec``). The critic reads a_exec
+    and a_prop, BC reads a_bc."""
 
     a_exec: np.ndarray
     a_prop: np.ndarray
@@ -42,6 +49,8 @@ class EpisodeSteps:
     rewards: np.ndarray
     done: np.ndarray
     n_exec: np.ndarray | None = None
+    truncated: np.ndarray | None = None
+    a_bc: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
@@ -150,8 +159,8 @@ def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec,
             raise ValueError(f"observations[{key!r}] must have leading dim {t + 1} (T + 1)")
     if np.asarray(mask).shape[0] != t + 1:
         raise ValueError(f"contexts must cover T + 1 = {t + 1} observations, got {np.asarray(mask).shape[0]}")
-    for key in ("a_exec", "a_prop", "rewards"):
-        if not np.all(np.isfinite(cols[key])):
+    for key in ("a_exec", "a_prop", "rewards", "a_bc"):
+        if key in cols and not np.all(np.isfinite(cols[key])):
             raise ValueError(f"steps.{key} contains NaN or inf; the episode is not committed")
     records, cmask = codec.encode(k, v, mask)
     ids = store.put(records)  # durable before the episode that references it
@@ -216,6 +225,11 @@ class ReplayBuffer:
     def _add(self, ep: dict[str, np.ndarray]) -> None:
         t = len(ep["ctx_id"])
         ep = {**ep, "mc_return": chunk_returns(ep["rewards"], ep["done"], self.gamma)}
+        # Columns episodes committed before they existed lack: BC imitates what was executed, and
+        # no episode was truncated.
+        if "a_exec" in ep:
+            ep.setdefault("a_bc", ep["a_exec"])
+        ep.setdefault("truncated", np.zeros((t,), np.float32))
         if self._cols and set(ep) != set(self._cols):
             raise ValueError(f"episode fields {sorted(ep)} differ from the buffer's {sorted(self._cols)}")
         for key, val in ep.items():

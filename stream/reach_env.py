@@ -71,4 +71,6 @@ def reach_env(cfg, spec=None) -> ActorEnv:
         cmd = np.repeat(np.clip(err / 3.0, -0.2, 0.2)[None], proposal.shape[0], 0)
         return True, cmd + 0.01 * rng.normal(size=cmd.shape)
 
-    return ActorEnv(env=env, obs_fn=obs_fn, operator=operator, to_env=lambda a: a, to_model=lambda a: a)
+    # The step limit ends an episode without deciding it: a truncation, not a termination.
+    return ActorEnv(env=env, obs_fn=obs_fn, operator=operator, to_env=lambda a: a, to_model=lambda a: a,
+                    truncated=lambda s: int(s.t) >= MAX_STEPS and not float(s.success) > 0)

@@ -28,6 +28,7 @@ import envs
 from acob import policy
 from acob.atomic import atomic_write
 from acob.config import ModelConfig
+from acob.critic import clip_chunk
 from acob.normalize import NormStats, load_stats
 from acob.tokenizer import ByteTokenizer
 from acob.types import Observation
@@ -307,8 +308,9 @@ def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, co
 
     ACoB (Eq. 13: BC "over task demonstrations, successful online executions, and effective
     human corrections"): each demonstration is a successful episode whose proposal equals its
-    action, so it is always BC-eligible (y_suc = 1) and trains the critic's TD term, but is no
-    correction and never enters the ranking loss. ``as_corrections`` (conrft): every step is
+    executed action, so it is always BC-eligible (y_suc = 1) and trains the critic's TD term,
+    but is no correction and never enters the ranking loss. The critic reads what was executed
+    (a DART demonstration's noisy commands: ``executed`` in the demo file), BC the clean labels. ``as_corrections`` (conrft): every step is
     a correction against a zero proposal, so the demos fill C, as ConRFT's demo buffer.
 
     They are committed as the run's first episodes, in order, at the demos' decision steps;
@@ -329,7 +331,12 @@ def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, co
             images = io.episode_images(e, obs_idx) if io.use_images else None
             obs = io.obs_from(e["state"][obs_idx], e["privileged"][obs_idx], images)
             ctx, feat = encode(il.params["prefix"], obs)
-            chunks = np.asarray(io.to_model(e["actions"][np.minimum(t_obs[:, None] + np.arange(cfg.horizon), n - 1)]))
+            # a_exec: what the robot executed (a DART demonstration's noisy commands), the critic's
+            # data; a_bc: the clean labels, what BC imitates. Each chunk covers the H control steps
+            # from its decision on, as the actor builds an online episode's (executed_chunks).
+            idx = np.minimum(t_obs[:, None] + np.arange(cfg.horizon), n - 1)
+            chunks = np.asarray(clip_chunk(io.to_model(e.get("executed", e["actions"])[idx])), np.float32)
+            labels = np.asarray(clip_chunk(io.to_model(e["actions"][idx])), np.float32)
             n_exec = np.minimum(executed_steps, n - t_obs).astype(np.float32)
             rewards = np.zeros((len(t_obs), executed_steps), np.float32)
             rewards[-1, int(n_exec[-1]) - 1] = float(e["success"])
@@ -337,7 +344,7 @@ def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, co
             done[-1] = 1.0
             steps = EpisodeSteps(a_exec=chunks, a_prop=np.zeros_like(chunks) if as_corrections else chunks,
                                  intervened=np.full(len(t_obs), float(as_corrections), np.float32),
-                                 rewards=rewards, done=done, n_exec=n_exec)
+                                 rewards=rewards, done=done, n_exec=n_exec, a_bc=labels)
             commit_episode(exp_log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
                            steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs.state)},
                            success=bool(e["success"]), critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(),

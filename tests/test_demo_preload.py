@@ -94,3 +94,35 @@ def test_acob_demos_are_bc_eligible_successes_not_corrections(preloaded, tmp_pat
         np.testing.assert_array_equal(ep["a_prop"], ep["a_exec"])
         replay.add(ep)
     assert replay.episodes == len(lengths) and len(replay.corrections) == 0
+
+
+def test_a_dart_demonstration_stores_its_executed_commands_for_the_critic_and_its_labels_for_bc(tmp_path):
+    """A DART demonstration executes noisy commands (``executed``) labelled with the expert's clean
+    ones (``actions``): the critic's a_exec is what ran, BC's a_bc the labels, each chunk the H
+    steps from its decision on, in the policy's range."""
+    import jax
+
+    rng = np.random.default_rng(1)
+    demos = str(tmp_path / "demos")
+    w = DemoWriter(demos, task="stand_in", instruction=ENV.instruction, action_size=7)
+    n = 11
+    labels = rng.uniform(-0.01, 0.01, (n, 7)).astype(np.float32)
+    noisy = labels + rng.normal(0, 0.003, (n, 7)).astype(np.float32)
+    w.add_episode(state=rng.normal(size=(n + 1, 19)), privileged=rng.normal(size=(n + 1, 22)), actions=labels,
+                  executed=noisy, success=True)
+    w.finalize()
+    overrides = model_overrides(ENV, get_preset("tiny"))
+    cfg = get_preset("tiny", **overrides)
+    spec = method_spec("acob")
+    graphs, il = init_il(cfg, spec.acob, jax.random.key(0))
+    io = TaskIO(ENV, cfg, demo_meta(demos)[1])
+    stream_dir = str(tmp_path / "stream")
+    init_run(stream_dir, preset="tiny", env_factory="none", model_overrides=overrides, acob=spec.acob, il_state=il)
+    preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, load_run(stream_dir).codec, executed_steps=3)
+    ep = ExperienceLog(stream_dir).read(0)
+    idx = np.minimum(np.arange(0, n, 3)[:, None] + np.arange(cfg.horizon), n - 1)
+    np.testing.assert_allclose(ep["a_exec"], np.clip(np.asarray(io.to_model(noisy[idx])), -1, 1), atol=1e-6)
+    np.testing.assert_allclose(ep["a_bc"], np.clip(np.asarray(io.to_model(labels[idx])), -1, 1), atol=1e-6)
+    assert np.abs(ep["a_exec"] - ep["a_bc"]).max() > 1e-3  # they differ: the noise is in a_exec only
+    np.testing.assert_array_equal(ep["a_prop"], ep["a_exec"])  # no correction
+    assert np.all(ep["c"] == 0)

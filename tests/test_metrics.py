@@ -58,3 +58,28 @@ def test_norm_stats_round_trip(tmp_path):
     np.testing.assert_allclose(back.q99, s.q99)
     with pytest.raises(ValueError, match="NaN"):
         compute_stats(np.array([[np.nan]]))
+
+
+def test_mcnemar_exact_one_sided():
+    from acob.metrics import mcnemar_p, paired_counts
+
+    before = [0] * 10 + [1] * 5
+    after = [1] * 8 + [0] * 2 + [1] * 4 + [0]
+    assert paired_counts(before, after) == (8, 1)
+    # P(X >= 8 | X ~ Bin(9, 1/2)) = (C(9,8) + C(9,9)) / 512
+    assert abs(mcnemar_p(before, after) - 10 / 512) < 1e-12
+    assert mcnemar_p(after, before) > 0.99  # one-sided: losing is no evidence of gain
+    assert mcnemar_p(before, before) == 1.0
+    with pytest.raises(ValueError, match="paired"):
+        mcnemar_p([1, 0], [1])
+
+
+@given(st.lists(st.tuples(st.booleans(), st.booleans()), min_size=1, max_size=60))
+def test_mcnemar_is_a_valid_p_value(pairs):
+    from acob.metrics import mcnemar_p
+
+    before, after = zip(*pairs)
+    p = mcnemar_p(before, after)
+    assert 0.0 < p <= 1.0
+    # More trials won only by the new policy never raises the p-value.
+    assert mcnemar_p(before + (False,), after + (True,)) <= p + 1e-12

@@ -378,3 +378,68 @@ def test_the_actor_refuses_a_non_finite_proposal_before_anything_moves(run):
                   critic_steps=None, correction_eps=1e-3, episodes=1)
     assert stepped == [] and ExperienceLog(str(tmp_path)).indices() == []
     ContextStore.open(str(tmp_path / "contexts")).close()     # the actor released the store on the way out
+
+
+def test_stored_chunks_are_the_executed_commands_and_a_time_limit_is_a_truncation(run):
+    """Every stored a_exec is built as a demonstration's chunk is: the commands executed at the
+    H control steps from its decision on, whoever issued them (not an operator's open-loop
+    intent for steps the next decisions replaced), clipped to the policy's range; an episode cut
+    by the time limit stores done = 0 (TD bootstraps) and truncated = 1."""
+    from types import SimpleNamespace
+
+    from acob.types import Context
+    from stream.actor_loop import ActorConfig, ActorEnv, run_actor
+
+    tmp_path, codec, store, _ = run
+    store.close()
+    he, h, d = 3, CFG.horizon, CFG.action_dim
+    limit = 2 * he + 1  # control steps: decisions of 3, 3, then 1 before the time limit
+
+    def state(n):
+        return SimpleNamespace(reward=0.0, done=float(n >= limit), success=0.0, n=n,
+                               metrics={"truncated": float(n >= limit)})
+
+    env = SimpleNamespace(jit_reset=lambda k: state(0), jit_step=lambda s, u: state(s.n + 1))
+    k, v, mask = _contexts(1, 0)
+
+    class Core:
+        t = 0
+
+        def encode(self, obs):
+            return Context(k=k, v=v, mask=mask), np.zeros((1, 32), np.float32)
+
+        def act(self, obs, rng):
+            self.t += 1
+            a = np.full((1, h, d), 0.1 * self.t, np.float32)  # proposals 0.1, 0.2, 0.3
+            return *self.encode(obs), a, PolicyVersion(0, 1)
+
+    def operator(s, prop, rng):  # takes over the first decision with an open-loop intent
+        if s.n == 0:
+            cmd = np.full_like(prop, -0.5)
+            cmd[he:] = 9.0  # an intent for later steps that never runs
+            return True, cmd
+        return False, prop
+
+    obs = SimpleNamespace(state=np.zeros((1, CFG.state_dim), np.float32))
+    ae = ActorEnv(env=env, obs_fn=lambda s: obs, operator=operator, to_env=lambda a: a, to_model=lambda a: a)
+    run_actor(str(tmp_path), ae, Core(), codec, ActorConfig(executed_steps=he, max_decisions=5),
+              critic_dims=range(d), critic_steps=he, correction_eps=1e-3, episodes=1)
+    ep = ExperienceLog(str(tmp_path)).read(0)
+    executed = np.concatenate([np.full(he, -0.5), np.full(he, 0.2), np.full(1, 0.3)])
+    want = executed[np.minimum(np.arange(3)[:, None] * he + np.arange(h), len(executed) - 1)]
+    np.testing.assert_allclose(ep["a_exec"][..., 0], want, atol=1e-6)
+    assert np.abs(ep["a_exec"]).max() <= 1.0
+    replay = ReplayBuffer()
+    replay.add(ep)
+    np.testing.assert_allclose(replay.take(np.arange(3))["a_bc"], ep["a_exec"])  # BC imitates what ran
+    np.testing.assert_array_equal(ep["done"], [0, 0, 0])
+    np.testing.assert_array_equal(ep["truncated"], [0, 0, 1])
+    np.testing.assert_array_equal(ep["c"], [1, 0, 0])
+
+
+def test_executed_chunks_clip_to_the_policy_range():
+    from stream.actor_loop import executed_chunks
+
+    u = np.array([[0.5], [3.0], [-2.0], [0.1]], np.float32)
+    got = executed_chunks(u, np.array([0, 2]), 3, lambda a: a)
+    np.testing.assert_allclose(got[..., 0], [[0.5, 1.0, -1.0], [-1.0, 0.1, 0.1]])

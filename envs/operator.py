@@ -11,12 +11,24 @@ tolerance (laterally, or about z where the view gives a ``yaw_error`` and
 the task an angular ``tolerance_rad``; such a task's proposal also may not
 turn the TCP about z by more than that tolerance away from the intent). "Lateral" is perpendicular to that axis: straight down unless the
 view gives an ``axis`` (tube brushing inserts sideways). It also takes
-over when progress has stalled for ``stall_decisions`` decisions. It keeps
-watching the proposals while in control and hands back once recovered: the
-critical phase is over, or the part is aligned within half the tolerance
-and the current proposal is acceptable (tolerance take-over); progress
-regained and an acceptable proposal (stall take-over); at least
-``min_hold`` decisions each time.
+over when progress has stalled for ``stall_decisions`` decisions, and in any
+phase when the proposal's gripper/hand command over the executed steps
+differs from the intent's by more than half its range (closing on nothing,
+letting go of the part). It keeps watching the
+proposals while in control and hands back once recovered: the critical
+phase is over, or the part is aligned within half the tolerance and the
+current proposal is acceptable (tolerance take-over); the phase it took
+over in is done (the view's ``phase`` has advanced, e.g. the stopper is
+grasped; a view without one: progress regained) and an acceptable proposal
+(stall take-over: handing back after a few millimetres left a stalled
+grasp to the policy that stalled it); at least ``min_hold`` decisions each
+time, at most ``max_hold``.
+
+Every command stays in the range the policy can output: within ``limits``
+(the demonstrations' per-step range in env units, which the task's
+``TaskIO.to_env`` clips the policy to) where given, and the keyboard's
+coarse rotation key is the experts' largest per-step turn
+(``envs.core.ROT_STEP``).
 
 Corrections come through one of the paper's interfaces, chosen per task
 (``env.operator_interface``):
@@ -30,7 +42,9 @@ Corrections come through one of the paper's interfaces, chosen per task
   delta carries its change.
 The gripper/hand command is passed through from the intent.
 
-Each call is recorded (``records``: intervened, proposal, executed chunk),
+Each call is recorded (``records``: step, intervened, reason, takeover
+(this call began a take-over), proposal, executed chunk; ``last_takeover``
+is the reason when the last call began one, else None),
 so c_t and intervention counts in low-level action steps follow the paper's
 definitions: ``intervention_steps = executed_steps * #intervened decisions``.
 """
@@ -43,12 +57,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .core import ROT_STEP
+
 
 @dataclass
 class Keyboard:
-    coarse_m: float = 0.004
+    # Per axis: all three at once stay within the experts' fastest 1 cm per control step.
+    coarse_m: float = 0.005
     fine_m: float = 0.0002
-    coarse_rad: float = 0.02
+    coarse_rad: float = ROT_STEP       # the experts' largest turn per control step
     fine_rad: float = 0.002
 
 
@@ -62,8 +79,8 @@ class MasterArm:
 
 class SimulatedOperator:
     def __init__(self, env, interface: str | None = None, executed_steps: int = 3, stall_decisions: int = 8,
-                 min_hold: int = 2, max_hold: int = 40, keyboard: Keyboard | None = None,
-                 master: MasterArm = MasterArm(), expert=None):
+                 min_hold: int = 2, max_hold: int = 60, keyboard: Keyboard | None = None,
+                 master: MasterArm = MasterArm(), expert=None, limits=None):
         from . import scripted_expert
 
         self.env = env
@@ -75,6 +92,11 @@ class SimulatedOperator:
         # a task may set its own key steps (env.operator_keyboard: a loaded rack wants small ones)
         self.keyboard = keyboard or getattr(env, "operator_keyboard", None) or Keyboard()
         self.master = master
+        # (lo, hi) per action dim, env units: every command is clipped to it (None: unclipped).
+        self.limits = None if limits is None else tuple(np.asarray(x, np.float64) for x in limits)
+        if self.limits is not None and any(x.shape != (env.action_size,) for x in self.limits):
+            raise ValueError(f"operator limits must be two arrays of shape ({env.action_size},), got "
+                             f"{[x.shape for x in self.limits]}")
         intent = expert or scripted_expert(env.name, 0.0, env=env)
         self._intent = jax.jit(lambda st: intent(st, jax.random.key(0)))
         self._view = jax.jit(lambda st: env.operator_view(st.data, st.info))
@@ -85,7 +107,9 @@ class SimulatedOperator:
     def reset(self) -> None:
         self.active = False
         self.reason = None
+        self.last_takeover = None
         self.hold = 0
+        self.phase_at_takeover = None
         self.progress: list[float] = []
         self.progress_at_takeover = -np.inf
         self.tremor = np.zeros((len(self.env.slots), 6))      # master hand offset, world
@@ -118,11 +142,21 @@ class SimulatedOperator:
         """The part of v (rows) perpendicular to the insertion axis."""
         return v - (v @ axis)[..., None] * axis
 
+    def _grip_deviation(self, proposal, intent) -> float:
+        """Largest difference of the gripper/hand command (each arm's dims past its six) between
+        the proposal and the intent over the executed steps."""
+        h = self.executed_steps
+        return max((float(np.max(np.abs(proposal[:h, sl][:, 6:] - intent[:h, sl][:, 6:])))
+                    for sl in self.env.action_slices() if sl.stop - sl.start > 6), default=0.0)
+
     def _violates(self, view, proposal, intent, Rb):
+        # Closing on nothing or letting go of the part is caught in every phase.
+        if self._grip_deviation(proposal, intent) > 0.5:
+            return True
         if not view["critical"]:
             return False
         dp, di = self._displacement(proposal, Rb), self._displacement(intent, Rb)
-        tol, axis = self.env.tolerance_m, self._axis(view)
+        tol, axis = self._tolerance(view), self._axis(view)
         lateral_dev = np.max(np.linalg.norm(self._lateral(dp - di, axis), axis=-1))
         misaligned = np.linalg.norm(self._lateral(view["error"], axis)) > tol or self._yaw_off(view, 1.0)
         advancing = np.max(dp @ axis) > 0.0005
@@ -130,6 +164,11 @@ class SimulatedOperator:
         turn_dev = tol_rad is not None and "yaw_error" in view and np.max(np.abs(
             self._turn(proposal, Rb) - self._turn(intent, Rb))) > tol_rad
         return bool(lateral_dev > tol or turn_dev or (advancing and misaligned))
+
+    def _tolerance(self, view) -> float:
+        """The lateral tolerance of the current critical phase: the view's own where it gives one
+        (a grasp's), else the task's."""
+        return float(view["tolerance"]) if "tolerance" in view else self.env.tolerance_m
 
     def _yaw_off(self, view, fraction):
         """The held part turned about z from its target by more than ``fraction`` of the angular
@@ -178,6 +217,15 @@ class SimulatedOperator:
         return out
 
     # -- the call the actor makes ------------------------------------------------------
+    def _recovered(self, view, violates) -> bool:
+        if self.reason == "tolerance":    # past the critical phase, or aligned and the proposal is fine now
+            lateral = np.linalg.norm(self._lateral(view["error"], self._axis(view)))
+            aligned = lateral <= 0.5 * self._tolerance(view) and not self._yaw_off(view, 0.5)
+            return bool((not view["critical"]) or (aligned and not violates))
+        if self.phase_at_takeover is not None:   # stall: the phase it took over in is done
+            return bool(float(view["phase"]) > self.phase_at_takeover and not violates)
+        return bool(self.progress[-1] > self.progress_at_takeover + 0.005 and not violates)
+
     def __call__(self, env_state, proposal_chunk, np_rng):
         proposal = np.asarray(proposal_chunk, dtype=np.float64)
         view = jax.tree.map(np.asarray, self._view(env_state))
@@ -185,6 +233,7 @@ class SimulatedOperator:
         self.progress.append(float(view["progress"]))
         intent = np.asarray(self._intent(env_state), dtype=np.float64)
         violates = self._violates(view, proposal, intent, Rb)
+        self.last_takeover = None
         if not self.active:
             if violates:
                 self.active, self.reason = True, "tolerance"
@@ -192,22 +241,20 @@ class SimulatedOperator:
                 self.active, self.reason = True, "stall"
             if self.active:
                 self.hold, self.progress_at_takeover = 0, self.progress[-1]
-        else:
-            if self.reason == "tolerance":    # past the critical phase, or aligned and the proposal is fine now
-                lateral = np.linalg.norm(self._lateral(view["error"], self._axis(view)))
-                aligned = lateral <= 0.5 * self.env.tolerance_m and not self._yaw_off(view, 0.5)
-                recovered = (not view["critical"]) or (aligned and not violates)
-            else:
-                recovered = self.progress[-1] > self.progress_at_takeover + 0.005 and not violates
-            if (self.hold >= self.min_hold and recovered) or self.hold >= self.max_hold:
-                self.active, self.reason = False, None
-                self.progress = self.progress[-1:]
+                self.phase_at_takeover = float(view["phase"]) if "phase" in view else None
+                self.last_takeover = self.reason
+        elif (self.hold >= self.min_hold and self._recovered(view, violates)) or self.hold >= self.max_hold:
+            self.active, self.reason = False, None
+            self.progress = self.progress[-1:]
         if self.active:
             command = self._keyboard(intent, Rb) if self.interface == "keyboard" else self._master(intent, Rb, np_rng)
             self.hold += 1
         else:
             command = proposal
+        if self.limits is not None:
+            command = np.clip(command, *self.limits)
         command = command.astype(np.float32)
-        self.records.append({"intervened": self.active, "proposal": proposal.astype(np.float32),
+        self.records.append({"step": len(self.records), "intervened": self.active, "reason": self.reason,
+                             "takeover": self.last_takeover is not None, "proposal": proposal.astype(np.float32),
                              "executed": command[:self.executed_steps].copy()})
         return self.active, command

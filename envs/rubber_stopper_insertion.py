@@ -42,6 +42,7 @@ CLEARANCE = 0.0003            # face clearance of the neck polygon
 HEAD_R, HEAD_Z, HEAD_HALF = 0.009, 0.021, 0.005
 GRASP_Z = 0.038               # nominal TCP height above the plug bottom
 CRUSH_Z = 0.046
+GRASP_TOLERANCE = 0.003       # the operator's lateral tolerance while the jaws approach the head
 BODY_HALF = (0.02, 0.02, 0.03)
 RIM_Z = 0.065                 # rim height above the bottle base
 NECK_DEPTH = 0.016
@@ -176,16 +177,24 @@ class RubberStopperInsertion(Env):
                 "grasp_height": g["grasp_rel"][2], "crushed": info["crushed"]}
 
     def operator_view(self, d, info):
-        """Critical: stopper in hand within 2 cm of the neck axis and not yet 2 mm into the neck.
-        Progress: towards the grasp, then towards the seat."""
+        """Two critical phases: approaching the grasp (TCP within 3 cm of the grasp point, jaws not
+        yet closed on the stopper: the grasp height decides crushing and shoulder strikes, so the
+        operator watches the descent and when the jaws close, to a 3 mm grasp tolerance: the jaws
+        centre on a 9 mm head), and the insertion (stopper in hand within 2 cm of the neck axis and
+        not yet 2 mm into the neck, to the task's tolerance). Progress: towards the grasp, then
+        towards the seat; phase: 0 free, 1 grasped."""
         g = self.geometry(d)
         grasped = info["phase"] >= 1
-        err = g["rim"] - g["plug"]
         grasp_pt = g["plug"] + g["Rs"] @ jnp.array([0.0, 0.0, GRASP_Z])
+        to_grasp = grasp_pt - g["tcp"]
+        err = jnp.where(grasped, g["rim"] - g["plug"], to_grasp)
         seat = g["rim"] - jnp.array([0.0, 0.0, FLOOR_DEPTH])
-        progress = jnp.where(grasped, 1.0 - jnp.linalg.norm(seat - g["plug"]), -jnp.linalg.norm(grasp_pt - g["tcp"]))
-        critical = grasped & (jnp.linalg.norm(err[:2]) < 0.02) & (g["depth"] < 0.002)
-        return {"critical": critical, "error": err, "progress": progress}
+        progress = jnp.where(grasped, 1.0 - jnp.linalg.norm(seat - g["plug"]), -jnp.linalg.norm(to_grasp))
+        inserting = grasped & (jnp.linalg.norm(err[:2]) < 0.02) & (g["depth"] < 0.002)
+        approaching = ~grasped & (jnp.linalg.norm(to_grasp) < 0.03)
+        tolerance = jnp.where(grasped, self.tolerance_m, GRASP_TOLERANCE)
+        return {"critical": inserting | approaching, "error": err, "progress": progress,
+                "phase": info["phase"].astype(jnp.float32), "tolerance": tolerance}
 
 
 # -- scripted expert ------------------------------------------------------------

@@ -53,6 +53,8 @@ def table(res: dict, wall_s: float | None = None) -> str:
             ("Stage-II success (Wilson 95%)", rate("autonomous_success_rate", "wilson_low", "wilson_high")),
             ("interventions (low-level steps)", str(res["interventions"])),
             ("intervention rate (last 20 ep.)", f"{res['intervention_rate']:.3f}"),
+            ("operator completion (Stage II)", "n/a" if res.get("operator_completion") is None
+             else f"{res['operator_completion']:.2f}"),
             ("robot minutes (Stage II)", f"{res['train_robot_minutes']:.2f}"),
             ("training episodes", str(res["training_episodes"])),
             ("trials per evaluation", str(res["trials"]))]

@@ -44,7 +44,7 @@ from experiments.stage1 import (PolicyFn, action_fit, demo_dataset, evaluate_pol
                                 train_stage1)
 from experiments.tasks import budget
 from stream.actor_loop import ActorConfig
-from stream.buffers import ExperienceLog
+from stream.buffers import TAKEOVER_REASONS, ExperienceLog
 from stream.collect import record_demos
 from stream.launch import actor_main, init_run, learner_main, load_run
 from stream.learner_loop import StreamConfig, run_paths
@@ -192,18 +192,22 @@ class TrainConfig:
 def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20) -> list[dict]:
     """Per-episode training metrics (Section IV-A) from the committed experience, in commit order."""
     log = ExperienceLog(stream_dir)
-    rows, minutes, cumulative = [], 0.0, 0
+    rows, minutes, cumulative, completed = [], 0.0, 0, 0
     for i in log.indices()[preloaded_episodes(stream_dir):]:  # demonstrations placed in the buffers are not robot time
         with np.load(os.path.join(log.dir, f"ep_{i:08d}.npz"), allow_pickle=False) as z:
             n_exec = z["n_exec"] if "n_exec" in z.files else np.full(len(z["intervened"]), 1.0)
             intervened, success = z["intervened"], bool(z["success"][0] > 0)
+            takeover = z["takeover"] if "takeover" in z.files else np.zeros(len(intervened))
         low = int(n_exec.sum())
         corrected = int((n_exec * (intervened > 0)).sum())
         minutes += low / control_hz / 60.0
         cumulative += corrected
         m = episode_metrics(success, corrected, low)
-        rows.append({"episode": len(rows), "robot_minutes": minutes, "low_level_steps": low, **m,
-                     "cumulative_interventions": cumulative})
+        completed += success
+        reasons = {f"takeovers_{r}": int(np.sum(takeover == k + 1)) for k, r in enumerate(TAKEOVER_REASONS)}
+        # operator_completion: share of the Stage-II episodes so far that ended in success, assisted or not.
+        rows.append({"episode": len(rows), "robot_minutes": minutes, "low_level_steps": low, **m, **reasons,
+                     "cumulative_interventions": cumulative, "operator_completion": completed / (len(rows) + 1)})
     for key in ("autonomous_success", "effective_success", "intervention_rate"):
         roll = rolling_mean([r[key] for r in rows], window) if rows else []
         for r, v in zip(rows, roll):
@@ -586,6 +590,7 @@ def summarize(run: str) -> dict:
         "effective_success_rate": last.get("effective_success_rolling", ev.get("autonomous_success_rate", nan)),
         "interventions": int(last.get("cumulative_interventions", 0)),
         "intervention_rate": last.get("intervention_rate_rolling", 0.0),
+        "operator_completion": last.get("operator_completion", nan),
         "mean_success_time_s": ev.get("mean_success_time_s", nan),
         "train_robot_minutes": last.get("robot_minutes", 0.0),
         "trials": ev.get("trials", 0), "wilson_low": ev.get("wilson_low", nan),

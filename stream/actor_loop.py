@@ -23,13 +23,15 @@ import numpy as np
 from acob import policy
 from acob.critic import clip_chunk
 from acob.state import Graphs
-from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
+from stream.buffers import TAKEOVER_REASONS, EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.codec import ContextCodec
 from stream.policy import PolicySubscriber
 
 __all__ = ["ActorConfig", "ActorCore", "ActorEnv", "Operator", "executed_chunks", "run_actor"]
 
-# operator(env_state, proposal [H, D] in env units, rng) -> (intervened, command chunk [H, D])
+# operator(env_state, proposal [H, D] in env units, rng) -> (intervened, command chunk [H, D]).
+# An operator may also expose ``last_takeover``: why its last call began a take-over (one of
+# stream.buffers.TAKEOVER_REASONS), None if it did not; the actor stores it per decision.
 Operator = Callable[[object, np.ndarray, np.random.Generator], tuple[bool, np.ndarray]]
 
 
@@ -125,7 +127,7 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             if hasattr(operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh
                 operator.reset()
             ks, vs, masks, feats, states, steps = [], [], [], [], [], {k: [] for k in (
-                "a_prop", "intervened", "rewards", "done", "truncated", "n_exec")}
+                "a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover")}
             raw, versions, intervention_steps, low_level = [], set(), 0, 0
             executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
 
@@ -150,6 +152,8 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 prop_env = np.asarray(to_env(np.asarray(a_prop)[0]))
                 intervened, cmd = operator(state, prop_env, np_rng)
                 cmd = np.asarray(cmd, np.float32)
+                reason = getattr(operator, "last_takeover", None)
+                steps["takeover"].append(float(TAKEOVER_REASONS.index(reason) + 1 if reason else 0))
                 if not np.all(np.isfinite(cmd)):
                     raise FloatingPointError(f"actor: the operator returned a non-finite command at episode {e}, "
                                              f"decision {t}; nothing of it was executed")

@@ -26,7 +26,7 @@ from acob.types import Observation
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
-__all__ = ["EpisodeSteps", "commit_episode", "ExperienceLog", "open_writer", "chunk_returns", "ReplayBuffer"]
+__all__ = ["TAKEOVER_REASONS", "EpisodeSteps", "commit_episode", "ExperienceLog", "open_writer", "chunk_returns", "ReplayBuffer"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +41,8 @@ class EpisodeSteps:
     bootstraps through it; None: never). ``a_bc`` [T, H, D]: the chunk behaviour cloning
     imitates where it differs from the executed one (a DART demonstration executes noisy
     commands and is labelled with the clean ones; None: ``a_exec``). The critic reads a_exec
-    and a_prop, BC reads a_bc."""
+    and a_prop, BC reads a_bc. ``takeover`` [T]: 0, or 1 + the index in ``TAKEOVER_REASONS`` of
+    why the operator took over at that decision (None: not recorded)."""
 
     a_exec: np.ndarray
     a_prop: np.ndarray
@@ -51,6 +52,7 @@ class EpisodeSteps:
     n_exec: np.ndarray | None = None
     truncated: np.ndarray | None = None
     a_bc: np.ndarray | None = None
+    takeover: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
@@ -59,6 +61,8 @@ class EpisodeSteps:
 
 # Per-observation arrays (leading dim T + 1: every step's observation and the final successor).
 OBS_KEYS = ("feat", "state")
+# Why an operator took over (envs.operator.SimulatedOperator's reasons), stored as 1 + index.
+TAKEOVER_REASONS = ("tolerance", "stall")
 _EP = re.compile(r"^ep_(\d{8})\.npz$")
 # Episode-file columns of raw observations and of their successors, one per Observation field
 # (a flat .npz names its arrays).
@@ -230,6 +234,7 @@ class ReplayBuffer:
         if "a_exec" in ep:
             ep.setdefault("a_bc", ep["a_exec"])
         ep.setdefault("truncated", np.zeros((t,), np.float32))
+        ep.setdefault("takeover", np.zeros((t,), np.float32))
         if self._cols and set(ep) != set(self._cols):
             raise ValueError(f"episode fields {sorted(ep)} differ from the buffer's {sorted(self._cols)}")
         for key, val in ep.items():

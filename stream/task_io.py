@@ -260,6 +260,11 @@ class OperatorAdapter:
     def reset(self):
         self.op.reset()
 
+    @property
+    def last_takeover(self) -> str | None:
+        """Why the last call began a take-over ("tolerance", "stall"), None if it did not."""
+        return self.op.last_takeover
+
     def __call__(self, state, proposal, rng):
         proposal = np.asarray(proposal)
         intervened, chunk = self.op(state, proposal, rng)
@@ -285,7 +290,9 @@ def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     env = envs.make(x["task"], **kw)
     io = TaskIO(env, cfg, load_stats(x["norm_stats"]), use_images=use_images)
     executed = spec["actor"]["executed_steps"]
-    operator = OperatorAdapter(env, executed) if x.get("operator", True) else autonomous
+    # The operator's commands stay in the demonstrations' per-step range, as the policy's do.
+    limits = (np.asarray(io.a_lo, np.float64), np.asarray(io.a_lo + io.a_span, np.float64))
+    operator = OperatorAdapter(env, executed, limits=limits) if x.get("operator", True) else autonomous
     to_env, to_model = jax.jit(io.to_env), jax.jit(io.to_model)
     return ActorEnv(env=env, obs_fn=jax.jit(io.obs), operator=operator,
                     to_env=lambda a: np.asarray(to_env(a)), to_model=lambda a: np.asarray(to_model(a)),

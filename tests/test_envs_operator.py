@@ -1,6 +1,7 @@
 """Simulated operator: takes over a policy that would jam, corrects by keyboard, hands back; records."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -61,3 +62,53 @@ def test_master_arm_tremor_statistics(env):
     assert abs(err.mean()) < 1e-4                                             # no drift
     with pytest.raises(ValueError):
         SimulatedOperator(env, interface="joystick")
+
+
+def test_operator_completes_a_weak_policys_episodes(env):
+    """A deliberately weak policy (it grasps too high, which crushes the stopper, aims 2x the
+    tolerance off the neck, with 30% noise on its arm motion; every fourth episode it stalls from
+    the start) succeeds on its own in none of them; with the operator in the loop, at least 18 of
+    20 episodes end in success, every command stays within the given limits, and each take-over
+    is recorded once with its reason and step."""
+    weak = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env, grasp_z=0.050)
+
+    def policy(state, rng):
+        c = weak(state, rng)
+        noise = 0.3 * jnp.abs(c).mean(0) * jax.random.normal(rng, c.shape)
+        return c + noise.at[:, 6].set(0.0)
+
+    def stalling(state, rng):
+        hesitates = (state.info["phase"] < 1) & (state.info["steps"] >= 12 * 3)
+        return jnp.where(hesitates, 0.0, policy(state, rng))
+
+    lo = np.full(env.action_size, -0.012)
+    hi = -lo
+    lo[6], hi[6] = 0.0, 1.0
+    op = SimulatedOperator(env, limits=(lo, hi))
+    done, reasons = 0, set()
+    for i in range(20):
+        stall = i % 4 == 3
+        pol = stalling if stall else policy
+        s, T, steps = envs.run_episode(env, pol, jax.random.key(100 + i), operator=op,
+                                       np_rng=np.random.default_rng(i))
+        phases = [float(r["state"].info["phase"]) for r in steps]
+        done += float(s.success)
+        rec = op.records
+        assert [r["step"] for r in rec] == list(range(T))
+        for r in rec:
+            assert np.all(r["executed"] >= lo - 1e-7) and np.all(r["executed"] <= hi + 1e-7)
+            # a take-over is marked at the first decision of each intervened run, with its reason
+        iv = np.array([r["intervened"] for r in rec])
+        starts = np.flatnonzero(iv & ~np.concatenate([[False], iv[:-1]]))
+        assert [r["step"] for r in rec if r["takeover"]] == list(starts)
+        assert all(r["reason"] in ("tolerance", "stall") for r in rec if r["intervened"])
+        reasons |= {r["reason"] for r in rec if r["takeover"]}
+        if stall:   # the stall take-over holds until the grasp it took over for is done
+            first = next(r for r in rec if r["takeover"])
+            assert first["reason"] == "stall" and first["step"] >= 12
+            back = next(r["step"] for r in rec[first["step"]:] if not r["intervened"])
+            assert float(phases[back]) >= 1, (first["step"], back)
+    assert done >= 18, done
+    assert reasons == {"tolerance", "stall"}
+    alone, _, _ = envs.run_episode(env, policy, jax.random.key(100))
+    assert float(alone.success) == 0.0

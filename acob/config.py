@@ -138,6 +138,16 @@ class ACoBConfig:
     rank_margin: float = 0.1  # m_c, Eq. 9
     rel_margin: float = 0.05  # m_pi, Eq. 12
     rel_kappa: float = 0.05  # kappa, Eq. 12
+    # How m_pi and kappa are read. "fixed": in value units, as Eq. 12 writes them. "advantage_spread":
+    # as multiples of the batch's spread of reference advantages (std of A_k(z, a_ref) over k and
+    # the batch), so that the hinge saturates once theta beats the reference by a fraction of what
+    # the critic can tell apart: with fixed margins larger than the whole value scale (values near
+    # 0.016 against m_pi = 0.05) the hinge never saturates and, through Adam, the actor follows
+    # the critic's gradient at full step size however uninformative the critic is.
+    rel_scale: Literal["fixed", "advantage_spread"] = "advantage_spread"
+    # w_rel ramps in linearly over the first rel_ramp_cycles actor updates after the critic's
+    # warm-up (0: at full weight from the first), while the critic becomes informative.
+    rel_ramp_cycles: int = 0
     correction_eps: float = 1e-3  # eps_a on the critic representation
     actor_weights: tuple[float, float, float] = (0.25, 0.5, 0.25)  # (w_BC, w_rel, w_ref), Eq. 15
     tau: float = 0.005  # Polyak rate of the target critics
@@ -191,6 +201,10 @@ class ACoBConfig:
             raise ValueError(f"critic_updates (N_c) must be >= 1, got {self.critic_updates}")
         if not self.rel_kappa > 0:
             raise ValueError(f"rel_kappa must be > 0, got {self.rel_kappa}")
+        if self.rel_scale not in ("fixed", "advantage_spread"):
+            raise ValueError(f"rel_scale must be 'fixed' or 'advantage_spread', got {self.rel_scale!r}")
+        if self.rel_ramp_cycles < 0:
+            raise ValueError(f"rel_ramp_cycles must be >= 0, got {self.rel_ramp_cycles}")
         if self.paired_comparison not in ("advantage", "aggregated_q"):
             raise ValueError(f"paired_comparison must be 'advantage' or 'aggregated_q', got {self.paired_comparison!r}")
         if self.policy_signal not in ("relative_advantage", "q_max"):

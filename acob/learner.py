@@ -180,7 +180,10 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
                 v = jax.lax.stop_gradient(critic.value_fn(omega))
                 q_t, q_r, q_p = (jnp.min(v + a, axis=0) for a in (adv_theta, adv_ref, adv_prop))
                 delta = q_t - jax.lax.stop_gradient(q_r + c * jax.nn.relu(q_p - q_r))
-            rel = losses.relative_loss(delta, acob.rel_margin, acob.rel_kappa, rl)
+            scale = (jax.lax.stop_gradient(losses.advantage_spread(adv_ref, rl))
+                     if acob.rel_scale == "advantage_spread" else 1.0)
+            # Eq. 12 with m_pi and kappa in units of the scale: s * L(Delta / s; m_pi, kappa).
+            rel = scale * losses.relative_loss(delta / scale, acob.rel_margin, acob.rel_kappa, rl)
         else:  # direct sampled-action Q maximisation (ConRFT / no_relative_advantage)
             v = jax.lax.stop_gradient(critic.value_fn(omega))
             delta = jnp.min(adv_theta, axis=0) - jnp.min(adv_ref, axis=0)
@@ -195,11 +198,14 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         chi = losses.behavior_mask(batch.success, c) if acob.bc_mask == "behavior" else c
         bc = losses.flow_matching_bc_loss(v_pred, eps_bc, a_bc, chi)
         ref = losses.reference_loss(a_theta, a_ref, body)
-        loss = losses.actor_loss(bc, rel, ref, acob.actor_weights)
+        ramp = (jnp.clip(state.step.astype(jnp.float32) / acob.rel_ramp_cycles, 0.0, 1.0)
+                if acob.rel_ramp_cycles > 0 else 1.0)
+        loss = losses.actor_loss(bc, ramp * rel, ref, acob.actor_weights)
         metrics = {"actor_loss": loss, "bc_loss": bc, "rel_loss": rel, "ref_loss": ref,
                    "delta_adv_mean": losses.masked_mean(delta, rl),
                    "delta_adv_positive": losses.masked_mean((delta > 0).astype(jnp.float32), rl),
-                   "behavior_fraction": jnp.mean(chi), "actor_correction_fraction": jnp.mean(c)}
+                   "behavior_fraction": jnp.mean(chi), "actor_correction_fraction": jnp.mean(c),
+                   "rel_weight": acob.actor_weights[1] * jnp.asarray(ramp, jnp.float32)}
         return loss, metrics
 
     def actor_update(state: ACoBState, batch: Transition, rng):

@@ -22,6 +22,7 @@ from jaxtyping import Array, Float
 
 __all__ = [
     "masked_mean",
+    "advantage_spread",
     "td_target",
     "td_loss",
     "correction_flags",
@@ -181,6 +182,22 @@ def relative_loss(
         raise ValueError(f"kappa must be > 0, got {kappa}")
     per = kappa * jax.nn.softplus((margin - delta_adv) / kappa)
     return masked_mean(per, mask)
+
+
+def advantage_spread(adv: Float[Array, "K B"], mask: Float[Array, "B"], floor: float = 1e-6) -> Float[Array, ""]:
+    """Spread of the critic's advantages over the ensemble and the masked batch,
+
+        s = max(std_{k, t: mask_t = 1} A_k(z_t, a_t), floor),
+
+    the value scale that ``ACoBConfig.rel_scale="advantage_spread"`` reads Eq. 12's m_pi and
+    kappa in."""
+    _assert_rank("adv", adv, 2)
+    m = _as_float_mask("mask", mask, adv.shape[1])
+    w = jnp.broadcast_to(m[None, :], adv.shape)
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    mean = jnp.sum(adv * w) / n
+    var = jnp.sum(w * (adv - mean) ** 2) / n
+    return jnp.maximum(jnp.sqrt(var), floor)
 
 
 def behavior_mask(success: Float[Array, "B"], c: Float[Array, "B"]) -> Float[Array, "B"]:

@@ -76,6 +76,12 @@ OFFSET_SCALES = (0.01, 0.001)
 # The scripted experts' largest rotation per control step (rad) when they bring the tool back to
 # its home orientation: three executed steps match the 0.04 rad a decision they used to command.
 ROT_STEP = 0.013
+# The share of the remaining rotation error an expert turns each control step (below ROT_STEP).
+# Turning all of it at once put a decision's whole turn in its first step and none in the next
+# two, so that a label depended on the step within its decision, which the policy does not see
+# (a linear fit of the stopper's per-step turn labels on the observation: R^2 0.44-0.49 before,
+# 0.75-0.87 with this law; 80 DART demonstrations).
+ROT_SHARE = 1.0 / 3.0
 
 # Collision bits used by the task files (robots/_xml.py: robot geoms contype 2,
 # conaffinity 1, so they touch every geom whose contype has bit 1).
@@ -148,11 +154,15 @@ def _compiler_options():
             if jax.default_backend() == "cpu" else None)
 
 
-def expert_path(p, goal, vmax, horizon):
-    """Step-mode deltas (horizon, 3) moving p towards goal at most vmax per step."""
+def expert_path(p, goal, vmax, horizon, share=1.0):
+    """Step-mode deltas (horizon, 3) moving p towards goal: each step ``share`` of what remains,
+    at most vmax. With share 1 a step takes all that remains once it is within vmax (and the
+    rest of the chunk is still); with share < 1 every step takes the same share of the
+    remaining error, so that the step a state is given does not depend on where in its
+    decision it falls (the law is the same from every state)."""
     def body(cur, _):
         dp = goal - cur
-        dp = dp * jnp.minimum(1.0, vmax / jnp.maximum(jnp.linalg.norm(dp), 1e-12))
+        dp = dp * jnp.minimum(share, vmax / jnp.maximum(jnp.linalg.norm(dp), 1e-12))
         return cur + dp, dp
     return jax.lax.scan(body, p, None, length=horizon)[1]
 
@@ -615,8 +625,13 @@ class Env:
         return jnp.concatenate(out).astype(jnp.float32)
 
     def privileged_vector(self, d, info):
-        """Each arm's TCP (world) and commanded end-effector state, the task's offsets at three
-        scales, then the task's own vector.
+        """Each arm's TCP (world), the tool's rotation from its home orientation (rotation vector,
+        world) and commanded end-effector state, the task's offsets at three scales, then the
+        task's own vector.
+
+        The tool's rotation is here because the experts turn it back to its home orientation,
+        while the state's pose is relative to the episode's start pose (the home one in these
+        tasks' resets, not so on an arm that starts where the last episode left it).
 
         The commanded state is what the scripted experts (and an operator) act on besides the
         geometry: leaving it out would make their behaviour depend on unobserved state. Each
@@ -624,11 +639,14 @@ class Env:
         standardised raw offset spans the whole workspace, so the millimetres that decide a grasp
         or an insertion would be a hundredth of its unit; the squashed copies resolve them.
         """
-        tcp = [self.tcp_world(d, s)[0] for s in self.slots]
+        poses = [self.tcp_world(d, s) for s in self.slots]
+        tcp = [p for p, _ in poses]
+        turn = [so3.log(jnp.asarray(home[1]) @ R.T) for (_, R), home in zip(poses, self._home_tcp)]
         cmd = [jnp.asarray(info[f"g_{s.arm.prefix}"], jnp.float32) for s in self.slots]
         offs = [jnp.asarray(o, jnp.float32) for o in self.offsets(d, info)]
         fine = [jnp.tanh(o / s) for s in OFFSET_SCALES for o in offs]
-        return jnp.concatenate(tcp + cmd + offs + fine + [jnp.ravel(self.privileged(d, info))]).astype(jnp.float32)
+        return jnp.concatenate(tcp + turn + cmd + offs + fine + [jnp.ravel(self.privileged(d, info))]).astype(
+            jnp.float32)
 
     # -- helpers for experts ------------------------------------------------------
     def world_to_base(self, d, s: ArmSlot, v_world):
@@ -644,7 +662,7 @@ class Env:
         dp_w = expert_path(p, goal, vmax, horizon)
         R_home = jnp.asarray(self._home_tcp[0][1]) if R_home is None else R_home
         # Small-angle path in the log domain: the remaining error shrinks by each step's share.
-        dr_w = expert_path(jnp.zeros(3), so3.log(R_home @ R.T), ROT_STEP, horizon)
+        dr_w = expert_path(jnp.zeros(3), so3.log(R_home @ R.T), ROT_STEP, horizon, share=ROT_SHARE)
         Rb = self.base_frame(d, s)[1]
         return jnp.concatenate([dp_w @ Rb, dr_w @ Rb], -1)
 

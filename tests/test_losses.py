@@ -454,6 +454,38 @@ def test_relative_loss_matches_reference(seed, b, margin, kappa, data):
     exactly_zero(g[m == 0])
 
 
+@SETTINGS
+@given(seeds, ks, bs, st.data())
+def test_advantage_spread_is_the_masked_std_over_critics_and_batch(seed, k, b, data):
+    rng = np.random.default_rng(seed)
+    adv = normal(rng, k, b, scale=0.3)
+    m = data.draw(masks(b))
+    assume(m.sum() > 0)
+    sel = adv[:, m > 0].astype(np.float64)
+    close(L.advantage_spread(jnp.asarray(adv), jnp.asarray(m)), max(sel.std(), 1e-6), rtol=1e-4, atol=1e-6)
+    # Masked-out columns do not count, whatever their values.
+    wild = np.where(m[None] > 0, adv, 1e3).astype(np.float32)
+    close(L.advantage_spread(jnp.asarray(wild), jnp.asarray(m)), max(sel.std(), 1e-6), rtol=1e-4, atol=1e-6)
+    # A constant critic has no spread: the floor keeps the scale positive.
+    close(L.advantage_spread(jnp.full((k, b), 0.7), jnp.asarray(m)), 1e-6, rtol=1e-3)
+
+
+@SETTINGS
+@given(seeds, bs, f32(0.001, 10.0), st.data())
+def test_relative_loss_in_units_of_the_spread_is_scale_free(seed, b, s, data):
+    """The learner's rel_scale="advantage_spread" reads Eq. 12 as s * L(Delta / s): advantages and
+    their spread scaled together by any factor scale the loss by that factor, and the slope in
+    Delta not at all (the hinge saturates at the same relative improvement)."""
+    rng = np.random.default_rng(seed)
+    delta = normal(rng, b, scale=0.2)
+    m = data.draw(masks(b))
+    f = lambda d, sc: sc * L.relative_loss(d / sc, 0.05, 0.05, jnp.asarray(m))  # noqa: E731
+    close(f(jnp.asarray(delta * s), s), s * float(f(jnp.asarray(delta), 1.0)), rtol=1e-4, atol=1e-7)
+    g1 = np.asarray(jax.grad(f)(jnp.asarray(delta), 1.0))
+    gs = np.asarray(jax.grad(f)(jnp.asarray(delta * s), s))
+    close(gs, g1, rtol=1e-4, atol=1e-7)
+
+
 @pytest.mark.parametrize("kappa", [0.0, -1.0])
 def test_relative_loss_rejects_nonpositive_kappa(kappa):
     with pytest.raises(ValueError, match="kappa"):

@@ -98,6 +98,11 @@ def test_results_json_and_training_metrics(run):
         assert e["effective_success"] == pytest.approx(e["completion"] - e["intervention_rate"])
         assert e["autonomous_success"] == float(e["completion"] == 1.0 and e["interventions"] == 0)
     assert res["interventions"] > 0  # the tiny Stage-I policy cannot insert within 0.5 mm on its own
+    # operator completion: the share of Stage-II episodes that ended in success, assisted or not
+    assert res["operator_completion"] == pytest.approx(np.mean([e["completion"] for e in eps]))
+    assert float(rows[-1]["operator_completion"]) == pytest.approx(res["operator_completion"])
+    # every take-over is recorded with its reason; the operator took over at least once
+    assert sum(e["takeovers_tolerance"] + e["takeovers_stall"] for e in eps) >= 1
 
 
 def test_learner_trained_and_evaluation_used_its_policy(run):
@@ -228,3 +233,23 @@ def test_hil_serl_trains_its_sac_agent_one_step_at_a_time_and_resumes(run, tmp_p
     again = train(out2, tc, log=lambda s: None)  # resumes: nothing new to act, same policy and result
     assert len(stage2_episodes(os.path.join(out2, "stream"))) == len(rows)
     assert {k: again[k] for k in RESULT_KEYS} == {k: res[k] for k in RESULT_KEYS}
+
+
+def test_stage2_drift_replays_the_run_without_touching_it(run):
+    """experiments.stage2_drift's table (stream/drift.py) on the module's run: each variant from the
+    same Stage-II start, the noise floor of Stage I, the run's files left as they were."""
+    from stream.drift import drift_table
+
+    out, _ = run
+    before = sorted(os.listdir(os.path.join(out, "stream", "episodes")))
+    table = drift_table(out, cycles=3, states=8, variants=["bc_demos", "full"], log=lambda s: None)
+    assert set(table) == {"noise_floor", "setup", "bc_demos", "full"}
+    assert table["setup"]["online_transitions"] > 0 and table["setup"]["demo_transitions"] > 0
+    assert table["noise_floor"]["drift_demo"] > 0  # two noise draws of Stage I differ
+    for name in ("bc_demos", "full"):
+        row = table[name]
+        assert all(np.isfinite(row[k]) and row[k] >= 0 for k in ("drift_demo", "drift_online", "gripper_demo"))
+        assert row["drift_demo"] > 0  # three cycles moved theta off the reference
+    assert sorted(os.listdir(os.path.join(out, "stream", "episodes"))) == before
+    with pytest.raises(ValueError, match="unknown drift variants"):
+        drift_table(out, variants=["bogus"])

@@ -1,0 +1,147 @@
+"""How far each ingredient of the Stage-II objective moves the policy from Stage I, offline.
+
+A run's stored experience (its R and C: preloaded demonstrations, then the robot's episodes
+with their corrections) is replayed through the learner from the run's own Stage-I state,
+once per variant of the objective: the critic's warm-up (N_w cycles of the run), then
+``cycles`` CTA cycles at the run's B. After them the policy's drift is the mean absolute
+difference between its chunk and the Stage-I (reference) chunk decoded with the same fixed
+noise, over the executed steps and active dims (model units), at ``states`` demonstration
+states and ``states`` online states; the gripper/hand dims (those outside L_ref's P_b) are
+reported apart, because the reference term does not hold them. ``noise_floor`` is the same
+difference between two noise draws of Stage I itself.
+
+    python -m experiments.stage2_drift --run=runs/rsi
+
+Nothing of the run is written: its store is opened read-only and no policy is published.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from acob.config import ACoBConfig
+from acob.learner import make_learner
+from acob.state import init_acob
+from stream.access import Sampler, retrieve
+from stream.buffers import ExperienceLog, ReplayBuffer
+from stream.context_store import ContextStore
+from stream.launch import load_run
+from stream.learner_loop import run_paths, to_device_batch
+from stream.task_io import preloaded_episodes
+
+__all__ = ["VARIANTS", "Variant", "drift_table"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One row: the learner config's overrides and the data its batches come from."""
+
+    overrides: dict
+    data: str = "all"  # "all": R + C as the learner samples them; "demos": the preloaded episodes only
+
+
+VARIANTS: dict[str, Variant] = {
+    "bc_demos": Variant({"actor_weights": (1.0, 0.0, 0.0)}, data="demos"),
+    "bc": Variant({"actor_weights": (1.0, 0.0, 0.0)}),
+    "bc_ref": Variant({"actor_weights": (0.5, 0.0, 0.5)}),
+    "rel_only": Variant({"actor_weights": (0.0, 1.0, 0.0)}),
+    "rel_only_spread": Variant({"actor_weights": (0.0, 1.0, 0.0), "rel_scale": "advantage_spread"}),
+    "full": Variant({}),  # the run's own objective
+    "full_fixed": Variant({"rel_scale": "fixed", "rel_ramp_cycles": 0}),  # Eq. 12 as written, no ramp
+}
+
+
+def _stage2_dir(run: str) -> str:
+    """The stream directory of an experiments.train run (or a stream run directory itself)."""
+    inner = os.path.join(run, "stream")
+    return inner if os.path.exists(os.path.join(inner, "run.json")) else run
+
+
+def drift_table(run: str, *, cycles: int = 600, states: int = 256, variants: list[str] | None = None,
+                seed: int = 0, log=print) -> dict:
+    """{variant: {drift_demo, drift_online, gripper_demo, gripper_online, seconds}} plus
+    ``noise_floor`` (the same figures for two noise draws of Stage I) and ``setup``."""
+    names = list(variants or VARIANTS)
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown drift variants {unknown}; choose from {sorted(VARIANTS)}")
+    sdir = _stage2_dir(run)
+    r = load_run(sdir)
+    cfg, sc = r.cfg, r.stream
+    store = ContextStore.open(run_paths(sdir)["contexts"], writable=False)
+    log_r = ExperienceLog(sdir)
+    n_pre = preloaded_episodes(sdir)
+    everything, demos = ReplayBuffer(r.acob.gamma), ReplayBuffer(r.acob.gamma)
+    for k, i in enumerate(log_r.indices()):
+        ep = log_r.read(i)
+        everything.add(ep)
+        if k < n_pre:
+            demos.add(ep)
+    if demos.size == 0 or everything.size == demos.size:
+        raise ValueError(f"{sdir}: drift needs preloaded demonstrations and online episodes; it has {demos.size} "
+                         f"demonstration and {everything.size - demos.size} online transitions")
+    rng = np.random.default_rng(seed)
+    probe = {"demo": rng.choice(demos.size, min(states, demos.size), replace=False),
+             "online": demos.size + rng.choice(everything.size - demos.size,
+                                              min(states, everything.size - demos.size), replace=False)}
+    dtype = jnp.dtype(cfg.dtype)
+    probes = {k: to_device_batch(retrieve(everything, idx, store, r.codec, need_current=True), dtype)
+              for k, idx in probe.items()}
+    steps = cfg.critic_steps()
+    active = np.asarray(cfg.critic_dims())
+    body = np.asarray(cfg.body_dims_mask())
+    grip = np.array([d for d in active if not body[d]], int)
+    arm = np.array([d for d in active if body[d]], int)
+
+    def measure(sample, lora, lora_ref, expert, key) -> dict:
+        out = {}
+        for k, b in probes.items():
+            eps = jax.random.normal(jax.random.fold_in(key, len(k)), b.a_exec.shape, jnp.float32)
+            eps_ref = eps if lora is not None else jax.random.normal(jax.random.fold_in(key, 99), eps.shape)
+            a = np.asarray(sample(lora_ref if lora is None else lora, expert, b.ctx, eps))[:, :steps]
+            a_ref = np.asarray(sample(lora_ref, expert, b.ctx, eps_ref))[:, :steps]
+            d = np.abs(a - a_ref)
+            out[f"drift_{k}"] = float(d[..., active].mean())
+            out[f"arm_{k}"] = float(d[..., arm].mean()) if arm.size else None
+            out[f"gripper_{k}"] = float(d[..., grip].mean()) if grip.size else None
+        return out
+
+    base = init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1))
+    key = jax.random.key(seed + 1)
+    learner0 = make_learner(r.graphs, r.acob, donate=False)
+    table = {"noise_floor": measure(learner0.sample, None, base.lora_ref, base.expert, key),
+             "setup": {"run": run, "cycles": cycles, "warmup": sc.warmup_steps, "batch": sc.batch,
+                       "states": states, "demo_transitions": demos.size,
+                       "online_transitions": everything.size - demos.size,
+                       "corrections": int(len(everything.corrections) - len(demos.corrections)),
+                       "acob": {k: getattr(r.acob, k) for k in ("actor_weights", "rel_margin", "rel_kappa",
+                                                               "rel_scale", "rel_ramp_cycles")}}}
+    for name in names:
+        v = VARIANTS[name]
+        acob = r.acob.replace(**v.overrides)
+        buf = demos if v.data == "demos" else everything
+        sampler = Sampler(buf, sc.batch, None, np.random.default_rng(seed + 7))
+        learner = make_learner(r.graphs, acob)
+        state = jax.tree.map(jnp.array, base)  # each variant from the same Stage II start
+        t0 = time.perf_counter()
+        batch = lambda need: to_device_batch(retrieve(buf, sampler.sample(), store, r.codec,  # noqa: E731
+                                                      need_current=need), dtype)
+        k = jax.random.key(seed + 2)
+        for i in range(sc.warmup_steps):
+            state, _ = learner.critic_warmup(state, batch(False), jax.random.fold_in(k, i))
+        m = {}
+        for i in range(cycles):
+            state, m = learner.cta_cycle(state, batch(True), jax.random.fold_in(k, sc.warmup_steps + i))
+        row = measure(learner0.sample, state.lora, state.lora_ref, state.expert, key)
+        row["seconds"] = time.perf_counter() - t0
+        row.update({f"last_{x}": float(m[x]) for x in ("bc_loss", "rel_loss", "ref_loss", "td_loss") if x in m})
+        table[name] = row
+        log(f"drift {name:>16}: demo {row['drift_demo']:.4f} online {row['drift_online']:.4f} "
+            f"gripper {row['gripper_demo']} / {row['gripper_online']} ({row['seconds']:.0f} s)")
+    return table

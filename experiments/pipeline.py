@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import threading
 import time
 
@@ -133,6 +134,10 @@ class TrainConfig:
     action_frame: str = "step"  # or "chunk": arm deltas relative to the chunk's start (Stage I only; horizon study)
     offline_cycles: int | None = None  # conrft's offline stage (default: the method's, methods.MethodSpec)
     seed: int = 0
+    # Another run directory whose Stage I (checkpoint, fit and evaluation) this run starts from
+    # instead of training its own: arms of one comparison (acob and its stage1_only control)
+    # then refine the very same Stage-I policy. Its Stage-I settings must equal this run's.
+    stage1_from: str | None = None
 
     @property
     def env_overrides(self) -> dict:
@@ -385,6 +390,40 @@ def il_steps_for(tc: TrainConfig) -> int:
     return tc.il_steps or (b.sft_steps if sft else b.stage1_steps)
 
 
+# What a Stage I depends on: two runs that agree on these train the same Stage-I policy.
+STAGE1_FIELDS = ("task", "preset", "demos", "num_demos", "il_steps", "il_batch", "il_lr", "il_warmup", "obs",
+                 "image_shift", "image_size", "executed_steps", "action_frame", "max_decisions", "eval_trials",
+                 "seed")
+
+
+def _copy_stage1(src: str, out: str, tc: TrainConfig, log) -> None:
+    """Copies ``src``'s Stage I (checkpoint, stage1_fit.json, eval_stage1.json) into ``out``
+    unless ``out`` has its own; ``src`` must be a finished Stage I with the same settings."""
+    if os.path.exists(os.path.join(out, "stage1")):
+        return
+    try:
+        other = TrainConfig.load(os.path.join(src, "config.json"))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"--stage1_from={src}: no run there (no config.json)") from None
+    differ = [f for f in STAGE1_FIELDS if f != "demos" and getattr(other, f) != getattr(tc, f)]
+    demo_dir = lambda t, run: os.path.realpath(t.demos or os.path.join(run, "demos"))  # noqa: E731
+    if demo_dir(other, src) != demo_dir(tc, out):
+        differ.append("demos")
+    if differ:
+        raise ValueError(f"--stage1_from={src}: its Stage I differs from this run's in {differ}")
+    need = [n for n in ("stage1", "eval_stage1.json") if not os.path.exists(os.path.join(src, n))]
+    if need:
+        raise FileNotFoundError(f"--stage1_from={src}: its Stage I is not finished (no {need})")
+    for name in ("eval_stage1.json", "stage1_fit.json"):
+        if os.path.exists(os.path.join(src, name)):
+            atomic_write(os.path.join(out, name), open(os.path.join(src, name), "rb").read())
+    tmp = os.path.join(out, ".stage1_copy")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(os.path.join(src, "stage1"), tmp)
+    os.replace(tmp, os.path.join(out, "stage1"))  # the checkpoint appears whole or not at all
+    log(f"train: Stage I copied from {src}")
+
+
 def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
     """Stage I, Stage-I evaluation, Stage II (unless bc_only), final evaluation, results.json."""
     os.makedirs(out, exist_ok=True)
@@ -399,6 +438,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                              f"  existing: {prev}\n  given:    {tc}")
     else:
         _write_json(cfg_path, dataclasses.asdict(tc))
+    if tc.stage1_from:
+        _copy_stage1(tc.stage1_from, out, tc, log)
     r = _setup(out, tc, log)
     spec, env, demos, cfg, io, graphs, il = r.spec, r.env, r.demos, r.cfg, r.io, r.graphs, r.il
     b = budget(tc.task)

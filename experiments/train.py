@@ -57,6 +57,8 @@ _FRAME = flags.DEFINE_enum("action_frame", D.action_frame, list(ACTION_FRAMES), 
 _OFFLINE = flags.DEFINE_integer("offline_cycles", None, "conrft: CTA cycles of its offline Cal-QL stage on the "
                                 "demonstrations (default: the method's).", lower_bound=0)
 _SEED = flags.DEFINE_integer("seed", D.seed, "Random seed.")
+_STAGE1_FROM = flags.DEFINE_string("stage1_from", None, "Start from this run's Stage I (its checkpoint and "
+                                   "evaluation) instead of training one: a control arm refines the same policy.")
 
 
 def main(argv):
@@ -69,7 +71,7 @@ def main(argv):
                      eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
                      image_shift=_SHIFT.value, image_size=_IMAGE_SIZE.value,
                      executed_steps=_HE.value, action_frame=_FRAME.value, offline_cycles=_OFFLINE.value,
-                     seed=_SEED.value)
+                     seed=_SEED.value, stage1_from=_STAGE1_FROM.value)
     print(json.dumps(train(_OUT.value, tc), indent=1))
 
 

@@ -131,12 +131,19 @@ def test_rerun_resumes_without_new_experience(run):
 def test_zero_robot_minutes_evaluates_the_stage1_policy(run, tmp_path):
     out, _ = run
     out2 = str(tmp_path / "zero")
-    shutil.copytree(os.path.join(out, "stage1"), os.path.join(out2, "stage1"))  # Stage I already done
-    tc = dataclasses.replace(TC, robot_minutes=0.0, demos=os.path.join(out, "demos"))
+    # A control arm's way: the same Stage I, copied from the run (--stage1_from), not retrained.
+    tc = dataclasses.replace(TC, method="stage1_only", robot_minutes=0.0, demos=os.path.join(out, "demos"),
+                             stage1_from=out)
+    with pytest.raises(ValueError, match="il_steps"):
+        train(str(tmp_path / "other"), dataclasses.replace(tc, il_steps=TC.il_steps + 1), log=lambda s: None)
     res = train(out2, tc, log=lambda s: None)
+    assert sorted(os.listdir(os.path.join(out2, "stage1"))) == sorted(os.listdir(os.path.join(out, "stage1")))
+    assert open(os.path.join(out2, "eval_stage1.json")).read() == open(os.path.join(out, "eval_stage1.json")).read()
     ev = json.load(open(os.path.join(out2, "eval.json")))
     assert ev["policy_version"] is None and res["training_episodes"] == 0 and res["trials"] == 1
     assert res["train_robot_minutes"] == 0.0
+    # the final policy is the copied Stage I: same trial outcome on the same reset
+    assert res["autonomous_success_rate"] == res["stage1_autonomous_success_rate"]
 
 
 def test_evaluating_a_directory_that_is_no_run_says_so(tmp_path):

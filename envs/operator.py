@@ -79,7 +79,7 @@ class MasterArm:
 
 class SimulatedOperator:
     def __init__(self, env, interface: str | None = None, executed_steps: int = 3, stall_decisions: int = 8,
-                 min_hold: int = 2, max_hold: int = 60, keyboard: Keyboard | None = None,
+                 min_hold: int = 2, max_hold: int = 40, keyboard: Keyboard | None = None,
                  master: MasterArm = MasterArm(), expert=None, limits=None):
         from . import scripted_expert
 

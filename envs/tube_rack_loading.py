@@ -130,9 +130,12 @@ class TubeRackLoading(Env):
         max_contact_points: int | None = 200   # seated: 22 floor, up to 22 wall and the jaws
         grip_force: float = 60.0               # N per jaw: a loaded polypropylene rack
 
-    # The operator's coarse key step: 1.5 mm (the default 4 mm a step drops the rack into the slot
-    # at 60 mm/s, where it tilts and jams).
-    operator_keyboard = Keyboard(coarse_m=0.0015)
+    # The operator's coarse key steps: 1.5 mm (the default 4 mm a step drops the rack into the slot
+    # at 60 mm/s, where it tilts and jams) and 0.02 rad: at the default ROT_STEP (0.013) the
+    # keyboard rescue of a rack turned 2x the tolerance stalled over the slot until the time limit
+    # (tests/test_envs_tube_rack.py; 65 decisions with 0.02). In Stage II the actor clips every
+    # operator command to the demonstrations' per-step range (stream.task_io.task_env).
+    operator_keyboard = Keyboard(coarse_m=0.0015, coarse_rad=0.02)
 
     def objects(self):
         return self.table_plane() + loader_xml() + rack_xml()

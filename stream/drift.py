@@ -50,7 +50,7 @@ VARIANTS: dict[str, Variant] = {
     "bc_demos": Variant({"actor_weights": (1.0, 0.0, 0.0)}, data="demos"),
     "bc": Variant({"actor_weights": (1.0, 0.0, 0.0)}),
     "bc_ref": Variant({"actor_weights": (0.5, 0.0, 0.5)}),
-    "rel_only": Variant({"actor_weights": (0.0, 1.0, 0.0)}),
+    "rel_only": Variant({"actor_weights": (0.0, 1.0, 0.0), "rel_scale": "fixed"}),  # Eq. 12 as written
     "rel_only_spread": Variant({"actor_weights": (0.0, 1.0, 0.0), "rel_scale": "advantage_spread"}),
     "full": Variant({}),  # the run's own objective
     "full_fixed": Variant({"rel_scale": "fixed", "rel_ramp_cycles": 0}),  # Eq. 12 as written, no ramp

@@ -80,7 +80,9 @@ ROT_STEP = 0.013
 # Turning all of it at once put a decision's whole turn in its first step and none in the next
 # two, so that a label depended on the step within its decision, which the policy does not see
 # (a linear fit of the stopper's per-step turn labels on the observation: R^2 0.44-0.49 before,
-# 0.75-0.87 with this law; 80 DART demonstrations).
+# 0.75-0.87 with this law; 80 DART demonstrations). The stopper's expert uses it
+# (arm_deltas(rot_share=ROT_SHARE)); the other tasks' experts still turn all at once, as their
+# tolerance tests were measured with.
 ROT_SHARE = 1.0 / 3.0
 
 # Collision bits used by the task files (robots/_xml.py: robot geoms contype 2,
@@ -652,7 +654,7 @@ class Env:
     def world_to_base(self, d, s: ArmSlot, v_world):
         return self.base_frame(d, s)[1].T @ v_world
 
-    def arm_deltas(self, d, s: ArmSlot, p, R, goal, vmax, horizon: int, R_home=None):
+    def arm_deltas(self, d, s: ArmSlot, p, R, goal, vmax, horizon: int, R_home=None, rot_share: float = 1.0):
         """An expert's arm part of a chunk [horizon, 6] in the arm's base frame: translation moving
         ``p`` towards ``goal`` at most ``vmax`` per step, and a rotation from ``R`` back to
         ``R_home`` (default: the first arm's home tool orientation) spread smoothly over the chunk,
@@ -662,7 +664,7 @@ class Env:
         dp_w = expert_path(p, goal, vmax, horizon)
         R_home = jnp.asarray(self._home_tcp[0][1]) if R_home is None else R_home
         # Small-angle path in the log domain: the remaining error shrinks by each step's share.
-        dr_w = expert_path(jnp.zeros(3), so3.log(R_home @ R.T), ROT_STEP, horizon, share=ROT_SHARE)
+        dr_w = expert_path(jnp.zeros(3), so3.log(R_home @ R.T), ROT_STEP, horizon, share=rot_share)
         Rb = self.base_frame(d, s)[1]
         return jnp.concatenate([dp_w @ Rb, dr_w @ Rb], -1)
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_PAD, Env, box_ring, quat_to_mat, ramp, yaw_quat
+from .core import BIT_A, BIT_B, BIT_PAD, ROT_SHARE, Env, box_ring, quat_to_mat, ramp, yaw_quat
 
 R_PLUG = 0.004
 RHO = 0.00025
@@ -281,7 +281,8 @@ def expert(env: RubberStopperInsertion, params, state, rng, horizon: int = 10):
     goal = jnp.where(grasped, tcp + (plug_goal - plug), goal_free)
     vmax = jnp.where(grasped, v_held, v_free)
     grip = jnp.where(grasped, 1.0, grip_free)
-    arm = env.arm_deltas(d, s, tcp, g["R"], goal, vmax, horizon)  # keeping the tool's home orientation
+    arm = env.arm_deltas(d, s, tcp, g["R"], goal, vmax, horizon,  # keeping the tool's home orientation
+                         rot_share=ROT_SHARE)
     return jnp.concatenate([arm, jnp.full((horizon, 1), grip)], -1)
 
 

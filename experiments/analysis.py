@@ -232,3 +232,54 @@ def write_summary(run_dir: str, machine: str, note: str = "") -> dict:
            "minutes_to_95": minutes_to_success(run), "note": note}
     atomic_write(os.path.join(run_dir, "summary.json"), json.dumps(out, indent=1))
     return out
+
+
+def _rate_trend(run: str) -> str:
+    """Mean per-episode intervention rate over the first and the last fifth of Stage II."""
+    stream = os.path.join(run, "stream")
+    from experiments.pipeline import stage2_episodes  # the pipeline imports this module
+
+    rows = stage2_episodes(stream) if os.path.isdir(stream) else []
+    if len(rows) < 2:
+        return "n/a"
+    k = max(1, len(rows) // 5)
+    first, last = (float(np.mean([r["intervention_rate"] for r in part])) for part in (rows[:k], rows[-k:]))
+    return f"{first:.3f} -> {last:.3f}"
+
+
+def demo_table(res: dict, control: dict | None = None, wall_s: float | None = None, out: str | None = None) -> str:
+    """The demo's table: ACoB's results beside the control arm's (``control``; None: ACoB alone).
+    ``out``: the demo's directory (its acob/ and control/ runs give the intervention trends)."""
+    def rate(r, key, lo, hi):
+        v = r.get(key)
+        return "n/a" if v is None else f"{v:.2f} [{r[lo]:.2f}, {r[hi]:.2f}]"
+
+    def num(r, key, fmt="{:.2f}"):
+        return "n/a" if r is None or r.get(key) is None else fmt.format(r[key])
+
+    c = control
+    rows = [("", "acob", "control (stage1_only)" if c else ""),
+            ("Stage-I success (Wilson 95%)", rate(res, "stage1_autonomous_success_rate", "stage1_wilson_low",
+                                                  "stage1_wilson_high"), "(the same Stage I)" if c else ""),
+            ("final success (Wilson 95%)", rate(res, "autonomous_success_rate", "wilson_low", "wilson_high"),
+             rate(c, "autonomous_success_rate", "wilson_low", "wilson_high") if c else ""),
+            ("paired trials: gained / lost", f"{res.get('gained_trials')} / {res.get('lost_trials')}",
+             f"{c.get('gained_trials')} / {c.get('lost_trials')}" if c else ""),
+            ("McNemar p (final > Stage I)", num(res, "mcnemar_p", "{:.4f}"), num(c, "mcnemar_p", "{:.4f}") if c else ""),
+            ("operator completion (Stage II)", num(res, "operator_completion"), num(c, "operator_completion") if c else ""),
+            ("interventions (low-level steps)", str(res["interventions"]), str(c["interventions"]) if c else ""),
+            ("intervention rate (last 20 ep.)", f"{res['intervention_rate']:.3f}",
+             f"{c['intervention_rate']:.3f}" if c else ""),
+            ("intervention rate, first -> last 20%", _rate_trend(os.path.join(out, "acob")) if out else "n/a",
+             (_rate_trend(os.path.join(out, "control")) if out else "n/a") if c else ""),
+            ("robot minutes (Stage II)", f"{res['train_robot_minutes']:.2f}",
+             f"{c['train_robot_minutes']:.2f}" if c else ""),
+            ("training episodes", str(res["training_episodes"]), str(c["training_episodes"]) if c else ""),
+            ("trials per evaluation", str(res["trials"]), str(c["trials"]) if c else "")]
+    if wall_s is not None:
+        rows.append(("wall time (this command)", f"{wall_s / 60:.1f} min", ""))
+    w = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    head = f"{res['task']} / {res['preset']}"
+    lines = [f"{k:<{w}}  {a:<{w1}}  {b}".rstrip() for k, a, b in rows]
+    return "\n".join([head, "-" * max(len(x) for x in lines)] + lines)

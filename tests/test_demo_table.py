@@ -1,6 +1,6 @@
 """The demo's table: ACoB beside its control arm, with the paired comparison and operator completion."""
 
-from experiments.demo import table
+from experiments.analysis import demo_table as table
 
 BASE = {"task": "rubber_stopper_insertion", "preset": "cpu", "interventions": 120, "intervention_rate": 0.1,
         "train_robot_minutes": 2.0, "training_episodes": 9, "trials": 30, "stage1_autonomous_success_rate": 0.4,

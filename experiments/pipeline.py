@@ -416,7 +416,8 @@ def _copy_stage1(src: str, out: str, tc: TrainConfig, log) -> None:
         raise FileNotFoundError(f"--stage1_from={src}: its Stage I is not finished (no {need})")
     for name in ("eval_stage1.json", "stage1_fit.json"):
         if os.path.exists(os.path.join(src, name)):
-            atomic_write(os.path.join(out, name), open(os.path.join(src, name), "rb").read())
+            with open(os.path.join(src, name), "rb") as f:
+                atomic_write(os.path.join(out, name), f.read())
     tmp = os.path.join(out, ".stage1_copy")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(os.path.join(src, "stage1"), tmp)

@@ -145,9 +145,7 @@ class ACoBConfig:
     # 0.016 against m_pi = 0.05) the hinge never saturates and, through Adam, the actor follows
     # the critic's gradient at full step size however uninformative the critic is.
     # Measured (docs/results.md, offline drift of a CPU run): "advantage_spread" cut the full
-    # objective's drift by a quarter, but dividing by a near-constant critic's tiny spread
-    # amplifies rounding (sharded and single-device steps then differ by 2e-4), so the default
-    # stays Eq. 12's.
+    # objective's drift by a quarter but did not make Stage II help; the default stays Eq. 12's.
     rel_scale: Literal["fixed", "advantage_spread"] = "fixed"
     # w_rel ramps in linearly over the first rel_ramp_cycles actor updates after the critic's
     # warm-up (0: at full weight from the first), while the critic becomes informative.

@@ -23,9 +23,15 @@ def main():
     vla = merge_vla(graphs, il.params, il.lora)
     batch = make_batch(cfg, vla, batch=8, seed=3)
     learner = make_learner(graphs, acob, donate=False)
-    single = init_acob(graphs, il, acob, jax.random.key(1))
+    start = init_acob(graphs, il, acob, jax.random.key(1))
+    # At initialisation theta is the reference, so every A_k^theta - A_k^ref of Eq. 11 is exactly 0
+    # and its min over the ensemble sits on a tie, and Adam's first step is lr * sign(g): there the
+    # two reductions' rounding picks different branches (a 2 lr gap on the zero-initialised LoRA B).
+    # Both runs therefore start from the same state one cycle in, off the tie.
+    start, _ = learner.cta_cycle(start, batch, jax.random.key(9))
+    single = jax.device_get(start)
     mesh = make_mesh(4)
-    sharded = replicate(init_acob(graphs, il, acob, jax.random.key(1)), mesh)
+    sharded = replicate(single, mesh)
     sbatch = shard_batch(batch, mesh)
     assert sbatch.a_exec.sharding.num_devices == 4
     assert len(sbatch.ctx.k.addressable_shards) == 4 and sbatch.ctx.k.addressable_shards[0].data.shape[1] == 2
@@ -36,7 +42,7 @@ def main():
     gap = lambda x, y: max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))  # noqa: E731
                            for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
     diffs = [gap(single, sharded)]
-    moved = gap(single.lora, init_acob(graphs, il, acob, jax.random.key(1)).lora)
+    moved = gap(single.lora, start.lora)
     print("max_param_diff", max(diffs), "lora_moved", moved,
           "td", float(m1["td_loss"]), float(m4["td_loss"]))
     assert moved > 1e-4

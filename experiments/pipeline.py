@@ -132,6 +132,9 @@ class TrainConfig:
     image_size: int | None = None  # camera resolution with obs="images" (default: the preset's; see image_overrides)
     executed_steps: int | None = None  # H_e, the steps of each chunk executed (default: the task's; the horizon study)
     action_frame: str = "step"  # or "chunk": arm deltas relative to the chunk's start (Stage I only; horizon study)
+    # TaskIO's power map of the arm's step deltas (1: linear; stream.task_io.TaskIO documents why
+    # a precise task's small steps want p < 1). A config.json without it predates it: linear.
+    action_power: float = 1.0
     offline_cycles: int | None = None  # conrft's offline stage (default: the method's, methods.MethodSpec)
     seed: int = 0
     # Another run directory whose Stage I (checkpoint, fit and evaluation) this run starts from
@@ -166,6 +169,10 @@ class TrainConfig:
         if self.action_frame == "chunk" and self.robot_minutes > 0:
             raise ValueError("action_frame='chunk' is Stage I only (the horizon study): the stream's actor and "
                              "learner act in step-wise deltas; use --robot_minutes=0")
+        if not 0.0 < self.action_power <= 1.0:
+            raise ValueError(f"action_power must be in (0, 1], got {self.action_power}")
+        if self.action_power != 1.0 and self.action_frame != "step":
+            raise ValueError("action_power != 1 goes with action_frame='step' only")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
@@ -183,7 +190,7 @@ class TrainConfig:
         """A run's config.json, checked (the file's path names any problem)."""
         try:
             with open(path) as f:
-                return cls(**json.load(f))
+                return cls(**{"action_power": 1.0, **json.load(f)})
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: no such file (is this a run directory of experiments.train?)") from None
         except (ValueError, TypeError, KeyError) as e:
@@ -363,7 +370,8 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
         if not os.path.exists(path):
             _write_json(path, chunk_frame_stats(demos, cfg))
         chunk_stats = _read_json(path)
-    io = TaskIO(env, cfg, stats, use_images=tc.use_images, action_frame=tc.action_frame, chunk_stats=chunk_stats)
+    io = TaskIO(env, cfg, stats, use_images=tc.use_images, action_frame=tc.action_frame, chunk_stats=chunk_stats,
+                action_power=tc.action_power)
     graphs, il = init_il(cfg, spec.acob, jax.random.key(tc.seed), use_images=tc.use_images)
     return RunSetup(spec=spec, preset=preset, env=env, demos=demos, overrides=overrides, cfg=cfg, io=io,
                     graphs=graphs, il=il)
@@ -392,8 +400,8 @@ def il_steps_for(tc: TrainConfig) -> int:
 
 # What a Stage I depends on: two runs that agree on these train the same Stage-I policy.
 STAGE1_FIELDS = ("task", "preset", "demos", "num_demos", "il_steps", "il_batch", "il_lr", "il_warmup", "obs",
-                 "image_shift", "image_size", "executed_steps", "action_frame", "max_decisions", "eval_trials",
-                 "seed")
+                 "image_shift", "image_size", "executed_steps", "action_frame", "action_power", "max_decisions",
+                 "eval_trials", "seed")
 
 
 def _copy_stage1(src: str, out: str, tc: TrainConfig, log) -> None:
@@ -485,7 +493,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                      il_state=il, seed=tc.seed,
                      use_images=tc.use_images, active_cameras=range(len(env.scene.cameras)) if tc.use_images else None,
                      extra={"task": tc.task, "env_overrides": tc.env_overrides,
-                            "norm_stats": os.path.abspath(os.path.join(demos, "norm_stats.json"))})
+                            "norm_stats": os.path.abspath(os.path.join(demos, "norm_stats.json")),
+                            "action_power": tc.action_power})
             codec = load_run(stream_dir).codec
             preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, env.executed_steps,
                            as_corrections=spec.demo_fraction > 0)
@@ -535,8 +544,15 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: 
         if (prev.get("policy_version"), prev.get("trials"), prev.get("seed")) == (
                 None if version is None else list(version), trials, seed):
             return summarize(run)
-    policy = make_policy(None, graphs, io, il.params, lora)
-    ev = evaluate_policy(env, policy, trials, seed=seed, executed_steps=env.executed_steps)
+    s1_path = os.path.join(run, "eval_stage1.json")
+    s1 = _read_json(s1_path) if reuse and version is None and spec.stage1 and os.path.exists(s1_path) else {}
+    if not video and (s1.get("trials"), s1.get("seed")) == (trials, seed):
+        # The final policy is Stage I's (no Stage-II update) on the same resets: its evaluation
+        # already ran, and would give the same trials again.
+        ev = _read_json(s1_path)
+    else:
+        policy = make_policy(None, graphs, io, il.params, lora)
+        ev = evaluate_policy(env, policy, trials, seed=seed, executed_steps=env.executed_steps)
     ev["policy_version"], ev["seed"] = (None if version is None else list(version)), seed
     if video:
         ev["videos"] = _record_videos(run, env, policy, video, seed)

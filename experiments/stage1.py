@@ -201,7 +201,7 @@ class PolicyFn:
         # evaluation, final evaluation) then share one compile.
         stats = np.concatenate([np.asarray(x).ravel() for x in (io.a_lo, io.a_span, io.s_lo, io.s_span,
                                                                   io.p_mean, io.p_std)])
-        self._key = (graphs.model, graphs.feature_dim, id(io.env), io.use_images, stats.tobytes())
+        self._key = (graphs.model, graphs.feature_dim, id(io.env), io.use_images, io.action_power, stats.tobytes())
 
     def __hash__(self):
         return hash(self._key)

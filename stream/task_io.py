@@ -130,10 +130,17 @@ class TaskIO:
     the gripper stays absolute), normalised by ``chunk_stats`` (``chunk_frame_stats``). The
     env still receives step-wise deltas: ``to_env`` differences the chunk and clips each step
     to the demonstrations' step range.
+
+    ``action_power`` p (step frame): 1 maps each dim's range linearly onto [-1, 1]; p < 1 maps
+    an arm dim's step delta a to sign(u)|u|^p with u = a / s (s: the larger side of its range)
+    and keeps the gripper linear. A precise task's last millimetres are steps a hundredth of the
+    range: linearly they sit within the flow policy's fitting error of zero (measured on the
+    stopper's insertion phase: 0.15-0.22 mm error against 0.11-0.14 mm labels), while the power
+    map spreads them over a tenth of the model's range and compresses the coarse moves instead.
     """
 
     def __init__(self, env, cfg: ModelConfig, stats: dict[str, NormStats], use_images: bool = False,
-                 action_frame: str = "step", chunk_stats: dict | None = None):
+                 action_frame: str = "step", chunk_stats: dict | None = None, action_power: float = 1.0):
         want = model_overrides(env)
         got = {k: getattr(cfg, k) for k in want}
         if cfg.max_text_tokens < instruction_tokens(env):
@@ -167,6 +174,14 @@ class TaskIO:
             raise ValueError("chunk_stats (stream.task_io.chunk_frame_stats) go with action_frame='chunk' only")
         self.action_frame = action_frame
         self.delta_dims = jnp.asarray(cfg.body_dims_mask())
+        if not 0.0 < float(action_power) <= 1.0:
+            raise ValueError(f"action_power must be in (0, 1], got {action_power}")
+        if action_power != 1.0 and action_frame != "step":
+            raise ValueError("action_power != 1 goes with action_frame='step' only")
+        self.action_power = float(action_power)
+        # The power map's scale per arm dim: the larger side of the demonstrations' range, so that
+        # zero motion is model zero and the whole range fits in [-1, 1].
+        self.a_scale = jnp.maximum(jnp.abs(self.a_lo), jnp.abs(self.a_lo + self.a_span))
         if chunk_stats is not None:
             self.c_lo, self.c_span = _range_map(chunk_stats["min"], chunk_stats["max"])
             if self.c_lo.shape != (cfg.horizon, cfg.action_dim):
@@ -230,7 +245,11 @@ class TaskIO:
         """Model chunk [..., H, D] in [-1, 1] -> env actions u_t (clipped to the demonstrations' range)."""
         a = jnp.clip(jnp.asarray(a_model, jnp.float32), -1.0, 1.0)
         if self.action_frame == "step":
-            return (a + 1.0) * 0.5 * self.a_span + self.a_lo
+            lin = (a + 1.0) * 0.5 * self.a_span + self.a_lo
+            if self.action_power == 1.0:
+                return lin
+            arm = self.a_scale * jnp.sign(a) * jnp.abs(a) ** (1.0 / self.action_power)
+            return jnp.where(self.delta_dims, jnp.clip(arm, self.a_lo, self.a_lo + self.a_span), lin)
         c = (a + 1.0) * 0.5 * self.c_span + self.c_lo
         prev = jnp.concatenate([jnp.zeros_like(c[..., :1, :]), c[..., :-1, :]], axis=-2)
         steps = jnp.where(self.delta_dims, c - prev, c)
@@ -240,7 +259,11 @@ class TaskIO:
         """Env chunk [..., H, D] (step-wise) -> the model's chunk in [-1, 1] (in its action frame)."""
         a = jnp.asarray(a_env, jnp.float32)
         if self.action_frame == "step":
-            return (a - self.a_lo) / self.a_span * 2.0 - 1.0
+            lin = (a - self.a_lo) / self.a_span * 2.0 - 1.0
+            if self.action_power == 1.0:
+                return lin
+            u = jnp.clip(a / self.a_scale, -1.0, 1.0)
+            return jnp.where(self.delta_dims, jnp.sign(u) * jnp.abs(u) ** self.action_power, lin)
         return (_to_chunk_frame(a, self.delta_dims) - self.c_lo) / self.c_span * 2.0 - 1.0
 
 
@@ -278,7 +301,8 @@ class OperatorAdapter:
 def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     """The actor's env for a run of one of ``envs.TASKS``; ``spec["extra"]`` names it.
 
-    extra: ``task``, ``norm_stats`` (path to norm_stats.json), ``operator`` (bool, default True),
+    extra: ``task``, ``norm_stats`` (path to norm_stats.json), ``action_power`` (TaskIO's, default 1),
+    ``operator`` (bool, default True),
     ``env_overrides`` (dict for envs.make). With the run's ``use_images`` the env renders its
     cameras at the model's image size.
     """
@@ -288,7 +312,8 @@ def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     if use_images:
         kw.update(render=True, image_size=cfg.image_size)
     env = envs.make(x["task"], **kw)
-    io = TaskIO(env, cfg, load_stats(x["norm_stats"]), use_images=use_images)
+    io = TaskIO(env, cfg, load_stats(x["norm_stats"]), use_images=use_images,
+                action_power=float(x.get("action_power", 1.0)))
     executed = spec["actor"]["executed_steps"]
     # The operator's commands stay in the demonstrations' per-step range, as the policy's do.
     limits = (np.asarray(io.a_lo, np.float64), np.asarray(io.a_lo + io.a_span, np.float64))

@@ -69,6 +69,35 @@ def test_task_io_maps_are_inverse_and_bounded(run):
         TaskIO(env, get_preset("tiny", **{**model_overrides(env), "max_text_tokens": 8}), stats)
 
 
+def test_power_map_resolves_small_steps_and_inverts(run):
+    """TaskIO(action_power=p < 1): zero motion is model zero, the maps invert each other, order is
+    kept, a step a hundredth of the range lands p-th-root further from zero than linearly, the
+    gripper stays linear, and outputs past [-1, 1] stay in the demonstrations' range."""
+    out, _ = run
+    _, stats = demo_meta(os.path.join(out, "demos"))
+    env = envs.make(NAME, max_decisions=60)
+    cfg = get_preset("tiny", **model_overrides(env, get_preset("tiny")))
+    lin, pw = TaskIO(env, cfg, stats), TaskIO(env, cfg, stats, action_power=0.5)
+    arm = np.asarray(cfg.body_dims_mask())
+    a = jnp.linspace(-1, 1, 9 * 7).reshape(9, 7)
+    lo, hi = np.asarray(pw.a_lo), np.asarray(pw.a_lo + pw.a_span)
+    e = lo + np.linspace(0.0, 1.0, 9)[:, None] * (hi - lo)                       # every step in the range
+    np.testing.assert_allclose(pw.to_env(pw.to_model(e)), e, atol=1e-6)
+    z = np.asarray(pw.to_model(jnp.zeros((1, 7))))[0]
+    np.testing.assert_allclose(z[arm], 0.0, atol=1e-7)
+    env_a = np.asarray(pw.to_env(a))
+    assert np.all(np.diff(env_a, axis=0) >= -1e-9)                                 # monotone per dim
+    np.testing.assert_allclose(env_a[:, ~arm], np.asarray(lin.to_env(a))[:, ~arm], atol=1e-6)
+    step = 0.01 * np.asarray(pw.a_scale)                                            # a hundredth of the range
+    m_pw, m_lin = np.asarray(pw.to_model(step[None])), np.asarray(lin.to_model(step[None]) - lin.to_model(0 * step[None]))
+    np.testing.assert_allclose(m_pw[0, arm], 0.1, rtol=1e-4)
+    assert np.all(m_lin[0, arm] < 0.02)                                             # linearly: 1-2% of the range
+    big = np.asarray(pw.to_env(a * 100))
+    assert np.all(big >= lo - 1e-7) and np.all(big <= hi + 1e-7)
+    with pytest.raises(ValueError, match="action_power"):
+        TaskIO(env, cfg, stats, action_power=0.0)
+
+
 def test_demonstrations_and_norm_stats(run):
     out, _ = run
     meta, stats = demo_meta(os.path.join(out, "demos"))

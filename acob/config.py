@@ -136,8 +136,14 @@ class ACoBConfig:
     gamma: float = 0.97  # primitive-step discount
     lambda_rank: float = 50.0  # Eq. 10
     rank_margin: float = 0.1  # m_c, Eq. 9
-    rel_margin: float = 0.05  # m_pi, Eq. 12
-    rel_kappa: float = 0.05  # kappa, Eq. 12
+    # m_pi and kappa, Eq. 12 (the paper gives no values): sized to the value scale of a sparse
+    # reward through gamma = 0.97 per primitive step, where advantages are about 0.01. At 0.05 the
+    # hinge never saturates and, through Adam, the actor follows an uninformed critic at full
+    # step size: offline on a CPU run's data (docs/results.md), 200 cycles of the full objective
+    # moved the policy 0.045 from Stage I at 0.05, 0.028 at 0.005 (BC alone: 0.022; two noise
+    # draws of Stage I differ by 0.037).
+    rel_margin: float = 0.005  # m_pi, Eq. 12
+    rel_kappa: float = 0.005  # kappa, Eq. 12
     # How m_pi and kappa are read. "fixed": in value units, as Eq. 12 writes them. "advantage_spread":
     # as multiples of the batch's spread of reference advantages (std of A_k(z, a_ref) over k and
     # the batch), so that the hinge saturates once theta beats the reference by a fraction of what

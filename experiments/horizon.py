@@ -44,7 +44,7 @@ def horizon_study(out: str, tasks=HORIZON_TASKS, horizons=HORIZONS, chunk_horizo
             run = os.path.join(out, task, f"he{he}" if frame == "step" else f"chunk_he{he}")
             tc = TrainConfig(task=task, preset=preset, robot_minutes=0.0, demos=demos, num_demos=num_demos,
                              il_steps=il_steps, eval_trials=eval_trials, executed_steps=int(he), seed=seed,
-                             action_frame=frame)
+                             action_frame=frame, action_power=1.0)  # the study as measured: linear maps
             train(run, tc, log=log)
             with open(os.path.join(run, "stage1_fit.json")) as f:
                 fit = json.load(f)

@@ -133,8 +133,10 @@ class TrainConfig:
     executed_steps: int | None = None  # H_e, the steps of each chunk executed (default: the task's; the horizon study)
     action_frame: str = "step"  # or "chunk": arm deltas relative to the chunk's start (Stage I only; horizon study)
     # TaskIO's power map of the arm's step deltas (1: linear; stream.task_io.TaskIO documents why
-    # a precise task's small steps want p < 1). A config.json without it predates it: linear.
-    action_power: float = 1.0
+    # a precise task's small steps want p < 1; measured: the cpu preset's stopper Stage I 6/40
+    # linear, 38/40 at 0.5, docs/results/rsi_cpu_p05_stage1). A config.json without it predates
+    # it: linear.
+    action_power: float = 0.5
     offline_cycles: int | None = None  # conrft's offline stage (default: the method's, methods.MethodSpec)
     seed: int = 0
     # Another run directory whose Stage I (checkpoint, fit and evaluation) this run starts from
@@ -172,7 +174,8 @@ class TrainConfig:
         if not 0.0 < self.action_power <= 1.0:
             raise ValueError(f"action_power must be in (0, 1], got {self.action_power}")
         if self.action_power != 1.0 and self.action_frame != "step":
-            raise ValueError("action_power != 1 goes with action_frame='step' only")
+            raise ValueError(f"action_frame='chunk' maps actions linearly: pass action_power=1 (--action_power=1), "
+                             f"got {self.action_power}")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),

@@ -211,6 +211,17 @@ def test_bad_names_are_rejected():
         TrainConfig(method="bc_only", ablation="no_actor_bc")
     with pytest.raises(KeyError, match="Table II"):
         TrainConfig(task="nope")
+    with pytest.raises(ValueError, match="action_power must be in"):
+        TrainConfig(action_power=0.0)
+    with pytest.raises(ValueError, match="--action_power=1"):
+        TrainConfig(action_frame="chunk")
+
+
+def test_a_config_written_before_the_power_map_reads_as_linear(tmp_path):
+    old = {k: v for k, v in dataclasses.asdict(TrainConfig()).items() if k != "action_power"}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert TrainConfig.load(str(tmp_path / "config.json")).action_power == 1.0
+    assert TrainConfig().action_power == 0.5
 
 
 def test_image_size_keeps_the_prefix_tokens_and_rejects_a_size_off_the_patch_grid():

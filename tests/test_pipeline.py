@@ -214,7 +214,7 @@ def test_bad_names_are_rejected():
     with pytest.raises(ValueError, match="action_power must be in"):
         TrainConfig(action_power=0.0)
     with pytest.raises(ValueError, match="--action_power=1"):
-        TrainConfig(action_frame="chunk")
+        TrainConfig(action_frame="chunk", robot_minutes=0.0)
 
 
 def test_a_config_written_before_the_power_map_reads_as_linear(tmp_path):

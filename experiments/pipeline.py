@@ -552,7 +552,7 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: 
     if not video and (s1.get("trials"), s1.get("seed")) == (trials, seed):
         # The final policy is Stage I's (no Stage-II update) on the same resets: its evaluation
         # already ran, and would give the same trials again.
-        ev = _read_json(s1_path)
+        ev = s1
     else:
         policy = make_policy(None, graphs, io, il.params, lora)
         ev = evaluate_policy(env, policy, trials, seed=seed, executed_steps=env.executed_steps)

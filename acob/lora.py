@@ -8,10 +8,11 @@ dicts of arrays (``to_pure``), never NNX objects.
 from __future__ import annotations
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 from flax import nnx
 
-__all__ = ["TRAINABLE", "split_trainable", "to_pure", "from_pure", "zero_lora_b", "num_params"]
+__all__ = ["TRAINABLE", "split_trainable", "to_pure", "from_pure", "zero_lora_b", "lora_is_zero", "num_params"]
 
 TRAINABLE = nnx.LoRAParam  # the filter for the Stage-II trainable subspace
 
@@ -45,6 +46,13 @@ def zero_lora_b(lora: nnx.State) -> nnx.State:
         return jnp.zeros_like(x) if "_lora_b" in jax.tree_util.keystr(path) else x
 
     return jax.tree_util.tree_map_with_path(f, lora)
+
+
+def lora_is_zero(lora) -> bool:
+    """Whether every LoRA B factor is exactly 0, so the LoRA adds exactly nothing to any layer
+    (acob.layers.dense adds x @ A @ B): whatever its A factors, the policy is its base's."""
+    leaves = [x for path, x in jax.tree_util.tree_leaves_with_path(lora) if "_lora_b" in jax.tree_util.keystr(path)]
+    return bool(leaves) and all(not np.any(np.asarray(x)) for x in leaves)
 
 
 def num_params(tree) -> int:

@@ -44,7 +44,8 @@ The gripper/hand command is passed through from the intent.
 
 Each call is recorded (``records``: step, intervened, reason, takeover
 (this call began a take-over), proposal, executed chunk; ``last_takeover``
-is the reason when the last call began one, else None),
+is the reason when the last call began one, else None; ``last_intent`` the
+intended chunk, within the limits, when the last call intervened, else None),
 so c_t and intervention counts in low-level action steps follow the paper's
 definitions: ``intervention_steps = executed_steps * #intervened decisions``.
 """
@@ -108,6 +109,7 @@ class SimulatedOperator:
         self.active = False
         self.reason = None
         self.last_takeover = None
+        self.last_intent = None
         self.hold = 0
         self.phase_at_takeover = None
         self.progress: list[float] = []
@@ -253,7 +255,11 @@ class SimulatedOperator:
             command = proposal
         if self.limits is not None:
             command = np.clip(command, *self.limits)
+            intent = np.clip(intent, *self.limits)
         command = command.astype(np.float32)
+        # What the operator meant this chunk to do (the intent, within the limits) while in
+        # control: the same source as the demonstrations' clean labels (stream.task_io).
+        self.last_intent = intent.astype(np.float32) if self.active else None
         self.records.append({"step": len(self.records), "intervened": self.active, "reason": self.reason,
                              "takeover": self.last_takeover is not None, "proposal": proposal.astype(np.float32),
                              "executed": command[:self.executed_steps].copy()})

@@ -34,7 +34,7 @@ import numpy as np
 import envs
 from acob.atomic import atomic_write
 from acob.config import get_preset
-from acob.lora import from_pure
+from acob.lora import from_pure, lora_is_zero
 from acob.metrics import episode_metrics, mcnemar_p, paired_counts, rolling_mean
 from acob.normalize import load_stats
 from acob.state import init_il
@@ -49,7 +49,7 @@ from stream.buffers import TAKEOVER_REASONS, ExperienceLog
 from stream.collect import record_demos
 from stream.launch import actor_main, init_run, learner_main, load_run
 from stream.learner_loop import StreamConfig, run_paths
-from stream.task_io import (ACTION_FRAMES, TaskIO, chunk_frame_stats, model_overrides, preload_demos,
+from stream.task_io import (ACTION_FRAMES, CORRECTION_LABELS, TaskIO, chunk_frame_stats, model_overrides, preload_demos,
                             preloaded_episodes)
 from stream.policy import FileTransport, unflatten
 
@@ -137,6 +137,9 @@ class TrainConfig:
     # linear, 38/40 at 0.5, docs/results/rsi_cpu_p05_stage1). A config.json without it predates
     # it: linear.
     action_power: float = 0.5
+    # What BC imitates where the simulated operator corrected (stream.task_io.CORRECTION_LABELS):
+    # its intent, or its keyboard's executed increments. A config.json without it: "executed".
+    correction_label: str = "intent"
     offline_cycles: int | None = None  # conrft's offline stage (default: the method's, methods.MethodSpec)
     seed: int = 0
     # Another run directory whose Stage I (checkpoint, fit and evaluation) this run starts from
@@ -176,6 +179,8 @@ class TrainConfig:
         if self.action_power != 1.0 and self.action_frame != "step":
             raise ValueError(f"action_frame='chunk' maps actions linearly: pass action_power=1 (--action_power=1), "
                              f"got {self.action_power}")
+        if self.correction_label not in CORRECTION_LABELS:
+            raise ValueError(f"correction_label must be one of {CORRECTION_LABELS}, got {self.correction_label!r}")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
@@ -193,7 +198,7 @@ class TrainConfig:
         """A run's config.json, checked (the file's path names any problem)."""
         try:
             with open(path) as f:
-                return cls(**{"action_power": 1.0, **json.load(f)})
+                return cls(**{"action_power": 1.0, "correction_label": "executed", **json.load(f)})
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: no such file (is this a run directory of experiments.train?)") from None
         except (ValueError, TypeError, KeyError) as e:
@@ -497,7 +502,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                      use_images=tc.use_images, active_cameras=range(len(env.scene.cameras)) if tc.use_images else None,
                      extra={"task": tc.task, "env_overrides": tc.env_overrides,
                             "norm_stats": os.path.abspath(os.path.join(demos, "norm_stats.json")),
-                            "action_power": tc.action_power})
+                            "action_power": tc.action_power, "correction_label": tc.correction_label})
             codec = load_run(stream_dir).codec
             preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, env.executed_steps,
                            as_corrections=spec.demo_fraction > 0)
@@ -548,11 +553,14 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: 
                 None if version is None else list(version), trials, seed):
             return summarize(run)
     s1_path = os.path.join(run, "eval_stage1.json")
-    s1 = _read_json(s1_path) if reuse and version is None and spec.stage1 and os.path.exists(s1_path) else {}
+    # The final policy is Stage I's when Stage II never ran or never changed it (the stage1_only
+    # control publishes its zero-B LoRA: it adds exactly nothing, as Stage I's adds nothing).
+    unchanged = version is None or (lora_is_zero(lora) and lora_is_zero(il.lora["expert"]))
+    s1 = _read_json(s1_path) if reuse and unchanged and spec.stage1 and os.path.exists(s1_path) else {}
     if not video and (s1.get("trials"), s1.get("seed")) == (trials, seed):
-        # The final policy is Stage I's (no Stage-II update) on the same resets: its evaluation
-        # already ran, and would give the same trials again.
-        ev = s1
+        # The same policy on the same resets with the same noise: its evaluation already ran, and
+        # would give the same trials again.
+        ev = dict(s1, reused_stage1_evaluation=True)
     else:
         policy = make_policy(None, graphs, io, il.params, lora)
         ev = evaluate_policy(env, policy, trials, seed=seed, executed_steps=env.executed_steps)

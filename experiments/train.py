@@ -21,7 +21,7 @@ from acob.config import PRESETS
 from experiments.logs import quiet_library_logs
 from experiments.methods import ABLATIONS, METHODS
 from experiments.pipeline import OBS_KINDS, TrainConfig, train
-from stream.task_io import ACTION_FRAMES
+from stream.task_io import ACTION_FRAMES, CORRECTION_LABELS
 
 D = TrainConfig()
 _TASK = flags.DEFINE_string("task", D.task, "Task name (envs.TASKS).")
@@ -56,6 +56,9 @@ _FRAME = flags.DEFINE_enum("action_frame", D.action_frame, list(ACTION_FRAMES), 
                            "deltas, or arm deltas relative to the chunk's start (Stage I only).")
 _POWER = flags.DEFINE_float("action_power", D.action_power, "Power map of the arm's step deltas in model space "
                             "(1: linear; below 1 resolves small steps finer).", lower_bound=0.05, upper_bound=1.0)
+_LABEL = flags.DEFINE_enum("correction_label", D.correction_label, list(CORRECTION_LABELS), "What BC imitates "
+                           "where the simulated operator corrected: its intended chunk, or its executed keyboard "
+                           "increments.")
 _OFFLINE = flags.DEFINE_integer("offline_cycles", None, "conrft: CTA cycles of its offline Cal-QL stage on the "
                                 "demonstrations (default: the method's).", lower_bound=0)
 _SEED = flags.DEFINE_integer("seed", D.seed, "Random seed.")
@@ -72,7 +75,8 @@ def main(argv):
                      warmup_steps=_WARMUP.value, updates_per_robot_s=_PACE.value or None, lockstep=_LOCKSTEP.value,
                      eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
                      image_shift=_SHIFT.value, image_size=_IMAGE_SIZE.value,
-                     executed_steps=_HE.value, action_frame=_FRAME.value, action_power=_POWER.value, offline_cycles=_OFFLINE.value,
+                     executed_steps=_HE.value, action_frame=_FRAME.value, action_power=_POWER.value,
+                     correction_label=_LABEL.value, offline_cycles=_OFFLINE.value,
                      seed=_SEED.value, stage1_from=_STAGE1_FROM.value)
     print(json.dumps(train(_OUT.value, tc), indent=1))
 

@@ -31,7 +31,9 @@ __all__ = ["ActorConfig", "ActorCore", "ActorEnv", "Operator", "executed_chunks"
 
 # operator(env_state, proposal [H, D] in env units, rng) -> (intervened, command chunk [H, D]).
 # An operator may also expose ``last_takeover``: why its last call began a take-over (one of
-# stream.buffers.TAKEOVER_REASONS), None if it did not; the actor stores it per decision.
+# stream.buffers.TAKEOVER_REASONS), None if it did not; the actor stores it per decision. And
+# ``last_label``: the chunk [H, D] (env units) that behaviour cloning imitates for its last
+# decision instead of the executed commands (None: the executed ones).
 Operator = Callable[[object, np.ndarray, np.random.Generator], tuple[bool, np.ndarray]]
 
 
@@ -129,6 +131,7 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             ks, vs, masks, feats, states, steps = [], [], [], [], [], {k: [] for k in (
                 "a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover")}
             raw, versions, intervention_steps, low_level = [], set(), 0, 0
+            labels: list[np.ndarray | None] = []  # per decision: the operator's BC label, or None
             executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
 
             def keep(obs, ctx, feat):
@@ -153,6 +156,8 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 intervened, cmd = operator(state, prop_env, np_rng)
                 cmd = np.asarray(cmd, np.float32)
                 reason = getattr(operator, "last_takeover", None)
+                label = getattr(operator, "last_label", None)
+                labels.append(None if label is None else np.asarray(label, np.float32))
                 steps["takeover"].append(float(TAKEOVER_REASONS.index(reason) + 1 if reason else 0))
                 if not np.all(np.isfinite(cmd)):
                     raise FloatingPointError(f"actor: the operator returned a non-finite command at episode {e}, "
@@ -184,6 +189,9 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             starts = np.concatenate([[0], np.cumsum(steps["n_exec"])[:-1]]).astype(int)
             horizon = len(steps["a_prop"][0])  # the model's chunk H
             steps["a_exec"] = list(executed_chunks(np.stack(executed), starts, horizon, to_model))
+            if any(lab is not None for lab in labels):
+                steps["a_bc"] = [a if lab is None else np.asarray(clip_chunk(np.asarray(to_model(lab))), np.float32)
+                                 for a, lab in zip(steps["a_exec"], labels)]
             obs = obs_fn(state)  # the final successor context z_{T}
             keep(obs, *core.encode(obs))
             success = bool(state.success)

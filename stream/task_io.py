@@ -37,7 +37,7 @@ from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_wri
 from stream.demos import action_chunks, load_demos
 from stream.learner_loop import run_paths
 
-__all__ = ["ACTION_FRAMES", "TaskIO", "chunk_frame_stats", "instruction_tokens", "model_overrides", "autonomous",
+__all__ = ["ACTION_FRAMES", "CORRECTION_LABELS", "TaskIO", "chunk_frame_stats", "instruction_tokens", "model_overrides", "autonomous",
            "OperatorAdapter",
            "task_env", "preload_demos", "preloaded_episodes", "ACTION_MARGIN", "MIN_SPAN", "PRIV_MIN_STD"]
 
@@ -100,6 +100,13 @@ def _action_map(stats: NormStats):
 
 
 ACTION_FRAMES = ("step", "chunk")
+# What behaviour cloning imitates where the simulated operator corrected (OperatorAdapter):
+# "intent", the chunk it meant (the task's scripted expert, the source of the demonstrations'
+# clean labels), or "executed", its interface's commands (the keyboard's coarse and fine
+# increments, as a real operator's corrections are stored). The critic scores what was executed
+# either way. Measured (docs/results.md): a stopper run's keyboard corrections near the neck
+# moved 0.25 mm a step where its demonstrations moved 1.25, and Stage II learned to hover there.
+CORRECTION_LABELS = ("intent", "executed")
 
 
 def _to_chunk_frame(a, delta_dims):
@@ -275,10 +282,13 @@ def autonomous(state, proposal, rng):
 class OperatorAdapter:
     """SimulatedOperator in the actor's calling convention, reset at every episode start."""
 
-    def __init__(self, env, executed_steps: int, **operator_kw):
+    def __init__(self, env, executed_steps: int, label: str = "intent", **operator_kw):
         from envs.operator import SimulatedOperator
 
+        if label not in CORRECTION_LABELS:
+            raise ValueError(f"correction label must be one of {CORRECTION_LABELS}, got {label!r}")
         self.op = SimulatedOperator(env, executed_steps=executed_steps, **operator_kw)
+        self.label = label
 
     def reset(self):
         self.op.reset()
@@ -288,21 +298,33 @@ class OperatorAdapter:
         """Why the last call began a take-over ("tolerance", "stall"), None if it did not."""
         return self.op.last_takeover
 
+    @property
+    def last_label(self) -> np.ndarray | None:
+        """What behaviour cloning imitates for the last decision where the operator was in control
+        (label "intent": the intended chunk, as a demonstration is labelled), None otherwise (BC then
+        imitates what was executed, the keyboard's increments)."""
+        return self._label
+
     def __call__(self, state, proposal, rng):
         proposal = np.asarray(proposal)
         intervened, chunk = self.op(state, proposal, rng)
-        # The operator's intent has the expert's horizon; the learner stores the model's.
-        chunk = np.asarray(chunk, np.float32)
         h = len(proposal)
-        chunk = chunk[:h] if len(chunk) >= h else np.concatenate([chunk, np.repeat(chunk[-1:], h - len(chunk), 0)])
-        return bool(intervened), chunk
+        intent = self.op.last_intent
+        self._label = _fit(intent, h) if self.label == "intent" and intervened and intent is not None else None
+        return bool(intervened), _fit(chunk, h)
+
+
+def _fit(chunk, h: int) -> np.ndarray:
+    """The operator's chunk (the expert's horizon) as the model's H steps, the last repeated."""
+    chunk = np.asarray(chunk, np.float32)
+    return chunk[:h] if len(chunk) >= h else np.concatenate([chunk, np.repeat(chunk[-1:], h - len(chunk), 0)])
 
 
 def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     """The actor's env for a run of one of ``envs.TASKS``; ``spec["extra"]`` names it.
 
     extra: ``task``, ``norm_stats`` (path to norm_stats.json), ``action_power`` (TaskIO's, default 1),
-    ``operator`` (bool, default True),
+    ``operator`` (bool, default True), ``correction_label`` (OperatorAdapter's, default "executed"),
     ``env_overrides`` (dict for envs.make). With the run's ``use_images`` the env renders its
     cameras at the model's image size.
     """
@@ -317,7 +339,8 @@ def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     executed = spec["actor"]["executed_steps"]
     # The operator's commands stay in the demonstrations' per-step range, as the policy's do.
     limits = (np.asarray(io.a_lo, np.float64), np.asarray(io.a_lo + io.a_span, np.float64))
-    operator = OperatorAdapter(env, executed, limits=limits) if x.get("operator", True) else autonomous
+    label = x.get("correction_label", "executed")  # a run made before the field imitated the executed
+    operator = OperatorAdapter(env, executed, label=label, limits=limits) if x.get("operator", True) else autonomous
     to_env, to_model = jax.jit(io.to_env), jax.jit(io.to_model)
     return ActorEnv(env=env, obs_fn=jax.jit(io.obs), operator=operator,
                     to_env=lambda a: np.asarray(to_env(a)), to_model=lambda a: np.asarray(to_model(a)),

@@ -134,6 +134,26 @@ def test_results_json_and_training_metrics(run):
     assert sum(e["takeovers_tolerance"] + e["takeovers_stall"] for e in eps) >= 1
 
 
+def test_bc_imitates_the_operators_intent_where_it_corrected(run):
+    """With correction_label "intent" (the default) BC's chunk is the operator's intended chunk where
+    it was in control, the keyboard's increments are what the critic scores (a_exec), and the
+    policy's own decisions imitate what they executed."""
+    out, _ = run
+    from stream.buffers import ExperienceLog
+    from stream.task_io import preloaded_episodes
+
+    stream = os.path.join(out, "stream")
+    log = ExperienceLog(stream)
+    eps = [log.read(i) for i in range(preloaded_episodes(stream), log.next_index())]
+    iv = np.concatenate([e["intervened"] for e in eps]) > 0
+    a_exec = np.concatenate([e["a_exec"] for e in eps])
+    a_bc = np.concatenate([e["a_bc"] for e in eps])
+    assert iv.any() and (~iv).any()
+    np.testing.assert_array_equal(a_bc[~iv], a_exec[~iv])
+    assert np.mean(np.abs(a_bc[iv] - a_exec[iv]).max(axis=(1, 2)) > 1e-3) > 0.5   # intent, not the keys
+    assert np.abs(a_bc).max() <= 1.0
+
+
 def test_learner_trained_and_evaluation_used_its_policy(run):
     out, _ = run
     ev = json.load(open(os.path.join(out, "eval.json")))
@@ -175,6 +195,20 @@ def test_zero_robot_minutes_evaluates_the_stage1_policy(run, tmp_path):
     assert res["autonomous_success_rate"] == res["stage1_autonomous_success_rate"]
 
 
+def test_a_control_arm_that_never_changed_its_policy_reuses_the_stage1_evaluation(run, tmp_path):
+    """stage1_only through Stage II publishes Stage I's LoRA bit for bit, so its final evaluation on
+    the same resets is the Stage-I one, reused and marked so; an arm whose policy moved evaluates."""
+    out, res_acob = run
+    tc = dataclasses.replace(TC, method="stage1_only", robot_minutes=0.05, demos=os.path.join(out, "demos"),
+                             stage1_from=out)
+    res = train(str(tmp_path / "control"), tc, log=lambda s: None)
+    ev = json.load(open(os.path.join(tmp_path, "control", "eval.json")))
+    s1 = json.load(open(os.path.join(out, "eval_stage1.json")))
+    assert res["training_episodes"] > 0 and ev["policy_version"] is not None
+    assert ev["reused_stage1_evaluation"] is True and ev["success"] == s1["success"]
+    assert "reused_stage1_evaluation" not in json.load(open(os.path.join(out, "eval.json")))
+
+
 def test_evaluating_a_directory_that_is_no_run_says_so(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a training run directory"):
         evaluate_run(str(tmp_path), 1)
@@ -213,15 +247,18 @@ def test_bad_names_are_rejected():
         TrainConfig(task="nope")
     with pytest.raises(ValueError, match="action_power must be in"):
         TrainConfig(action_power=0.0)
+    with pytest.raises(ValueError, match="correction_label must be one of"):
+        TrainConfig(correction_label="keys")
     with pytest.raises(ValueError, match="--action_power=1"):
         TrainConfig(action_frame="chunk", robot_minutes=0.0)
 
 
 def test_a_config_written_before_the_power_map_reads_as_linear(tmp_path):
-    old = {k: v for k, v in dataclasses.asdict(TrainConfig()).items() if k != "action_power"}
+    old = {k: v for k, v in dataclasses.asdict(TrainConfig()).items() if k not in ("action_power", "correction_label")}
     (tmp_path / "config.json").write_text(json.dumps(old))
-    assert TrainConfig.load(str(tmp_path / "config.json")).action_power == 1.0
-    assert TrainConfig().action_power == 0.5
+    loaded = TrainConfig.load(str(tmp_path / "config.json"))
+    assert loaded.action_power == 1.0 and loaded.correction_label == "executed"   # as such runs ran
+    assert TrainConfig().action_power == 0.5 and TrainConfig().correction_label == "intent"
 
 
 def test_image_size_keeps_the_prefix_tokens_and_rejects_a_size_off_the_patch_grid():

@@ -443,3 +443,53 @@ def test_executed_chunks_clip_to_the_policy_range():
     u = np.array([[0.5], [3.0], [-2.0], [0.1]], np.float32)
     got = executed_chunks(u, np.array([0, 2]), 3, lambda a: a)
     np.testing.assert_allclose(got[..., 0], [[0.5, 1.0, -1.0], [-1.0, 0.1, 0.1]])
+
+
+def test_an_operators_label_is_what_bc_imitates_and_the_critic_still_scores_what_ran(run):
+    """An operator exposing ``last_label`` (the simulated operator's intent, OperatorAdapter's
+    label "intent") gives the chunk BC imitates at the decisions it corrected, clipped to the
+    policy's range; a_exec stays the executed commands and undecorated decisions imitate them."""
+    from types import SimpleNamespace
+
+    from acob.types import Context
+    from stream.actor_loop import ActorConfig, ActorEnv, run_actor
+
+    tmp_path, codec, store, _ = run
+    store.close()
+    he, h, d = 3, CFG.horizon, CFG.action_dim
+
+    def state(n):
+        return SimpleNamespace(reward=0.0, done=float(n >= 3 * he), success=0.0, n=n, metrics={})
+
+    env = SimpleNamespace(jit_reset=lambda k: state(0), jit_step=lambda s, u: state(s.n + 1))
+    k, v, mask = _contexts(1, 0)
+
+    class Core:
+        def encode(self, obs):
+            return Context(k=k, v=v, mask=mask), np.zeros((1, 32), np.float32)
+
+        def act(self, obs, rng):
+            return *self.encode(obs), np.full((1, h, d), 0.1, np.float32), PolicyVersion(0, 1)
+
+    class Operator:  # corrects the second decision with keyboard-like steps, meaning a larger move
+        last_label = None
+
+        def __call__(self, s, prop, rng):
+            self.last_label = None
+            if s.n == he:
+                self.last_label = np.full_like(prop, 0.6)
+                self.last_label[0] = 3.0                 # beyond the policy's range: clipped
+                return True, np.full_like(prop, 0.02)
+            return False, prop
+
+    obs = SimpleNamespace(state=np.zeros((1, CFG.state_dim), np.float32))
+    ae = ActorEnv(env=env, obs_fn=lambda s: obs, operator=Operator(), to_env=lambda a: a, to_model=lambda a: a)
+    run_actor(str(tmp_path), ae, Core(), codec, ActorConfig(executed_steps=he, max_decisions=5),
+              critic_dims=range(d), critic_steps=he, correction_eps=1e-3, episodes=1)
+    ep = ExperienceLog(str(tmp_path)).read(0)
+    np.testing.assert_allclose(ep["a_exec"][1, :he, 0], 0.02, atol=1e-6)      # the critic: what ran
+    want = np.full((h, d), 0.6, np.float32)
+    want[0] = 1.0
+    np.testing.assert_allclose(ep["a_bc"][1], want, atol=1e-6)                 # BC: the label, clipped
+    np.testing.assert_allclose(ep["a_bc"][[0, 2]], ep["a_exec"][[0, 2]])
+    np.testing.assert_array_equal(ep["c"], [0, 1, 0])

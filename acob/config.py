@@ -183,6 +183,14 @@ class ACoBConfig:
     # What the actor's BC term imitates: ACoB's behavioural mask max(y_suc, c_t) (Eq. 13), or the
     # corrections only (demonstrations preloaded into C and effective interventions: ConRFT).
     bc_mask: Literal["behavior", "corrections"] = "behavior"
+    # Which rows of a batch BC imitates (Eq. 13 over B_n): "batch", all of them, the B/2 drawn from
+    # C included, as Algorithm 1 samples; "replay", the B - B/2 drawn from R, where corrections
+    # appear at the rate the operator made them (the C half still serves Eqs. 9 and 11).
+    # Measured offline on a CPU stopper run's data (docs/results.md): 600 cycles of BC alone from a
+    # Stage I that succeeds 20/20 on those resets left 14/20 with the C half, 19/20 without it,
+    # 20/20 without any correction and 7/20 on corrections alone: half of every BC batch on the
+    # few hundred corrected states of a run pulls a small LoRA away from the rest.
+    bc_rows: Literal["batch", "replay"] = "replay"
     # Calibrated conservative critic (Cal-QL; ConRFT's offline stage): weight of
     # losses.cal_ql_penalty in the critic loss (0: off), the policy actions it samples at z_t,
     # and its soft-maximum temperature.
@@ -217,6 +225,8 @@ class ACoBConfig:
             raise ValueError(f"paired_comparison must be 'advantage' or 'aggregated_q', got {self.paired_comparison!r}")
         if self.policy_signal not in ("relative_advantage", "q_max"):
             raise ValueError(f"policy_signal must be 'relative_advantage' or 'q_max', got {self.policy_signal!r}")
+        if self.bc_rows not in ("batch", "replay"):
+            raise ValueError(f"bc_rows must be 'batch' or 'replay', got {self.bc_rows!r}")
         if self.bc_mask not in ("behavior", "corrections"):
             raise ValueError(f"bc_mask must be 'behavior' or 'corrections', got {self.bc_mask!r}")
         if self.cql_alpha < 0 or self.cql_actions < 1 or not self.cql_temperature > 0:

@@ -196,6 +196,8 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         x_eta = eta[:, None, None] * eps_bc + (1.0 - eta[:, None, None]) * a_bc
         v_pred = merge_expert(graphs, state.expert, lora)(ctx, x_eta, eta)
         chi = losses.behavior_mask(batch.success, c) if acob.bc_mask == "behavior" else c
+        if acob.bc_rows == "replay" and batch.from_c is not None:
+            chi = chi * (1.0 - batch.from_c)  # corrections at the rate R holds them
         bc = losses.flow_matching_bc_loss(v_pred, eps_bc, a_bc, chi)
         ref = losses.reference_loss(a_theta, a_ref, body)
         ramp = (jnp.clip(state.step.astype(jnp.float32) / acob.rel_ramp_cycles, 0.0, 1.0)

@@ -111,6 +111,9 @@ class Transition:
     # What behaviour cloning imitates (Eq. 13) where it differs from a_exec: a DART
     # demonstration's clean labels beside its noisy executed commands (None: a_exec).
     a_bc: Float[Array, "B H D"] | None = None
+    # 1 for the rows sampled from the correction buffer C (Algorithm 1 draws B/2 from each of R and
+    # C), 0 for those from R; None: not known (every row counts as R's).
+    from_c: Float[Array, "B"] | None = None
 
     @property
     def size(self) -> int:

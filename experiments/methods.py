@@ -110,7 +110,7 @@ def method_spec(method: str, ablation: str = "none", base: ACoBConfig = ACoBConf
         return MethodSpec(acob=acob, online=False, sft_budget=True, model=(("variant", "pi0"),))
     if method == "conrft":
         # Weights (w_BC, w_Q, w_ref), normalised as Eq. 15's are (Adam makes the scale moot).
-        common = dict(policy_signal="q_max", lambda_rank=0.0, bc_mask="corrections", cql_actions=10)
+        common = dict(policy_signal="q_max", lambda_rank=0.0, bc_mask="corrections", bc_rows="batch", cql_actions=10)
         offline = acob.replace(**common, actor_weights=_renormalise((1.0, 0.1, 0.0)), cql_alpha=0.1)
         online = acob.replace(**common, actor_weights=_renormalise((0.5, 1.0, 0.0)))
         return MethodSpec(acob=online, demo_fraction=0.5, offline=offline, offline_cycles=2000)

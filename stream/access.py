@@ -29,7 +29,7 @@ __all__ = ["default_budget_bytes", "window_transitions", "Sampler", "observation
 
 # Transition fields that come straight from the replay columns (the rest: contexts, masks, obs).
 _COLUMNS = tuple(f.name for f in dataclasses.fields(Transition)
-                 if f.name not in ("rl_mask", "ctx", "ctx_next", "obs", "obs_next"))
+                 if f.name not in ("rl_mask", "ctx", "ctx_next", "obs", "obs_next", "from_c"))
 
 
 def default_budget_bytes(fraction: float = 0.5) -> int:
@@ -71,6 +71,10 @@ class Sampler:
             c = corr[self.rng.integers(0, len(corr), half)] if len(corr) else self.rng.integers(lo, n, half)
         return np.concatenate([r, c])
 
+    def from_c(self) -> np.ndarray:
+        """[B] 1 for the rows of a ``sample()`` drawn from C (its last B // 2), 0 for R's."""
+        return (np.arange(self.batch) >= self.batch - self.batch // 2).astype(np.float32)
+
 
 @dataclasses.dataclass
 class AccessStats:
@@ -80,13 +84,14 @@ class AccessStats:
     batches: int = 0
 
 
-def observation_batch(replay: ReplayBuffer, idx: np.ndarray, stats: AccessStats | None = None) -> Transition:
+def observation_batch(replay: ReplayBuffer, idx: np.ndarray, stats: AccessStats | None = None,
+                      from_c: np.ndarray | None = None) -> Transition:
     """Host batch with raw observations instead of contexts (the no_kv_cache mode: the learner
-    re-encodes them with its prefix weights)."""
+    re-encodes them with its prefix weights). ``from_c``: as ``retrieve``'s."""
     t0 = time.perf_counter()
     cols = replay.take(idx, keys=_COLUMNS)
     obs, obs_next = replay.observations(idx)
-    out = Transition(**cols, rl_mask=np.ones(len(idx), np.float32), obs=obs, obs_next=obs_next)
+    out = Transition(**cols, rl_mask=np.ones(len(idx), np.float32), obs=obs, obs_next=obs_next, from_c=from_c)
     if stats is not None:
         stats.assemble_s += time.perf_counter() - t0
         stats.batches += 1
@@ -94,17 +99,19 @@ def observation_batch(replay: ReplayBuffer, idx: np.ndarray, stats: AccessStats 
 
 
 def retrieve(replay: ReplayBuffer, idx: np.ndarray, store: ContextStore, codec: ContextCodec, *,
-             need_current: bool, dedup: bool = True, with_obs: bool = False, stats: AccessStats | None = None
-             ) -> Transition:
+             need_current: bool, dedup: bool = True, with_obs: bool = False, stats: AccessStats | None = None,
+             from_c: np.ndarray | None = None) -> Transition:
     """Host batch (numpy leaves) for transitions ``idx``.
 
     ``need_current`` adds z_t (actor batches); ``dedup=False`` reads each context separately
     as the naive_context_access mode does. ``with_obs`` adds raw observations (no_kv_cache).
+    ``from_c`` ([B], ``Sampler.from_c``): which rows were drawn from C.
     """
     t0 = time.perf_counter()
     cols = replay.take(idx)
     out = {k: cols[k] for k in _COLUMNS}
     out["rl_mask"] = np.ones(len(idx), np.float32)
+    out["from_c"] = None if from_c is None else np.asarray(from_c, np.float32)
     wanted = [("ctx_next", cols["next_ctx_id"], cols["next_ctx_mask"])]
     if need_current:
         wanted.append(("ctx", cols["ctx_id"], cols["ctx_mask"]))

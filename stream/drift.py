@@ -131,7 +131,7 @@ def drift_table(run: str, *, cycles: int = 600, states: int = 256, variants: lis
         state = jax.tree.map(jnp.array, base)  # each variant from the same Stage II start
         t0 = time.perf_counter()
         batch = lambda need: to_device_batch(retrieve(buf, sampler.sample(), store, r.codec,  # noqa: E731
-                                                      need_current=need), dtype)
+                                                      need_current=need, from_c=sampler.from_c()), dtype)
         k = jax.random.key(seed + 2)
         for i in range(sc.warmup_steps):
             state, _ = learner.critic_warmup(state, batch(False), jax.random.fold_in(k, i))

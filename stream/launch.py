@@ -126,9 +126,10 @@ def load_run(run_dir: str) -> Run:
             raise ValueError(f"env_factory {spec.get('env_factory')!r} is not registered; known: "
                              f"{sorted(ENV_FACTORIES)} (a run file names a factory, it never imports code)")
         cfg = get_preset(spec["preset"], **_tuplify(spec["model_overrides"]))
-        acob = ACoBConfig(**_tuplify(spec["acob"]))
+        # A run file written before ACoBConfig.bc_rows existed imitated every row of its batches.
+        acob = ACoBConfig(**{"bc_rows": "batch", **_tuplify(spec["acob"])})
         off = spec.get("acob_offline")
-        acob_offline = None if off is None else ACoBConfig(**_tuplify(off))
+        acob_offline = None if off is None else ACoBConfig(**{"bc_rows": "batch", **_tuplify(off)})
         stream, actor = StreamConfig(**spec["stream"]), ActorConfig(**spec["actor"])
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: no such file (make the run with stream.launch.init_run)") from None

@@ -160,12 +160,12 @@ class BatchSource:
             self.reader.admit(np.concatenate([ep["ctx_id"], ep["next_ctx_id"]]))
 
     def host_batch(self) -> Transition:
-        idx = self.sampler.sample()
+        idx, from_c = self.sampler.sample(), self.sampler.from_c()
         if self.spec.recompute_prefix:  # M1 reads observations, never contexts
-            return observation_batch(self.replay, idx, self.stats)
+            return observation_batch(self.replay, idx, self.stats, from_c=from_c)
         need_current = self._need_current or not self.spec.objective_aligned
         return retrieve(self.replay, idx, self.reader, self.codec, need_current=need_current,
-                        dedup=self.spec.objective_aligned, stats=self.stats)
+                        dedup=self.spec.objective_aligned, stats=self.stats, from_c=from_c)
 
     def place(self, host: Transition) -> Transition:
         return to_device_batch(host, self.dtype, self.sharding)

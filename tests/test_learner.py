@@ -162,3 +162,25 @@ def test_no_kv_cache_mode_matches_cached_contexts(tiny_cfg, tiny_models, tiny_vl
     np.testing.assert_allclose(cached[1]["td_loss"], recomputed[1]["td_loss"], rtol=1e-5)
     with pytest.raises(KeyError, match="ctx_next"):
         tiny_learner.critic_update(init_acob(graphs, il, ACoBConfig(), jax.random.key(3)), raw, jax.random.key(4))
+
+
+def test_bc_reads_the_replay_half_and_leaves_the_correction_half_to_the_critic(tiny_cfg, tiny_models, tiny_vla):
+    """bc_rows="replay" (the default): BC's loss and gradient are those of the rows drawn from R;
+    whatever the rows drawn from C ask BC to imitate changes nothing. bc_rows="batch" imitates both."""
+    graphs, _ = tiny_models
+    batch = make_batch(tiny_cfg, tiny_vla, batch=8, seed=4)
+    batch = batch.replace(success=jnp.ones((8,), jnp.float32))
+    from_c = jnp.asarray((np.arange(8) >= 4).astype(np.float32))
+    wild = batch.a_exec.at[4:].set(0.9)                       # C-half labels far from anything in R
+    one = make_learner(graphs, ACoBConfig(actor_weights=(1.0, 0.0, 0.0)), jit=False)
+    both = make_learner(graphs, ACoBConfig(actor_weights=(1.0, 0.0, 0.0), bc_rows="batch"), jit=False)
+    rng = jax.random.key(3)
+    _, m_a = one.actor_update(fresh_acob_state(tiny_models), batch.replace(from_c=from_c), rng)
+    s_b, m_b = one.actor_update(fresh_acob_state(tiny_models), batch.replace(from_c=from_c, a_bc=wild), rng)
+    np.testing.assert_allclose(m_a["bc_loss"], m_b["bc_loss"], rtol=1e-6)
+    assert float(m_b["behavior_fraction"]) == pytest.approx(0.5)
+    _, m_c = both.actor_update(fresh_acob_state(tiny_models), batch.replace(from_c=from_c, a_bc=wild), rng)
+    assert abs(float(m_c["bc_loss"]) - float(m_a["bc_loss"])) > 0.1   # the C half counts here
+    # without provenance (synthetic batches, older callers) every row counts as R's
+    _, m_d = one.actor_update(fresh_acob_state(tiny_models), batch.replace(a_bc=wild), rng)
+    np.testing.assert_allclose(m_d["bc_loss"], m_c["bc_loss"], rtol=1e-6)

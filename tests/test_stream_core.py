@@ -173,6 +173,10 @@ def test_sampler_window_and_correction_halves():
     assert draws[:, :8].min() >= replay.size - 50  # replay half: only the window
     assert set(np.unique(draws[:, 8:])) <= set(replay.corrections.tolist())  # correction half: C only
     assert len(set(np.unique(draws[:, 8:]))) == len(replay.corrections)  # ... all of C, not just the window
+    np.testing.assert_array_equal(s.from_c(), [0] * 8 + [1] * 8)  # which rows BC leaves to the critic
+    odd = Sampler(replay, batch=5, window=None, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(odd.from_c(), [0, 0, 0, 1, 1])
+    assert set(odd.sample()[3:]) <= set(replay.corrections.tolist())
     full = Sampler(replay, batch=16, window=None, rng=np.random.default_rng(0))
     assert np.concatenate([full.sample()[:8] for _ in range(200)]).min() < 50
     assert window_transitions(10 * 1024, 1024, 4) == 10 and window_transitions(1, 1024, 4) == 4

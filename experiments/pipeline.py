@@ -53,7 +53,7 @@ from stream.task_io import (ACTION_FRAMES, CORRECTION_LABELS, TaskIO, chunk_fram
                             preloaded_episodes)
 from stream.policy import FileTransport, unflatten
 
-__all__ = ["DEMO_SEED", "EVAL_SEED", "collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run",
+__all__ = ["DEMO_SEED", "EVAL_SEED", "collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run", "evaluate_lora",
            "stage1_fit", "stage2_episodes", "RESULT_KEYS"]
 
 OBS_KINDS = ("privileged", "images")
@@ -571,6 +571,17 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: 
     log(f"evaluate: autonomous success {ev['autonomous_success_rate']:.2f} "
         f"[{ev['wilson_low']:.2f}, {ev['wilson_high']:.2f}] over {trials} trials (policy v{version})")
     return summarize(run)
+
+
+def evaluate_lora(run: str, lora, trials: int, *, seed: int | None = None) -> dict:
+    """Autonomous trials of the run's Stage-II policy with ``lora`` in place of its learned one (an
+    offline replay's, experiments.stage2_replay), on the Stage-I evaluation's resets; writes nothing."""
+    tc = TrainConfig.load(os.path.join(run, "config.json"))
+    seed = tc.seed + EVAL_SEED if seed is None else int(seed)
+    r = _setup(run, tc, lambda s: None, collect=False)
+    il = load_run(os.path.join(run, "stream")).il  # the Stage-I weights the actor used
+    policy = make_policy(None, r.graphs, r.io, il.params, lora)
+    return evaluate_policy(r.env, policy, trials, seed=seed, executed_steps=r.env.executed_steps)
 
 
 def _evaluate_sac(run: str, tc: TrainConfig, r: RunSetup, trials: int, seed: int, reuse: bool, log) -> dict:

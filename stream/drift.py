@@ -35,15 +35,22 @@ from stream.launch import load_run
 from stream.learner_loop import run_paths, to_device_batch
 from stream.task_io import preloaded_episodes
 
-__all__ = ["VARIANTS", "Variant", "drift_table"]
+__all__ = ["VARIANTS", "Variant", "drift_table", "replayed_policies"]
 
 
 @dataclasses.dataclass(frozen=True)
 class Variant:
-    """One row: the learner config's overrides and the data its batches come from."""
+    """One row: the learner config's overrides, the data its batches come from, and which rows
+    BC imitates (the critic always reads every row)."""
 
     overrides: dict
     data: str = "all"  # "all": R + C as the learner samples them; "demos": the preloaded episodes only
+    # "halves": B/2 from each of R and C (Algorithm 1); "uniform": all B from R, where corrections
+    # appear at the rate the operator made them.
+    sampling: str = "halves"
+    # Rows BC may imitate beyond the learner's own mask: "all"; "own", those without a correction
+    # (the policy's own and the demonstrations' executions); "corrections", corrected rows only.
+    bc_on: str = "all"
 
 
 VARIANTS: dict[str, Variant] = {
@@ -54,7 +61,39 @@ VARIANTS: dict[str, Variant] = {
     "rel_only_spread": Variant({"actor_weights": (0.0, 1.0, 0.0), "rel_scale": "advantage_spread"}),
     "full": Variant({}),  # the run's own objective
     "full_fixed": Variant({"rel_scale": "fixed", "rel_ramp_cycles": 0}),  # Eq. 12 as written, no ramp
+    # Which rows BC imitates (ACoBConfig.bc_rows and the data behind it).
+    "bc_batch": Variant({"actor_weights": (1.0, 0.0, 0.0), "bc_rows": "batch"}),
+    "bc_replay": Variant({"actor_weights": (1.0, 0.0, 0.0), "bc_rows": "replay"}),
+    "bc_uniform": Variant({"actor_weights": (1.0, 0.0, 0.0), "bc_rows": "batch"}, sampling="uniform"),
+    "bc_own": Variant({"actor_weights": (1.0, 0.0, 0.0), "bc_rows": "batch"}, sampling="uniform", bc_on="own"),
+    "bc_corrections": Variant({"actor_weights": (1.0, 0.0, 0.0), "bc_rows": "batch"}, bc_on="corrections"),
+    "full_batch": Variant({"bc_rows": "batch"}),
+    "full_replay": Variant({"bc_rows": "replay"}),
 }
+
+
+class _Uniform(Sampler):
+    """All B rows from R (window-free), so corrections come at the rate R holds them."""
+
+    def sample(self) -> np.ndarray:
+        with self.replay.lock:
+            n = self.replay.size
+        with self._lock:
+            return self.rng.integers(0, n, self.batch)
+
+    def from_c(self) -> np.ndarray:
+        return np.zeros(self.batch, np.float32)
+
+
+def _bc_only_on(host, bc_on: str):
+    """The batch with BC's mask max(success, c) (Eq. 13) cut to ``bc_on``'s rows, via its labels:
+    "own" drops corrected rows from BC (and from the ranking: a BC-only variant has no critic
+    in its actor loss), "corrections" keeps BC to them."""
+    if bc_on == "own":
+        return host.replace(success=host.success * (host.c < 0.5), c=host.c * 0.0)
+    if bc_on == "corrections":
+        return host.replace(success=host.success * 0.0)
+    return host
 
 
 def _stage2_dir(run: str) -> str:
@@ -75,14 +114,7 @@ def drift_table(run: str, *, cycles: int = 600, states: int = 256, variants: lis
     r = load_run(sdir)
     cfg, sc = r.cfg, r.stream
     store = ContextStore.open(run_paths(sdir)["contexts"], writable=False)
-    log_r = ExperienceLog(sdir)
-    n_pre = preloaded_episodes(sdir)
-    everything, demos = ReplayBuffer(r.acob.gamma), ReplayBuffer(r.acob.gamma)
-    for k, i in enumerate(log_r.indices()):
-        ep = log_r.read(i)
-        everything.add(ep)
-        if k < n_pre:
-            demos.add(ep)
+    demos, everything = _buffers(sdir, r)
     if demos.size == 0 or everything.size == demos.size:
         raise ValueError(f"{sdir}: drift needs preloaded demonstrations and online episodes; it has {demos.size} "
                          f"demonstration and {everything.size - demos.size} online transitions")
@@ -122,26 +154,65 @@ def drift_table(run: str, *, cycles: int = 600, states: int = 256, variants: lis
                        "corrections": int(len(everything.corrections) - len(demos.corrections)),
                        "acob": {k: getattr(r.acob, k) for k in ("actor_weights", "rel_margin", "rel_kappa",
                                                                "rel_scale", "rel_ramp_cycles")}}}
+    for name, state, m, seconds in _replay(r, demos, everything, store, base, names, cycles, seed):
+        row = measure(learner0.sample, state.lora, state.lora_ref, state.expert, key)
+        row["seconds"] = seconds
+        row.update({f"last_{x}": float(m[x]) for x in ("bc_loss", "rel_loss", "ref_loss", "td_loss") if x in m})
+        table[name] = row
+        log(f"drift {name:>16}: demo {row['drift_demo']:.4f} online {row['drift_online']:.4f} "
+            f"gripper {row['gripper_demo']} / {row['gripper_online']} ({row['seconds']:.0f} s)")
+    return table
+
+
+def _replay(r, demos, everything, store, base, names, cycles: int, seed: int):
+    """Yields (name, final learner state, last metrics, seconds) of each variant, each from the
+    same Stage-II start ``base``: the run's critic warm-up, then ``cycles`` CTA cycles."""
+    sc, dtype = r.stream, jnp.dtype(r.cfg.dtype)
     for name in names:
         v = VARIANTS[name]
         acob = r.acob.replace(**v.overrides)
         buf = demos if v.data == "demos" else everything
-        sampler = Sampler(buf, sc.batch, None, np.random.default_rng(seed + 7))
+        sampler = (_Uniform if v.sampling == "uniform" else Sampler)(buf, sc.batch, None, np.random.default_rng(seed + 7))
         learner = make_learner(r.graphs, acob)
-        state = jax.tree.map(jnp.array, base)  # each variant from the same Stage II start
+        state = jax.tree.map(jnp.array, base)
         t0 = time.perf_counter()
-        batch = lambda need: to_device_batch(retrieve(buf, sampler.sample(), store, r.codec,  # noqa: E731
-                                                      need_current=need, from_c=sampler.from_c()), dtype)
+
+        def batch(need):
+            host = retrieve(buf, sampler.sample(), store, r.codec, need_current=need, from_c=sampler.from_c())
+            return to_device_batch(_bc_only_on(host, v.bc_on), dtype)
+
         k = jax.random.key(seed + 2)
         for i in range(sc.warmup_steps):
             state, _ = learner.critic_warmup(state, batch(False), jax.random.fold_in(k, i))
         m = {}
         for i in range(cycles):
             state, m = learner.cta_cycle(state, batch(True), jax.random.fold_in(k, sc.warmup_steps + i))
-        row = measure(learner0.sample, state.lora, state.lora_ref, state.expert, key)
-        row["seconds"] = time.perf_counter() - t0
-        row.update({f"last_{x}": float(m[x]) for x in ("bc_loss", "rel_loss", "ref_loss", "td_loss") if x in m})
-        table[name] = row
-        log(f"drift {name:>16}: demo {row['drift_demo']:.4f} online {row['drift_online']:.4f} "
-            f"gripper {row['gripper_demo']} / {row['gripper_online']} ({row['seconds']:.0f} s)")
-    return table
+        yield name, state, m, time.perf_counter() - t0
+
+
+def replayed_policies(run: str, *, cycles: int = 600, variants: list[str], seed: int = 0):
+    """Yields (name, LoRA, last metrics) of each variant's policy after replaying the run's stored
+    experience (as ``drift_table`` does, from the same start), for evaluation in the run's env."""
+    unknown = [n for n in variants if n not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown replay variants {unknown}; choose from {sorted(VARIANTS)}")
+    sdir = _stage2_dir(run)
+    r = load_run(sdir)
+    store = ContextStore.open(run_paths(sdir)["contexts"], writable=False)
+    demos, everything = _buffers(sdir, r)
+    base = init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1))
+    for name, state, m, _ in _replay(r, demos, everything, store, base, variants, cycles, seed):
+        yield name, jax.device_get(state.lora), {k: float(v) for k, v in m.items()}
+
+
+def _buffers(sdir: str, r):
+    """(the preloaded demonstrations, everything) of a run as two replay buffers."""
+    log_r = ExperienceLog(sdir)
+    n_pre = preloaded_episodes(sdir)
+    everything, demos = ReplayBuffer(r.acob.gamma), ReplayBuffer(r.acob.gamma)
+    for k, i in enumerate(log_r.indices()):
+        ep = log_r.read(i)
+        everything.add(ep)
+        if k < n_pre:
+            demos.add(ep)
+    return demos, everything

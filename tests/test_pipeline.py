@@ -209,6 +209,28 @@ def test_a_control_arm_that_never_changed_its_policy_reuses_the_stage1_evaluatio
     assert "reused_stage1_evaluation" not in json.load(open(os.path.join(out, "eval.json")))
 
 
+def test_replayed_variants_are_evaluated_on_the_paired_resets_without_touching_the_run(run):
+    """experiments.stage2_replay's parts: each variant replayed from the same start, then its policy
+    evaluated on the Stage-I evaluation's resets; a variant that BC-imitates nothing but the
+    policy's own rows keeps the LoRA's B factors moving; the run's files stay as they were."""
+    from acob.lora import lora_is_zero
+    from experiments.pipeline import evaluate_lora
+    from stream.drift import replayed_policies
+
+    out, _ = run
+    before = sorted(os.listdir(os.path.join(out, "stream", "episodes")))
+    got = dict((name, (lora, m)) for name, lora, m in replayed_policies(out, cycles=2, variants=["bc_own", "full_replay"]))
+    assert set(got) == {"bc_own", "full_replay"}
+    for lora, m in got.values():
+        assert not lora_is_zero(lora) and np.isfinite(m["bc_loss"])
+    ev = evaluate_lora(out, got["full_replay"][0], 1)
+    s1 = json.load(open(os.path.join(out, "eval_stage1.json")))
+    assert ev["trials"] == 1 and set(ev["success"]) <= {0, 1} and s1["trials"] == 1
+    assert sorted(os.listdir(os.path.join(out, "stream", "episodes"))) == before
+    with pytest.raises(ValueError, match="unknown replay variants"):
+        next(replayed_policies(out, variants=["bogus"]))
+
+
 def test_evaluating_a_directory_that_is_no_run_says_so(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a training run directory"):
         evaluate_run(str(tmp_path), 1)

@@ -186,10 +186,11 @@ class ACoBConfig:
     # Which rows of a batch BC imitates (Eq. 13 over B_n): "batch", all of them, the B/2 drawn from
     # C included, as Algorithm 1 samples; "replay", the B - B/2 drawn from R, where corrections
     # appear at the rate the operator made them (the C half still serves Eqs. 9 and 11).
-    # Measured offline on a CPU stopper run's data (docs/results.md): 600 cycles of BC alone from a
-    # Stage I that succeeds 20/20 on those resets left 14/20 with the C half, 19/20 without it,
-    # 20/20 without any correction and 7/20 on corrections alone: half of every BC batch on the
-    # few hundred corrected states of a run pulls a small LoRA away from the rest.
+    # Measured offline on a CPU stopper run's data (docs/results.md): from a Stage I that succeeds
+    # 20/20 on those resets, 600 cycles of BC alone left 14/20 on both halves, 19/20 uniform over
+    # R, 20/20 without any corrected row, 7/20 on corrected rows alone; the full objective 17/20
+    # on both halves, 19/20 on the R half. Half of every BC batch on the few hundred corrected
+    # states of a run pulls the cpu preset's small LoRA away from the rest of the task.
     bc_rows: Literal["batch", "replay"] = "replay"
     # Calibrated conservative critic (Cal-QL; ConRFT's offline stage): weight of
     # losses.cal_ql_penalty in the critic loss (0: off), the policy actions it samples at z_t,

@@ -288,10 +288,11 @@ class OperatorAdapter:
         if label not in CORRECTION_LABELS:
             raise ValueError(f"correction label must be one of {CORRECTION_LABELS}, got {label!r}")
         self.op = SimulatedOperator(env, executed_steps=executed_steps, **operator_kw)
-        self.label = label
+        self.label, self._label = label, None
 
     def reset(self):
         self.op.reset()
+        self._label = None
 
     @property
     def last_takeover(self) -> str | None:

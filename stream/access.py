@@ -24,7 +24,7 @@ from stream.buffers import ReplayBuffer
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
-__all__ = ["default_budget_bytes", "window_transitions", "Sampler", "observation_batch", "retrieve", "Prefetcher",
+__all__ = ["default_budget_bytes", "window_transitions", "learner_can_start", "Sampler", "observation_batch", "retrieve", "Prefetcher",
            "AccessStats"]
 
 # Transition fields that come straight from the replay columns (the rest: contexts, masks, obs).
@@ -47,6 +47,12 @@ def window_transitions(budget_bytes: int, record_nbytes: int, batch: int) -> int
     return max(int(budget_bytes // max(record_nbytes, 1)), batch)
 
 
+def learner_can_start(transitions: int, corrections: int, batch: int) -> bool:
+    """Algorithm 1: the learner starts once |R| >= B and |C| >= B (the learner's sampler and the
+    actor's lockstep gate ask the same question of the same committed episodes)."""
+    return transitions >= batch and corrections >= batch
+
+
 @dataclasses.dataclass
 class Sampler:
     """Index sampler over R (window or full history) and C (uniform over all)."""
@@ -58,8 +64,7 @@ class Sampler:
     _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False)  # workers share rng
 
     def ready(self) -> bool:
-        # Algorithm 1: the learner starts once |R| >= B and |C| >= B.
-        return self.replay.size >= self.batch and len(self.replay.corrections) >= self.batch
+        return learner_can_start(self.replay.size, len(self.replay.corrections), self.batch)
 
     def sample(self) -> np.ndarray:
         with self.replay.lock:

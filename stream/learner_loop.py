@@ -27,8 +27,8 @@ from acob.lora import to_pure
 from acob.state import ACoBState, Graphs
 from acob.config import ACoBConfig
 from acob.types import Transition
-from stream.access import (AccessStats, Prefetcher, Sampler, default_budget_bytes, observation_batch, retrieve,
-                           window_transitions)
+from stream.access import (AccessStats, Prefetcher, Sampler, default_budget_bytes, learner_can_start,
+                           observation_batch, retrieve, window_transitions)
 from stream.buffers import ExperienceLog, ReplayBuffer
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
@@ -104,23 +104,33 @@ def paced_updates(sc: StreamConfig, robot_steps: float) -> int:
 
 class LockstepGate:
     """Actor side of lockstep pacing: ``wait()`` at an episode start returns once the active
-    policy is the learner's version for all robot time committed so far (or at once while the
-    learner is not updating yet: it first needs the actor's data). ``subscriber.active()`` gives
-    the actor's (version, params)."""
+    policy is the learner's version for all robot time committed so far. While the committed
+    episodes cannot start the learner yet (Algorithm 1's |R| >= B and |C| >= B) it returns at
+    once: the learner first needs the actor's data. Once they can, it also waits through the
+    learner's warm-up (its ready marker), so that how long the warm-up takes to compile and run on
+    this machine never decides how much robot time the Stage-I policy gets.
+    ``subscriber.active()`` gives the actor's (version, params)."""
 
     def __init__(self, run_dir: str, sc: StreamConfig, subscriber, stop: threading.Event, log=lambda s: None):
         self.run_dir, self.sc, self.subscriber, self.stop, self.log = run_dir, sc, subscriber, stop, log
         self._log = ExperienceLog(run_dir)
         self.robot_steps = 0.0
+        self.transitions = self.corrections = 0  # committed, as the learner's buffers will hold them
 
     def wait(self) -> None:
         for i, ep in self._log.new_episodes():
             self.robot_steps += robot_steps_of(i, ep, self.sc)
+            self.transitions += len(ep["ctx_id"])
+            self.corrections += int(np.count_nonzero(ep["c"] > 0)) if "c" in ep else 0
         need = paced_updates(self.sc, self.robot_steps)
+        starts = learner_can_start(self.transitions, self.corrections, self.sc.batch)
         t0, said = time.perf_counter(), False
-        while not self.stop.is_set() and os.path.exists(os.path.join(self.run_dir, READY_MARKER)):
-            active = self.subscriber.active()
-            if active is not None and active[0].step >= need + self.sc.offline_cycles:
+        while not self.stop.is_set():
+            if os.path.exists(os.path.join(self.run_dir, READY_MARKER)):
+                active = self.subscriber.active()
+                if active is not None and active[0].step >= need + self.sc.offline_cycles:
+                    return
+            elif not starts:
                 return
             if not said and time.perf_counter() - t0 > 30.0:
                 self.log(f"actor: waiting for the learner to reach update {need} (lockstep pacing)")

@@ -67,3 +67,27 @@ def test_gate_waits_for_the_learner_version_of_committed_time(tmp_path):
     stop.set()  # a stopping actor is never held
     th.join(30)
     assert not th.is_alive() and gate.robot_steps == 45.0
+
+
+def test_gate_holds_the_actor_through_the_learners_warm_up_once_the_data_can_start_it(tmp_path):
+    """However long the learner takes to compile and warm up, the Stage-I policy acts only until
+    the committed episodes can start the learner (Algorithm 1: |R| >= B and |C| >= B)."""
+    run = str(tmp_path)
+    sc = StreamConfig(batch=8, updates_per_robot_s=3.0, lockstep=True)
+    log = ExperienceLog(run)
+    c = np.zeros(10, np.float32)
+    c[:5] = 1.0
+    log.write({"ctx_id": np.arange(10), "n_exec": np.full(10, 3.0, np.float32), "c": c})
+    sub, stop = _Subscriber(version=0), threading.Event()
+    gate = LockstepGate(run, sc, sub, stop)
+    gate.wait()  # 10 transitions but 5 corrections < B = 8: the learner cannot start, the actor goes on
+    assert (gate.transitions, gate.corrections) == (10, 5)
+    log.write({"ctx_id": np.arange(4), "n_exec": np.full(4, 3.0, np.float32), "c": np.ones(4, np.float32)})
+    th = threading.Thread(target=gate.wait, daemon=True)
+    th.start()
+    th.join(0.3)
+    assert th.is_alive()  # 9 corrections: the learner can start, and has not said it is ready
+    open(os.path.join(run, READY_MARKER), "w").close()
+    sub.version = paced_updates(sc, 42.0)  # the version for all 14 committed control periods x 3
+    th.join(30)
+    assert not th.is_alive() and gate.robot_steps == 42.0

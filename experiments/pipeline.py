@@ -53,7 +53,7 @@ from stream.task_io import (ACTION_FRAMES, CORRECTION_LABELS, TaskIO, chunk_fram
                             preloaded_episodes)
 from stream.policy import FileTransport, unflatten
 
-__all__ = ["DEMO_SEED", "EVAL_SEED", "collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "train", "evaluate_run", "evaluate_lora",
+__all__ = ["DEMO_SEED", "EVAL_SEED", "collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "run_spec", "train", "evaluate_run", "evaluate_lora",
            "stage1_fit", "stage2_episodes", "RESULT_KEYS"]
 
 OBS_KINDS = ("privileged", "images")
@@ -121,6 +121,9 @@ class TrainConfig:
     il_lr: float = 1e-3  # Stage-I peak rate (warm-up, then cosine decay over the Stage-I steps)
     il_warmup: int = 100  # Stage-I warm-up steps
     batch: int = 32  # Stage-II B
+    # Stage II's LoRA learning rate (default: ACoBConfig.actor_lr). The issue-27 measurements
+    # that set the demo's value are in experiments/demo.py.
+    actor_lr: float | None = None
     warmup_steps: int = 50
     n_pub: int = 10
     updates_per_robot_s: float | None = 2.0  # about the paper's learner pace against a real-time robot
@@ -189,6 +192,8 @@ class TrainConfig:
             v = getattr(self, name)
             if v is not None and v < low:
                 raise ValueError(f"{name} must be >= {low}, got {v}")
+        if self.actor_lr is not None and not self.actor_lr > 0:
+            raise ValueError(f"actor_lr must be > 0, got {self.actor_lr}")
         if not self.il_lr > 0 or (self.updates_per_robot_s is not None and not self.updates_per_robot_s > 0):
             raise ValueError(f"il_lr and updates_per_robot_s must be > 0, got {self.il_lr} and "
                              f"{self.updates_per_robot_s}")
@@ -340,16 +345,23 @@ class RunSetup:
     il: object             # acob.state.ILState (fresh: restore_stage1 loads a trained one)
 
 
-def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSetup:
-    """Builds (or reloads) everything a run needs: env, model config, Stage-I state, TaskIO, demos."""
+def run_spec(tc: TrainConfig):
+    """The run's MethodSpec: its method's, with the run's Stage-I schedule and Stage-II rate."""
     spec = method_spec(tc.method, tc.ablation)
-    b = budget(tc.task)
     spec = dataclasses.replace(spec, acob=spec.acob.replace(
-        il_lr=tc.il_lr, il_warmup_steps=tc.il_warmup, il_decay_steps=il_steps_for(tc)))
+        il_lr=tc.il_lr, il_warmup_steps=tc.il_warmup, il_decay_steps=il_steps_for(tc),
+        **({} if tc.actor_lr is None else {"actor_lr": float(tc.actor_lr)})))
     if tc.offline_cycles is not None:
         if spec.offline is None:
             raise ValueError(f"offline_cycles: method {tc.method!r} has no offline stage (conrft has)")
         spec = dataclasses.replace(spec, offline_cycles=int(tc.offline_cycles))
+    return spec
+
+
+def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSetup:
+    """Builds (or reloads) everything a run needs: env, model config, Stage-I state, TaskIO, demos."""
+    spec = run_spec(tc)
+    b = budget(tc.task)
     preset = tc.preset
     image_kw = image_overrides(get_preset(preset), tc.image_size) if tc.use_images else {}
     image_size = image_kw.get("image_size", get_preset(preset).image_size)

@@ -37,6 +37,7 @@ _IL_BATCH = flags.DEFINE_integer("il_batch", D.il_batch, "Stage-I batch size.")
 _IL_LR = flags.DEFINE_float("il_lr", D.il_lr, "Stage-I peak learning rate (cosine decay over --il_steps).")
 _IL_WARMUP = flags.DEFINE_integer("il_warmup", D.il_warmup, "Stage-I linear warm-up steps.")
 _BATCH = flags.DEFINE_integer("batch", D.batch, "Stage-II batch size B.")
+_ACTOR_LR = flags.DEFINE_float("actor_lr", None, "Stage II's LoRA learning rate (default: ACoBConfig.actor_lr).")
 _WARMUP = flags.DEFINE_integer("warmup_steps", D.warmup_steps, "Critic warm-up steps N_w.")
 _PACE = flags.DEFINE_float("updates_per_robot_s", D.updates_per_robot_s,
                            "CTA cycles allowed per second of committed robot time (0: unpaced).")
@@ -71,7 +72,7 @@ def main(argv):
     quiet_library_logs()
     tc = TrainConfig(task=_TASK.value, preset=_PRESET.value, method=_METHOD.value, ablation=_ABLATION.value,
                      robot_minutes=_MINUTES.value, demos=_DEMOS.value, num_demos=_NUM_DEMOS.value,
-                     il_steps=_IL_STEPS.value, il_batch=_IL_BATCH.value, il_lr=_IL_LR.value, il_warmup=_IL_WARMUP.value, batch=_BATCH.value,
+                     il_steps=_IL_STEPS.value, il_batch=_IL_BATCH.value, il_lr=_IL_LR.value, il_warmup=_IL_WARMUP.value, batch=_BATCH.value, actor_lr=_ACTOR_LR.value,
                      warmup_steps=_WARMUP.value, updates_per_robot_s=_PACE.value or None, lockstep=_LOCKSTEP.value,
                      eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
                      image_shift=_SHIFT.value, image_size=_IMAGE_SIZE.value,

@@ -273,6 +273,17 @@ def test_bad_names_are_rejected():
         TrainConfig(correction_label="keys")
     with pytest.raises(ValueError, match="--action_power=1"):
         TrainConfig(action_frame="chunk", robot_minutes=0.0)
+    with pytest.raises(ValueError, match="actor_lr must be > 0"):
+        TrainConfig(actor_lr=0.0)
+
+
+def test_actor_lr_sets_stage_twos_rate_and_nothing_else():
+    from experiments.pipeline import run_spec
+
+    base, fast = run_spec(TrainConfig()), run_spec(TrainConfig(actor_lr=1e-3))
+    assert base.acob.actor_lr == ACoBConfig().actor_lr and fast.acob.actor_lr == 1e-3
+    assert fast.acob.replace(actor_lr=base.acob.actor_lr) == base.acob
+    assert run_spec(TrainConfig(method="stage1_only", actor_lr=1e-3)).acob.freeze_policy
 
 
 def test_a_config_written_before_the_power_map_reads_as_linear(tmp_path):

@@ -131,8 +131,12 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
             ks, vs, masks, feats, states, steps = [], [], [], [], [], {k: [] for k in (
                 "a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover")}
             raw, versions, intervention_steps, low_level = [], set(), 0, 0
-            labels: list[np.ndarray | None] = []  # per decision: the operator's BC label, or None
             executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
+            # Every control step's BC label: the operator's intended command where it was in control
+            # and says what it meant (``last_label``), else the command executed. A demonstration's
+            # labels are the same thing: the expert's clean command at each step it executed.
+            labelled: list[np.ndarray] = []
+            any_label = False
 
             def keep(obs, ctx, feat):
                 """One observation's context, critic inputs and (no_kv_cache) raw observation."""
@@ -157,7 +161,8 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 cmd = np.asarray(cmd, np.float32)
                 reason = getattr(operator, "last_takeover", None)
                 label = getattr(operator, "last_label", None)
-                labels.append(None if label is None else np.asarray(label, np.float32))
+                label = None if label is None else np.asarray(label, np.float32)
+                any_label |= label is not None
                 steps["takeover"].append(float(TAKEOVER_REASONS.index(reason) + 1 if reason else 0))
                 if not np.all(np.isfinite(cmd)):
                     raise FloatingPointError(f"actor: the operator returned a non-finite command at episode {e}, "
@@ -166,6 +171,7 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 for h in range(ac.executed_steps):
                     state = step_fn(state, jnp.asarray(cmd[h]))
                     executed.append(cmd[h])
+                    labelled.append(cmd[h] if label is None else label[h])
                     rewards[h] = float(state.reward)
                     if bool(state.done):
                         break
@@ -182,16 +188,15 @@ def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: Context
                 steps["truncated"].append(float(truncated))
                 if done:
                     break
-            # Every stored chunk is built as a demonstration's is: the commands actually executed
-            # at the H control steps from its decision on (padded with the last), not an operator's
-            # open-loop intent for steps that later decisions replaced; clipped to the range the
-            # policy can output.
+            # Every stored chunk is built as a demonstration's is: the per-step commands (a_exec)
+            # or labels (a_bc) at the H control steps from its decision on (padded with the last),
+            # not an operator's open-loop intent for steps that later decisions replaced; clipped
+            # to the range the policy can output.
             starts = np.concatenate([[0], np.cumsum(steps["n_exec"])[:-1]]).astype(int)
             horizon = len(steps["a_prop"][0])  # the model's chunk H
             steps["a_exec"] = list(executed_chunks(np.stack(executed), starts, horizon, to_model))
-            if any(lab is not None for lab in labels):
-                steps["a_bc"] = [a if lab is None else np.asarray(clip_chunk(np.asarray(to_model(lab))), np.float32)
-                                 for a, lab in zip(steps["a_exec"], labels)]
+            if any_label:
+                steps["a_bc"] = list(executed_chunks(np.stack(labelled), starts, horizon, to_model))
             obs = obs_fn(state)  # the final successor context z_{T}
             keep(obs, *core.encode(obs))
             success = bool(state.success)

@@ -135,9 +135,9 @@ def test_results_json_and_training_metrics(run):
 
 
 def test_bc_imitates_the_operators_intent_where_it_corrected(run):
-    """With correction_label "intent" (the default) BC's chunk is the operator's intended chunk where
-    it was in control, the keyboard's increments are what the critic scores (a_exec), and the
-    policy's own decisions imitate what they executed."""
+    """With correction_label "intent" (the default) BC's labels are the operator's intended commands
+    at the steps it was in control, the keyboard's increments are what the critic scores (a_exec),
+    and the policy's own steps imitate what they executed."""
     out, _ = run
     from stream.buffers import ExperienceLog
     from stream.task_io import preloaded_episodes
@@ -149,8 +149,8 @@ def test_bc_imitates_the_operators_intent_where_it_corrected(run):
     a_exec = np.concatenate([e["a_exec"] for e in eps])
     a_bc = np.concatenate([e["a_bc"] for e in eps])
     assert iv.any() and (~iv).any()
-    np.testing.assert_array_equal(a_bc[~iv], a_exec[~iv])
-    assert np.mean(np.abs(a_bc[iv] - a_exec[iv]).max(axis=(1, 2)) > 1e-3) > 0.5   # intent, not the keys
+    np.testing.assert_array_equal(a_bc[~iv, 0], a_exec[~iv, 0])   # a decision's own first step
+    assert np.mean(np.abs(a_bc[iv, 0] - a_exec[iv, 0]).max(axis=1) > 1e-3) > 0.5   # intent, not the keys
     assert np.abs(a_bc).max() <= 1.0
 
 

@@ -451,8 +451,10 @@ def test_executed_chunks_clip_to_the_policy_range():
 
 def test_an_operators_label_is_what_bc_imitates_and_the_critic_still_scores_what_ran(run):
     """An operator exposing ``last_label`` (the simulated operator's intent, OperatorAdapter's
-    label "intent") gives the chunk BC imitates at the decisions it corrected, clipped to the
-    policy's range; a_exec stays the executed commands and undecorated decisions imitate them."""
+    label "intent") gives the commands BC imitates at the control steps it corrected: every BC
+    chunk holds the per-step labels of the H steps from its decision on, as a demonstration's
+    does (the label where the operator was in control, else what ran), clipped to the policy's
+    range; a_exec stays the executed commands."""
     from types import SimpleNamespace
 
     from acob.types import Context
@@ -492,8 +494,12 @@ def test_an_operators_label_is_what_bc_imitates_and_the_critic_still_scores_what
               critic_dims=range(d), critic_steps=he, correction_eps=1e-3, episodes=1)
     ep = ExperienceLog(str(tmp_path)).read(0)
     np.testing.assert_allclose(ep["a_exec"][1, :he, 0], 0.02, atol=1e-6)      # the critic: what ran
-    want = np.full((h, d), 0.6, np.float32)
-    want[0] = 1.0
-    np.testing.assert_allclose(ep["a_bc"][1], want, atol=1e-6)                 # BC: the label, clipped
-    np.testing.assert_allclose(ep["a_bc"][[0, 2]], ep["a_exec"][[0, 2]])
+    # Control steps 0-8: the policy's 0.1 at 0-2 and 6-8; the operator's label at 3-5 (3.0 clipped).
+    per_step = np.full((3 * he, d), 0.1, np.float32)
+    per_step[he:2 * he] = 0.6
+    per_step[he] = 1.0
+    for t in range(3):   # chunk t: steps 3t .. 3t + H - 1, past the end the last step repeated
+        want = per_step[np.minimum(he * t + np.arange(h), 3 * he - 1)]
+        np.testing.assert_allclose(ep["a_bc"][t], want, atol=1e-6)
+    np.testing.assert_allclose(ep["a_bc"][2], ep["a_exec"][2])   # nothing corrected from there on
     np.testing.assert_array_equal(ep["c"], [0, 1, 0])

@@ -182,27 +182,76 @@ def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: i
     return s, t, records
 
 
-def rollout(env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, mode: str = "auto") -> dict:
+def rollout(env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, mode: str = "auto",
+            batch: int | None = None) -> dict:
     """Run ``num_envs`` whole episodes of ``policy`` from ``jax.random.split(rng, num_envs)``.
 
     ``mode``: "vmap" (one vmapped program with a while loop over decisions, for accelerators) or
-    "host" (envs one after another, decisions driven from the host with the env's compiled
-    reset/execute; for CPU, where XLA runs vmapped MJX about 10x slower per env, and it shares
-    compiled code with ``run_episode``); "auto" picks by backend. Returns ``success`` [num_envs],
-    ``decision_steps`` [num_envs] and the final ``metrics``.
+    "host" (decisions driven from the host with the env's compiled reset/execute; for CPU, where
+    XLA runs vmapped MJX about 5x slower per env, and it shares compiled code with
+    ``run_episode``); "auto" picks by backend. ``batch``: episodes side by side (default: all of
+    them in vmap mode, one at a time in host mode, where a batch shares each decision's policy
+    call). Episode i's reset and noise come from key i whatever the batch. Returns ``success``
+    [num_envs], ``decision_steps`` [num_envs] and the final ``metrics``.
     """
     if not isinstance(policy, Partial):
         policy = Partial(policy)
+    if batch is not None and batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
     if mode == "auto":
         mode = "host" if jax.default_backend() == "cpu" else "vmap"
     keys = jax.random.split(rng, num_envs)
     if mode == "vmap":
-        return _episode_fn(env, executed_steps)(policy, keys)
+        b = batch or num_envs
+        outs = [_episode_fn(env, executed_steps)(policy, keys[i:i + b]) for i in range(0, num_envs, b)]
+        return jax.tree.map(lambda *x: jnp.concatenate(x), *outs)
+    b = batch or 1
     outs = []
-    for k in keys:
-        s, t, _ = run_episode(env, policy, k, executed_steps)
-        outs.append({"success": s.success, "decision_steps": jnp.asarray(t, jnp.int32), "metrics": s.metrics})
+    for i in range(0, num_envs, b):
+        if b == 1:
+            s, t, _ = run_episode(env, policy, keys[i], executed_steps)
+            outs.append({"success": s.success, "decision_steps": jnp.asarray(t, jnp.int32), "metrics": s.metrics})
+        else:
+            outs += _side_by_side(env, policy, keys[i:i + b], executed_steps, b)
     return jax.tree.map(lambda *x: jnp.stack(x), *outs)
+
+
+@jax.jit
+def _policy_rows(policy, states, rngs):
+    return jax.vmap(lambda s, k: policy(s, k))(states, rngs)
+
+
+def _side_by_side(env: Env, policy, keys, executed_steps: int, width: int) -> list[dict]:
+    """``run_episode`` for each key, the episodes' decisions sharing one batched policy call (always
+    ``width`` rows: one compiled shape), each env stepped with its compiled control period."""
+    n = len(keys)
+    split = [jax.random.split(k) for k in keys]
+    states = [env.jit_reset(k_reset) for k_reset, _ in split]
+    k_pol = [k for _, k in split]
+    t = [0] * n
+    alive = [float(s.done) <= 0 for s in states]
+    while any(alive):
+        subs = []
+        for i in range(n):
+            if alive[i]:
+                k_pol[i], sub = jax.random.split(k_pol[i])
+            else:
+                sub = k_pol[i]
+            subs.append(sub)
+        rows = list(range(n)) + [0] * (width - n)
+        chunks = np.asarray(_policy_rows(policy, jax.tree.map(lambda *x: jnp.stack(x), *[states[r] for r in rows]),
+                                         jnp.stack([subs[r] for r in rows])))
+        for i in range(n):
+            if not alive[i]:
+                continue
+            for a in chunks[i][:executed_steps]:
+                states[i] = env.jit_step(states[i], jnp.asarray(a))
+                if float(states[i].done) > 0:
+                    break
+            t[i] += 1
+            alive[i] = float(states[i].done) <= 0 and t[i] < env.max_decisions
+    return [{"success": s.success, "decision_steps": jnp.asarray(ti, jnp.int32), "metrics": s.metrics}
+            for s, ti in zip(states, t)]
 
 
 def stop_reason(state: State) -> str | None:

@@ -129,6 +129,9 @@ class TrainConfig:
     updates_per_robot_s: float | None = 2.0  # about the paper's learner pace against a real-time robot
     lockstep: bool = True  # the actor also waits for the learner's paced updates (load-independent results)
     eval_trials: int = 20
+    # Simulated robots the actor runs side by side (stream.actor_loop.ActorConfig.num_robots):
+    # robot minutes are summed over them, and the learner's pace counts them all.
+    num_robots: int = 1
     max_decisions: int | None = None  # cap episodes below Table II's max horizon (quick runs, tests)
     obs: str = "privileged"  # or "images": the rendered wrist and external cameras
     image_shift: int = 4  # Stage-I random-shift augmentation of the images, pixels (stage1.random_shift)
@@ -187,7 +190,7 @@ class TrainConfig:
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
-                          ("warmup_steps", 0), ("n_pub", 1), ("eval_trials", 0), ("max_decisions", 1),
+                          ("warmup_steps", 0), ("n_pub", 1), ("eval_trials", 0), ("num_robots", 1), ("max_decisions", 1),
                           ("image_shift", 0), ("image_size", 8), ("executed_steps", 1), ("offline_cycles", 0)):
             v = getattr(self, name)
             if v is not None and v < low:
@@ -494,7 +497,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
         stage1_eval_path = os.path.join(out, "eval_stage1.json")
         if tc.eval_trials and spec.stage1 and not os.path.exists(stage1_eval_path):
             ev = evaluate_policy(env, make_policy(fn, graphs, io, il.params, il.lora["expert"]), tc.eval_trials,
-                                 seed=tc.seed + EVAL_SEED, executed_steps=env.executed_steps)
+                                 seed=tc.seed + EVAL_SEED, executed_steps=env.executed_steps,
+                                 num_robots=tc.num_robots)
             ev["seed"] = tc.seed + EVAL_SEED
             _write_json(stage1_eval_path, ev)
             log(f"stage I: autonomous success {ev['autonomous_success_rate']:.2f} over {ev['trials']} trials")
@@ -502,7 +506,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
         if spec.agent == "sac":
             _hil_serl(out, tc, r, robot_minutes=tc.robot_minutes, scalars=scalars, log=log)
         elif spec.online and tc.action_frame == "step":
-            ac = ActorConfig(executed_steps=env.executed_steps, max_decisions=env.max_decisions, seed=tc.seed)
+            ac = ActorConfig(executed_steps=env.executed_steps, max_decisions=env.max_decisions, seed=tc.seed,
+                             num_robots=tc.num_robots)
             sc = StreamConfig(batch=tc.batch, warmup_steps=tc.warmup_steps, n_pub=tc.n_pub,
                               checkpoint_every=100, updates_per_robot_s=tc.updates_per_robot_s, seed=tc.seed,
                               lockstep=tc.lockstep and tc.updates_per_robot_s is not None,
@@ -531,12 +536,13 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
 
 # ---- evaluation and results ---------------------------------------------------------------------------
 def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: int = 0, reuse: bool = False,
-                 log=print) -> dict:
+                 num_robots: int | None = None, log=print) -> dict:
     """Autonomous trials of the run's final policy; writes eval.json and results.json.
 
     ``seed``: of the trial resets; default the run's seed + EVAL_SEED, the Stage-I evaluation's,
     so both are paired. ``reuse``: keep an existing eval.json of the same policy version, trials
-    and seed.
+    and seed. ``num_robots``: trials side by side (default: the run's robots); the trials and
+    their resets are the same at any number.
     """
     if not os.path.exists(os.path.join(run, "config.json")):
         raise FileNotFoundError(f"{run} is not a training run directory (no config.json); pass the --out of "
@@ -575,7 +581,8 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: 
         ev = dict(s1, reused_stage1_evaluation=True)
     else:
         policy = make_policy(None, graphs, io, il.params, lora)
-        ev = evaluate_policy(env, policy, trials, seed=seed, executed_steps=env.executed_steps)
+        ev = evaluate_policy(env, policy, trials, seed=seed, executed_steps=env.executed_steps,
+                             num_robots=num_robots or tc.num_robots)
     ev["policy_version"], ev["seed"] = (None if version is None else list(version)), seed
     if video:
         ev["videos"] = _record_videos(run, env, policy, video, seed)
@@ -689,7 +696,7 @@ def summarize(run: str) -> dict:
         "wilson_high": ev.get("wilson_high", nan),
         "stage1_autonomous_success_rate": ev1.get("autonomous_success_rate", nan),
         "stage1_wilson_low": ev1.get("wilson_low", nan), "stage1_wilson_high": ev1.get("wilson_high", nan),
-        "preset": tc.preset, "obs": tc.obs, "training_episodes": len(rows),
+        "preset": tc.preset, "obs": tc.obs, "training_episodes": len(rows), "num_robots": tc.num_robots,
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     res.update(paired_comparison(ev1, ev))

@@ -221,12 +221,14 @@ def make_policy(fn: PolicyFn | None, graphs: Graphs, io: TaskIO, params, lora) -
 
 
 def evaluate_policy(env, policy, trials: int, seed: int = 0, executed_steps: int = 3,
-                    control_hz: float = 15.0) -> dict:
-    """Autonomous trials (no operator): success rate, Wilson 95% interval, mean successful-trial time."""
+                    control_hz: float = 15.0, num_robots: int | None = None) -> dict:
+    """Autonomous trials (no operator): success rate, Wilson 95% interval, mean successful-trial time.
+    ``num_robots``: trials side by side (envs.rollout's batch); a trial's reset and noise depend on
+    its index only."""
     if trials < 1:
         raise ValueError(f"trials must be positive, got {trials}")
     out = jax.tree.map(np.asarray, envs.rollout(env, policy, jax.random.key(seed), num_envs=trials,
-                                                executed_steps=executed_steps))
+                                                executed_steps=executed_steps, batch=num_robots))
     success = out["success"] > 0
     k = int(success.sum())
     lo, hi = wilson_interval(k, trials)

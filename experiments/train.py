@@ -43,6 +43,8 @@ _PACE = flags.DEFINE_float("updates_per_robot_s", D.updates_per_robot_s,
                            "CTA cycles allowed per second of committed robot time (0: unpaced).")
 _LOCKSTEP = flags.DEFINE_bool("lockstep", D.lockstep, "The actor waits at each episode start for the learner's "
                               "paced updates (results independent of machine load).")
+_ROBOTS = flags.DEFINE_integer("num_robots", D.num_robots, "Simulated robots the actor runs side by side "
+                                "(robot minutes are summed over them).", lower_bound=1)
 _TRIALS = flags.DEFINE_integer("eval_trials", D.eval_trials, "Autonomous evaluation trials (Stage I and final).")
 _MAX_DECISIONS = flags.DEFINE_integer("max_decisions", None, "Cap episodes below Table II's horizon (quick runs).")
 _OBS = flags.DEFINE_enum("obs", D.obs, list(OBS_KINDS),
@@ -74,7 +76,7 @@ def main(argv):
                      robot_minutes=_MINUTES.value, demos=_DEMOS.value, num_demos=_NUM_DEMOS.value,
                      il_steps=_IL_STEPS.value, il_batch=_IL_BATCH.value, il_lr=_IL_LR.value, il_warmup=_IL_WARMUP.value, batch=_BATCH.value, actor_lr=_ACTOR_LR.value,
                      warmup_steps=_WARMUP.value, updates_per_robot_s=_PACE.value or None, lockstep=_LOCKSTEP.value,
-                     eval_trials=_TRIALS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
+                     eval_trials=_TRIALS.value, num_robots=_ROBOTS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
                      image_shift=_SHIFT.value, image_size=_IMAGE_SIZE.value,
                      executed_steps=_HE.value, action_frame=_FRAME.value, action_power=_POWER.value,
                      correction_label=_LABEL.value, offline_cycles=_OFFLINE.value,

@@ -60,6 +60,13 @@ class ActorConfig:
     max_decisions: int = 100  # per episode (the task's max horizon in decision steps)
     keep_observations: bool = False  # store raw observations too (the no_kv_cache mode needs them)
     seed: int = 0
+    # Simulated robots one actor runs side by side: one batched inference per decision for all of
+    # them, each robot's episode committed the moment it ends (robot time adds up over robots).
+    num_robots: int = 1
+
+    def __post_init__(self):
+        if self.num_robots < 1:
+            raise ValueError(f"num_robots must be >= 1, got {self.num_robots}")
 
 
 class ActorCore:
@@ -95,129 +102,193 @@ def executed_chunks(executed: np.ndarray, starts: np.ndarray, horizon: int, to_m
     return np.stack([np.asarray(clip_chunk(np.asarray(to_model(c))), np.float32) for c in chunks])
 
 
-def run_actor(run_dir: str, actor_env: ActorEnv, core: ActorCore, codec: ContextCodec, ac: ActorConfig, *,
-              critic_dims, critic_steps: int | None, correction_eps: float,
+class _Episode:
+    """One robot's episode in flight: its env state and everything commit_episode will need.
+    Held for this one episode only, so the actor's memory is bounded at any number of robots."""
+
+    def __init__(self, robot: int, number: int, state, keep_observations: bool):
+        self.robot, self.number, self.state, self.t, self.done = robot, number, state, 0, False
+        self.keep_observations, self.t0 = keep_observations, time.perf_counter()
+        self.ks, self.vs, self.masks, self.feats, self.states, self.raw = [], [], [], [], [], []
+        self.steps = {k: [] for k in ("a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover")}
+        self.versions, self.intervention_steps, self.low_level = set(), 0, 0
+        self.executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
+        # Every control step's BC label: the operator's intended command where it was in control
+        # and says what it meant (``last_label``), else the command executed. A demonstration's
+        # labels are the same thing: the expert's clean command at each step it executed.
+        self.labelled: list[np.ndarray] = []
+        self.any_label = False
+
+    def keep(self, obs, ctx, feat, j: int) -> None:
+        """Row ``j`` of a batched observation's context, critic inputs and raw observation."""
+        self.ks.append(np.asarray(ctx.k)[:, j:j + 1])
+        self.vs.append(np.asarray(ctx.v)[:, j:j + 1])
+        self.masks.append(np.asarray(ctx.mask)[j:j + 1])
+        self.feats.append(np.asarray(feat)[j])
+        self.states.append(np.asarray(obs.state)[j])
+        if self.keep_observations:
+            self.raw.append(jax.tree.map(lambda x: np.asarray(x)[j], obs))
+
+
+def _stack_obs(obs_list):
+    """Observations of batch one -> one batch (a robot's row j is obs_list[j]); one stays as it is."""
+    if len(obs_list) == 1:
+        return obs_list[0]
+    return jax.tree.map(lambda *x: np.concatenate([np.asarray(v) for v in x], axis=0), *obs_list)
+
+
+def _env_fns(env):
+    # Envs that cache their compiled functions (envs.core.Env) share them with every other user.
+    return getattr(env, "jit_step", None) or jax.jit(env.step), getattr(env, "jit_reset", None) or jax.jit(env.reset)
+
+
+def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCore, codec: ContextCodec,
+              ac: ActorConfig, *, critic_dims, critic_steps: int | None, correction_eps: float,
               episodes: int | None = None, stop: threading.Event | None = None,
               before_episode: Callable[[], None] | None = None,
               log: Callable[[str], None] = lambda s: None, on_episode: Callable[[dict], None] | None = None) -> list:
     """Runs episodes until ``episodes`` or ``stop``; commits each (Algorithm 1, actor side).
 
+    ``actor_env``: one ActorEnv per robot (``ac.num_robots`` of them; one may be passed bare for
+    a single robot). Each decision encodes every robot's prefix and samples every robot's chunk
+    in one ``core.act`` call (one policy version for all of them); each robot's operator then
+    judges its own proposal and its robot runs the chunk. A robot whose episode ends is
+    committed at once and starts its next episode while the others go on.
+
     ``critic_dims``/``critic_steps`` (P_c) and ``correction_eps`` (eps_a, ACoBConfig) define the
     correction flag c_t stored with each transition. ``before_episode`` runs at every episode
     start (lockstep pacing waits there for the learner)."""
-    env, obs_fn, operator = actor_env.env, actor_env.obs_fn, actor_env.operator
-    truncated_fn = actor_env.truncated
-    to_env, to_model = actor_env.to_env, actor_env.to_model
+    envs_ = list(actor_env) if isinstance(actor_env, (list, tuple)) else [actor_env]
+    n = len(envs_)
+    if n != ac.num_robots:
+        raise ValueError(f"run_actor: {n} ActorEnvs for num_robots={ac.num_robots}; give one per robot")
+    fns = [_env_fns(ae.env) for ae in envs_]
     exp_log = ExperienceLog(run_dir)
     store = open_writer(f"{run_dir}/contexts", exp_log, say=log)
     stop = stop or threading.Event()
-    # Envs that cache their compiled functions (envs.core.Env) share them with every other user.
-    step_fn = getattr(env, "jit_step", None) or jax.jit(env.step)
-    reset_fn = getattr(env, "jit_reset", None) or jax.jit(env.reset)
     key = jax.random.key(ac.seed)
     np_rng = np.random.default_rng(ac.seed)
-    summaries = []
-    e = exp_log.next_index()  # a restarted actor continues the episode numbering
+    summaries: list[dict] = []
+    number = exp_log.next_index()  # a restarted actor continues the episode numbering
+    robots: list[_Episode | None] = [None] * n
+
+    def start(i: int) -> None:
+        nonlocal number
+        if before_episode is not None:
+            before_episode()
+        if stop.is_set():
+            return
+        ae = envs_[i]
+        state = fns[i][1](jax.random.fold_in(key, number))
+        if hasattr(ae.operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh
+            ae.operator.reset()
+        robots[i] = _Episode(i, number, state, ac.keep_observations)
+        number += 1
+
+    def finish(ep: _Episode) -> None:
+        ae = envs_[ep.robot]
+        steps = ep.steps
+        # Every stored chunk is built as a demonstration's is: the per-step commands (a_exec)
+        # or labels (a_bc) at the H control steps from its decision on (padded with the last),
+        # not an operator's open-loop intent for steps that later decisions replaced; clipped
+        # to the range the policy can output.
+        starts = np.concatenate([[0], np.cumsum(steps["n_exec"])[:-1]]).astype(int)
+        horizon = len(steps["a_prop"][0])  # the model's chunk H
+        steps["a_exec"] = list(executed_chunks(np.stack(ep.executed), starts, horizon, ae.to_model))
+        if ep.any_label:
+            steps["a_bc"] = list(executed_chunks(np.stack(ep.labelled), starts, horizon, ae.to_model))
+        obs = ae.obs_fn(ep.state)  # the final successor context z_{T}
+        ctx, feat = core.encode(obs)
+        ep.keep(obs, ctx, feat, 0)
+        success = bool(ep.state.success)
+        extra = jax.tree.map(lambda *x: np.stack(x), *ep.raw) if ep.raw else None  # one Observation [T+1, ...]
+        index = commit_episode(
+            exp_log, store, codec,
+            contexts=(np.concatenate(ep.ks, axis=1), np.concatenate(ep.vs, axis=1), np.concatenate(ep.masks, axis=0)),
+            steps=EpisodeSteps(**{k: np.stack(v) for k, v in steps.items()}),
+            observations={"feat": np.stack(ep.feats), "state": np.stack(ep.states)}, success=success,
+            critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra)
+        summary = {"episode": index, "robot": ep.robot, "success": success, "decisions": len(steps["a_exec"]),
+                   "low_level_steps": ep.low_level, "intervention_steps": ep.intervention_steps,
+                   "intervened": any(steps["intervened"]), "policy_versions": sorted(ep.versions),
+                   "stop_reason": ae.stop_reason(ep.state), "seconds": time.perf_counter() - ep.t0}
+        summaries.append(summary)
+        if on_episode is not None:
+            on_episode(summary)
+        log(f"actor: episode {index} (robot {ep.robot}) success={success} decisions={summary['decisions']} "
+            f"interventions={ep.intervention_steps} policy v{max(ep.versions)}")
+
+    def wanted() -> bool:  # another episode may start: the count asked for is not yet in flight
+        in_flight = sum(r is not None for r in robots)
+        return not stop.is_set() and (episodes is None or len(summaries) + in_flight < episodes)
+
     try:
-        while not stop.is_set() and (episodes is None or len(summaries) < episodes):
-            if before_episode is not None:
-                before_episode()
-                if stop.is_set():
-                    break
-            t0 = time.perf_counter()
-            state = reset_fn(jax.random.fold_in(key, e))
-            if hasattr(operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh
-                operator.reset()
-            ks, vs, masks, feats, states, steps = [], [], [], [], [], {k: [] for k in (
-                "a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover")}
-            raw, versions, intervention_steps, low_level = [], set(), 0, 0
-            executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
-            # Every control step's BC label: the operator's intended command where it was in control
-            # and says what it meant (``last_label``), else the command executed. A demonstration's
-            # labels are the same thing: the expert's clean command at each step it executed.
-            labelled: list[np.ndarray] = []
-            any_label = False
-
-            def keep(obs, ctx, feat):
-                """One observation's context, critic inputs and (no_kv_cache) raw observation."""
-                ks.append(np.asarray(ctx.k))
-                vs.append(np.asarray(ctx.v))
-                masks.append(np.asarray(ctx.mask))
-                feats.append(np.asarray(feat)[0])
-                states.append(np.asarray(obs.state)[0])
-                if ac.keep_observations:
-                    raw.append(jax.tree.map(lambda x: np.asarray(x)[0], obs))
-
-            for t in range(ac.max_decisions):
-                obs = obs_fn(state)
-                ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, e * 100_003 + t))
-                versions.add(version)
-                keep(obs, ctx, feat)
-                if not np.all(np.isfinite(np.asarray(a_prop))):  # nothing moves on a broken policy
-                    raise FloatingPointError(f"actor: policy version {version} proposed a non-finite chunk at "
-                                             f"episode {e}, decision {t}; nothing of it was executed")
-                prop_env = np.asarray(to_env(np.asarray(a_prop)[0]))
-                intervened, cmd = operator(state, prop_env, np_rng)
-                cmd = np.asarray(cmd, np.float32)
-                reason = getattr(operator, "last_takeover", None)
-                label = getattr(operator, "last_label", None)
-                label = None if label is None else np.asarray(label, np.float32)
-                any_label |= label is not None
-                steps["takeover"].append(float(TAKEOVER_REASONS.index(reason) + 1 if reason else 0))
-                if not np.all(np.isfinite(cmd)):
-                    raise FloatingPointError(f"actor: the operator returned a non-finite command at episode {e}, "
-                                             f"decision {t}; nothing of it was executed")
-                rewards = np.zeros(ac.executed_steps, np.float32)
-                for h in range(ac.executed_steps):
-                    state = step_fn(state, jnp.asarray(cmd[h]))
-                    executed.append(cmd[h])
-                    labelled.append(cmd[h] if label is None else label[h])
-                    rewards[h] = float(state.reward)
-                    if bool(state.done):
-                        break
-                low_level += h + 1
-                steps["n_exec"].append(float(h + 1))
-                intervention_steps += (h + 1) if intervened else 0
-                steps["a_prop"].append(np.asarray(a_prop)[0])
-                steps["intervened"].append(float(intervened))
-                steps["rewards"].append(rewards)
-                done = bool(state.done)
-                # A time limit ends the episode but not the task: TD bootstraps through it.
-                truncated = done and truncated_fn(state)
-                steps["done"].append(float(done and not truncated))
-                steps["truncated"].append(float(truncated))
-                if done:
-                    break
-            # Every stored chunk is built as a demonstration's is: the per-step commands (a_exec)
-            # or labels (a_bc) at the H control steps from its decision on (padded with the last),
-            # not an operator's open-loop intent for steps that later decisions replaced; clipped
-            # to the range the policy can output.
-            starts = np.concatenate([[0], np.cumsum(steps["n_exec"])[:-1]]).astype(int)
-            horizon = len(steps["a_prop"][0])  # the model's chunk H
-            steps["a_exec"] = list(executed_chunks(np.stack(executed), starts, horizon, to_model))
-            if any_label:
-                steps["a_bc"] = list(executed_chunks(np.stack(labelled), starts, horizon, to_model))
-            obs = obs_fn(state)  # the final successor context z_{T}
-            keep(obs, *core.encode(obs))
-            success = bool(state.success)
-            extra = jax.tree.map(lambda *x: np.stack(x), *raw) if raw else None  # one Observation [T+1, ...]
-            index = commit_episode(
-                exp_log, store, codec,
-                contexts=(np.concatenate(ks, axis=1), np.concatenate(vs, axis=1), np.concatenate(masks, axis=0)),
-                steps=EpisodeSteps(**{k: np.stack(v) for k, v in steps.items()}),
-                observations={"feat": np.stack(feats), "state": np.stack(states)}, success=success,
-                critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra)
-            summary = {"episode": index, "success": success, "decisions": len(steps["a_exec"]),
-                       "low_level_steps": low_level, "intervention_steps": intervention_steps,
-                       "intervened": any(steps["intervened"]), "policy_versions": sorted(versions),
-                       "stop_reason": actor_env.stop_reason(state),
-                       "seconds": time.perf_counter() - t0}
-            summaries.append(summary)
-            if on_episode is not None:
-                on_episode(summary)
-            log(f"actor: episode {index} success={success} decisions={summary['decisions']} "
-                f"interventions={intervention_steps} policy v{max(versions)}")
-            e = index + 1
+        while True:
+            for i in range(n):
+                if robots[i] is None and wanted():
+                    start(i)
+            live = [r for r in robots if r is not None]
+            if not live:
+                break
+            obs_rows = [envs_[r.robot].obs_fn(r.state) for r in live]
+            # Always n rows (idle robots' rows repeat a live one): one compiled shape per run.
+            obs = _stack_obs(obs_rows + [obs_rows[0]] * (n - len(live)))
+            first = live[0]  # with one robot: the key of (episode, decision), as always
+            ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, first.number * 100_003 + first.t))
+            a_prop = np.asarray(a_prop)
+            if not np.all(np.isfinite(a_prop[:len(live)])):  # nothing moves on a broken policy
+                raise FloatingPointError(f"actor: policy version {version} proposed a non-finite chunk at "
+                                         f"episode {first.number}, decision {first.t}; nothing of it was executed")
+            for j, ep in enumerate(live):
+                _decide_and_run(ep, envs_[ep.robot], fns[ep.robot][0], obs, ctx, feat, a_prop[j], version, j,
+                                ac, np_rng)
+            for ep in live:
+                if ep.done or ep.t >= ac.max_decisions:
+                    finish(ep)
+                    robots[ep.robot] = None
     finally:
         store.close()  # releases the writer lock, also when an episode raised
     return summaries
+
+
+def _decide_and_run(ep: _Episode, ae: ActorEnv, step_fn, obs, ctx, feat, a_prop, version, j: int,
+                    ac: ActorConfig, np_rng) -> None:
+    """Robot ``ep.robot``'s decision from row ``j`` of the batched inference: the operator judges
+    the proposal, the robot runs the chunk's first H_e commands (fewer if the episode ends)."""
+    operator = ae.operator
+    ep.versions.add(version)
+    ep.keep(obs, ctx, feat, j)
+    prop_env = np.asarray(ae.to_env(a_prop))
+    intervened, cmd = operator(ep.state, prop_env, np_rng)
+    cmd = np.asarray(cmd, np.float32)
+    reason = getattr(operator, "last_takeover", None)
+    label = getattr(operator, "last_label", None)
+    label = None if label is None else np.asarray(label, np.float32)
+    ep.any_label |= label is not None
+    ep.steps["takeover"].append(float(TAKEOVER_REASONS.index(reason) + 1 if reason else 0))
+    if not np.all(np.isfinite(cmd)):
+        raise FloatingPointError(f"actor: the operator returned a non-finite command at episode {ep.number}, "
+                                 f"decision {ep.t}; nothing of it was executed")
+    rewards = np.zeros(ac.executed_steps, np.float32)
+    state = ep.state
+    for h in range(ac.executed_steps):
+        state = step_fn(state, jnp.asarray(cmd[h]))
+        ep.executed.append(cmd[h])
+        ep.labelled.append(cmd[h] if label is None else label[h])
+        rewards[h] = float(state.reward)
+        if bool(state.done):
+            break
+    ep.state = state
+    ep.low_level += h + 1
+    ep.steps["n_exec"].append(float(h + 1))
+    ep.intervention_steps += (h + 1) if intervened else 0
+    ep.steps["a_prop"].append(a_prop)
+    ep.steps["intervened"].append(float(intervened))
+    ep.steps["rewards"].append(rewards)
+    done = bool(state.done)
+    # A time limit ends the episode but not the task: TD bootstraps through it.
+    truncated = done and ae.truncated(state)
+    ep.steps["done"].append(float(done and not truncated))
+    ep.steps["truncated"].append(float(truncated))
+    ep.done = done
+    ep.t += 1

@@ -183,14 +183,16 @@ def wait_for_first_policy(subscriber: PolicySubscriber, stop: threading.Event, *
 
 
 def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=None,
-               wait_s: float | None = DEFAULT_WAIT_S) -> list:
+               wait_s: float | None = DEFAULT_WAIT_S, num_robots: int | None = None) -> list:
     """The actor role: acts until ``episodes`` are committed or ``stop``; waits at most
-    ``wait_s`` for the learner's first policy."""
+    ``wait_s`` for the learner's first policy. ``num_robots``: simulated robots side by side
+    (default: the run's ActorConfig)."""
     r = load_run(run_dir)
     factory = ENV_FACTORIES[r.spec["env_factory"]]
     if factory is None:
         raise ValueError(f"{run_dir}/run.json: env_factory 'none' has no env to act in")
-    ae = factory(r.cfg, r.spec)
+    actor = r.actor if num_robots is None else dataclasses.replace(r.actor, num_robots=int(num_robots))
+    ae = [factory(r.cfg, r.spec) for _ in range(actor.num_robots)]  # each robot its own operator
     lora_like = r.il.lora["expert"]
     subscriber = PolicySubscriber(FileTransport(run_paths(run_dir)["policy"]), make_placer(lora_like), log=log)
     stop = stop or threading.Event()
@@ -202,7 +204,7 @@ def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=
     core = ActorCore(r.graphs, r.il.params["prefix"], r.il.params["expert"], subscriber)
     gate = LockstepGate(run_dir, r.stream, subscriber, stop, log) if r.stream.lockstep else None
     try:
-        return run_actor(run_dir, ae, core, r.codec, r.actor, critic_dims=r.cfg.critic_dims(),
+        return run_actor(run_dir, ae, core, r.codec, actor, critic_dims=r.cfg.critic_dims(),
                          critic_steps=r.cfg.critic_steps(), correction_eps=r.acob.correction_eps,
                          before_episode=gate and gate.wait, episodes=episodes, stop=stop, log=log,
                          on_episode=on_episode)
@@ -245,8 +247,8 @@ def supervise(procs: dict[str, subprocess.Popen], *, log=print, poll_s: float = 
 
 
 def main(argv=None) -> int:
-    """``python -m stream.launch --run_dir=D --role=actor|learner|both [--episodes N] [--max_cycles N]
-    [--max_seconds S] [--wait_s S]``; returns the exit code."""
+    """``python -m stream.launch --run_dir=D --role=actor|learner|both [--episodes N] [--num_robots N]
+    [--max_cycles N] [--max_seconds S] [--wait_s S]``; returns the exit code."""
     import argparse
 
     def checked(name, kind, what, ok, bound):
@@ -268,6 +270,8 @@ def main(argv=None) -> int:
     p.add_argument("--run_dir", required=True, help="run directory made by stream.launch.init_run")
     p.add_argument("--role", choices=("actor", "learner", "both"), default="both")
     p.add_argument("--episodes", type=count("episodes"), default=None, help="actor: stop after this many episodes")
+    p.add_argument("--num_robots", type=checked("num_robots", int, "an integer", lambda v: v >= 1, ">= 1"),
+                   default=None, help="actor: simulated robots side by side (default: the run's)")
     p.add_argument("--max_cycles", type=count("max_cycles"), default=None,
                    help="learner: stop after this many CTA cycles")
     p.add_argument("--max_seconds", type=seconds("max_seconds"), default=None,
@@ -281,7 +285,7 @@ def main(argv=None) -> int:
     say = lambda s: print(s, flush=True)  # noqa: E731
     try:
         if a.role == "actor":
-            actor_main(a.run_dir, episodes=a.episodes, log=say, wait_s=a.wait_s)
+            actor_main(a.run_dir, episodes=a.episodes, log=say, wait_s=a.wait_s, num_robots=a.num_robots)
             return 0
         if a.role == "learner":
             print(json.dumps(learner_main(a.run_dir, max_cycles=a.max_cycles, max_seconds=a.max_seconds, log=say,
@@ -293,7 +297,8 @@ def main(argv=None) -> int:
     opt = lambda k, v: [f"--{k}={v}"] if v is not None else []  # noqa: E731
     learner = spawn(a.run_dir, "learner", *opt("max_seconds", a.max_seconds), *opt("max_cycles", a.max_cycles),
                     *opt("wait_s", a.wait_s))
-    actor = spawn(a.run_dir, "actor", *opt("episodes", a.episodes), *opt("wait_s", a.wait_s))
+    actor = spawn(a.run_dir, "actor", *opt("episodes", a.episodes), *opt("wait_s", a.wait_s),
+                  *opt("num_robots", a.num_robots))
     return supervise({"learner": learner, "actor": actor}, log=lambda s: print(s, file=sys.stderr, flush=True))
 
 

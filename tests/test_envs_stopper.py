@@ -145,3 +145,18 @@ def test_grasp_height_failure_modes(env, run):
     assert low["success"][0] == 0 and low["metrics"]["crushed"][0] == 0
     assert low["metrics"]["phase"][0] >= 1                            # it was grasped and carried
     assert low["metrics"]["depth"][0] < rsi.DEPTH_OK - 0.001          # jaws on the shoulder: too shallow
+
+
+def test_trials_side_by_side_are_the_trials_one_at_a_time(env, run):
+    """envs.rollout's batch (experiments.evaluate --num_robots): two trials in a batch of three
+    (one padded row) share each decision's policy call and end exactly as one at a time."""
+    expert = envs.scripted_expert(NAME, env=env)
+    alone = jax.tree.map(np.asarray, envs.rollout(env, expert, jax.random.key(3), num_envs=2, mode="host"))
+    side = jax.tree.map(np.asarray, envs.rollout(env, expert, jax.random.key(3), num_envs=2, mode="host", batch=3))
+    assert alone["success"].sum() >= 1                            # the expert, as the other tests here see it
+    np.testing.assert_array_equal(side["success"], alone["success"])
+    np.testing.assert_array_equal(side["decision_steps"], alone["decision_steps"])
+    for k in ("depth", "lateral"):
+        np.testing.assert_allclose(side["metrics"][k], alone["metrics"][k], atol=1e-5)
+    with pytest.raises(ValueError, match="batch must be >= 1"):
+        envs.rollout(env, expert, jax.random.key(3), num_envs=3, batch=0)

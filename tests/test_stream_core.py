@@ -503,3 +503,87 @@ def test_an_operators_label_is_what_bc_imitates_and_the_critic_still_scores_what
         np.testing.assert_allclose(ep["a_bc"][t], want, atol=1e-6)
     np.testing.assert_allclose(ep["a_bc"][2], ep["a_exec"][2])   # nothing corrected from there on
     np.testing.assert_array_equal(ep["c"], [0, 1, 0])
+
+
+def test_four_robots_share_each_inference_and_commit_their_own_episodes(run):
+    """num_robots = 4 (issue 28): one batched inference per decision for all robots, each robot
+    with its own operator and its episode committed the moment it ends (contexts and critic
+    inputs of that robot only); a robot that finishes early starts its next episode while the
+    others go on; robot time adds up over robots, and the lockstep gate counts all of it."""
+    import threading
+    from types import SimpleNamespace
+
+    from flax import struct
+
+    from acob.types import Context
+    from stream.actor_loop import ActorConfig, ActorEnv, run_actor
+    from stream.learner_loop import READY_MARKER, LockstepGate, StreamConfig
+
+    tmp_path, codec, store, _ = run
+    store.close()
+    he, h, d, n_rob = 3, CFG.horizon, CFG.action_dim, 4
+    _, _, mask1 = _contexts(1, 0)
+
+    @struct.dataclass
+    class Obs:
+        state: np.ndarray
+
+    def make_env(i):  # robot i's episodes last i + 1 decisions
+        def state(n):
+            return SimpleNamespace(reward=0.0, done=float(n >= he * (i + 1)), success=1.0, n=n, metrics={})
+        return SimpleNamespace(jit_reset=lambda k: state(0), jit_step=lambda s, u: state(s.n + 1))
+
+    class Operator:
+        def __init__(self):
+            self.resets = 0
+
+        def reset(self):
+            self.resets += 1
+
+        def __call__(self, s, prop, rng):
+            return False, prop
+
+    calls = []
+
+    class Core:
+        def encode(self, obs):   # every row's context and features carry its robot's id
+            rows = np.asarray(obs.state)[:, 0]
+            k = np.broadcast_to(rows[None, :, None, None, None],
+                                (CFG.depth, len(rows), mask1.shape[1], CFG.num_kv_heads, CFG.head_dim))
+            feat = np.broadcast_to(rows[:, None], (len(rows), 32)).astype(np.float32)
+            return Context(k=k.astype(np.float32), v=k.astype(np.float32), mask=np.repeat(mask1, len(rows), 0)), feat
+
+        def act(self, obs, rng):
+            calls.append(len(np.asarray(obs.state)))
+            return *self.encode(obs), np.full((len(np.asarray(obs.state)), h, d), 0.1, np.float32), PolicyVersion(0, 1)
+
+    ops = [Operator() for _ in range(n_rob)]
+    aes = [ActorEnv(env=make_env(i), obs_fn=lambda s, i=i: Obs(state=np.full((1, CFG.state_dim), float(i), np.float32)),
+                    operator=ops[i], to_env=lambda a: a, to_model=lambda a: a) for i in range(n_rob)]
+    sc = StreamConfig(batch=10_000, updates_per_robot_s=1.0, lockstep=True)
+    open(os.path.join(str(tmp_path), READY_MARKER), "w").close()
+    sub = SimpleNamespace(active=lambda: (PolicyVersion(0, 10**9), None))
+    gate = LockstepGate(str(tmp_path), sc, sub, threading.Event())
+    summaries = run_actor(str(tmp_path), aes, Core(), codec, ActorConfig(executed_steps=he, max_decisions=10,
+                                                                         num_robots=n_rob),
+                          critic_dims=range(d), critic_steps=he, correction_eps=1e-3, episodes=10,
+                          before_episode=gate.wait)
+    log = ExperienceLog(str(tmp_path))
+    ctx_store = ContextStore.open(str(tmp_path / "contexts"), writable=False)
+    assert len(summaries) == 10 and sorted(s["episode"] for s in summaries) == log.indices() == list(range(10))
+    assert set(calls) == {n_rob}                                      # one inference for all four, always
+    order = [s["robot"] for s in summaries]                           # commit order
+    assert set(order) == set(range(n_rob))
+    assert order.index(3) > [i for i, r in enumerate(order) if r == 0][1]   # robot 0 went on meanwhile
+    for s in summaries:
+        ep = log.read(s["episode"])
+        assert len(ep["ctx_id"]) == s["robot"] + 1                    # its own episode's length
+        np.testing.assert_array_equal(ep["feat"], float(s["robot"]))  # its own rows of each inference
+        np.testing.assert_array_equal(ctx_store.get(np.concatenate([ep["ctx_id"], ep["next_ctx_id"][-1:]])),
+                                      float(s["robot"]))               # its own contexts, the final one too
+    assert [o.resets for o in ops] == [order.count(i) for i in range(n_rob)]
+    total = sum(float(np.sum(log.read(i)["n_exec"])) for i in log.indices())
+    assert total == sum(he * (r + 1) for r in order)
+    gate.wait()
+    assert gate.robot_steps == total                                  # summed over the robots
+

@@ -56,6 +56,7 @@ def test_learner_waiting_for_experience_says_so_and_gives_up(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["--episodes=-5"], "--episodes must be >= 0, got -5"),
     (["--max_cycles=-1"], "--max_cycles must be >= 0, got -1"),
+    (["--num_robots=0"], "--num_robots must be >= 1, got 0"),
     (["--max_seconds=0"], "--max_seconds must be > 0"),
     (["--wait_s=soon"], "--wait_s must be a number of seconds"),
     ([], "no run.json"),

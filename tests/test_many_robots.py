@@ -1,0 +1,38 @@
+"""Many simulated robots per actor (issue 28), end to end on the reach env: actor and learner
+threads, lockstep pacing, four robots side by side."""
+
+import threading
+
+from stream.actor_loop import ActorConfig
+from stream.buffers import ExperienceLog
+from stream.launch import actor_main, init_run, learner_main
+from stream.learner_loop import StreamConfig, paced_updates, robot_steps_of
+
+
+def test_four_robots_on_the_reach_env_with_a_learner_in_lockstep(tmp_path):
+    run_dir = str(tmp_path / "run")
+    sc = StreamConfig(batch=8, warmup_steps=2, n_pub=2, updates_per_robot_s=2.0, lockstep=True, poll_s=0.05)
+    init_run(run_dir, preset="tiny", env_factory="reach", stream=sc, actor=ActorConfig(max_decisions=12))
+    stop, box = threading.Event(), {}
+    th = threading.Thread(target=lambda: box.update(s=learner_main(run_dir, stop=stop, log=lambda s: None)),
+                          daemon=True)
+    th.start()
+    try:
+        summaries = actor_main(run_dir, episodes=12, num_robots=4, log=lambda s: None, wait_s=600)
+    finally:
+        stop.set()
+        th.join(600)
+    log = ExperienceLog(run_dir)
+    assert sorted(s["episode"] for s in summaries) == log.indices() == list(range(12))
+    assert {s["robot"] for s in summaries} == {0, 1, 2, 3}
+    # Robot time is summed over robots, and lockstep pacing counts all of it: the last episode to
+    # start began with at least 8 episodes committed (4 in flight at most), so it ran a version the
+    # learner made for all their robot time.
+    steps = [robot_steps_of(i, log.read(i), sc) for i in log.indices()]
+    assert sum(steps) == sum(s["low_level_steps"] for s in summaries)
+    eps = [log.read(i) for i in range(8)]
+    assert sum(len(e["ctx_id"]) for e in eps) >= 8 and sum(float(e["c"].sum()) for e in eps) >= 8  # learner can run
+    versions = [v.step for s in summaries for v in s["policy_versions"]]
+    assert max(versions) >= paced_updates(sc, sum(steps[:8])) > 0
+    # A new version reaches every robot between two batched inferences, also mid-episode.
+    assert any(len(s["policy_versions"]) > 1 for s in summaries)

@@ -2,6 +2,7 @@
 variant's policy then evaluated on the run's paired resets.
 
     python -m experiments.stage2_replay --run=runs/rsi --variants=bc_batch,bc_replay,full_batch,full_replay
+    python -m experiments.stage2_replay --run=runs/rsi --variants=bc_demos,rel_only --actor_lr=1e-3
 
 Each variant (stream/drift.py's VARIANTS: the objective's overrides, the batches' sampling and the
 rows BC imitates) starts from the run's own Stage-II start, runs its critic warm-up and
@@ -31,6 +32,7 @@ _TRIALS = flags.DEFINE_integer("trials", 20, "Autonomous trials per variant (the
 _VARIANTS = flags.DEFINE_list("variants", ["bc_batch", "bc_replay", "full_batch", "full_replay"],
                               f"Variants, of {sorted(VARIANTS)}.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of the batches and the learner's noise.")
+_ACTOR_LR = flags.DEFINE_float("actor_lr", None, "Every variant's LoRA learning rate (default: the run's).")
 
 
 def main(argv):
@@ -42,8 +44,9 @@ def main(argv):
     trials = min(_TRIALS.value, int(s1["trials"]))
     before = np.asarray(s1["success"][:trials], np.float64)
     out = {"run": run, "cycles": _CYCLES.value, "trials": trials, "seed": _SEED.value,
-           "stage1_successes": int(before.sum())}
-    for name, lora, m in replayed_policies(run, cycles=_CYCLES.value, variants=_VARIANTS.value, seed=_SEED.value):
+           "stage1_successes": int(before.sum()), "actor_lr": _ACTOR_LR.value}
+    for name, lora, m in replayed_policies(run, cycles=_CYCLES.value, variants=_VARIANTS.value, seed=_SEED.value,
+                                         actor_lr=_ACTOR_LR.value):
         ev = evaluate_lora(run, lora, trials, seed=s1.get("seed"))
         after = np.asarray(ev["success"], np.float64)
         gained, lost = paired_counts(before, after)

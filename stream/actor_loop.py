@@ -12,6 +12,7 @@ observation into the model's (batch of one).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 import time
 from collections.abc import Callable
@@ -63,10 +64,17 @@ class ActorConfig:
     # Simulated robots one actor runs side by side: one batched inference per decision for all of
     # them, each robot's episode committed the moment it ends (robot time adds up over robots).
     num_robots: int = 1
+    # How the robots' control periods run: "host", each robot's compiled step in turn; "vmap", all
+    # robots' H_e steps as one batched program (robots that finished hold still); "auto": vmap on
+    # an accelerator, host on CPU (where XLA runs a vmapped MJX step about 5x slower per robot:
+    # measured on this project's CPU machine, docs/benchmarks.md).
+    robots_step: str = "auto"
 
     def __post_init__(self):
         if self.num_robots < 1:
             raise ValueError(f"num_robots must be >= 1, got {self.num_robots}")
+        if self.robots_step not in ("auto", "host", "vmap"):
+            raise ValueError(f"robots_step must be 'auto', 'host' or 'vmap', got {self.robots_step!r}")
 
 
 class ActorCore:
@@ -171,6 +179,11 @@ def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCor
     summaries: list[dict] = []
     number = exp_log.next_index()  # a restarted actor continues the episode numbering
     robots: list[_Episode | None] = [None] * n
+    mode = ac.robots_step
+    if mode == "auto":
+        mode = "host" if jax.default_backend() == "cpu" else "vmap"
+    vmapped = mode == "vmap" and n > 1
+    batched = _batched_chunk(envs_[0].env.step, ac.executed_steps) if vmapped else None
 
     def start(i: int) -> None:
         nonlocal number
@@ -239,9 +252,13 @@ def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCor
             if not np.all(np.isfinite(a_prop[:len(live)])):  # nothing moves on a broken policy
                 raise FloatingPointError(f"actor: policy version {version} proposed a non-finite chunk at "
                                          f"episode {first.number}, decision {first.t}; nothing of it was executed")
-            for j, ep in enumerate(live):
-                _decide_and_run(ep, envs_[ep.robot], fns[ep.robot][0], obs, ctx, feat, a_prop[j], version, j,
-                                ac, np_rng)
+            cmds = [_decide(ep, envs_[ep.robot], obs, ctx, feat, a_prop[j], version, j, np_rng)
+                    for j, ep in enumerate(live)]
+            if vmapped:
+                _run_batched(live, cmds, envs_, batched, n, ac)
+            else:
+                for ep, (cmd, label, intervened) in zip(live, cmds):
+                    _run_chunk(ep, envs_[ep.robot], fns[ep.robot][0], cmd, label, intervened, ac)
             for ep in live:
                 if ep.done or ep.t >= ac.max_decisions:
                     finish(ep)
@@ -251,10 +268,9 @@ def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCor
     return summaries
 
 
-def _decide_and_run(ep: _Episode, ae: ActorEnv, step_fn, obs, ctx, feat, a_prop, version, j: int,
-                    ac: ActorConfig, np_rng) -> None:
+def _decide(ep: _Episode, ae: ActorEnv, obs, ctx, feat, a_prop, version, j: int, np_rng):
     """Robot ``ep.robot``'s decision from row ``j`` of the batched inference: the operator judges
-    the proposal, the robot runs the chunk's first H_e commands (fewer if the episode ends)."""
+    the proposal. -> (command chunk [H, D] env units, BC label or None, intervened)."""
     operator = ae.operator
     ep.versions.add(version)
     ep.keep(obs, ctx, feat, j)
@@ -269,21 +285,33 @@ def _decide_and_run(ep: _Episode, ae: ActorEnv, step_fn, obs, ctx, feat, a_prop,
     if not np.all(np.isfinite(cmd)):
         raise FloatingPointError(f"actor: the operator returned a non-finite command at episode {ep.number}, "
                                  f"decision {ep.t}; nothing of it was executed")
+    ep.steps["a_prop"].append(a_prop)
+    ep.steps["intervened"].append(float(intervened))
+    return cmd, label, intervened
+
+
+def _run_chunk(ep: _Episode, ae: ActorEnv, step_fn, cmd, label, intervened, ac: ActorConfig) -> None:
+    """The robot runs the chunk's first H_e commands (fewer if the episode ends), one compiled
+    control period at a time."""
     rewards = np.zeros(ac.executed_steps, np.float32)
     state = ep.state
     for h in range(ac.executed_steps):
         state = step_fn(state, jnp.asarray(cmd[h]))
-        ep.executed.append(cmd[h])
-        ep.labelled.append(cmd[h] if label is None else label[h])
         rewards[h] = float(state.reward)
         if bool(state.done):
             break
+    _ran(ep, ae, state, cmd, label, intervened, rewards, h + 1)
+
+
+def _ran(ep: _Episode, ae: ActorEnv, state, cmd, label, intervened, rewards, n_exec: int) -> None:
+    """Records a decision's ``n_exec`` executed control periods and the State they left."""
+    for h in range(n_exec):
+        ep.executed.append(cmd[h])
+        ep.labelled.append(cmd[h] if label is None else label[h])
     ep.state = state
-    ep.low_level += h + 1
-    ep.steps["n_exec"].append(float(h + 1))
-    ep.intervention_steps += (h + 1) if intervened else 0
-    ep.steps["a_prop"].append(a_prop)
-    ep.steps["intervened"].append(float(intervened))
+    ep.low_level += n_exec
+    ep.steps["n_exec"].append(float(n_exec))
+    ep.intervention_steps += n_exec if intervened else 0
     ep.steps["rewards"].append(rewards)
     done = bool(state.done)
     # A time limit ends the episode but not the task: TD bootstraps through it.
@@ -292,3 +320,39 @@ def _decide_and_run(ep: _Episode, ae: ActorEnv, step_fn, obs, ctx, feat, a_prop,
     ep.steps["truncated"].append(float(truncated))
     ep.done = done
     ep.t += 1
+
+
+def _rows(mask, a, b):
+    """Per robot (leading axis) where(mask, a, b)."""
+    return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
+
+
+@functools.lru_cache(maxsize=8)  # envs hash by config: robots of one task share the program
+def _batched_chunk(step, executed_steps: int):
+    """(stacked State [N], commands [N, H_e, D], live [N]) -> (State, rewards [N, H_e], done [N, H_e]):
+    every robot's H_e control periods in one program; a robot that is done, or idle, holds still."""
+    def run(states, cmds, live):
+        def one(s, a):
+            s2 = jax.vmap(step)(s, a)
+            s = _rows((s.done <= 0) & live, s2, s)
+            return s, (s.reward, s.done)
+        states, (r, d) = jax.lax.scan(one, states, jnp.swapaxes(cmds, 0, 1)[:executed_steps])
+        return states, r.T, d.T
+    return jax.jit(run)
+
+
+def _run_batched(live: list[_Episode], cmds, envs_, batched, n: int, ac: ActorConfig) -> None:
+    """All live robots' chunks as one batched call (idle rows repeat a live robot and hold still).
+    The robots are copies of one task: the first robot's env steps them all."""
+    rows = live + [live[0]] * (n - len(live))
+    states = jax.tree.map(lambda *x: jnp.stack(x), *[ep.state for ep in rows])
+    a = np.stack([cmds[j][0] if j < len(live) else cmds[0][0] for j in range(n)])
+    alive = np.arange(n) < len(live)
+    out, rewards, done = batched(states, jnp.asarray(a), jnp.asarray(alive))
+    rewards, done = np.asarray(rewards), np.asarray(done)
+    for j, (ep, (cmd, label, intervened)) in enumerate(zip(live, cmds)):
+        ended = np.flatnonzero(done[j] > 0)
+        n_exec = int(ended[0]) + 1 if ended.size else ac.executed_steps
+        r = np.zeros(ac.executed_steps, np.float32)
+        r[:n_exec] = rewards[j, :n_exec]
+        _ran(ep, envs_[ep.robot], jax.tree.map(lambda x: x[j], out), cmd, label, intervened, r, n_exec)

@@ -164,13 +164,14 @@ def drift_table(run: str, *, cycles: int = 600, states: int = 256, variants: lis
     return table
 
 
-def _replay(r, demos, everything, store, base, names, cycles: int, seed: int):
+def _replay(r, demos, everything, store, base, names, cycles: int, seed: int, actor_lr: float | None = None):
     """Yields (name, final learner state, last metrics, seconds) of each variant, each from the
-    same Stage-II start ``base``: the run's critic warm-up, then ``cycles`` CTA cycles."""
+    same Stage-II start ``base``: the run's critic warm-up, then ``cycles`` CTA cycles (at
+    ``actor_lr`` instead of the run's rate where given)."""
     sc, dtype = r.stream, jnp.dtype(r.cfg.dtype)
     for name in names:
         v = VARIANTS[name]
-        acob = r.acob.replace(**v.overrides)
+        acob = r.acob.replace(**v.overrides, **({} if actor_lr is None else {"actor_lr": float(actor_lr)}))
         buf = demos if v.data == "demos" else everything
         sampler = (_Uniform if v.sampling == "uniform" else Sampler)(buf, sc.batch, None, np.random.default_rng(seed + 7))
         learner = make_learner(r.graphs, acob)
@@ -190,9 +191,11 @@ def _replay(r, demos, everything, store, base, names, cycles: int, seed: int):
         yield name, state, m, time.perf_counter() - t0
 
 
-def replayed_policies(run: str, *, cycles: int = 600, variants: list[str], seed: int = 0):
+def replayed_policies(run: str, *, cycles: int = 600, variants: list[str], seed: int = 0,
+                      actor_lr: float | None = None):
     """Yields (name, LoRA, last metrics) of each variant's policy after replaying the run's stored
-    experience (as ``drift_table`` does, from the same start), for evaluation in the run's env."""
+    experience (as ``drift_table`` does, from the same start), for evaluation in the run's env;
+    ``actor_lr``: every variant's LoRA rate (default: the run's)."""
     unknown = [n for n in variants if n not in VARIANTS]
     if unknown:
         raise ValueError(f"unknown replay variants {unknown}; choose from {sorted(VARIANTS)}")
@@ -201,7 +204,7 @@ def replayed_policies(run: str, *, cycles: int = 600, variants: list[str], seed:
     store = ContextStore.open(run_paths(sdir)["contexts"], writable=False)
     demos, everything = _buffers(sdir, r)
     base = init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1))
-    for name, state, m, _ in _replay(r, demos, everything, store, base, variants, cycles, seed):
+    for name, state, m, _ in _replay(r, demos, everything, store, base, variants, cycles, seed, actor_lr):
         yield name, jax.device_get(state.lora), {k: float(v) for k, v in m.items()}
 
 

@@ -368,6 +368,7 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
         else:
             latencies.append(time.perf_counter() - c0)
         cycle_end.append(time.perf_counter() - t0)
+        m["cycle_s"] = time.perf_counter() - c0  # this cycle's wall time, batch retrieval included
         cycles += 1
         step += 1
         if on_metrics is not None:

@@ -36,3 +36,38 @@ def test_four_robots_on_the_reach_env_with_a_learner_in_lockstep(tmp_path):
     assert max(versions) >= paced_updates(sc, sum(steps[:8])) > 0
     # A new version reaches every robot between two batched inferences, also mid-episode.
     assert any(len(s["policy_versions"]) > 1 for s in summaries)
+
+
+def _publish_stage1(run_dir):
+    """The Stage-I policy as version 0 (what the learner publishes at its start), no learner after it."""
+    from acob.lora import to_pure
+    from stream.launch import load_run
+    from stream.learner_loop import run_paths
+    from stream.policy import FileTransport, PolicyPublisher
+
+    r = load_run(run_dir)
+    pub = PolicyPublisher(FileTransport(run_paths(run_dir)["policy"]), dtype=r.graphs.model.dtype)
+    pub.publish(0, to_pure(r.il.lora["expert"]), block=True)
+    pub.close()
+
+
+def test_robots_stepped_as_one_batched_program_run_the_same_episodes(tmp_path):
+    """ActorConfig.robots_step "vmap" (one program for all robots' control periods, the default on
+    an accelerator) commits exactly the episodes "host" does (each robot stepped in turn)."""
+    import numpy as np
+
+    got = {}
+    for mode in ("host", "vmap"):
+        run_dir = str(tmp_path / mode)
+        init_run(run_dir, preset="tiny", env_factory="reach", stream=StreamConfig(batch=8),
+                 actor=ActorConfig(max_decisions=12, num_robots=3, robots_step=mode))
+        _publish_stage1(run_dir)
+        summaries = actor_main(run_dir, episodes=7, log=lambda s: None, wait_s=60)
+        log = ExperienceLog(run_dir)
+        got[mode] = ([(s["episode"], s["robot"], s["success"]) for s in summaries],
+                     [log.read(i) for i in log.indices()])
+    assert got["host"][0] == got["vmap"][0] and len(got["host"][1]) == 7
+    assert len({r for _, r, _ in got["host"][0]}) == 3
+    for a, b in zip(got["host"][1], got["vmap"][1]):
+        for k in ("a_exec", "a_prop", "rewards", "n_exec", "done", "truncated", "intervened"):
+            np.testing.assert_allclose(a[k], b[k], atol=1e-6, err_msg=k)

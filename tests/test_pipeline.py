@@ -227,6 +227,11 @@ def test_replayed_variants_are_evaluated_on_the_paired_resets_without_touching_t
     s1 = json.load(open(os.path.join(out, "eval_stage1.json")))
     assert ev["trials"] == 1 and set(ev["success"]) <= {0, 1} and s1["trials"] == 1
     assert sorted(os.listdir(os.path.join(out, "stream", "episodes"))) == before
+    # --actor_lr replays every variant at another LoRA rate: ten times the rate, about ten times the move.
+    _, fast, _ = next(replayed_policies(out, cycles=2, variants=["bc_own"], actor_lr=10 * ACoBConfig().actor_lr))
+    b_norm = lambda lora: float(sum(np.abs(np.asarray(x)).sum() for p, x in jax.tree_util.tree_leaves_with_path(lora)  # noqa: E731
+                                    if "_lora_b" in jax.tree_util.keystr(p)))
+    assert b_norm(fast) > 5 * b_norm(got["bc_own"][0]) > 0
     with pytest.raises(ValueError, match="unknown replay variants"):
         next(replayed_policies(out, variants=["bogus"]))
 

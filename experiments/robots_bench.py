@@ -1,0 +1,114 @@
+"""Wall time per summed robot minute at N simulated robots per actor (issue 28's measurement).
+
+For each N, on copies of one prepared Stage-II run directory (``experiments.train`` with
+``--robot_minutes=0``: its Stage I, preloaded demonstrations and run file):
+- the actor alone: the Stage-I policy published once, no learner, ``episodes`` episodes;
+- the whole Stage-II loop: actor and learner threads in lockstep at ``updates_per_robot_s``,
+  as ``experiments.train`` runs them; the learner's share is its time in CTA cycles over the
+  loop's wall time.
+A first pass at each N compiles (batched inference, the robots' step program; in the loop, until
+the learner has warmed up and is updating); then the timed pass, less the actor's setup (loading
+the run, building each robot's env), timed apart. Figures are seconds of wall time per robot
+minute summed over robots.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import threading
+import time
+
+from acob.lora import to_pure
+from stream.buffers import ExperienceLog
+from stream.launch import actor_main, learner_main, load_run
+from stream.learner_loop import READY_MARKER, run_paths
+from stream.policy import FileTransport, PolicyPublisher
+from stream.task_io import preloaded_episodes
+
+__all__ = ["bench_robots"]
+
+
+def _robot_minutes(run_dir: str, first: int, control_hz: float = 15.0) -> float:
+    log = ExperienceLog(run_dir)
+    steps = sum(float(log.read(i)["n_exec"].sum()) for i in log.indices() if i >= first)
+    return steps / control_hz / 60.0
+
+
+def _copy(stream_dir: str, dst: str) -> str:
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(stream_dir, dst, ignore=shutil.ignore_patterns("policy", "checkpoints", "learner_ready"))
+    return dst
+
+
+def _actor_alone(run_dir: str, n: int, episodes: int) -> dict:
+    r = load_run(run_dir)
+    pub = PolicyPublisher(FileTransport(run_paths(run_dir)["policy"]), dtype=r.graphs.model.dtype)
+    pub.publish(0, to_pure(r.il.lora["expert"]), block=True)
+    pub.close()
+    actor_main(run_dir, episodes=n, num_robots=n, log=lambda s: None)  # compiles
+    wall, minutes = _timed(run_dir, n, episodes)
+    return {"wall_s": wall, "robot_minutes": minutes, "s_per_robot_minute": wall / minutes}
+
+
+def _timed(run_dir: str, n: int, episodes: int) -> tuple[float, float]:
+    """(wall s of ``episodes`` episodes at ``n`` robots less the actor's setup, their robot minutes)."""
+    t0 = time.perf_counter()
+    actor_main(run_dir, episodes=0, num_robots=n, log=lambda s: None)  # the setup alone
+    setup = time.perf_counter() - t0
+    first = ExperienceLog(run_dir).next_index()
+    t0 = time.perf_counter()
+    actor_main(run_dir, episodes=episodes, num_robots=n, log=lambda s: None)
+    return time.perf_counter() - t0 - setup, _robot_minutes(run_dir, first)
+
+
+def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20) -> dict:
+    stop, box = threading.Event(), {"cycles": 0, "busy": 0.0}
+
+    def on_metrics(step, m):  # per CTA cycle: the learner's time in it
+        box["cycles"] += 1
+        box["busy"] += float(m["cycle_s"])
+
+    def learner():
+        learner_main(run_dir, stop=stop, log=lambda s: None, on_metrics=on_metrics)
+
+    th = threading.Thread(target=learner, daemon=True)
+    th.start()
+    try:
+        for _ in range(max_warmup_passes):  # compiles both roles; the learner needs |R|, |C| >= B first
+            actor_main(run_dir, episodes=n, num_robots=n, log=lambda s: None)
+            if os.path.exists(os.path.join(run_dir, READY_MARKER)) and box.get("cycles", 0) > 1:
+                break
+        else:
+            raise RuntimeError(f"bench_robots: the learner in {run_dir} was not updating after "
+                               f"{max_warmup_passes} passes of {n} episodes")
+        c0 = box["cycles"]
+        wall, minutes = _timed(run_dir, n, episodes)
+        c1, busy = box["cycles"], box["busy"]
+    finally:
+        stop.set()
+        th.join()
+    return {"wall_s": wall, "robot_minutes": minutes, "s_per_robot_minute": wall / minutes,
+            "cta_cycles": c1 - c0, "learner_share": min(busy / max(wall, 1e-9), 1.0)}
+
+
+def bench_robots(stream_dir: str, robots=(1, 2, 4, 8), *, episodes_per_robot: int = 2, work: str | None = None,
+                 loop: bool = True, log=print) -> dict:
+    """{N: {"actor": {...}, "loop": {...}}} for each N of ``robots`` (see the module docstring);
+    ``stream_dir``: a prepared run's stream directory, copied per N and phase under ``work``."""
+    if not os.path.exists(os.path.join(stream_dir, "run.json")):
+        raise FileNotFoundError(f"{stream_dir}: no run.json (prepare it with experiments.train --robot_minutes=0)")
+    if preloaded_episodes(stream_dir) != len(ExperienceLog(stream_dir).indices()):
+        raise ValueError(f"{stream_dir} holds Stage-II episodes already; prepare a fresh one")
+    work = work or stream_dir.rstrip("/") + "_bench"
+    out = {}
+    for n in robots:
+        episodes = max(n * episodes_per_robot, n)
+        row = {"actor": _actor_alone(_copy(stream_dir, os.path.join(work, f"actor_{n}")), n, episodes)}
+        if loop:
+            row["loop"] = _whole_loop(_copy(stream_dir, os.path.join(work, f"loop_{n}")), n, episodes)
+        out[n] = row
+        log(f"bench_robots: N={n}: actor {row['actor']['s_per_robot_minute']:.1f} s per robot minute"
+            + (f", whole loop {row['loop']['s_per_robot_minute']:.1f} (learner share "
+               f"{row['loop']['learner_share']:.2f})" if loop else ""))
+    return out

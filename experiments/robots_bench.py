@@ -82,9 +82,9 @@ def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20
         else:
             raise RuntimeError(f"bench_robots: the learner in {run_dir} was not updating after "
                                f"{max_warmup_passes} passes of {n} episodes")
-        c0 = box["cycles"]
+        c0, b0 = box["cycles"], box["busy"]
         wall, minutes = _timed(run_dir, n, episodes)
-        c1, busy = box["cycles"], box["busy"]
+        c1, busy = box["cycles"], box["busy"] - b0  # the timed pass's cycles only
     finally:
         stop.set()
         th.join()

@@ -2,7 +2,8 @@
 
 For each N, on copies of one prepared Stage-II run directory (``experiments.train`` with
 ``--robot_minutes=0``: its Stage I, preloaded demonstrations and run file):
-- the actor alone: the Stage-I policy published once, no learner, ``episodes`` episodes;
+- the actor alone: the Stage-I policy published once, no learner (and no lockstep), ``episodes``
+  episodes;
 - the whole Stage-II loop: actor and learner threads in lockstep at ``updates_per_robot_s``,
   as ``experiments.train`` runs them; the learner's share is its time in CTA cycles over the
   loop's wall time.
@@ -14,11 +15,13 @@ minute summed over robots.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import threading
 import time
 
+from acob.atomic import atomic_write
 from acob.lora import to_pure
 from stream.buffers import ExperienceLog
 from stream.launch import actor_main, learner_main, load_run
@@ -42,6 +45,13 @@ def _copy(stream_dir: str, dst: str) -> str:
 
 
 def _actor_alone(run_dir: str, n: int, episodes: int) -> dict:
+    # No learner here: lockstep off, or the actor would wait for a learner that never comes once
+    # the committed episodes could start one.
+    path = os.path.join(run_dir, "run.json")
+    with open(path) as f:
+        spec = json.load(f)
+    spec["stream"]["lockstep"] = False
+    atomic_write(path, json.dumps(spec, indent=1).encode())
     r = load_run(run_dir)
     pub = PolicyPublisher(FileTransport(run_paths(run_dir)["policy"]), dtype=r.graphs.model.dtype)
     pub.publish(0, to_pure(r.il.lora["expert"]), block=True)

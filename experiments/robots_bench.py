@@ -25,17 +25,17 @@ from acob.atomic import atomic_write
 from acob.lora import to_pure
 from stream.buffers import ExperienceLog
 from stream.launch import actor_main, learner_main, load_run
-from stream.learner_loop import READY_MARKER, run_paths
+from stream.learner_loop import READY_MARKER, robot_steps_of, run_paths
 from stream.policy import FileTransport, PolicyPublisher
 from stream.task_io import preloaded_episodes
 
 __all__ = ["bench_robots"]
 
 
-def _robot_minutes(run_dir: str, first: int, control_hz: float = 15.0) -> float:
-    log = ExperienceLog(run_dir)
-    steps = sum(float(log.read(i)["n_exec"].sum()) for i in log.indices() if i >= first)
-    return steps / control_hz / 60.0
+def _robot_minutes(run_dir: str, first: int) -> float:
+    """Robot minutes of the episodes committed from index ``first`` on, counted as the pacing counts them."""
+    sc, log = load_run(run_dir).stream, ExperienceLog(run_dir)
+    return sum(robot_steps_of(i, log.read(i), sc) for i in log.indices() if i >= first) / sc.control_hz / 60.0
 
 
 def _copy(stream_dir: str, dst: str) -> str:

@@ -11,7 +11,8 @@ A run directory (``train --out``) holds:
     stage1/           orbax checkpoints of Stage I
     stream/           the actor-learner run (run.json, contexts/, episodes/, policy/, checkpoints/)
     tb/, scalars.csv  learner and Stage-I scalars (TensorBoard, long-format CSV)
-    episodes.csv      per-episode training metrics over robot minutes (the paper's four, + rolling)
+    episodes.csv      per-episode training metrics over robot minutes (the paper's four, + rolling),
+                      with the robot that ran each episode and its first and last policy step
     eval_stage1.json, eval.json   autonomous trials of the Stage-I and the final policy
     results.json      the summary keys of RESULT_KEYS
 
@@ -226,6 +227,9 @@ def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20)
             n_exec = z["n_exec"] if "n_exec" in z.files else np.full(len(z["intervened"]), 1.0)
             intervened, success = z["intervened"], bool(z["success"][0] > 0)
             takeover = z["takeover"] if "takeover" in z.files else np.zeros(len(intervened))
+            # Which robot ran it and the policy versions its decisions came from (-1: not recorded).
+            robot = int(z["robot"][0]) if "robot" in z.files else -1
+            steps = z["policy_step"] if "policy_step" in z.files else np.full(1, -1)
         low = int(n_exec.sum())
         corrected = int((n_exec * (intervened > 0)).sum())
         minutes += low / control_hz / 60.0
@@ -234,7 +238,8 @@ def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20)
         completed += success
         reasons = {f"takeovers_{r}": int(np.sum(takeover == k + 1)) for k, r in enumerate(TAKEOVER_REASONS)}
         # operator_completion: share of the Stage-II episodes so far that ended in success, assisted or not.
-        rows.append({"episode": len(rows), "robot_minutes": minutes, "low_level_steps": low, **m, **reasons,
+        rows.append({"episode": len(rows), "robot": robot, "policy_step_first": int(steps[0]),
+                     "policy_step_last": int(steps[-1]), "robot_minutes": minutes, "low_level_steps": low, **m, **reasons,
                      "cumulative_interventions": cumulative, "operator_completion": completed / (len(rows) + 1)})
     for key in ("autonomous_success", "effective_success", "intervention_rate"):
         roll = rolling_mean([r[key] for r in rows], window) if rows else []

@@ -118,7 +118,8 @@ class _Episode:
         self.robot, self.number, self.state, self.t, self.done = robot, number, state, 0, False
         self.keep_observations, self.t0 = keep_observations, time.perf_counter()
         self.ks, self.vs, self.masks, self.feats, self.states, self.raw = [], [], [], [], [], []
-        self.steps = {k: [] for k in ("a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover")}
+        self.steps = {k: [] for k in ("a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover",
+                                          "policy_epoch", "policy_step")}
         self.versions, self.intervention_steps, self.low_level = set(), 0, 0
         self.executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
         # Every control step's BC label: the operator's intended command where it was in control
@@ -220,7 +221,7 @@ def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCor
             contexts=(np.concatenate(ep.ks, axis=1), np.concatenate(ep.vs, axis=1), np.concatenate(ep.masks, axis=0)),
             steps=EpisodeSteps(**{k: np.stack(v) for k, v in steps.items()}),
             observations={"feat": np.stack(ep.feats), "state": np.stack(ep.states)}, success=success,
-            critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra)
+            critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra, robot=ep.robot)
         summary = {"episode": index, "robot": ep.robot, "success": success, "decisions": len(steps["a_exec"]),
                    "low_level_steps": ep.low_level, "intervention_steps": ep.intervention_steps,
                    "intervened": any(steps["intervened"]), "policy_versions": sorted(ep.versions),
@@ -287,6 +288,9 @@ def _decide(ep: _Episode, ae: ActorEnv, obs, ctx, feat, a_prop, version, j: int,
                                  f"decision {ep.t}; nothing of it was executed")
     ep.steps["a_prop"].append(a_prop)
     ep.steps["intervened"].append(float(intervened))
+    epoch, step = version  # recorded per decision: a swap may land mid-episode
+    ep.steps["policy_epoch"].append(np.int32(epoch))
+    ep.steps["policy_step"].append(np.int32(step))
     return cmd, label, intervened
 
 

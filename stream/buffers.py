@@ -26,7 +26,7 @@ from acob.types import Observation
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
-__all__ = ["TAKEOVER_REASONS", "EpisodeSteps", "commit_episode", "ExperienceLog", "open_writer", "chunk_returns", "ReplayBuffer"]
+__all__ = ["TAKEOVER_REASONS", "PROVENANCE_KEYS", "EpisodeSteps", "commit_episode", "ExperienceLog", "open_writer", "chunk_returns", "ReplayBuffer"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,7 +42,9 @@ class EpisodeSteps:
     imitates where it differs from the executed one (a DART demonstration executes noisy
     commands and is labelled with the clean ones; None: ``a_exec``). The critic reads a_exec
     and a_prop, BC reads a_bc. ``takeover`` [T]: 0, or 1 + the index in ``TAKEOVER_REASONS`` of
-    why the operator took over at that decision (None: not recorded)."""
+    why the operator took over at that decision (None: not recorded). ``policy_epoch`` and
+    ``policy_step`` [T]: the published policy version (PolicyVersion) each decision's proposal
+    came from (None: not recorded, as for demonstrations)."""
 
     a_exec: np.ndarray
     a_prop: np.ndarray
@@ -53,6 +55,8 @@ class EpisodeSteps:
     truncated: np.ndarray | None = None
     a_bc: np.ndarray | None = None
     takeover: np.ndarray | None = None
+    policy_epoch: np.ndarray | None = None
+    policy_step: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
@@ -63,6 +67,9 @@ class EpisodeSteps:
 OBS_KEYS = ("feat", "state")
 # Why an operator took over (envs.operator.SimulatedOperator's reasons), stored as 1 + index.
 TAKEOVER_REASONS = ("tolerance", "stall")
+# Episode-file columns that say where an episode came from (which robot, which policy versions)
+# and that no loss reads: the replay buffer leaves them on disk.
+PROVENANCE_KEYS = ("robot", "policy_epoch", "policy_step")
 _EP = re.compile(r"^ep_(\d{8})\.npz$")
 # Episode-file columns of raw observations and of their successors, one per Observation field
 # (a flat .npz names its arrays).
@@ -141,12 +148,13 @@ def open_writer(store_path: str, log: ExperienceLog, say=lambda s: None) -> Cont
 
 def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec, *, contexts, steps: EpisodeSteps,
                    observations: dict, success: bool, critic_dims, eps: float, extra_obs: Observation | None = None,
-                   critic_steps: int | None = None) -> int:
+                   critic_steps: int | None = None, robot: int | None = None) -> int:
     """Commits one episode (Algorithm 1: attach y_suc, append to R, C and K). Returns its index.
 
     contexts: (k, v [L, T+1, Tp, Hkv, Dh], mask [T+1, Tp]) for every observation and the final successor.
     steps: the T decisions. observations: OBS_KEYS arrays with leading dim T + 1.
     extra_obs: the raw model observations [T+1, ...], kept for the no_kv_cache mode.
+    robot: which of the actor's simulated robots ran it (None: not recorded).
     """
     k, v, mask = contexts
     if not isinstance(steps, EpisodeSteps):
@@ -177,6 +185,8 @@ def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec,
         "c": c, "success": np.full((t,), float(success), np.float32),
         **cols,
     }
+    if robot is not None:
+        arrays["robot"] = np.full((t,), int(robot), np.int32)
     if extra_obs is not None:
         if not isinstance(extra_obs, Observation):
             raise TypeError(f"extra_obs must be an acob.types.Observation, got {type(extra_obs).__name__}")
@@ -228,7 +238,8 @@ class ReplayBuffer:
 
     def _add(self, ep: dict[str, np.ndarray]) -> None:
         t = len(ep["ctx_id"])
-        ep = {**ep, "mc_return": chunk_returns(ep["rewards"], ep["done"], self.gamma)}
+        ep = {k: v for k, v in ep.items() if k not in PROVENANCE_KEYS}
+        ep["mc_return"] = chunk_returns(ep["rewards"], ep["done"], self.gamma)
         # Columns episodes committed before they existed lack: BC imitates what was executed, and
         # no episode was truncated.
         if "a_exec" in ep:

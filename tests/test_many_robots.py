@@ -34,8 +34,14 @@ def test_four_robots_on_the_reach_env_with_a_learner_in_lockstep(tmp_path):
     assert sum(len(e["ctx_id"]) for e in eps) >= 8 and sum(float(e["c"].sum()) for e in eps) >= 8  # learner can run
     versions = [v.step for s in summaries for v in s["policy_versions"]]
     assert max(versions) >= paced_updates(sc, sum(steps[:8])) > 0
-    # A new version reaches every robot between two batched inferences, also mid-episode.
+    # A new version reaches every robot between two batched inferences, also mid-episode; each
+    # decision's version is stored with it, only ever moving forward within an episode.
     assert any(len(s["policy_versions"]) > 1 for s in summaries)
+    for s in summaries:
+        ep = log.read(s["episode"])
+        assert len(ep["policy_step"]) == s["decisions"] and (ep["robot"] == s["robot"]).all()
+        pairs = list(zip(ep["policy_epoch"].tolist(), ep["policy_step"].tolist()))
+        assert pairs == sorted(pairs) and sorted(set(pairs)) == [tuple(v) for v in s["policy_versions"]]
 
 
 def _publish_stage1(run_dir):

@@ -209,6 +209,33 @@ def test_a_control_arm_that_never_changed_its_policy_reuses_the_stage1_evaluatio
     assert "reused_stage1_evaluation" not in json.load(open(os.path.join(out, "eval.json")))
 
 
+def test_four_robots_on_the_stopper_commit_their_own_episodes_with_each_decisions_policy(run, tmp_path):
+    """--num_robots=4 on an MJX task (issue 28): every robot's episodes are committed under their
+    own ids, robot minutes are summed over robots, and each decision's policy version is stored."""
+    from stream.buffers import ExperienceLog
+    from stream.task_io import preloaded_episodes
+
+    out, _ = run
+    four = str(tmp_path / "four")
+    tc = dataclasses.replace(TC, num_robots=4, demos=os.path.join(out, "demos"), stage1_from=out)
+    res = train(four, tc, log=lambda s: None)
+    rows = list(csv.DictReader(open(os.path.join(four, "episodes.csv"))))
+    assert res["num_robots"] == 4 and {int(r["robot"]) for r in rows} == {0, 1, 2, 3}
+    assert res["train_robot_minutes"] == pytest.approx(sum(int(r["low_level_steps"]) for r in rows) / 15 / 60)
+    log = ExperienceLog(os.path.join(four, "stream"))
+    online = log.indices()[preloaded_episodes(os.path.join(four, "stream")):]
+    assert len(online) == len(rows) >= 4
+    eps = [log.read(i) for i in online]
+    assert sorted(int(e["robot"][0]) for e in eps) == sorted(int(r["robot"]) for r in rows)
+    for e, r in zip(eps, rows):
+        assert len(e["policy_step"]) == len(e["a_exec"]) and (np.diff(e["policy_step"]) >= 0).all()
+        assert int(r["policy_step_last"]) == int(e["policy_step"][-1])
+    # Lockstep paces the learner by committed robot time: the four first episodes, run side by
+    # side before any was committed, all ran Stage I's version (tests/test_many_robots.py has a
+    # longer run whose later episodes run the learner's versions).
+    assert all((e["policy_step"] == 0).all() for e in eps[:4])
+
+
 def test_replayed_variants_are_evaluated_on_the_paired_resets_without_touching_the_run(run):
     """experiments.stage2_replay's parts: each variant replayed from the same start, then its policy
     evaluated on the Stage-I evaluation's resets; a variant that BC-imitates nothing but the

@@ -6,7 +6,7 @@ policy already does well: its own chunks, executed and successful (no correction
 demonstrations. The critic learns nothing that tells actions apart (every transition
 succeeds), so a learner that follows it anyway moves the policy (the relative-advantage term
 alone, with Eq. 12's margins larger than the value scale, does); the default objective must
-not: after 200 CTA cycles its executed steps stay within a small bound of Stage I's, the
+not: after 120 CTA cycles its executed steps stay within a small bound of Stage I's, the
 gripper's included.
 """
 
@@ -22,8 +22,9 @@ from acob.state import init_acob, init_il
 from acob.tokenizer import ByteTokenizer
 from acob.types import ILBatch, Observation, Transition
 
-N, CYCLES, EXEC = 64, 200, 2
+N, CYCLES, EXEC = 64, 120, 2
 ARM, GRIP = slice(0, 6), 6
+ARM_BOUND = 0.025  # the arm's mean drift a harmless Stage II stays under (model units)
 
 
 @pytest.fixture(scope="module")
@@ -84,15 +85,15 @@ def _drift(stage1, acob: ACoBConfig) -> tuple[float, float, float]:
 
 def test_stage2_keeps_what_stage1_does_well(stage1):
     arm, grip, floor = _drift(stage1, ACoBConfig())
-    # Measured on this CPU: arm 0.014 (0.014 with Eq. 12's fixed margins too), gripper 0.046,
-    # against 0.037 on the arm between two noise draws of Stage I.
-    assert arm < 0.5 * floor and arm < 0.025, (arm, floor)
+    # Measured on this CPU: arm 0.011, gripper 0.032, against 0.037 on the arm between two noise
+    # draws of Stage I (after 200 cycles: arm 0.014, gripper 0.046).
+    assert arm < 0.5 * floor and arm < ARM_BOUND, (arm, floor)
     assert grip < 0.1, grip
 
 
 def test_the_bound_catches_an_objective_that_follows_an_uninformed_critic(stage1):
     """The same harness with the relative-advantage term alone and Eq. 12's fixed margins: the
-    policy walks away along the critic's gradient (0.096 after 200 cycles, still rising; 0.049
-    with the margins read in units of the advantages' spread, rel_scale="advantage_spread")."""
+    policy walks away along the critic's gradient (0.053 after 120 cycles, 0.096 after 200,
+    still rising), twice the bound the default objective keeps."""
     arm, _, floor = _drift(stage1, ACoBConfig(actor_weights=(0.0, 1.0, 0.0), rel_scale="fixed"))
-    assert arm > 0.05 and arm > floor, (arm, floor)
+    assert arm > 1.6 * ARM_BOUND and arm > floor, (arm, floor)

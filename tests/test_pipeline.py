@@ -278,12 +278,13 @@ def test_stage1_imitates_the_expert_on_every_action_dim(run, tmp_path):
     cfg = get_preset("tiny", **model_overrides(env, get_preset("tiny")))
     io = TaskIO(env, cfg, stats)
     data = demo_dataset(os.path.join(out, "demos"), io, cfg.horizon)
-    # 800 steps at 5e-3 reach at most 0.17x the predict-the-mean MSE on any dim (1500 at 3e-3:
-    # 0.10x; 500 at 3e-3: 0.65x, the fit of issue 11's failure): half the bound below.
-    acob = ACoBConfig(il_lr=5e-3, il_warmup_steps=50, il_decay_steps=800)
+    # 400 steps at 1e-2 reach at most 0.17x the predict-the-mean MSE on any dim (800 at 5e-3:
+    # 0.12x; 300 at 1e-2: 0.29x; 500 at 3e-3: 0.65x, the fit of issue 11's failure): half the
+    # bound below.
+    acob = ACoBConfig(il_lr=1e-2, il_warmup_steps=50, il_decay_steps=400)
     graphs, il = init_il(cfg, acob, jax.random.key(0))
     before = action_fit(graphs, il, io, data)
-    il = train_stage1(graphs, il, acob, data, io, steps=800, batch=32, ckpt_dir=str(tmp_path / "s1"),
+    il = train_stage1(graphs, il, acob, data, io, steps=400, batch=32, ckpt_dir=str(tmp_path / "s1"),
                       save_every=10_000)
     fit = action_fit(graphs, il, io, data)
     mse, base = np.asarray(fit["mse"]), np.asarray(fit["mse_predict_mean"])

@@ -24,6 +24,19 @@ grasped; a view without one: progress regained) and an acceptable proposal
 grasp to the policy that stalled it); at least ``min_hold`` decisions each
 time, at most ``max_hold``.
 
+``takeover`` chooses how eager the tolerance take-over is. "deviation" (the rule above): the
+proposal's path may not differ from the intent's by more than the tolerance, so a policy that
+would have succeeded its own way is taken over too (from a Stage I that succeeds alone in 47%
+of its trials, this operator took over in every one of 56 Stage-II episodes). "imminent": only
+what would fail the trial on its next executed steps, the way an operator who lets the
+policy work intervenes: within ``IMMINENT_GAP_M`` of the target along the insertion axis
+once the executed steps have run (the view's ``error`` along it: the rim for the stopper,
+whose policies align as they descend), the part is carried out of the tolerance or further
+out of it (the lateral error after the proposal's displacement exceeds the tolerance and the
+error now), or advances while misaligned (as above); or it closes the gripper where the intent keeps it open
+(closing on nothing, crushing), or opens it while holding the part (a late close is no
+failure yet: the stall rule watches it). The stall rule and the hand-back are the same.
+
 Every command stays in the range the policy can output: within ``limits``
 (the demonstrations' per-step range in env units, which the task's
 ``TaskIO.to_env`` clips the policy to) where given, and the keyboard's
@@ -61,6 +74,13 @@ import numpy as np
 from .core import ROT_STEP
 
 
+# How eager the tolerance take-over is (SimulatedOperator's ``takeover``; see the module docstring).
+TAKEOVER_RULES = ("deviation", "imminent")
+# "imminent": how close along the insertion axis (m) a misaligned part may come before the
+# operator takes over (the stopper's policies align as they descend to the neck).
+IMMINENT_GAP_M = 0.003
+
+
 @dataclass
 class Keyboard:
     # Per axis: all three at once stay within the experts' fastest 1 cm per control step.
@@ -81,9 +101,12 @@ class MasterArm:
 class SimulatedOperator:
     def __init__(self, env, interface: str | None = None, executed_steps: int = 3, stall_decisions: int = 8,
                  min_hold: int = 2, max_hold: int = 40, keyboard: Keyboard | None = None,
-                 master: MasterArm = MasterArm(), expert=None, limits=None):
+                 master: MasterArm = MasterArm(), expert=None, limits=None, takeover: str = "deviation"):
         from . import scripted_expert
 
+        if takeover not in TAKEOVER_RULES:
+            raise ValueError(f"operator takeover must be one of {TAKEOVER_RULES}, got {takeover!r}")
+        self.takeover = takeover
         self.env = env
         self.interface = interface or getattr(env, "operator_interface", "keyboard")
         if self.interface not in ("keyboard", "master"):
@@ -112,6 +135,7 @@ class SimulatedOperator:
         self.last_intent = None
         self.hold = 0
         self.phase_at_takeover = None
+        self.hold_for_phase = self._grip_event = False
         self.progress: list[float] = []
         self.progress_at_takeover = -np.inf
         self.tremor = np.zeros((len(self.env.slots), 6))      # master hand offset, world
@@ -152,6 +176,8 @@ class SimulatedOperator:
                     for sl in self.env.action_slices() if sl.stop - sl.start > 6), default=0.0)
 
     def _violates(self, view, proposal, intent, Rb):
+        if self.takeover == "imminent":
+            return self._fails_next(view, proposal, intent, Rb)
         # Closing on nothing or letting go of the part is caught in every phase.
         if self._grip_deviation(proposal, intent) > 0.5:
             return True
@@ -166,6 +192,29 @@ class SimulatedOperator:
         turn_dev = tol_rad is not None and "yaw_error" in view and np.max(np.abs(
             self._turn(proposal, Rb) - self._turn(intent, Rb))) > tol_rad
         return bool(lateral_dev > tol or turn_dev or (advancing and misaligned))
+
+    def _fails_next(self, view, proposal, intent, Rb) -> bool:
+        """The "imminent" rule: the proposal's executed steps would fail the trial."""
+        h, held = self.executed_steps, "phase" not in view or float(view["phase"]) >= 1
+        self._grip_event = False
+        for sl in self.env.action_slices():
+            if sl.stop - sl.start > 6:
+                g = proposal[:h, sl][:, 6:] - intent[:h, sl][:, 6:]
+                if np.max(g) > 0.5 or (held and np.max(-g) > 0.5):  # closes on nothing / lets go
+                    self._grip_event = True
+                    return True
+        if not view["critical"]:
+            return False
+        dp, tol, axis = self._displacement(proposal, Rb), self._tolerance(view), self._axis(view)
+        err = np.asarray(view["error"], np.float64)  # target - part (or - TCP), world
+        now = np.linalg.norm(self._lateral(err, axis))
+        after = np.linalg.norm(self._lateral(err[None] - dp, axis), axis=-1)  # after each arm's displacement
+        misaligned = now > tol or self._yaw_off(view, 1.0)
+        advancing = np.max(dp @ axis) > 0.0005
+        # Misalignment fails only at contact: within IMMINENT_GAP_M of the target along the axis
+        # once the executed steps have run (a policy aligning as it descends is left to it).
+        near = float(err @ axis) - np.max(dp @ axis) < IMMINENT_GAP_M
+        return bool(near and (np.any((after > tol) & (after > now)) or (advancing and misaligned)))
 
     def _tolerance(self, view) -> float:
         """The lateral tolerance of the current critical phase: the view's own where it gives one
@@ -220,7 +269,11 @@ class SimulatedOperator:
 
     # -- the call the actor makes ------------------------------------------------------
     def _recovered(self, view, violates) -> bool:
-        if self.reason == "tolerance":    # past the critical phase, or aligned and the proposal is fine now
+        # A take-over for a grasp or release about to go wrong ("imminent") holds, as a stall's
+        # does, until the phase it took over in is done: handed back aligned over a grasp it had
+        # not made, the policy that was about to crush the part went back to doing so.
+        if self.reason == "tolerance" and not (self.hold_for_phase and self.phase_at_takeover is not None):
+            # past the critical phase, or aligned and the proposal is fine now
             lateral = np.linalg.norm(self._lateral(view["error"], self._axis(view)))
             aligned = lateral <= 0.5 * self._tolerance(view) and not self._yaw_off(view, 0.5)
             return bool((not view["critical"]) or (aligned and not violates))
@@ -244,6 +297,7 @@ class SimulatedOperator:
             if self.active:
                 self.hold, self.progress_at_takeover = 0, self.progress[-1]
                 self.phase_at_takeover = float(view["phase"]) if "phase" in view else None
+                self.hold_for_phase = self.reason == "tolerance" and self._grip_event
                 self.last_takeover = self.reason
         elif (self.hold >= self.min_hold and self._recovered(view, violates)) or self.hold >= self.max_hold:
             self.active, self.reason = False, None

@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 import envs
+from envs.operator import TAKEOVER_RULES
 from acob.atomic import atomic_write
 from acob.config import get_preset
 from acob.lora import from_pure, lora_is_zero
@@ -147,6 +148,9 @@ class TrainConfig:
     # What BC imitates where the simulated operator corrected (stream.task_io.CORRECTION_LABELS):
     # its intent, or its keyboard's executed increments. A config.json without it: "executed".
     correction_label: str = "intent"
+    # How eager the simulated operator's take-over is (envs.operator.TAKEOVER_RULES). A config.json
+    # without it: "deviation".
+    operator_takeover: str = "deviation"
     offline_cycles: int | None = None  # conrft's offline stage (default: the method's, methods.MethodSpec)
     seed: int = 0
     # Another run directory whose Stage I (checkpoint, fit and evaluation) this run starts from
@@ -188,6 +192,8 @@ class TrainConfig:
                              f"got {self.action_power}")
         if self.correction_label not in CORRECTION_LABELS:
             raise ValueError(f"correction_label must be one of {CORRECTION_LABELS}, got {self.correction_label!r}")
+        if self.operator_takeover not in TAKEOVER_RULES:
+            raise ValueError(f"operator_takeover must be one of {TAKEOVER_RULES}, got {self.operator_takeover!r}")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
@@ -524,7 +530,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                      use_images=tc.use_images, active_cameras=range(len(env.scene.cameras)) if tc.use_images else None,
                      extra={"task": tc.task, "env_overrides": tc.env_overrides,
                             "norm_stats": os.path.abspath(os.path.join(demos, "norm_stats.json")),
-                            "action_power": tc.action_power, "correction_label": tc.correction_label})
+                            "action_power": tc.action_power, "correction_label": tc.correction_label,
+                            "operator_takeover": tc.operator_takeover})
             codec = load_run(stream_dir).codec
             preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, env.executed_steps,
                            as_corrections=spec.demo_fraction > 0)

@@ -21,6 +21,7 @@ from acob.config import PRESETS
 from experiments.logs import quiet_library_logs
 from experiments.methods import ABLATIONS, METHODS
 from experiments.pipeline import OBS_KINDS, TrainConfig, train
+from envs.operator import TAKEOVER_RULES
 from stream.task_io import ACTION_FRAMES, CORRECTION_LABELS
 
 D = TrainConfig()
@@ -59,6 +60,10 @@ _FRAME = flags.DEFINE_enum("action_frame", D.action_frame, list(ACTION_FRAMES), 
                            "deltas, or arm deltas relative to the chunk's start (Stage I only).")
 _POWER = flags.DEFINE_float("action_power", D.action_power, "Power map of the arm's step deltas in model space "
                             "(1: linear; below 1 resolves small steps finer).", lower_bound=0.05, upper_bound=1.0)
+_TAKEOVER = flags.DEFINE_enum("operator_takeover", D.operator_takeover, list(TAKEOVER_RULES),
+                              "When the simulated operator takes over: 'deviation' (the proposal's path "
+                              "strays from its intent's by the tolerance) or 'imminent' (only what would "
+                              "fail the trial next: envs/operator.py).")
 _LABEL = flags.DEFINE_enum("correction_label", D.correction_label, list(CORRECTION_LABELS), "What BC imitates "
                            "where the simulated operator corrected: its intended chunk, or its executed keyboard "
                            "increments.")
@@ -79,7 +84,7 @@ def main(argv):
                      eval_trials=_TRIALS.value, num_robots=_ROBOTS.value, max_decisions=_MAX_DECISIONS.value, obs=_OBS.value,
                      image_shift=_SHIFT.value, image_size=_IMAGE_SIZE.value,
                      executed_steps=_HE.value, action_frame=_FRAME.value, action_power=_POWER.value,
-                     correction_label=_LABEL.value, offline_cycles=_OFFLINE.value,
+                     correction_label=_LABEL.value, operator_takeover=_TAKEOVER.value, offline_cycles=_OFFLINE.value,
                      seed=_SEED.value, stage1_from=_STAGE1_FROM.value)
     print(json.dumps(train(_OUT.value, tc), indent=1))
 

@@ -326,6 +326,7 @@ def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
 
     extra: ``task``, ``norm_stats`` (path to norm_stats.json), ``action_power`` (TaskIO's, default 1),
     ``operator`` (bool, default True), ``correction_label`` (OperatorAdapter's, default "executed"),
+    ``operator_takeover`` (SimulatedOperator's take-over rule, default "deviation"),
     ``env_overrides`` (dict for envs.make). With the run's ``use_images`` the env renders its
     cameras at the model's image size.
     """
@@ -341,7 +342,9 @@ def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     # The operator's commands stay in the demonstrations' per-step range, as the policy's do.
     limits = (np.asarray(io.a_lo, np.float64), np.asarray(io.a_lo + io.a_span, np.float64))
     label = x.get("correction_label", "executed")  # a run made before the field imitated the executed
-    operator = OperatorAdapter(env, executed, label=label, limits=limits) if x.get("operator", True) else autonomous
+    takeover = x.get("operator_takeover", "deviation")  # a run made before the field: the eager rule
+    operator = (OperatorAdapter(env, executed, label=label, limits=limits, takeover=takeover)
+                if x.get("operator", True) else autonomous)
     to_env, to_model = jax.jit(io.to_env), jax.jit(io.to_model)
     return ActorEnv(env=env, obs_fn=jax.jit(io.obs), operator=operator,
                     to_env=lambda a: np.asarray(to_env(a)), to_model=lambda a: np.asarray(to_model(a)),

@@ -1,5 +1,7 @@
 """Simulated operator: takes over a policy that would jam, corrects by keyboard, hands back; records."""
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -112,3 +114,78 @@ def test_operator_completes_a_weak_policys_episodes(env):
     assert reasons == {"tolerance", "stall"}
     alone, _, _ = envs.run_episode(env, policy, jax.random.key(100))
     assert float(alone.success) == 0.0
+
+
+class _State(NamedTuple):
+    data: object
+    info: dict
+
+
+class _View:
+    """A stand-in env for the operator's judgement alone: one 7-D arm whose base frame is the
+    world's, and a view read straight from the state (no physics)."""
+
+    name, action_size, tolerance_m, slots, executed_steps = "view", 7, 0.0005, (0,), 3
+
+    @staticmethod
+    def action_slices():
+        return [slice(0, 7)]
+
+    @staticmethod
+    def operator_view(data, info):
+        return info
+
+    @staticmethod
+    def base_frame(data, slot):
+        return None, jnp.eye(3)
+
+
+def _judge(rule, *, height, lateral, grip, intent_grip=0.0, phase=0.0, step_down=0.002):
+    """Whether ``rule``'s operator takes over one proposal: the part ``height`` (m) above its
+    target along the insertion axis (down) and ``lateral`` (m) off it, the proposal stepping
+    ``step_down`` per step and commanding ``grip``, the intent staying put with ``intent_grip``."""
+    intent = np.zeros((10, 7))
+    intent[:, 6] = intent_grip
+    op = SimulatedOperator(_View(), expert=lambda st, key: jnp.asarray(intent), takeover=rule)
+    info = {"critical": jnp.asarray(True), "error": jnp.asarray([lateral, 0.0, -height]),
+            "progress": jnp.asarray(0.0), "phase": jnp.asarray(phase), "tolerance": jnp.asarray(0.0005)}
+    proposal = np.zeros((10, 7))
+    proposal[:, 2], proposal[:, 6] = -step_down, grip
+    return op(_State(None, info), proposal, np.random.default_rng(0))[0], op
+
+
+def test_an_imminent_operator_leaves_the_policy_alone_until_failure_is_next():
+    """takeover="imminent" intervenes only where the next executed steps would fail the trial;
+    "deviation" also wherever the path strays from its intent's."""
+    far = dict(height=0.020, lateral=0.0012, grip=0.0)     # misaligned, descending, 2 cm above
+    near = dict(height=0.005, lateral=0.0012, grip=0.0)    # ... and at contact after three steps
+    assert _judge("deviation", **far)[0] and not _judge("imminent", **far)[0]
+    assert _judge("deviation", **near)[0] and _judge("imminent", **near)[0]
+    aligned = dict(height=0.005, lateral=0.0001, grip=0.0)
+    assert not _judge("imminent", **aligned)[0]
+    # The gripper: closing on nothing is next to crushing; a late close is no failure yet, but
+    # opening while holding drops the part.
+    assert _judge("imminent", **aligned | {"grip": 1.0})[0]
+    late = aligned | {"grip": 0.0, "intent_grip": 1.0}
+    assert _judge("deviation", **late)[0] and not _judge("imminent", **late)[0]
+    assert _judge("imminent", **late | {"phase": 1.0})[0]
+    with pytest.raises(ValueError, match="takeover"):
+        SimulatedOperator(_View(), expert=lambda st, key: jnp.zeros((10, 7)), takeover="eager")
+
+
+def test_an_imminent_grasp_take_over_holds_until_the_grasp_is_made():
+    """Handed back aligned over a grasp it had not made, a policy about to crush the part goes
+    back to doing so: the take-over holds until the view's phase advances."""
+    took, op = _judge("imminent", height=0.003, lateral=0.0, grip=1.0)
+    assert took and op.last_takeover == "tolerance"
+    intent = np.zeros((10, 7))
+
+    def call(phase, grip):
+        info = {"critical": jnp.asarray(True), "error": jnp.zeros(3), "progress": jnp.asarray(0.0),
+                "phase": jnp.asarray(phase), "tolerance": jnp.asarray(0.003)}
+        prop = intent.copy()
+        prop[:, 6] = grip
+        return op(_State(None, info), prop, np.random.default_rng(0))[0]
+
+    assert all(call(0.0, 0.0) for _ in range(5))     # aligned and a fine proposal: still in control
+    assert not call(1.0, 0.0)                        # the phase is done (min_hold long past): hands back

@@ -122,13 +122,15 @@ def _demo_episodes(demos_dir: str, io, use_images: bool):
 
 def run_hil_serl(out: str, *, task: str, env_overrides: dict, io, demos_dir: str, robot_minutes: float,
                  updates_per_robot_s: float, use_images: bool = False, sac: SACConfig = SACConfig(), seed: int = 0,
-                 on_episode=None, log=print):
-    """Runs (or resumes) the online stage in ``out/stream``; returns (env, act, final SAC state)."""
+                 operator_takeover: str = "deviation", on_episode=None, log=print):
+    """Runs (or resumes) the online stage in ``out/stream``; returns (env, act, final SAC state).
+    ``operator_takeover``: the simulated operator's take-over rule (envs.operator.TAKEOVER_RULES)."""
     stream_dir = os.path.join(out, "stream")
     env = single_step_env(task, env_overrides, **({"render": True, "image_size": io.cfg.image_size}
                                                   if use_images else {}))
     scale = env_overrides.get("executed_steps", envs.default_config(task).executed_steps)  # operator counts, in steps
-    operator = OperatorAdapter(env, 1, stall_decisions=8 * scale, min_hold=2 * scale, max_hold=40 * scale)
+    operator = OperatorAdapter(env, 1, stall_decisions=8 * scale, min_hold=2 * scale, max_hold=40 * scale,
+                               takeover=operator_takeover)
     example = io.obs(env.jit_reset(jax.random.key(0)))
     graphs, state = init_sac(sac, example, env.action_size, jax.random.key(seed + 1))
     learner = make_sac_learner(graphs)

@@ -150,7 +150,7 @@ class TrainConfig:
     correction_label: str = "intent"
     # How eager the simulated operator's take-over is (envs.operator.TAKEOVER_RULES). A config.json
     # without it: "deviation".
-    operator_takeover: str = "deviation"
+    operator_takeover: str = "imminent"
     offline_cycles: int | None = None  # conrft's offline stage (default: the method's, methods.MethodSpec)
     seed: int = 0
     # Another run directory whose Stage I (checkpoint, fit and evaluation) this run starts from
@@ -213,7 +213,8 @@ class TrainConfig:
         """A run's config.json, checked (the file's path names any problem)."""
         try:
             with open(path) as f:
-                return cls(**{"action_power": 1.0, "correction_label": "executed", **json.load(f)})
+                return cls(**{"action_power": 1.0, "correction_label": "executed", "operator_takeover": "deviation",
+                              **json.load(f)})
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: no such file (is this a run directory of experiments.train?)") from None
         except (ValueError, TypeError, KeyError) as e:
@@ -280,7 +281,8 @@ def _hil_serl(out: str, tc: TrainConfig, r: "RunSetup", *, robot_minutes: float,
     try:
         return run_hil_serl(out, task=tc.task, env_overrides=tc.env_overrides, io=r.io, demos_dir=r.demos,
                             robot_minutes=robot_minutes, updates_per_robot_s=tc.updates_per_robot_s or 2.0,
-                            use_images=tc.use_images, seed=tc.seed, log=lambda s: None,
+                            use_images=tc.use_images, seed=tc.seed, operator_takeover=tc.operator_takeover,
+                            log=lambda s: None,
                             on_episode=None if prog is None else lambda e: _log_episode(out, scalars, prog))
     finally:
         if prog is not None:

@@ -132,6 +132,14 @@ def test_results_json_and_training_metrics(run):
     assert float(rows[-1]["operator_completion"]) == pytest.approx(res["operator_completion"])
     # every take-over is recorded with its reason; the operator took over at least once
     assert sum(e["takeovers_tolerance"] + e["takeovers_stall"] for e in eps) >= 1
+    # the run's operator takes over by the configured rule (the actor's env reads it from run.json)
+    from stream.launch import load_run
+    from stream.task_io import task_env
+    r = load_run(os.path.join(out, "stream"))
+    assert r.spec["extra"]["operator_takeover"] == TC.operator_takeover == "imminent"
+    assert task_env(r.cfg, r.spec).operator.op.takeover == "imminent"
+    assert task_env(r.cfg, {**r.spec, "extra": {**r.spec["extra"], "operator_takeover": "deviation"}}
+                    ).operator.op.takeover == "deviation"
 
 
 def test_bc_imitates_the_operators_intent_where_it_corrected(run):
@@ -230,10 +238,10 @@ def test_four_robots_on_the_stopper_commit_their_own_episodes_with_each_decision
     for e, r in zip(eps, rows):
         assert len(e["policy_step"]) == len(e["a_exec"]) and (np.diff(e["policy_step"]) >= 0).all()
         assert int(r["policy_step_last"]) == int(e["policy_step"][-1])
-    # Lockstep paces the learner by committed robot time: the four first episodes, run side by
-    # side before any was committed, all ran Stage I's version (tests/test_many_robots.py has a
-    # longer run whose later episodes run the learner's versions).
-    assert all((e["policy_step"] == 0).all() for e in eps[:4])
+    # Lockstep paces the learner by committed robot time: the first episode committed ran all its
+    # decisions before anything was, so with Stage I's version only (tests/test_many_robots.py
+    # checks that later episodes run the learner's versions).
+    assert (eps[0]["policy_step"] == 0).all()
 
 
 def test_replayed_variants_are_evaluated_on_the_paired_resets_without_touching_the_run(run):
@@ -320,11 +328,16 @@ def test_actor_lr_sets_stage_twos_rate_and_nothing_else():
 
 
 def test_a_config_written_before_the_power_map_reads_as_linear(tmp_path):
-    old = {k: v for k, v in dataclasses.asdict(TrainConfig()).items() if k not in ("action_power", "correction_label")}
+    old = {k: v for k, v in dataclasses.asdict(TrainConfig()).items()
+           if k not in ("action_power", "correction_label", "operator_takeover")}
     (tmp_path / "config.json").write_text(json.dumps(old))
     loaded = TrainConfig.load(str(tmp_path / "config.json"))
     assert loaded.action_power == 1.0 and loaded.correction_label == "executed"   # as such runs ran
+    assert loaded.operator_takeover == "deviation"
     assert TrainConfig().action_power == 0.5 and TrainConfig().correction_label == "intent"
+    assert TrainConfig().operator_takeover == "imminent"
+    with pytest.raises(ValueError, match="operator_takeover"):
+        TrainConfig(operator_takeover="eager")
 
 
 def test_image_size_keeps_the_prefix_tokens_and_rejects_a_size_off_the_patch_grid():

@@ -24,9 +24,8 @@ grasped; a view without one: progress regained) and an acceptable proposal
 grasp to the policy that stalled it); at least ``min_hold`` decisions each
 time, at most ``max_hold``.
 
-``takeover`` chooses how eager the tolerance take-over is. "deviation" (the rule above, this
-class's default, under which every task's operator tests were written; a training run file
-without the field used it): the
+``takeover`` chooses how eager the tolerance take-over is. "deviation" (the rule above, the
+default, under which every task's operator tests were written): the
 proposal's path may not differ from the intent's by more than the tolerance, so a policy that
 would have succeeded its own way is taken over too (from a Stage I that succeeds alone in 47%
 of its trials, this operator took over in every one of 56 Stage-II episodes). "imminent": only
@@ -38,10 +37,10 @@ out of it (the lateral error after the proposal's displacement exceeds the toler
 error now), or advances while misaligned (as above); or it closes the gripper where the intent keeps it open
 (closing on nothing, crushing), or opens it while holding the part (a late close is no
 failure yet: the stall rule watches it). The stall rule and the hand-back are the same.
-"imminent" is experiments.train's default (measured on the stopper only): from that 47% Stage I, 10 robot minutes of Stage II with it raised
-the training episodes the policy finished without the operator from 0 of 13 to 8 of 13
-(its control arm, never updated: 0 then 2), and the paired trials from 22/60 to 28/60; with
-"deviation", 10 robot minutes lost 3 net trials of 30 (docs/results.md).
+Measured on the stopper only (docs/results.md): from a 47% Stage I, 10 robot minutes of
+Stage II with "imminent" raised the training episodes the policy finished without the operator
+from 0 of 13 to 8 of 13 (its control arm, never updated: 0 then 2), and the paired trials from
+22/60 to 28/60; from the 95% Stage I it lost 5 of 40 trials and gained 1.
 
 Every command stays in the range the policy can output: within ``limits``
 (the demonstrations' per-step range in env units, which the task's

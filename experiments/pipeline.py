@@ -148,9 +148,10 @@ class TrainConfig:
     # What BC imitates where the simulated operator corrected (stream.task_io.CORRECTION_LABELS):
     # its intent, or its keyboard's executed increments. A config.json without it: "executed".
     correction_label: str = "intent"
-    # How eager the simulated operator's take-over is (envs.operator.TAKEOVER_RULES). A config.json
-    # without it: "deviation".
-    operator_takeover: str = "imminent"
+    # How eager the simulated operator's take-over is (envs.operator.TAKEOVER_RULES). "imminent"
+    # made a 47% Stage I learn on the stopper, but from the 95% Stage I it lost 5 of 40 trials and
+    # gained 1 where "deviation" gained 2 and lost 1 (docs/results.md): not yet the default.
+    operator_takeover: str = "deviation"
     offline_cycles: int | None = None  # conrft's offline stage (default: the method's, methods.MethodSpec)
     seed: int = 0
     # Another run directory whose Stage I (checkpoint, fit and evaluation) this run starts from

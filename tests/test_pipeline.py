@@ -136,10 +136,10 @@ def test_results_json_and_training_metrics(run):
     from stream.launch import load_run
     from stream.task_io import task_env
     r = load_run(os.path.join(out, "stream"))
-    assert r.spec["extra"]["operator_takeover"] == TC.operator_takeover == "imminent"
-    assert task_env(r.cfg, r.spec).operator.op.takeover == "imminent"
-    assert task_env(r.cfg, {**r.spec, "extra": {**r.spec["extra"], "operator_takeover": "deviation"}}
-                    ).operator.op.takeover == "deviation"
+    assert r.spec["extra"]["operator_takeover"] == TC.operator_takeover == "deviation"
+    assert task_env(r.cfg, r.spec).operator.op.takeover == "deviation"
+    assert task_env(r.cfg, {**r.spec, "extra": {**r.spec["extra"], "operator_takeover": "imminent"}}
+                    ).operator.op.takeover == "imminent"
 
 
 def test_bc_imitates_the_operators_intent_where_it_corrected(run):
@@ -335,7 +335,7 @@ def test_a_config_written_before_the_power_map_reads_as_linear(tmp_path):
     assert loaded.action_power == 1.0 and loaded.correction_label == "executed"   # as such runs ran
     assert loaded.operator_takeover == "deviation"
     assert TrainConfig().action_power == 0.5 and TrainConfig().correction_label == "intent"
-    assert TrainConfig().operator_takeover == "imminent"
+    assert TrainConfig().operator_takeover == "deviation"
     with pytest.raises(ValueError, match="operator_takeover"):
         TrainConfig(operator_takeover="eager")
 

@@ -140,7 +140,7 @@ class SimulatedOperator:
         self.last_intent = None
         self.hold = 0
         self.phase_at_takeover = None
-        self.hold_for_phase = self._grip_event = False
+        self.hold_for_phase = False
         self.progress: list[float] = []
         self.progress_at_takeover = -np.inf
         self.tremor = np.zeros((len(self.env.slots), 6))      # master hand offset, world
@@ -173,12 +173,22 @@ class SimulatedOperator:
         """The part of v (rows) perpendicular to the insertion axis."""
         return v - (v @ axis)[..., None] * axis
 
-    def _grip_deviation(self, proposal, intent) -> float:
-        """Largest difference of the gripper/hand command (each arm's dims past its six) between
-        the proposal and the intent over the executed steps."""
+    def _grip_differences(self, proposal, intent) -> list[np.ndarray]:
+        """Per arm with a gripper/hand (dims past its six): proposal minus intent over the
+        executed steps."""
         h = self.executed_steps
-        return max((float(np.max(np.abs(proposal[:h, sl][:, 6:] - intent[:h, sl][:, 6:])))
-                    for sl in self.env.action_slices() if sl.stop - sl.start > 6), default=0.0)
+        return [proposal[:h, sl][:, 6:] - intent[:h, sl][:, 6:]
+                for sl in self.env.action_slices() if sl.stop - sl.start > 6]
+
+    def _grip_deviation(self, proposal, intent) -> float:
+        """Largest difference of the gripper/hand command between the proposal and the intent."""
+        return max((float(np.max(np.abs(g))) for g in self._grip_differences(proposal, intent)), default=0.0)
+
+    def _grip_fails(self, view, proposal, intent) -> bool:
+        """The proposal closes the gripper where the intent keeps it open (closing on nothing,
+        crushing), or opens it while holding the part; a late close is no failure yet."""
+        held = "phase" not in view or float(view["phase"]) >= 1
+        return any(np.max(g) > 0.5 or (held and np.max(-g) > 0.5) for g in self._grip_differences(proposal, intent))
 
     def _violates(self, view, proposal, intent, Rb):
         if self.takeover == "imminent":
@@ -200,14 +210,8 @@ class SimulatedOperator:
 
     def _fails_next(self, view, proposal, intent, Rb) -> bool:
         """The "imminent" rule: the proposal's executed steps would fail the trial."""
-        h, held = self.executed_steps, "phase" not in view or float(view["phase"]) >= 1
-        self._grip_event = False
-        for sl in self.env.action_slices():
-            if sl.stop - sl.start > 6:
-                g = proposal[:h, sl][:, 6:] - intent[:h, sl][:, 6:]
-                if np.max(g) > 0.5 or (held and np.max(-g) > 0.5):  # closes on nothing / lets go
-                    self._grip_event = True
-                    return True
+        if self._grip_fails(view, proposal, intent):
+            return True
         if not view["critical"]:
             return False
         dp, tol, axis = self._displacement(proposal, Rb), self._tolerance(view), self._axis(view)
@@ -302,7 +306,8 @@ class SimulatedOperator:
             if self.active:
                 self.hold, self.progress_at_takeover = 0, self.progress[-1]
                 self.phase_at_takeover = float(view["phase"]) if "phase" in view else None
-                self.hold_for_phase = self.reason == "tolerance" and self._grip_event
+                self.hold_for_phase = (self.takeover == "imminent" and self.reason == "tolerance"
+                                       and self._grip_fails(view, proposal, intent))
                 self.last_takeover = self.reason
         elif (self.hold >= self.min_hold and self._recovered(view, violates)) or self.hold >= self.max_hold:
             self.active, self.reason = False, None

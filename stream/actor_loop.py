@@ -26,7 +26,7 @@ from acob.critic import clip_chunk
 from acob.state import Graphs
 from stream.buffers import TAKEOVER_REASONS, EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.codec import ContextCodec
-from stream.policy import PolicySubscriber
+from stream.policy import PolicySubscriber, PolicyVersion
 
 __all__ = ["ActorConfig", "ActorCore", "ActorEnv", "Operator", "executed_chunks", "run_actor"]
 
@@ -120,7 +120,7 @@ class _Episode:
         self.ks, self.vs, self.masks, self.feats, self.states, self.raw = [], [], [], [], [], []
         self.steps = {k: [] for k in ("a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover",
                                           "policy_epoch", "policy_step")}
-        self.versions, self.intervention_steps, self.low_level = set(), 0, 0
+        self.intervention_steps, self.low_level = 0, 0
         self.executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
         # Every control step's BC label: the operator's intended command where it was in control
         # and says what it meant (``last_label``), else the command executed. A demonstration's
@@ -222,15 +222,16 @@ def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCor
             steps=EpisodeSteps(**{k: np.stack(v) for k, v in steps.items()}),
             observations={"feat": np.stack(ep.feats), "state": np.stack(ep.states)}, success=success,
             critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra, robot=ep.robot)
+        versions = sorted({PolicyVersion(int(e), int(s)) for e, s in zip(steps["policy_epoch"], steps["policy_step"])})
         summary = {"episode": index, "robot": ep.robot, "success": success, "decisions": len(steps["a_exec"]),
                    "low_level_steps": ep.low_level, "intervention_steps": ep.intervention_steps,
-                   "intervened": any(steps["intervened"]), "policy_versions": sorted(ep.versions),
+                   "intervened": any(steps["intervened"]), "policy_versions": versions,
                    "stop_reason": ae.stop_reason(ep.state), "seconds": time.perf_counter() - ep.t0}
         summaries.append(summary)
         if on_episode is not None:
             on_episode(summary)
         log(f"actor: episode {index} (robot {ep.robot}) success={success} decisions={summary['decisions']} "
-            f"interventions={ep.intervention_steps} policy v{max(ep.versions)}")
+            f"interventions={ep.intervention_steps} policy v{versions[-1]}")
 
     def wanted() -> bool:  # another episode may start: the count asked for is not yet in flight
         in_flight = sum(r is not None for r in robots)
@@ -273,7 +274,6 @@ def _decide(ep: _Episode, ae: ActorEnv, obs, ctx, feat, a_prop, version, j: int,
     """Robot ``ep.robot``'s decision from row ``j`` of the batched inference: the operator judges
     the proposal. -> (command chunk [H, D] env units, BC label or None, intervened)."""
     operator = ae.operator
-    ep.versions.add(version)
     ep.keep(obs, ctx, feat, j)
     prop_env = np.asarray(ae.to_env(a_prop))
     intervened, cmd = operator(ep.state, prop_env, np_rng)

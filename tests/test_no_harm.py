@@ -94,6 +94,6 @@ def test_stage2_keeps_what_stage1_does_well(stage1):
 def test_the_bound_catches_an_objective_that_follows_an_uninformed_critic(stage1):
     """The same harness with the relative-advantage term alone and Eq. 12's fixed margins: the
     policy walks away along the critic's gradient (0.053 after 120 cycles, 0.096 after 200,
-    still rising), twice the bound the default objective keeps."""
+    still rising), more than 1.6 times the bound the default objective keeps."""
     arm, _, floor = _drift(stage1, ACoBConfig(actor_weights=(0.0, 1.0, 0.0), rel_scale="fixed"))
     assert arm > 1.6 * ARM_BOUND and arm > floor, (arm, floor)

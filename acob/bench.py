@@ -37,8 +37,10 @@ VARIANT_TOKENS = {
     "unroll_layers": ({"layer_unroll": "depth"}, {}),
     "unroll_steps": ({"decode_unroll": "steps"}, {}),
 }
-_BASE = ({"fuse_projections": False, "attention_impl": "einsum", "decode_unroll": 1, "layer_unroll": 1},
-         {"share_bootstrap_decode": False, "pair_reference_decode": False})
+_BASE = (
+    {"fuse_projections": False, "attention_impl": "einsum", "decode_unroll": 1, "layer_unroll": 1},
+    {"share_bootstrap_decode": False, "pair_reference_decode": False},
+)
 
 
 def variant_configs(name: str, cfg, acob):
@@ -50,13 +52,19 @@ def variant_configs(name: str, cfg, acob):
         if tok == "base":
             continue
         if tok not in VARIANT_TOKENS:
-            raise ValueError(f"unknown variant token {tok!r} in {name!r}; use 'default', 'base' or "
-                             f"{'+'.join(VARIANT_TOKENS)}")
+            raise ValueError(
+                f"unknown variant token {tok!r} in {name!r}; use 'default', 'base' or {'+'.join(VARIANT_TOKENS)}"
+            )
         m.update(VARIANT_TOKENS[tok][0])
         a.update(VARIANT_TOKENS[tok][1])
-    m = {k: {"depth": cfg.depth, "steps": cfg.num_sample_steps}.get(v, v) if isinstance(v, str) and k.endswith(
-        "unroll") else v for k, v in m.items()}
+    m = {
+        k: {"depth": cfg.depth, "steps": cfg.num_sample_steps}.get(v, v)
+        if isinstance(v, str) and k.endswith("unroll")
+        else v
+        for k, v in m.items()
+    }
     return cfg.replace(**m), acob.replace(**a)
+
 
 # Dense bf16 tensor-core peaks (no sparsity), TFLOP/s.
 PEAK_BF16_TFLOPS = {"H100": 989.4, "H200": 989.4, "A100": 312.0, "A800": 312.0, "L40S": 362.0}
@@ -102,13 +110,16 @@ def prefix_forward_flops(cfg, batch: int, use_images: bool) -> float:
     vis = 0.0
     if use_images:
         n, vw, vm = cfg.tokens_per_image, cfg.vision_width, cfg.vision_mlp_dim
-        vis = cfg.num_cameras * (cfg.vision_depth * (2 * n * (4 * vw * vw + 2 * vw * vm) + 2 * 2 * n * n * vw)
-                                 + 2 * n * (cfg.patch_size**2 * 3 * vw + vw * w))
+        vis = cfg.num_cameras * (
+            cfg.vision_depth * (2 * n * (4 * vw * vw + 2 * vw * vm) + 2 * 2 * n * n * vw)
+            + 2 * n * (cfg.patch_size**2 * 3 * vw + vw * w)
+        )
     return float(batch * (llm + vis))
 
 
-def analytic_flops(cfg, batch: int, *, use_images: bool, recompute_prefix: bool, shared_bootstrap: bool = False,
-                   n_critic: int = 2) -> dict:
+def analytic_flops(
+    cfg, batch: int, *, use_images: bool, recompute_prefix: bool, shared_bootstrap: bool = False, n_critic: int = 2
+) -> dict:
     """FLOPs of a CTA cycle and of one actor update, counting the decodes each makes.
 
     critic update: 1 decode (bootstrap at z_{t+1}); actor update: decode theta with backprop
@@ -138,14 +149,19 @@ def _peak_memory() -> int | None:
 def random_obs(cfg, b, key, use_images, n_valid_cams=None):
     """A random batch of ``b`` observations shaped for ``cfg`` (images or the privileged vector)."""
     k1, k2 = jax.random.split(key)
-    obs = Observation(tokens=jnp.full((b, cfg.max_text_tokens), 5, jnp.int32),
-                      token_mask=jnp.arange(cfg.max_text_tokens)[None].repeat(b, 0) < cfg.max_text_tokens,
-                      state=jax.random.uniform(k1, (b, cfg.state_dim), minval=-1, maxval=1))
+    obs = Observation(
+        tokens=jnp.full((b, cfg.max_text_tokens), 5, jnp.int32),
+        token_mask=jnp.arange(cfg.max_text_tokens)[None].repeat(b, 0) < cfg.max_text_tokens,
+        state=jax.random.uniform(k1, (b, cfg.state_dim), minval=-1, maxval=1),
+    )
     if use_images:
         n = cfg.num_cameras if n_valid_cams is None else n_valid_cams
-        return obs.replace(images=jax.random.uniform(k2, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3),
-                                                     minval=-1, maxval=1).astype(jnp.dtype(cfg.dtype)),
-                           image_mask=jnp.arange(cfg.num_cameras)[None].repeat(b, 0) < n)
+        return obs.replace(
+            images=jax.random.uniform(
+                k2, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), minval=-1, maxval=1
+            ).astype(jnp.dtype(cfg.dtype)),
+            image_mask=jnp.arange(cfg.num_cameras)[None].repeat(b, 0) < n,
+        )
     return obs.replace(privileged=jax.random.normal(k2, (b, cfg.privileged_dim)))
 
 
@@ -159,15 +175,32 @@ def _batch(cfg, b, key, *, use_images, with_obs):
     a_exec, a_prop = jax.random.normal(ks[6], act) * 0.5, jax.random.normal(ks[7], act) * 0.5
     intervened = (jnp.arange(b) % 2).astype(jnp.float32)
     fields = dict(
-        feat=jax.random.normal(ks[2], (b, fdim)), state=jax.random.uniform(ks[3], (b, cfg.state_dim)),
-        feat_next=jax.random.normal(ks[4], (b, fdim)), state_next=jax.random.uniform(ks[5], (b, cfg.state_dim)),
-        a_exec=a_exec, a_prop=a_prop, intervened=intervened, rewards=jnp.zeros((b, 3)), done=jnp.zeros((b,)),
-        rl_mask=jnp.ones((b,)), success=(jnp.arange(b) % 3 == 0).astype(jnp.float32),
-        c=jnp.asarray(correction_flags_of(a_exec, a_prop, intervened, dims=cfg.critic_dims(), steps=cfg.critic_steps(),
-                                        eps=ACoBConfig().correction_eps)))
+        feat=jax.random.normal(ks[2], (b, fdim)),
+        state=jax.random.uniform(ks[3], (b, cfg.state_dim)),
+        feat_next=jax.random.normal(ks[4], (b, fdim)),
+        state_next=jax.random.uniform(ks[5], (b, cfg.state_dim)),
+        a_exec=a_exec,
+        a_prop=a_prop,
+        intervened=intervened,
+        rewards=jnp.zeros((b, 3)),
+        done=jnp.zeros((b,)),
+        rl_mask=jnp.ones((b,)),
+        success=(jnp.arange(b) % 3 == 0).astype(jnp.float32),
+        c=jnp.asarray(
+            correction_flags_of(
+                a_exec,
+                a_prop,
+                intervened,
+                dims=cfg.critic_dims(),
+                steps=cfg.critic_steps(),
+                eps=ACoBConfig().correction_eps,
+            )
+        ),
+    )
     if with_obs:
-        return Transition(**fields, obs=random_obs(cfg, b, ks[0], use_images),
-                          obs_next=random_obs(cfg, b, ks[1], use_images))
+        return Transition(
+            **fields, obs=random_obs(cfg, b, ks[0], use_images), obs_next=random_obs(cfg, b, ks[1], use_images)
+        )
     mask = jnp.ones((b, t), bool)
     for name, k in (("ctx", ks[0]), ("ctx_next", ks[1])):
         kk, kv = jax.random.split(k)
@@ -188,9 +221,20 @@ def _time(fn, state, batch, iters, key):
     return state, times
 
 
-def bench_learner(preset: str, *, batch: int, horizon: int, modes, iters: int = 10, use_images: bool = True,
-                  num_cameras: int = 2, seed: int = 0, remat: bool | None = None, variants=("default",),
-                  profile=False) -> list[dict]:
+def bench_learner(
+    preset: str,
+    *,
+    batch: int,
+    horizon: int,
+    modes,
+    iters: int = 10,
+    use_images: bool = True,
+    num_cameras: int = 2,
+    seed: int = 0,
+    remat: bool | None = None,
+    variants=("default",),
+    profile=False,
+) -> list[dict]:
     """One row per (variant, mode): CTA cycles/s, actor-update time, FLOPs, MFU, memory, and with
     ``profile`` (True, or the variant names to profile) a kernel summary of three traced cycles
     (``acob.profiling``). A variant that fails to build or compile (a kernel this device lacks)
@@ -213,8 +257,19 @@ def bench_learner(preset: str, *, batch: int, horizon: int, modes, iters: int = 
         traced = profile is True or (not isinstance(profile, bool) and variant in profile)
         for mode in modes:
             try:
-                row = _bench_one(learner, graphs, il, cfg, acob, mode, batch=batch, use_images=use_images,
-                                 iters=iters, key=key, traced=traced)
+                row = _bench_one(
+                    learner,
+                    graphs,
+                    il,
+                    cfg,
+                    acob,
+                    mode,
+                    batch=batch,
+                    use_images=use_images,
+                    iters=iters,
+                    key=key,
+                    traced=traced,
+                )
             except Exception as e:  # noqa: BLE001 - reported in the row; the other variants still run
                 row = {"variant": variant, "mode": mode, "error": f"{type(e).__name__}: {str(e)[:2000]}"}
             row.update({"variant": variant, "preset": preset, "device": kind})
@@ -234,22 +289,36 @@ def _bench_one(learner, graphs, il, cfg, acob, mode, *, batch, use_images, iters
     t0 = time.perf_counter()
     cta, xla_cta = _compile(learner.cta_cycle, state, data, key)
     actor, xla_actor = _compile(learner.actor_update, state, data, key)
-    counted = analytic_flops(cfg, batch, use_images=use_images, recompute_prefix=recompute,
-                             shared_bootstrap=acob.share_bootstrap_decode, n_critic=acob.critic_updates)
+    counted = analytic_flops(
+        cfg,
+        batch,
+        use_images=use_images,
+        recompute_prefix=recompute,
+        shared_bootstrap=acob.share_bootstrap_decode,
+        n_critic=acob.critic_updates,
+    )
     cta_flops, actor_flops = counted["cta"], counted["actor"]
     compile_s = time.perf_counter() - t0
     state, cta_t = _time(cta, state, data, iters, key)
     state, actor_t = _time(actor, state, data, iters, key)
-    row = {"mode": mode, "batch": batch, "horizon": cfg.horizon,
-           "prefix_tokens": cfg.prefix_len(use_images), "cta_per_s": 1.0 / statistics.fmean(cta_t),
-           "latency_mean_s": statistics.fmean(cta_t), "latency_median_s": statistics.median(cta_t),
-           "cta_tflop": cta_flops / 1e12, "achieved_tflops": cta_flops / statistics.median(cta_t) / 1e12,
-           "actor_update_s": statistics.median(actor_t),
-           "actor_achieved_tflops": actor_flops / statistics.median(actor_t) / 1e12,
-           "peak_device_memory_bytes": _peak_memory(), "remat": cfg.remat,
-           "flops_source": "analytic matmul count (acob.bench.analytic_flops)",
-           "xla_cost_analysis_tflop": xla_cta / 1e12,  # XLA counts a scan body once, not per trip
-           "compile_s": compile_s}
+    row = {
+        "mode": mode,
+        "batch": batch,
+        "horizon": cfg.horizon,
+        "prefix_tokens": cfg.prefix_len(use_images),
+        "cta_per_s": 1.0 / statistics.fmean(cta_t),
+        "latency_mean_s": statistics.fmean(cta_t),
+        "latency_median_s": statistics.median(cta_t),
+        "cta_tflop": cta_flops / 1e12,
+        "achieved_tflops": cta_flops / statistics.median(cta_t) / 1e12,
+        "actor_update_s": statistics.median(actor_t),
+        "actor_achieved_tflops": actor_flops / statistics.median(actor_t) / 1e12,
+        "peak_device_memory_bytes": _peak_memory(),
+        "remat": cfg.remat,
+        "flops_source": "analytic matmul count (acob.bench.analytic_flops)",
+        "xla_cost_analysis_tflop": xla_cta / 1e12,  # XLA counts a scan body once, not per trip
+        "compile_s": compile_s,
+    }
     if traced:
         cell = [state]
 

@@ -23,6 +23,8 @@ def restore(mgr, step, like, where: str):
         return mgr.restore(step, target)
     except ValueError as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(f"{where}: the checkpoint{'' if isinstance(step, str) else f' at step {step}'} does not "
-                         f"fit this model ({first}); it was made with another preset or config: use a new run "
-                         f"directory, or the flags it was made with") from None
+        raise ValueError(
+            f"{where}: the checkpoint{'' if isinstance(step, str) else f' at step {step}'} does not "
+            f"fit this model ({first}); it was made with another preset or config: use a new run "
+            f"directory, or the flags it was made with"
+        ) from None

@@ -84,24 +84,42 @@ class ModelConfig:
     layer_unroll: int = 1  # lax.scan unroll over the expert's layers
 
     def __post_init__(self):
-        for name in ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim", "expert_width",
-                     "expert_mlp_dim", "action_dim", "horizon", "num_sample_steps", "num_critics", "lora_rank"):
+        for name in (
+            "width",
+            "depth",
+            "mlp_dim",
+            "num_heads",
+            "num_kv_heads",
+            "head_dim",
+            "expert_width",
+            "expert_mlp_dim",
+            "action_dim",
+            "horizon",
+            "num_sample_steps",
+            "num_critics",
+            "lora_rank",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
         if self.variant not in VARIANTS:
             raise ValueError(f"ModelConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.attention_impl not in ATTENTION_IMPLS:
-            raise ValueError(f"ModelConfig.attention_impl must be one of {ATTENTION_IMPLS}, got {self.attention_impl!r}")
+            raise ValueError(
+                f"ModelConfig.attention_impl must be one of {ATTENTION_IMPLS}, got {self.attention_impl!r}"
+            )
         if self.decode_unroll < 1 or self.layer_unroll < 1:
-            raise ValueError(f"ModelConfig.decode_unroll and layer_unroll must be >= 1, got {self.decode_unroll}, "
-                             f"{self.layer_unroll}")
+            raise ValueError(
+                f"ModelConfig.decode_unroll and layer_unroll must be >= 1, got {self.decode_unroll}, "
+                f"{self.layer_unroll}"
+            )
         if self.num_heads % self.num_kv_heads:
             raise ValueError(f"num_heads={self.num_heads} must be a multiple of num_kv_heads={self.num_kv_heads}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size={self.image_size} must be a multiple of patch_size={self.patch_size}")
         if self.critic_action_steps is not None and not 1 <= self.critic_action_steps <= self.horizon:
-            raise ValueError(f"ModelConfig.critic_action_steps={self.critic_action_steps} must be in [1, horizon="
-                             f"{self.horizon}]")
+            raise ValueError(
+                f"ModelConfig.critic_action_steps={self.critic_action_steps} must be in [1, horizon={self.horizon}]"
+            )
         for name in ("critic_action_dims", "body_action_dims"):
             dims = getattr(self, name)
             if dims is not None and (not dims or any(not 0 <= i < self.action_dim for i in dims)):
@@ -125,7 +143,7 @@ class ModelConfig:
         dims = set(range(self.action_dim) if self.body_action_dims is None else self.body_action_dims)
         return tuple(i in dims for i in range(self.action_dim))
 
-    def replace(self, **kw) -> "ModelConfig":
+    def replace(self, **kw) -> ModelConfig:
         return dataclasses.replace(self, **kw)
 
 
@@ -210,8 +228,10 @@ class ACoBConfig:
         if abs(sum(self.actor_weights) - 1.0) > 1e-6:
             raise ValueError(f"actor_weights must sum to one (Eq. 15), got {self.actor_weights}")
         if not self.il_lr > 0 or self.il_warmup_steps < 0 or self.il_decay_steps < 0:
-            raise ValueError(f"Stage-I schedule needs il_lr > 0 and non-negative step counts, got il_lr={self.il_lr}, "
-                             f"il_warmup_steps={self.il_warmup_steps}, il_decay_steps={self.il_decay_steps}")
+            raise ValueError(
+                f"Stage-I schedule needs il_lr > 0 and non-negative step counts, got il_lr={self.il_lr}, "
+                f"il_warmup_steps={self.il_warmup_steps}, il_decay_steps={self.il_decay_steps}"
+            )
         if not 0.0 <= self.il_final_lr_ratio <= 1.0:
             raise ValueError(f"il_final_lr_ratio must be in [0, 1], got {self.il_final_lr_ratio}")
         if self.critic_updates < 1:
@@ -231,47 +251,128 @@ class ACoBConfig:
         if self.bc_mask not in ("behavior", "corrections"):
             raise ValueError(f"bc_mask must be 'behavior' or 'corrections', got {self.bc_mask!r}")
         if self.cql_alpha < 0 or self.cql_actions < 1 or not self.cql_temperature > 0:
-            raise ValueError(f"Cal-QL needs cql_alpha >= 0, cql_actions >= 1 and cql_temperature > 0, got "
-                             f"{self.cql_alpha}, {self.cql_actions}, {self.cql_temperature}")
+            raise ValueError(
+                f"Cal-QL needs cql_alpha >= 0, cql_actions >= 1 and cql_temperature > 0, got "
+                f"{self.cql_alpha}, {self.cql_actions}, {self.cql_temperature}"
+            )
 
-    def replace(self, **kw) -> "ACoBConfig":
+    def replace(self, **kw) -> ACoBConfig:
         return dataclasses.replace(self, **kw)
 
 
 PRESETS: dict[str, ModelConfig] = {
     # CPU tests: compiles in seconds.
     "tiny": ModelConfig(
-        width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16, vocab_size=264,
-        max_text_tokens=8, num_cameras=2, image_size=16, patch_size=8, vision_width=16, vision_depth=1,
-        vision_mlp_dim=32, vision_heads=2, privileged_dim=16, num_privileged_tokens=2, state_dim=19,
-        expert_width=32, expert_mlp_dim=64, action_dim=7, horizon=4, num_sample_steps=4, lora_rank=4,
-        lora_alpha=4.0, num_critics=2, critic_hidden=32, critic_depth=2, critic_feature_dim=16,
+        width=32,
+        depth=2,
+        mlp_dim=64,
+        num_heads=2,
+        num_kv_heads=1,
+        head_dim=16,
+        vocab_size=264,
+        max_text_tokens=8,
+        num_cameras=2,
+        image_size=16,
+        patch_size=8,
+        vision_width=16,
+        vision_depth=1,
+        vision_mlp_dim=32,
+        vision_heads=2,
+        privileged_dim=16,
+        num_privileged_tokens=2,
+        state_dim=19,
+        expert_width=32,
+        expert_mlp_dim=64,
+        action_dim=7,
+        horizon=4,
+        num_sample_steps=4,
+        lora_rank=4,
+        lora_alpha=4.0,
+        num_critics=2,
+        critic_hidden=32,
+        critic_depth=2,
+        critic_feature_dim=16,
     ),
     # The CPU demo (two cores, minutes): between tiny and small. Twice tiny's width, the
     # paper's H = 10, eight privileged tokens: about 0.12 s a Stage-I step at B = 32 on two cores
     # (the 51-token instruction is most of the prefix), 16 px cameras.
     "cpu": ModelConfig(
-        width=64, depth=2, mlp_dim=128, num_heads=2, num_kv_heads=1, head_dim=32, vocab_size=264,
-        max_text_tokens=8, num_cameras=2, image_size=16, patch_size=8, vision_width=32, vision_depth=1,
-        vision_mlp_dim=64, vision_heads=2, privileged_dim=16, num_privileged_tokens=8, state_dim=19,
-        expert_width=64, expert_mlp_dim=128, action_dim=7, horizon=10, num_sample_steps=10, lora_rank=8,
-        lora_alpha=8.0, num_critics=2, critic_hidden=128, critic_depth=2, critic_feature_dim=32,
+        width=64,
+        depth=2,
+        mlp_dim=128,
+        num_heads=2,
+        num_kv_heads=1,
+        head_dim=32,
+        vocab_size=264,
+        max_text_tokens=8,
+        num_cameras=2,
+        image_size=16,
+        patch_size=8,
+        vision_width=32,
+        vision_depth=1,
+        vision_mlp_dim=64,
+        vision_heads=2,
+        privileged_dim=16,
+        num_privileged_tokens=8,
+        state_dim=19,
+        expert_width=64,
+        expert_mlp_dim=128,
+        action_dim=7,
+        horizon=10,
+        num_sample_steps=10,
+        lora_rank=8,
+        lora_alpha=8.0,
+        num_critics=2,
+        critic_hidden=128,
+        critic_depth=2,
+        critic_feature_dim=32,
     ),
     # Simulation training runs. As in pi0.5 the prefix costs several times the expert:
     # ~40x its parameters over ~15x its tokens (147 prefix tokens vs 10 action tokens), so that on
     # CPU, where the expert's small matmuls run far below peak, recomputing the prefix costs about
     # as many multiples of a CTA cycle as it does for pi0.5 on a GPU.
     "small": ModelConfig(
-        width=768, depth=6, mlp_dim=3072, num_heads=4, num_kv_heads=1, head_dim=64, vocab_size=264,
-        max_text_tokens=32, num_cameras=2, image_size=64, patch_size=8, vision_width=128, vision_depth=2,
-        vision_mlp_dim=256, vision_heads=4, privileged_dim=64, num_privileged_tokens=96, state_dim=19,
-        expert_width=64, expert_mlp_dim=256, action_dim=7, horizon=10, num_sample_steps=10, lora_rank=8,
-        lora_alpha=8.0, num_critics=2, critic_hidden=256, critic_depth=2, critic_feature_dim=64,
+        width=768,
+        depth=6,
+        mlp_dim=3072,
+        num_heads=4,
+        num_kv_heads=1,
+        head_dim=64,
+        vocab_size=264,
+        max_text_tokens=32,
+        num_cameras=2,
+        image_size=64,
+        patch_size=8,
+        vision_width=128,
+        vision_depth=2,
+        vision_mlp_dim=256,
+        vision_heads=4,
+        privileged_dim=64,
+        num_privileged_tokens=96,
+        state_dim=19,
+        expert_width=64,
+        expert_mlp_dim=256,
+        action_dim=7,
+        horizon=10,
+        num_sample_steps=10,
+        lora_rank=8,
+        lora_alpha=8.0,
+        num_critics=2,
+        critic_hidden=256,
+        critic_depth=2,
+        critic_feature_dim=64,
     ),
     # pi0.5 shapes: Gemma-2B prefix, Gemma-300M expert, SigLIP-So400m/14 at 224x224.
     "pi05": ModelConfig(
-        dtype="bfloat16", param_dtype="bfloat16", remat=True, max_text_tokens=48, num_cameras=3,
-        lora_rank=32, lora_alpha=32.0, action_dim=32, horizon=10,
+        dtype="bfloat16",
+        param_dtype="bfloat16",
+        remat=True,
+        max_text_tokens=48,
+        num_cameras=3,
+        lora_rank=32,
+        lora_alpha=32.0,
+        action_dim=32,
+        horizon=10,
     ),
 }
 

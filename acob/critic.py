@@ -17,11 +17,18 @@ from flax import nnx, struct
 from jaxtyping import Array, Float
 
 from acob.config import ModelConfig
-from acob.losses import correction_flags
 from acob.layers import layer_norm
+from acob.losses import correction_flags
 
-__all__ = ["CriticEnsemble", "CriticOutput", "StackedMLP", "clip_chunk", "critic_action_repr", "correction_flags_of",
-           "polyak"]
+__all__ = [
+    "CriticEnsemble",
+    "CriticOutput",
+    "StackedMLP",
+    "clip_chunk",
+    "critic_action_repr",
+    "correction_flags_of",
+    "polyak",
+]
 
 
 def clip_chunk(actions):
@@ -65,9 +72,9 @@ class StackedMLP(nnx.Module):
     def __init__(self, k, d_in, hidden, depth, *, rngs: nnx.Rngs, out_scale=1e-2, act=jax.nn.silu):
         self.act = act
         dims = [d_in] + [hidden] * depth
-        self.ws = nnx.List([
-            nnx.Param(jax.random.normal(rngs.params(), (k, a, b)) / math.sqrt(a)) for a, b in zip(dims[:-1], dims[1:])
-        ])
+        self.ws = nnx.List(
+            [nnx.Param(jax.random.normal(rngs.params(), (k, a, b)) / math.sqrt(a)) for a, b in zip(dims[:-1], dims[1:])]
+        )
         self.bs = nnx.List([nnx.Param(jnp.zeros((k, b))) for b in dims[1:]])
         self.ln_s = nnx.List([nnx.Param(jnp.ones((k, b))) for b in dims[1:]])
         self.ln_b = nnx.List([nnx.Param(jnp.zeros((k, b))) for b in dims[1:]])
@@ -90,14 +97,14 @@ class CriticEnsemble(nnx.Module):
         self.feature_dim = feature_dim
         self.action_repr_dim = cfg.critic_steps() * len(cfg.critic_dims())
         # Each critic projects the (possibly wide) frozen features to a small width first.
-        self.feat_w = nnx.Param(jax.random.normal(rngs.params(), (k, feature_dim, cfg.critic_feature_dim))
-                                / math.sqrt(feature_dim))
+        self.feat_w = nnx.Param(
+            jax.random.normal(rngs.params(), (k, feature_dim, cfg.critic_feature_dim)) / math.sqrt(feature_dim)
+        )
         self.feat_ln_s = nnx.Param(jnp.ones((k, cfg.critic_feature_dim)))
         self.feat_ln_b = nnx.Param(jnp.zeros((k, cfg.critic_feature_dim)))
         omega_dim = cfg.critic_feature_dim + cfg.state_dim
         self.value = StackedMLP(k, omega_dim, cfg.critic_hidden, cfg.critic_depth, rngs=rngs)
-        self.advantage = StackedMLP(k, omega_dim + self.action_repr_dim, cfg.critic_hidden, cfg.critic_depth,
-                                     rngs=rngs)
+        self.advantage = StackedMLP(k, omega_dim + self.action_repr_dim, cfg.critic_hidden, cfg.critic_depth, rngs=rngs)
 
     def omega(self, features, state):
         if features.shape[-1] != self.feature_dim:

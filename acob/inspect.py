@@ -21,10 +21,12 @@ def param_counts(cfg: ModelConfig, *, use_images: bool = True) -> dict[str, int]
     _, lora, expert = split_trainable(vla.expert)
     p = vla.prefix
     vision = num_params(nnx.state(p.vision)) + sum(
-        num_params(getattr(p, n).value) for n in ("patch_embed", "patch_bias", "vision_pos", "vision_ln_scale",
-                                                  "vision_ln_bias", "vision_proj"))
-    embeddings = sum(num_params(getattr(p, n).value) for n in ("text_embed", "state_embed", "state_dim_embed",
-                                                               "priv_proj"))
+        num_params(getattr(p, n).value)
+        for n in ("patch_embed", "patch_bias", "vision_pos", "vision_ln_scale", "vision_ln_bias", "vision_proj")
+    )
+    embeddings = sum(
+        num_params(getattr(p, n).value) for n in ("text_embed", "state_embed", "state_dim_embed", "priv_proj")
+    )
     return {
         "vision": vision,
         "prefix_llm": num_params(nnx.state(p.blocks)),
@@ -33,5 +35,3 @@ def param_counts(cfg: ModelConfig, *, use_images: bool = True) -> dict[str, int]
         "lora": num_params(lora),
         "critic": num_params(nnx.state(critic)),
     }
-
-

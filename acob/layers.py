@@ -17,8 +17,16 @@ import jax.numpy as jnp
 from flax import nnx
 
 __all__ = [
-    "rms_norm", "layer_norm", "rope", "attention", "dense", "fuse_projections", "pair_lora", "GemmaBlocks",
-    "ViTBlocks", "sinusoidal_embedding",
+    "rms_norm",
+    "layer_norm",
+    "rope",
+    "attention",
+    "dense",
+    "fuse_projections",
+    "pair_lora",
+    "GemmaBlocks",
+    "ViTBlocks",
+    "sinusoidal_embedding",
 ]
 
 _NEG = -2.3819763e38  # large negative (not -inf) so a fully masked row stays finite
@@ -147,21 +155,42 @@ class GemmaBlocks(nnx.Module):
     Dense of the flow-time embedding gives scale, shift and a residual gate.
     """
 
-    def __init__(self, *, depth, width, mlp_dim, num_heads, num_kv_heads, head_dim, lora_rank=0,
-                 lora_alpha=1.0, cond_dim=0, param_dtype=jnp.float32, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        *,
+        depth,
+        width,
+        mlp_dim,
+        num_heads,
+        num_kv_heads,
+        head_dim,
+        lora_rank=0,
+        lora_alpha=1.0,
+        cond_dim=0,
+        param_dtype=jnp.float32,
+        rngs: nnx.Rngs,
+    ):
         self.depth, self.width, self.num_heads = depth, width, num_heads
         self.num_kv_heads, self.head_dim, self.cond_dim = num_kv_heads, head_dim, cond_dim
         self.lora_scale = float(lora_alpha) / max(lora_rank, 1)
         L, W, M = depth, width, mlp_dim
         shapes = {
-            "q": (W, num_heads * head_dim), "k": (W, num_kv_heads * head_dim), "v": (W, num_kv_heads * head_dim),
-            "o": (num_heads * head_dim, W), "gate": (W, M), "up": (W, M), "down": (M, W),
+            "q": (W, num_heads * head_dim),
+            "k": (W, num_kv_heads * head_dim),
+            "v": (W, num_kv_heads * head_dim),
+            "o": (num_heads * head_dim, W),
+            "gate": (W, M),
+            "up": (W, M),
+            "down": (M, W),
         }
         for name, (fi, fo) in shapes.items():
             setattr(self, name, nnx.Param(_normal(rngs, (L, fi, fo), 1.0 / math.sqrt(fi), param_dtype)))
             if lora_rank > 0:
-                setattr(self, name + "_lora_a", nnx.LoRAParam(_normal(rngs, (L, fi, lora_rank), 1.0 / math.sqrt(fi),
-                                                                      jnp.float32)))
+                setattr(
+                    self,
+                    name + "_lora_a",
+                    nnx.LoRAParam(_normal(rngs, (L, fi, lora_rank), 1.0 / math.sqrt(fi), jnp.float32)),
+                )
                 setattr(self, name + "_lora_b", nnx.LoRAParam(jnp.zeros((L, lora_rank, fo), jnp.float32)))
         self._names = tuple(shapes)
         self.attn_norm = nnx.Param(jnp.zeros((L, W), param_dtype))

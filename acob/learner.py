@@ -58,9 +58,11 @@ def _global_norm(tree):
 def _commit_state(fn):
     """``fn(state, ...)`` with the state committed to a device first (acob.sharding.committed): a
     fresh or restored state would otherwise compile every update once more than a stepped one."""
+
     @functools.wraps(fn)
     def call(state, *args):
         return fn(committed(state), *args)
+
     call.lower = lambda state, *args: fn.lower(committed(state), *args)  # AOT (benchmarks' FLOP counts)
     return call
 
@@ -120,9 +122,15 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         rank = losses.rank_loss(adv_exec_r, adv_prop, c, acob.rank_margin)
         loss = losses.critic_loss(td, rank, acob.lambda_rank)
         gap = losses.masked_mean(jnp.mean(adv_exec_r - adv_prop, axis=0), c)
-        metrics = {"critic_loss": loss, "td_loss": td, "rank_loss": rank, "q_mean": losses.masked_mean(
-            jnp.mean(q, 0), rl), "target_mean": losses.masked_mean(y, rl), "adv_gap_corrections": gap,
-            "correction_fraction": jnp.sum(c) / jnp.maximum(jnp.sum(rl), 1.0)}
+        metrics = {
+            "critic_loss": loss,
+            "td_loss": td,
+            "rank_loss": rank,
+            "q_mean": losses.masked_mean(jnp.mean(q, 0), rl),
+            "target_mean": losses.masked_mean(y, rl),
+            "adv_gap_corrections": gap,
+            "correction_fraction": jnp.sum(c) / jnp.maximum(jnp.sum(rl), 1.0),
+        }
         if acob.cql_alpha > 0:
             pen = cal_ql_term(critic, omega, v, q, state, batch, jax.random.fold_in(rng, 1), rl)
             loss = loss + acob.cql_alpha * pen
@@ -133,8 +141,7 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         """Cal-QL's penalty (losses.cal_ql_penalty) over ``cql_actions`` actions that the current
         theta samples at z_t, each with its own noise, floored by the batch's Monte Carlo return."""
         if batch.mc_return is None:
-            raise KeyError("ACoBConfig.cql_alpha > 0 needs batch.mc_return (stream.buffers.ReplayBuffer "
-                           "computes it)")
+            raise KeyError("ACoBConfig.cql_alpha > 0 needs batch.mc_return (stream.buffers.ReplayBuffer computes it)")
         ctx: Context = contexts(state, batch, "ctx")
         noise = jax.random.normal(rng, (acob.cql_actions,) + batch.a_exec.shape, jnp.float32)
         sample = lambda n: policy.sample(graphs, state.expert, state.lora, ctx, n)  # noqa: E731
@@ -180,8 +187,11 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
                 v = jax.lax.stop_gradient(critic.value_fn(omega))
                 q_t, q_r, q_p = (jnp.min(v + a, axis=0) for a in (adv_theta, adv_ref, adv_prop))
                 delta = q_t - jax.lax.stop_gradient(q_r + c * jax.nn.relu(q_p - q_r))
-            scale = (jax.lax.stop_gradient(losses.advantage_spread(adv_ref, rl))
-                     if acob.rel_scale == "advantage_spread" else 1.0)
+            scale = (
+                jax.lax.stop_gradient(losses.advantage_spread(adv_ref, rl))
+                if acob.rel_scale == "advantage_spread"
+                else 1.0
+            )
             # Eq. 12 with m_pi and kappa in units of the scale: s * L(Delta / s; m_pi, kappa).
             rel = scale * losses.relative_loss(delta / scale, acob.rel_margin, acob.rel_kappa, rl)
         else:  # direct sampled-action Q maximisation (ConRFT / no_relative_advantage)
@@ -200,14 +210,23 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
             chi = chi * (1.0 - batch.from_c)  # corrections at the rate R holds them
         bc = losses.flow_matching_bc_loss(v_pred, eps_bc, a_bc, chi)
         ref = losses.reference_loss(a_theta, a_ref, body)
-        ramp = (jnp.clip(state.step.astype(jnp.float32) / acob.rel_ramp_cycles, 0.0, 1.0)
-                if acob.rel_ramp_cycles > 0 else 1.0)
+        ramp = (
+            jnp.clip(state.step.astype(jnp.float32) / acob.rel_ramp_cycles, 0.0, 1.0)
+            if acob.rel_ramp_cycles > 0
+            else 1.0
+        )
         loss = losses.actor_loss(bc, ramp * rel, ref, acob.actor_weights)
-        metrics = {"actor_loss": loss, "bc_loss": bc, "rel_loss": rel, "ref_loss": ref,
-                   "delta_adv_mean": losses.masked_mean(delta, rl),
-                   "delta_adv_positive": losses.masked_mean((delta > 0).astype(jnp.float32), rl),
-                   "behavior_fraction": jnp.mean(chi), "actor_correction_fraction": jnp.mean(c),
-                   "rel_weight": acob.actor_weights[1] * jnp.asarray(ramp, jnp.float32)}
+        metrics = {
+            "actor_loss": loss,
+            "bc_loss": bc,
+            "rel_loss": rel,
+            "ref_loss": ref,
+            "delta_adv_mean": losses.masked_mean(delta, rl),
+            "delta_adv_positive": losses.masked_mean((delta > 0).astype(jnp.float32), rl),
+            "behavior_fraction": jnp.mean(chi),
+            "actor_correction_fraction": jnp.mean(c),
+            "rel_weight": acob.actor_weights[1] * jnp.asarray(ramp, jnp.float32),
+        }
         return loss, metrics
 
     def actor_update(state: ACoBState, batch: Transition, rng):
@@ -237,7 +256,7 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         keys = jax.random.split(rng, n_c + 1)
         a_next = bootstrap_action(state, batch, keys[n_c]) if acob.share_bootstrap_decode else None
         first = None
-        for k in keys[:n_c - 1]:
+        for k in keys[: n_c - 1]:
             state, m1 = critic_update(state, batch, k, a_next)
             state, _ = target_update(state)
             first = m1["td_loss"] if first is None else first
@@ -281,8 +300,15 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
     def sample(lora, expert_base, ctx, noise):
         return policy.sample(graphs, expert_base, lora, ctx, noise)
 
-    fns = dict(critic_update=critic_update, actor_update=actor_update, joint_update=joint_update,
-               target_update=target_update, cta_cycle=cta_cycle, critic_warmup=critic_warmup, il_step=il_step)
+    fns = dict(
+        critic_update=critic_update,
+        actor_update=actor_update,
+        joint_update=joint_update,
+        target_update=target_update,
+        cta_cycle=cta_cycle,
+        critic_warmup=critic_warmup,
+        il_step=il_step,
+    )
     if jit:
         kw = {"donate_argnums": (0,)} if donate else {}
         fns = {k: _commit_state(jax.jit(f, **kw)) for k, f in fns.items()}

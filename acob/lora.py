@@ -8,8 +8,8 @@ dicts of arrays (``to_pure``), never NNX objects.
 from __future__ import annotations
 
 import jax
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 __all__ = ["TRAINABLE", "split_trainable", "to_pure", "from_pure", "zero_lora_b", "lora_is_zero", "num_params"]

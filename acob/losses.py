@@ -56,7 +56,7 @@ def _as_float_mask(name: str, mask, batch: int) -> Array:
     return jnp.asarray(mask).astype(jnp.float32)
 
 
-def masked_mean(x: Float[Array, "B"], mask: Float[Array, "B"]) -> Float[Array, ""]:
+def masked_mean(x: Float[Array, " B"], mask: Float[Array, " B"]) -> Float[Array, ""]:
     """sum(mask * x) / max(sum(mask), 1); 0 for an empty mask."""
     _assert_rank("x", x, 1)
     m = _as_float_mask("mask", mask, x.shape[0])
@@ -66,10 +66,10 @@ def masked_mean(x: Float[Array, "B"], mask: Float[Array, "B"]) -> Float[Array, "
 
 def td_target(
     rewards: Float[Array, "B H"],
-    done: Float[Array, "B"],
+    done: Float[Array, " B"],
     q_next_target: Float[Array, "K B"],
     gamma: float,
-) -> Float[Array, "B"]:
+) -> Float[Array, " B"]:
     """Pessimistic chunk TD target, Eq. 6.
 
         y_t = R_t^(H) + gamma^H (1 - d_t) min_k Q_target_k(omega_{t+1}, a_hat_{t+1}),
@@ -90,7 +90,7 @@ def td_target(
     return ret + (gamma**h) * not_done * bootstrap
 
 
-def td_loss(q: Float[Array, "K B"], y: Float[Array, "B"], mask: Float[Array, "B"]) -> Float[Array, ""]:
+def td_loss(q: Float[Array, "K B"], y: Float[Array, " B"], mask: Float[Array, " B"]) -> Float[Array, ""]:
     """Ensemble TD loss, Eq. 7: E_B [ (1/K) sum_k (Q_k(omega_t, a_hat_exec) - sg(y_t))^2 ]."""
     _assert_rank("q", q, 2)
     _assert_shape("y", y, (q.shape[1],))
@@ -107,9 +107,9 @@ def td_loss(q: Float[Array, "K B"], y: Float[Array, "B"], mask: Float[Array, "B"
 def correction_flags(
     a_exec: Float[Array, "B Dc"],
     a_prop: Float[Array, "B Dc"],
-    intervened: Float[Array, "B"],
+    intervened: Float[Array, " B"],
     eps: float,
-) -> Float[Array, "B"]:
+) -> Float[Array, " B"]:
     """Effective-correction flag c_t (Section III-B, before Eq. 9).
 
         c_t = 1  iff  i_t = 1  and  ||a_hat_exec - a_hat_prop||_2 > eps_a,
@@ -126,12 +126,12 @@ def correction_flags(
 def rank_loss(
     adv_exec: Float[Array, "K B"],
     adv_prop: Float[Array, "K B"],
-    c: Float[Array, "B"],
+    c: Float[Array, " B"],
     margin: float,
 ) -> Float[Array, ""]:
     """State-matched local preference ranking, Eq. 9.
 
-        L_rank = E_{c_t=1} [ (1/K) sum_k [m_c - (A_k(omega, a_hat_exec) - A_k(omega, a_hat_prop))]_+^2 ].
+    L_rank = E_{c_t=1} [ (1/K) sum_k [m_c - (A_k(omega, a_hat_exec) - A_k(omega, a_hat_prop))]_+^2 ].
     """
     _assert_rank("adv_exec", adv_exec, 2)
     _assert_shape("adv_prop", adv_prop, adv_exec.shape)
@@ -152,8 +152,8 @@ def relative_advantage(
     adv_theta: Float[Array, "K B"],
     adv_ref: Float[Array, "K B"],
     adv_prop: Float[Array, "K B"],
-    c: Float[Array, "B"],
-) -> Float[Array, "B"]:
+    c: Float[Array, " B"],
+) -> Float[Array, " B"]:
     """Pessimistic relative advantage, Eq. 11.
 
         b_{t,k}  = A_k^ref + c_t [A_k^prop - A_k^ref]_+,
@@ -171,10 +171,10 @@ def relative_advantage(
 
 
 def relative_loss(
-    delta_adv: Float[Array, "B"],
+    delta_adv: Float[Array, " B"],
     margin: float,
     kappa: float,
-    mask: Float[Array, "B"],
+    mask: Float[Array, " B"],
 ) -> Float[Array, ""]:
     """Soft-margin relative-advantage objective, Eq. 12: E[kappa * softplus((m_pi - Delta A_t) / kappa)]."""
     _assert_rank("delta_adv", delta_adv, 1)
@@ -184,7 +184,7 @@ def relative_loss(
     return masked_mean(per, mask)
 
 
-def advantage_spread(adv: Float[Array, "K B"], mask: Float[Array, "B"], floor: float = 1e-6) -> Float[Array, ""]:
+def advantage_spread(adv: Float[Array, "K B"], mask: Float[Array, " B"], floor: float = 1e-6) -> Float[Array, ""]:
     """Spread of the critic's advantages over the ensemble and the masked batch,
 
         s = max(std_{k, t: mask_t = 1} A_k(z_t, a_t), floor),
@@ -200,7 +200,7 @@ def advantage_spread(adv: Float[Array, "K B"], mask: Float[Array, "B"], floor: f
     return jnp.maximum(jnp.sqrt(var), floor)
 
 
-def behavior_mask(success: Float[Array, "B"], c: Float[Array, "B"]) -> Float[Array, "B"]:
+def behavior_mask(success: Float[Array, " B"], c: Float[Array, " B"]) -> Float[Array, " B"]:
     """Behavioural mask chi_beh = max(y_suc, c_t) (after Eq. 13)."""
     _assert_rank("success", success, 1)
     _assert_shape("c", c, success.shape)
@@ -211,7 +211,7 @@ def flow_matching_bc_loss(
     v_pred: Float[Array, "B H D"],
     noise: Float[Array, "B H D"],
     actions: Float[Array, "B H D"],
-    mask: Float[Array, "B"],
+    mask: Float[Array, " B"],
 ) -> Float[Array, ""]:
     """Flow-matching behaviour cloning, Eq. 13.
 
@@ -267,8 +267,8 @@ def actor_loss(
 def cal_ql_penalty(
     q_data: Float[Array, "K B"],
     q_policy: Float[Array, "N K B"],
-    mc_return: Float[Array, "B"],
-    mask: Float[Array, "B"],
+    mc_return: Float[Array, " B"],
+    mask: Float[Array, " B"],
     temperature: float = 1.0,
 ) -> Float[Array, ""]:
     """Calibrated conservative penalty (Cal-QL, Nakamoto et al. 2023; ConRFT's offline stage).
@@ -300,7 +300,7 @@ def tanh_gaussian_log_prob(
     mean: Float[Array, "B A"],
     log_std: Float[Array, "B A"],
     pre_tanh: Float[Array, "B A"],
-) -> Float[Array, "B"]:
+) -> Float[Array, " B"]:
     """log pi(a | s) of a = tanh(u), u ~ N(mean, exp(log_std)^2) (SAC's squashed Gaussian):
 
         log pi(a) = sum_j [ log N(u_j; mean_j, std_j) - log(1 - tanh(u_j)^2) ],
@@ -318,9 +318,9 @@ def tanh_gaussian_log_prob(
 
 def sac_actor_loss(
     q: Float[Array, "K B"],
-    log_prob: Float[Array, "B"],
+    log_prob: Float[Array, " B"],
     alpha: Float[Array, ""],
-    mask: Float[Array, "B"],
+    mask: Float[Array, " B"],
 ) -> Float[Array, ""]:
     """SAC's policy loss, E_s[ alpha log pi(a|s) - min_k Q_k(s, a) ], a ~ pi reparameterised;
     alpha is held fixed here (``sac_temperature_loss`` moves it)."""
@@ -331,9 +331,9 @@ def sac_actor_loss(
 
 def sac_temperature_loss(
     log_alpha: Float[Array, ""],
-    log_prob: Float[Array, "B"],
+    log_prob: Float[Array, " B"],
     target_entropy: float,
-    mask: Float[Array, "B"],
+    mask: Float[Array, " B"],
 ) -> Float[Array, ""]:
     """SAC's automatic temperature, E_s[ -alpha (log pi(a|s) + H_target) ] in log alpha: alpha
     grows while the policy's entropy -log pi is below the target, and shrinks above it."""

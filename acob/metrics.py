@@ -50,7 +50,7 @@ def mcnemar_p(before, after) -> float:
     n = gained + lost
     if n == 0:
         return 1.0
-    return float(sum(math.comb(n, k) for k in range(gained, n + 1)) / 2.0 ** n)
+    return float(sum(math.comb(n, k) for k in range(gained, n + 1)) / 2.0**n)
 
 
 def episode_metrics(success: bool, intervention_steps: int, low_level_steps: int) -> dict:
@@ -58,8 +58,13 @@ def episode_metrics(success: bool, intervention_steps: int, low_level_steps: int
         raise ValueError(f"an episode has at least one low-level step, got {low_level_steps}")
     rate = intervention_steps / low_level_steps
     autonomous = float(success and intervention_steps == 0)
-    return {"autonomous_success": autonomous, "completion": float(success), "interventions": intervention_steps,
-            "intervention_rate": rate, "effective_success": float(success) - rate}
+    return {
+        "autonomous_success": autonomous,
+        "completion": float(success),
+        "interventions": intervention_steps,
+        "intervention_rate": rate,
+        "effective_success": float(success) - rate,
+    }
 
 
 def rolling_mean(x, window: int = 20) -> np.ndarray:

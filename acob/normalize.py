@@ -38,7 +38,7 @@ class NormStats:
         return {k: np.asarray(getattr(self, k), np.float64).tolist() for k in _KEYS if getattr(self, k) is not None}
 
     @classmethod
-    def from_json(cls, d: dict) -> "NormStats":
+    def from_json(cls, d: dict) -> NormStats:
         return cls(**{k: np.asarray(d[k], np.float32) for k in _KEYS if k in d})
 
 
@@ -52,9 +52,14 @@ def compute_stats(x) -> NormStats:
     if not np.all(np.isfinite(flat)):
         raise ValueError("cannot compute normalisation statistics over NaN or inf values")
     q01, q99 = np.quantile(flat, 0.01, axis=0), np.quantile(flat, 0.99, axis=0)
-    return NormStats(mean=flat.mean(0).astype(np.float32), std=flat.std(0).astype(np.float32),
-                     q01=q01.astype(np.float32), q99=q99.astype(np.float32),
-                     min=flat.min(0).astype(np.float32), max=flat.max(0).astype(np.float32))
+    return NormStats(
+        mean=flat.mean(0).astype(np.float32),
+        std=flat.std(0).astype(np.float32),
+        q01=q01.astype(np.float32),
+        q99=q99.astype(np.float32),
+        min=flat.min(0).astype(np.float32),
+        max=flat.max(0).astype(np.float32),
+    )
 
 
 def save_stats(path: str, stats: dict[str, NormStats]) -> None:

@@ -39,20 +39,21 @@ def encode(graphs: Graphs, prefix: nnx.State, obs: Observation) -> tuple[Context
     return merge_prefix(graphs, prefix).encode(obs)
 
 
-def sample(graphs: Graphs, expert: nnx.State, lora: nnx.State, ctx: Context,
-           eps: Float[Array, "B H D"]) -> Float[Array, "B H D"]:
+def sample(
+    graphs: Graphs, expert: nnx.State, lora: nnx.State, ctx: Context, eps: Float[Array, "B H D"]
+) -> Float[Array, "B H D"]:
     """A chunk from z_t with the expert base ``expert`` and LoRA ``lora``, from noise ``eps``
     (differentiable in ``lora``: the relative-advantage loss backpropagates through it)."""
     return sample_actions(merge_expert(graphs, expert, lora), ctx, eps, graphs.model.num_sample_steps)
 
 
-def sample_pair(graphs: Graphs, expert: nnx.State, lora: nnx.State, other: nnx.State, ctx: Context,
-                eps: Float[Array, "B H D"]) -> tuple[Float[Array, "B H D"], Float[Array, "B H D"]]:
+def sample_pair(
+    graphs: Graphs, expert: nnx.State, lora: nnx.State, other: nnx.State, ctx: Context, eps: Float[Array, "B H D"]
+) -> tuple[Float[Array, "B H D"], Float[Array, "B H D"]]:
     """(sample(.., lora, ..), sample(.., other, ..)) from the same noise, as one decode (Eq. 11's
     theta and reference chunks: the expert's weights and z_t are read once for both)."""
     other_lora = merge_expert(graphs, expert, other).blocks.stacked()
-    return sample_actions_pair(merge_expert(graphs, expert, lora), other_lora, ctx, eps,
-                               graphs.model.num_sample_steps)
+    return sample_actions_pair(merge_expert(graphs, expert, lora), other_lora, ctx, eps, graphs.model.num_sample_steps)
 
 
 def noise(graphs: Graphs, rng: jax.Array, batch: int) -> Float[Array, "B H D"]:
@@ -71,6 +72,8 @@ def act(graphs: Graphs, params: dict, lora: nnx.State, obs: Observation, rng: ja
 def jit_policy(graphs: Graphs):
     """Jitted (encode, sample, act) for one model: compiled once per input shape, shared by callers
     that hold a ``graphs`` (static) and pass parameters and LoRAs as arguments."""
-    return (jax.jit(lambda prefix, obs: encode(graphs, prefix, obs)),
-            jax.jit(lambda expert, lora, ctx, eps: sample(graphs, expert, lora, ctx, eps)),
-            jax.jit(lambda params, lora, obs, rng: act(graphs, params, lora, obs, rng)))
+    return (
+        jax.jit(lambda prefix, obs: encode(graphs, prefix, obs)),
+        jax.jit(lambda expert, lora, ctx, eps: sample(graphs, expert, lora, ctx, eps)),
+        jax.jit(lambda params, lora, obs, rng: act(graphs, params, lora, obs, rng)),
+    )

@@ -75,7 +75,8 @@ def summarize_trace(path: str, *, calls: int, wall_s: float, top: int = 15) -> d
         thread = threads.get((e["pid"], e.get("tid")), "")
         # Loop and call thunks enclose the kernels they run: counting them would count twice.
         return thread.startswith("tf_XLA") and not e["name"].startswith(
-            ("ThreadpoolListener", "ThunkExecutor", "end: ", "while", "conditional", "call"))
+            ("ThreadpoolListener", "ThunkExecutor", "end: ", "while", "conditional", "call")
+        )
 
     per_name = collections.defaultdict(lambda: [0.0, 0])
     intervals = []
@@ -93,13 +94,22 @@ def summarize_trace(path: str, *, calls: int, wall_s: float, top: int = 15) -> d
     wall_us = wall_s * 1e6
     return {
         "source": "device" if device_pids else "host XLA threads",
-        "calls": calls, "wall_ms_per_call": wall_us / calls / 1e3,
+        "calls": calls,
+        "wall_ms_per_call": wall_us / calls / 1e3,
         "kernel_ms_per_call": kernel_us / calls / 1e3,
         "busy_fraction": _union_us(intervals) / wall_us if wall_us > 0 else float("nan"),
         "kernels_per_call": sum(v[1] for v in per_name.values()) / calls,
         "category_share": {c: us / kernel_us for c, us in cats.most_common()} if kernel_us else {},
-        "top": [{"name": name[:160], "category": kernel_category(name), "ms_per_call": us / calls / 1e3,
-                 "share": us / kernel_us, "calls_per_call": n / calls} for name, (us, n) in rows],
+        "top": [
+            {
+                "name": name[:160],
+                "category": kernel_category(name),
+                "ms_per_call": us / calls / 1e3,
+                "share": us / kernel_us,
+                "calls_per_call": n / calls,
+            }
+            for name, (us, n) in rows
+        ],
     }
 
 
@@ -114,8 +124,9 @@ def profile_calls(fn: Callable[[], object], *, iters: int = 3, top: int = 15, lo
         for _ in range(iters):
             jax.block_until_ready(fn())
         wall = time.perf_counter() - t0
-    paths = sorted(glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True),
-                   key=os.path.getmtime)
+    paths = sorted(
+        glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True), key=os.path.getmtime
+    )
     if not paths:
         raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {log_dir}")
     out = summarize_trace(paths[-1], calls=iters, wall_s=wall, top=top)

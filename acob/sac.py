@@ -54,8 +54,10 @@ class SACConfig:
 
     def __post_init__(self):
         if self.critic_updates < 1 or self.num_critics < 2 or self.batch < 2 or self.batch % 2:
-            raise ValueError(f"SACConfig needs critic_updates >= 1, num_critics >= 2 and an even batch >= 2, got "
-                             f"{self.critic_updates}, {self.num_critics}, {self.batch}")
+            raise ValueError(
+                f"SACConfig needs critic_updates >= 1, num_critics >= 2 and an even batch >= 2, got "
+                f"{self.critic_updates}, {self.num_critics}, {self.batch}"
+            )
         if not (0 < self.gamma <= 1 and 0 < self.tau <= 1 and self.temperature_init > 0 and self.lr > 0):
             raise ValueError(f"SACConfig: gamma, tau in (0, 1], temperature_init and lr > 0 (got {self})")
 
@@ -114,8 +116,9 @@ class Actor(nnx.Module):
 
 class Critics(nnx.Module):
     def __init__(self, cfg: SACConfig, d_in: int, action_dim: int, *, rngs: nnx.Rngs):
-        self.mlp = StackedMLP(cfg.num_critics, d_in + action_dim, cfg.hidden, cfg.depth, rngs=rngs, out_scale=1.0,
-                              act=jnp.tanh)
+        self.mlp = StackedMLP(
+            cfg.num_critics, d_in + action_dim, cfg.hidden, cfg.depth, rngs=rngs, out_scale=1.0, act=jnp.tanh
+        )
 
     def __call__(self, feat, action):  # -> [K, B]
         return self.mlp(jnp.concatenate([feat, action.astype(jnp.float32)], axis=-1))
@@ -152,9 +155,18 @@ def init_sac(cfg: SACConfig, example: Observation, action_dim: int, rng) -> tupl
     opt = optax.adam(cfg.lr)
     log_alpha = jnp.asarray(math.log(cfg.temperature_init), jnp.float32)
     copy = lambda t: jax.tree.map(jnp.copy, t)  # noqa: E731 - own buffers: the update donates the state
-    state = SACState(step=jnp.zeros((), jnp.int32), encoder=pe, actor=pa, critics=pc, target_encoder=copy(pe),
-                     target_critics=copy(pc), log_alpha=log_alpha, critic_opt=opt.init((pe, pc)), actor_opt=opt.init(pa),
-                     alpha_opt=opt.init(log_alpha))
+    state = SACState(
+        step=jnp.zeros((), jnp.int32),
+        encoder=pe,
+        actor=pa,
+        critics=pc,
+        target_encoder=copy(pe),
+        target_critics=copy(pc),
+        log_alpha=log_alpha,
+        critic_opt=opt.init((pe, pc)),
+        actor_opt=opt.init(pa),
+        alpha_opt=opt.init(log_alpha),
+    )
     return SACGraphs(cfg, action_dim, ge, ga, gc), state
 
 
@@ -192,9 +204,13 @@ def make_sac_learner(g: SACGraphs, *, jit: bool = True) -> SACLearner:
         grads, m = jax.grad(critic_terms, has_aux=True)(params, state, batch, rng)
         upd, copt = opt.update(grads, state.critic_opt, params)
         enc_p, crit_p = optax.apply_updates(params, upd)
-        return state.replace(encoder=enc_p, critics=crit_p, critic_opt=copt,
-                             target_encoder=polyak(state.target_encoder, enc_p, cfg.tau),
-                             target_critics=polyak(state.target_critics, crit_p, cfg.tau)), m
+        return state.replace(
+            encoder=enc_p,
+            critics=crit_p,
+            critic_opt=copt,
+            target_encoder=polyak(state.target_encoder, enc_p, cfg.tau),
+            target_critics=polyak(state.target_critics, crit_p, cfg.tau),
+        ), m
 
     def actor_terms(actor_params, state: SACState, batch: StepBatch, rng):
         feat = jax.lax.stop_gradient(enc(state.encoder)(batch.obs))
@@ -208,23 +224,33 @@ def make_sac_learner(g: SACGraphs, *, jit: bool = True) -> SACLearner:
     def actor_update(state: SACState, batch: StepBatch, rng):
         grads, (logp, m) = jax.grad(actor_terms, has_aux=True)(state.actor, state, batch, rng)
         upd, aopt = opt.update(grads, state.actor_opt, state.actor)
-        t_grad = jax.grad(losses.sac_temperature_loss)(state.log_alpha, jax.lax.stop_gradient(logp), target_entropy,
-                                                       batch.mask)
+        t_grad = jax.grad(losses.sac_temperature_loss)(
+            state.log_alpha, jax.lax.stop_gradient(logp), target_entropy, batch.mask
+        )
         t_upd, topt = opt.update(t_grad, state.alpha_opt, state.log_alpha)
-        return state.replace(actor=optax.apply_updates(state.actor, upd), actor_opt=aopt,
-                             log_alpha=optax.apply_updates(state.log_alpha, t_upd), alpha_opt=topt,
-                             step=state.step + 1), m
+        return state.replace(
+            actor=optax.apply_updates(state.actor, upd),
+            actor_opt=aopt,
+            log_alpha=optax.apply_updates(state.log_alpha, t_upd),
+            alpha_opt=topt,
+            step=state.step + 1,
+        ), m
 
     def cta_cycle(state: SACState, batch: StepBatch, rng):
         """``critic_updates`` critic updates, the last with the actor and temperature updates
         (each from the state before it, as HIL-SERL's joint step)."""
         keys = jax.random.split(rng, cfg.critic_updates + 1)
-        for k in keys[:cfg.critic_updates - 1]:
+        for k in keys[: cfg.critic_updates - 1]:
             state, _ = critic_update(state, batch, k)
         with_actor, ma = actor_update(state, batch, keys[-1])
         state, mc = critic_update(state, batch, keys[-2])
-        state = state.replace(actor=with_actor.actor, actor_opt=with_actor.actor_opt, log_alpha=with_actor.log_alpha,
-                              alpha_opt=with_actor.alpha_opt, step=with_actor.step)
+        state = state.replace(
+            actor=with_actor.actor,
+            actor_opt=with_actor.actor_opt,
+            log_alpha=with_actor.log_alpha,
+            alpha_opt=with_actor.alpha_opt,
+            step=with_actor.step,
+        )
         return state, {**mc, **ma}
 
     def act(state: SACState, obs: Observation, rng, deterministic: bool = False):
@@ -234,6 +260,7 @@ def make_sac_learner(g: SACGraphs, *, jit: bool = True) -> SACLearner:
         return sample(state.actor, feat, rng)[0]
 
     if jit:
-        return SACLearner(cta_cycle=jax.jit(cta_cycle, donate_argnums=(0,)),
-                          act=jax.jit(act, static_argnames=("deterministic",)))
+        return SACLearner(
+            cta_cycle=jax.jit(cta_cycle, donate_argnums=(0,)), act=jax.jit(act, static_argnames=("deterministic",))
+        )
     return SACLearner(cta_cycle=cta_cycle, act=act)

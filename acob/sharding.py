@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 __all__ = ["make_mesh", "replicate", "batch_sharding", "shard_batch", "committed", "all_committed"]
 
@@ -65,8 +65,9 @@ def batch_sharding(batch, mesh: Mesh):
         is_kv = any(getattr(k, "name", None) in ("k", "v") for k in path)
         axis = 1 if is_kv else 0
         if x.shape[axis] % n:
-            raise ValueError(f"batch dim {x.shape[axis]} of {jax.tree_util.keystr(path)} is not divisible by "
-                             f"{n} devices")
+            raise ValueError(
+                f"batch dim {x.shape[axis]} of {jax.tree_util.keystr(path)} is not divisible by {n} devices"
+            )
         parts = [None] * x.ndim
         parts[axis] = "data"
         return NamedSharding(mesh, P(*parts))
@@ -76,5 +77,3 @@ def batch_sharding(batch, mesh: Mesh):
 
 def shard_batch(batch, mesh: Mesh):
     return jax.device_put(batch, batch_sharding(batch, mesh))
-
-

@@ -22,8 +22,20 @@ from acob.critic import CriticEnsemble
 from acob.lora import split_trainable, zero_lora_b
 from acob.vla import VLA, ActionExpert, PrefixEncoder
 
-__all__ = ["Graphs", "ILState", "ACoBState", "make_optimizer", "il_schedule", "il_optimizer", "init_il", "init_acob", "critic_feature_dim",
-           "merge_vla", "merge_expert", "rebuild"]
+__all__ = [
+    "Graphs",
+    "ILState",
+    "ACoBState",
+    "make_optimizer",
+    "il_schedule",
+    "il_optimizer",
+    "init_il",
+    "init_acob",
+    "critic_feature_dim",
+    "merge_vla",
+    "merge_expert",
+    "rebuild",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,10 +84,12 @@ def il_schedule(acob: ACoBConfig) -> optax.Schedule:
     """Stage-I rate: linear warm-up to ``il_lr``, then cosine decay over ``il_decay_steps``."""
     warm = max(int(acob.il_warmup_steps), 1)
     if acob.il_decay_steps <= warm:
-        return optax.join_schedules([optax.linear_schedule(0.0, acob.il_lr, warm), optax.constant_schedule(
-            acob.il_lr)], [warm])
-    return optax.warmup_cosine_decay_schedule(0.0, acob.il_lr, warm, int(acob.il_decay_steps),
-                                              end_value=acob.il_lr * acob.il_final_lr_ratio)
+        return optax.join_schedules(
+            [optax.linear_schedule(0.0, acob.il_lr, warm), optax.constant_schedule(acob.il_lr)], [warm]
+        )
+    return optax.warmup_cosine_decay_schedule(
+        0.0, acob.il_lr, warm, int(acob.il_decay_steps), end_value=acob.il_lr * acob.il_final_lr_ratio
+    )
 
 
 def il_optimizer(acob: ACoBConfig) -> optax.GradientTransformation:
@@ -89,8 +103,14 @@ def critic_feature_dim(cfg: ModelConfig, use_images: bool) -> int:
 
 
 def _graphs(cfg: ModelConfig, vla: VLA, critic: CriticEnsemble, feature_dim: int) -> Graphs:
-    return Graphs(model=cfg, vla=nnx.graphdef(vla), prefix=nnx.graphdef(vla.prefix),
-                  expert=nnx.graphdef(vla.expert), critic=nnx.graphdef(critic), feature_dim=feature_dim)
+    return Graphs(
+        model=cfg,
+        vla=nnx.graphdef(vla),
+        prefix=nnx.graphdef(vla.prefix),
+        expert=nnx.graphdef(vla.expert),
+        critic=nnx.graphdef(critic),
+        feature_dim=feature_dim,
+    )
 
 
 def rebuild(graphs: Graphs, cfg: ModelConfig) -> Graphs:
@@ -100,7 +120,8 @@ def rebuild(graphs: Graphs, cfg: ModelConfig) -> Graphs:
     critic = nnx.eval_shape(lambda: CriticEnsemble(cfg, graphs.feature_dim, rngs=nnx.Rngs(0)))
     new = _graphs(cfg, vla, critic, graphs.feature_dim)
     same = jax.tree.structure(nnx.state(vla)) == jax.tree.structure(
-        nnx.state(nnx.eval_shape(lambda: VLA(graphs.model, rngs=nnx.Rngs(0)))))
+        nnx.state(nnx.eval_shape(lambda: VLA(graphs.model, rngs=nnx.Rngs(0))))
+    )
     if not same:
         raise ValueError("rebuild: the new ModelConfig changes the parameters, not only how a forward is built")
     return new
@@ -118,8 +139,9 @@ def merge_prefix(graphs: Graphs, prefix: nnx.State) -> PrefixEncoder:
     return nnx.merge(graphs.prefix, prefix)
 
 
-def init_il(cfg: ModelConfig, acob: ACoBConfig, rng: jax.Array, *, use_images: bool = False,
-            with_optimizer: bool = True):
+def init_il(
+    cfg: ModelConfig, acob: ACoBConfig, rng: jax.Array, *, use_images: bool = False, with_optimizer: bool = True
+):
     """-> (graphs, ILState) for Stage I from a random initialisation (``opt_state`` None without optimiser)."""
     k_vla, k_critic = jax.random.split(rng)
     vla = VLA(cfg, rngs=nnx.Rngs(k_vla))
@@ -131,13 +153,13 @@ def init_il(cfg: ModelConfig, acob: ACoBConfig, rng: jax.Array, *, use_images: b
     return graphs, ILState(step=jnp.zeros((), jnp.int32), params=params, lora=lora, opt_state=opt_state)
 
 
-def init_acob(graphs: Graphs, il: ILState, acob: ACoBConfig, rng: jax.Array, *, keep_prefix: bool = False
-              ) -> ACoBState:
+def init_acob(graphs: Graphs, il: ILState, acob: ACoBConfig, rng: jax.Array, *, keep_prefix: bool = False) -> ACoBState:
     """Stage II from a Stage-I state: freeze (F, psi), fresh zero-effect LoRA theta = theta_0, new critics."""
     if graphs.model.variant != "pi05":
         # The stream stores only the prefix cache as z_t; pi0's expert also reads the state.
-        raise ValueError(f"Stage II trains the pi0.5 expert; variant {graphs.model.variant!r} is Stage I only "
-                         f"(the pi0_bc baseline)")
+        raise ValueError(
+            f"Stage II trains the pi0.5 expert; variant {graphs.model.variant!r} is Stage I only (the pi0_bc baseline)"
+        )
     k_lora, k_critic = jax.random.split(rng)
     # Own copies: the learner donates its state, which must not free the Stage-I buffers.
     copy = lambda t: jax.tree.map(jnp.array, t)  # noqa: E731
@@ -151,6 +173,14 @@ def init_acob(graphs: Graphs, il: ILState, acob: ACoBConfig, rng: jax.Array, *, 
     critic_params = nnx.state(critic, nnx.Param)
     actor_opt = make_optimizer(acob.actor_lr, acob.max_grad_norm, acob.weight_decay)
     critic_opt = make_optimizer(acob.critic_lr, acob.max_grad_norm, acob.weight_decay)
-    return ACoBState(step=jnp.zeros((), jnp.int32), expert=expert_base, lora=lora, lora_ref=copy(lora),
-                     critic=critic_params, target_critic=copy(critic_params), actor_opt=actor_opt.init(lora),
-                     critic_opt=critic_opt.init(critic_params), prefix=prefix)
+    return ACoBState(
+        step=jnp.zeros((), jnp.int32),
+        expert=expert_base,
+        lora=lora,
+        lora_ref=copy(lora),
+        critic=critic_params,
+        target_critic=copy(critic_params),
+        actor_opt=actor_opt.init(lora),
+        critic_opt=critic_opt.init(critic_params),
+        prefix=prefix,
+    )

@@ -53,8 +53,12 @@ def _problem(cfg, sc: SyntheticConfig):
     w = rng.normal(size=(cfg.privileged_dim, cfg.action_dim)).astype(np.float32) / np.sqrt(cfg.privileged_dim)
     target = np.repeat(np.tanh(x @ w)[:, None, :] * 0.5, cfg.horizon, axis=1).astype(np.float32)
     ids, mask = ByteTokenizer(cfg.max_text_tokens).encode("insert")
-    obs = Observation(tokens=np.repeat(ids[None], n, 0), token_mask=np.repeat(mask[None], n, 0),
-                      state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32), privileged=x)
+    obs = Observation(
+        tokens=np.repeat(ids[None], n, 0),
+        token_mask=np.repeat(mask[None], n, 0),
+        state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32),
+        privileged=x,
+    )
     return jax.tree.map(jnp.asarray, obs), target
 
 
@@ -105,13 +109,31 @@ def run(sc: SyntheticConfig = SyntheticConfig(), acob: ACoBConfig | None = None,
         a_prop, a_exec = np.stack([t[1] for t in trs]), np.stack([t[2] for t in trs])
         intervened = np.asarray([t[3] for t in trs], np.float32)
         return Transition(
-            ctx=sub, ctx_next=sub, feat=feat[s], state=obs.state[s], feat_next=feat[s], state_next=obs.state[s],
-            a_prop=jnp.asarray(a_prop), a_exec=jnp.asarray(a_exec), intervened=jnp.asarray(intervened),
-            c=jnp.asarray(correction_flags_of(a_exec, a_prop, intervened, dims=cfg.critic_dims(),
-                                                steps=cfg.critic_steps(), eps=acob.correction_eps)),
+            ctx=sub,
+            ctx_next=sub,
+            feat=feat[s],
+            state=obs.state[s],
+            feat_next=feat[s],
+            state_next=obs.state[s],
+            a_prop=jnp.asarray(a_prop),
+            a_exec=jnp.asarray(a_exec),
+            intervened=jnp.asarray(intervened),
+            c=jnp.asarray(
+                correction_flags_of(
+                    a_exec,
+                    a_prop,
+                    intervened,
+                    dims=cfg.critic_dims(),
+                    steps=cfg.critic_steps(),
+                    eps=acob.correction_eps,
+                )
+            ),
             # Executed chunks always succeed here (the operator fixes misses); reward on the last step.
-            rewards=jnp.zeros((b, 3)).at[:, -1].set(1.0), done=jnp.ones(b), rl_mask=jnp.ones(b),
-            success=jnp.ones(b) - jnp.asarray(intervened))
+            rewards=jnp.zeros((b, 3)).at[:, -1].set(1.0),
+            done=jnp.ones(b),
+            rl_mask=jnp.ones(b),
+            success=jnp.ones(b) - jnp.asarray(intervened),
+        )
 
     def sample_batch():
         half = sc.batch // 2
@@ -134,9 +156,11 @@ def run(sc: SyntheticConfig = SyntheticConfig(), acob: ACoBConfig | None = None,
         if (i + 1) % max(sc.cycles // 4, 1) == 0:
             e = policy_error(state.lora, 8)
             hist.append(float(np.mean(e <= sc.tolerance)))
-            log(f"stage II: cycle {i + 1}/{sc.cycles}  success {hist[-1]:.2f}  rank {float(m['rank_loss']):.4f}  "
+            log(
+                f"stage II: cycle {i + 1}/{sc.cycles}  success {hist[-1]:.2f}  rank {float(m['rank_loss']):.4f}  "
                 f"bc {float(m['bc_loss']):.3f}  rel {float(m['rel_loss']):.3f}  dA>0 "
-                f"{float(m['delta_adv_positive']):.2f}")
+                f"{float(m['delta_adv_positive']):.2f}"
+            )
     err2 = policy_error(state.lora, 9)
     return {
         "stage1_success": float(np.mean(err1 <= sc.tolerance)),

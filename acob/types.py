@@ -95,25 +95,25 @@ class Transition:
     state_next: Float[Array, "B S"]
     a_exec: Float[Array, "B H D"]
     a_prop: Float[Array, "B H D"]
-    intervened: Float[Array, "B"]
+    intervened: Float[Array, " B"]
     rewards: Float[Array, "B He"]
-    done: Float[Array, "B"]
-    success: Float[Array, "B"]
-    c: Float[Array, "B"]
-    rl_mask: Float[Array, "B"]
+    done: Float[Array, " B"]
+    success: Float[Array, " B"]
+    c: Float[Array, " B"]
+    rl_mask: Float[Array, " B"]
     ctx: Context | None = None
     ctx_next: Context | None = None
     obs: Observation | None = None
     obs_next: Observation | None = None
     # The Monte Carlo return from o_t of the episode that holds it (stream.buffers.chunk_returns):
     # the calibration floor of a Cal-QL critic (ACoBConfig.cql_alpha > 0).
-    mc_return: Float[Array, "B"] | None = None
+    mc_return: Float[Array, " B"] | None = None
     # What behaviour cloning imitates (Eq. 13) where it differs from a_exec: a DART
     # demonstration's clean labels beside its noisy executed commands (None: a_exec).
     a_bc: Float[Array, "B H D"] | None = None
     # 1 for the rows sampled from the correction buffer C (Algorithm 1 draws B/2 from each of R and
     # C), 0 for those from R; None: not known (every row counts as R's).
-    from_c: Float[Array, "B"] | None = None
+    from_c: Float[Array, " B"] | None = None
 
     @property
     def size(self) -> int:
@@ -131,7 +131,7 @@ class ILBatch:
 
     obs: Observation
     actions: Float[Array, "B H D"]
-    mask: Float[Array, "B"] | None = None
+    mask: Float[Array, " B"] | None = None
 
 
 @struct.dataclass
@@ -141,7 +141,7 @@ class StepBatch:
 
     obs: Observation
     action: Float[Array, "B A"]
-    reward: Float[Array, "B"]
+    reward: Float[Array, " B"]
     next_obs: Observation
-    done: Float[Array, "B"]
-    mask: Float[Array, "B"]
+    done: Float[Array, " B"]
+    mask: Float[Array, " B"]

@@ -24,12 +24,28 @@ from flax import nnx
 from jaxtyping import Array, Float
 
 from acob.config import ModelConfig
-from acob.layers import (GemmaBlocks, ViTBlocks, attention, fuse_projections, layer_norm, pair_lora, rms_norm,
-                         sinusoidal_embedding)
+from acob.layers import (
+    GemmaBlocks,
+    ViTBlocks,
+    attention,
+    fuse_projections,
+    layer_norm,
+    pair_lora,
+    rms_norm,
+    sinusoidal_embedding,
+)
 from acob.types import Context, Observation
 
-__all__ = ["Context", "PrefixEncoder", "ActionExpert", "VLA", "sample_actions", "sample_actions_pair",
-           "joint_velocity", "sample_flow_time"]
+__all__ = [
+    "Context",
+    "PrefixEncoder",
+    "ActionExpert",
+    "VLA",
+    "sample_actions",
+    "sample_actions_pair",
+    "joint_velocity",
+    "sample_flow_time",
+]
 
 
 def _dtype(name):
@@ -52,8 +68,7 @@ def _check_obs(cfg: ModelConfig, obs: Observation) -> None:
         if obs.image_mask is None:
             raise ValueError("observation with 'images' is missing 'image_mask'")
     elif obs.privileged.shape[-1] != cfg.privileged_dim:
-        raise ValueError(f"obs.privileged has {obs.privileged.shape[-1]} dims, config expects "
-                         f"{cfg.privileged_dim}")
+        raise ValueError(f"obs.privileged has {obs.privileged.shape[-1]} dims, config expects {cfg.privileged_dim}")
 
 
 class PrefixEncoder(nnx.Module):
@@ -69,8 +84,14 @@ class PrefixEncoder(nnx.Module):
         self.patch_embed = n((pp, cfg.vision_width), std(pp))
         self.patch_bias = nnx.Param(jnp.zeros((cfg.vision_width,), pd))
         self.vision_pos = n((cfg.tokens_per_image, cfg.vision_width), 0.02)
-        self.vision = ViTBlocks(depth=cfg.vision_depth, width=cfg.vision_width, mlp_dim=cfg.vision_mlp_dim,
-                                num_heads=cfg.vision_heads, param_dtype=pd, rngs=rngs)
+        self.vision = ViTBlocks(
+            depth=cfg.vision_depth,
+            width=cfg.vision_width,
+            mlp_dim=cfg.vision_mlp_dim,
+            num_heads=cfg.vision_heads,
+            param_dtype=pd,
+            rngs=rngs,
+        )
         self.vision_ln_scale = nnx.Param(jnp.ones((cfg.vision_width,), pd))
         self.vision_ln_bias = nnx.Param(jnp.zeros((cfg.vision_width,), pd))
         self.vision_proj = n((cfg.vision_width, cfg.width), std(cfg.vision_width))
@@ -81,8 +102,16 @@ class PrefixEncoder(nnx.Module):
         if cfg.variant == "pi05":  # pi0 reads the state in the expert's suffix instead
             self.state_embed = n((cfg.state_bins, cfg.width), 1.0)
             self.state_dim_embed = n((cfg.state_dim, cfg.width), 0.02)
-        self.blocks = GemmaBlocks(depth=cfg.depth, width=cfg.width, mlp_dim=cfg.mlp_dim, num_heads=cfg.num_heads,
-                                  num_kv_heads=cfg.num_kv_heads, head_dim=cfg.head_dim, param_dtype=pd, rngs=rngs)
+        self.blocks = GemmaBlocks(
+            depth=cfg.depth,
+            width=cfg.width,
+            mlp_dim=cfg.mlp_dim,
+            num_heads=cfg.num_heads,
+            num_kv_heads=cfg.num_kv_heads,
+            head_dim=cfg.head_dim,
+            param_dtype=pd,
+            rngs=rngs,
+        )
 
     # --- token formation -------------------------------------------------
     def vision_features(self, images):
@@ -165,17 +194,26 @@ class ActionExpert(nnx.Module):
         if pi0:
             self.state_proj = n((cfg.state_dim, we), 1.0 / cfg.state_dim**0.5)
             self.state_proj_bias = nnx.Param(jnp.zeros((we,), pd))
-            self.action_time_mlp_in = n((2 * we, we), 1.0 / (2 * we)**0.5)
+            self.action_time_mlp_in = n((2 * we, we), 1.0 / (2 * we) ** 0.5)
             self.action_time_mlp_in_bias = nnx.Param(jnp.zeros((we,), pd))
             self.action_time_mlp_out = n((we, we), 1.0 / we**0.5)
             self.action_time_mlp_out_bias = nnx.Param(jnp.zeros((we,), pd))
         else:
             self.time_mlp_1 = n((we, we), 1.0 / we**0.5)
             self.time_mlp_2 = n((we, we), 1.0 / we**0.5)
-        self.blocks = GemmaBlocks(depth=cfg.depth, width=we, mlp_dim=cfg.expert_mlp_dim, num_heads=cfg.num_heads,
-                                  num_kv_heads=cfg.num_kv_heads, head_dim=cfg.head_dim,
-                                  lora_rank=cfg.lora_rank if lora else 0, lora_alpha=cfg.lora_alpha,
-                                  cond_dim=0 if pi0 else we, param_dtype=pd, rngs=rngs)
+        self.blocks = GemmaBlocks(
+            depth=cfg.depth,
+            width=we,
+            mlp_dim=cfg.expert_mlp_dim,
+            num_heads=cfg.num_heads,
+            num_kv_heads=cfg.num_kv_heads,
+            head_dim=cfg.head_dim,
+            lora_rank=cfg.lora_rank if lora else 0,
+            lora_alpha=cfg.lora_alpha,
+            cond_dim=0 if pi0 else we,
+            param_dtype=pd,
+            rngs=rngs,
+        )
         self.final_norm = nnx.Param(jnp.zeros((we,), pd))
         if not pi0:
             self.final_mod = nnx.Param(jnp.zeros((we, 2 * we), pd))
@@ -242,8 +280,7 @@ class ActionExpert(nnx.Module):
             p = pair_lora(p, other_lora)
         return fuse_projections(p) if self.cfg.fuse_projections else p
 
-    def __call__(self, ctx: Context, x_eta, eta, params: dict | None = None, group: int = 1
-                 ) -> Float[Array, "B H D"]:
+    def __call__(self, ctx: Context, x_eta, eta, params: dict | None = None, group: int = 1) -> Float[Array, "B H D"]:
         """v(x_eta, z, eta) from the cached prefix.
 
         ``group`` > 1: x_eta holds ``group`` chunks per sample [B, group*H, D], each seeing the
@@ -258,8 +295,13 @@ class ActionExpert(nnx.Module):
         # Suffix tokens continue the prefix's RoPE positions after its valid tokens.
         positions = ctx.positions_used[:, None] + jnp.tile(jnp.arange(self.suffix_len), group)[None, :]
         own = self.suffix_mask(group)
-        suffix_mask = jnp.concatenate([jnp.broadcast_to(ctx.mask[:, None, :], (b, gh, ctx.mask.shape[1])),
-                                       jnp.broadcast_to(own[None], (b, gh, gh))], axis=-1)
+        suffix_mask = jnp.concatenate(
+            [
+                jnp.broadcast_to(ctx.mask[:, None, :], (b, gh, ctx.mask.shape[1])),
+                jnp.broadcast_to(own[None], (b, gh, gh)),
+            ],
+            axis=-1,
+        )
         blocks = self.blocks
         impl = cfg.attention_impl
 
@@ -313,15 +355,15 @@ def sample_actions(expert: ActionExpert, ctx: Context, noise: Float[Array, "B H 
     return _euler(expert, ctx, noise, num_steps, expert.decode_params(), 1)
 
 
-def sample_actions_pair(expert: ActionExpert, other_lora: dict, ctx: Context, noise: Float[Array, "B H D"],
-                        num_steps: int):
+def sample_actions_pair(
+    expert: ActionExpert, other_lora: dict, ctx: Context, noise: Float[Array, "B H D"], num_steps: int
+):
     """(expert's chunk, the chunk of the same base with ``other_lora``), both from ``noise``: one
     decode over 2H tokens per sample, each chunk seeing the prefix and itself only, so each equals
     its own ``sample_actions`` (tests hold them together) while the weights and the cached prefix
     are read once for both."""
     h = noise.shape[1]
-    x = _euler(expert, ctx, jnp.concatenate([noise, noise], axis=1), num_steps,
-               expert.decode_params(other_lora), 2)
+    x = _euler(expert, ctx, jnp.concatenate([noise, noise], axis=1), num_steps, expert.decode_params(other_lora), 2)
     return x[:, :h], x[:, h:]
 
 
@@ -365,4 +407,3 @@ def joint_velocity(prefix: PrefixEncoder, expert: ActionExpert, obs: Observation
 def sample_flow_time(rng, batch: int):
     """eta ~ Beta(1.5, 1) * 0.999 + 0.001 (openpi's schedule; more weight near noise)."""
     return jax.random.beta(rng, 1.5, 1.0, (batch,)) * 0.999 + 0.001
-

@@ -71,8 +71,7 @@ def _expert_policy(name, params, state, rng, env=None, horizon=10):
     return _module(name).expert(env, params, state, rng, horizon=horizon)
 
 
-def scripted_expert(name: str, lateral_error_m: float = 0.0, *, env: Env | None = None, horizon: int = 10,
-                    **params):
+def scripted_expert(name: str, lateral_error_m: float = 0.0, *, env: Env | None = None, horizon: int = 10, **params):
     """Privileged scripted policy for task ``name``: ``(state, rng) -> action chunk [horizon, action_size]``.
 
     ``params`` override the task's ``DEFAULT_PARAMS`` (e.g. the stopper grasp
@@ -125,17 +124,20 @@ def episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: int |
         def one(s, a):
             s2 = env.step(s, a)
             return tree_where(s.done > 0, s, s2), None
+
         s, _ = jax.lax.scan(one, s, chunk[:executed_steps])
         return s, t + 1, k
+
     s, t, _ = jax.lax.while_loop(cond, body, (s0, jnp.zeros((), jnp.int32), k_pol))
     return s, t
 
 
-@functools.lru_cache(maxsize=32)       # envs hash by config: envs built alike share the program
+@functools.lru_cache(maxsize=32)  # envs hash by config: envs built alike share the program
 def _episode_fn(env, executed_steps):
     def one(policy, k):
         s, t = episode(env, policy, k, executed_steps)
         return {"success": s.success, "decision_steps": t, "metrics": s.metrics}
+
     return core_jit(jax.vmap(one, in_axes=(None, 0)))
 
 
@@ -144,8 +146,16 @@ def call_policy(policy, state, rng):
     return policy(state, rng)
 
 
-def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: int | None = None,
-                operator=None, np_rng=None, record: bool = False):
+def run_episode(
+    env: Env,
+    policy,
+    rng,
+    executed_steps: int = 3,
+    max_decisions: int | None = None,
+    operator=None,
+    np_rng=None,
+    record: bool = False,
+):
     """One episode driven from the host (the actor's loop), with an optional operator in the loop.
 
     ``operator(state, proposal [H, A] numpy, np_rng) -> (intervened, command [H, A])`` may replace
@@ -172,8 +182,14 @@ def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: i
             chunk = jnp.asarray(command, jnp.float32)
         executed = chunk[:executed_steps]
         if record or operator is not None:
-            records.append({"state": s, "intervened": bool(intervened),
-                            "proposal": np.asarray(proposal if operator else chunk), "executed": np.asarray(executed)})
+            records.append(
+                {
+                    "state": s,
+                    "intervened": bool(intervened),
+                    "proposal": np.asarray(proposal if operator else chunk),
+                    "executed": np.asarray(executed),
+                }
+            )
         for a in executed:  # the compiled control period every host loop shares (demos, actor)
             s = env.jit_step(s, a)
             if float(s.done) > 0:
@@ -182,8 +198,9 @@ def run_episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: i
     return s, t, records
 
 
-def rollout(env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, mode: str = "auto",
-            batch: int | None = None) -> dict:
+def rollout(
+    env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, mode: str = "auto", batch: int | None = None
+) -> dict:
     """Run ``num_envs`` whole episodes of ``policy`` from ``jax.random.split(rng, num_envs)``.
 
     ``mode``: "vmap" (one vmapped program with a while loop over decisions, for accelerators) or
@@ -203,7 +220,7 @@ def rollout(env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, m
     keys = jax.random.split(rng, num_envs)
     if mode == "vmap":
         b = batch or num_envs
-        outs = [_episode_fn(env, executed_steps)(policy, keys[i:i + b]) for i in range(0, num_envs, b)]
+        outs = [_episode_fn(env, executed_steps)(policy, keys[i : i + b]) for i in range(0, num_envs, b)]
         return jax.tree.map(lambda *x: jnp.concatenate(x), *outs)
     b = batch or 1
     outs = []
@@ -212,7 +229,7 @@ def rollout(env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, m
             s, t, _ = run_episode(env, policy, keys[i], executed_steps)
             outs.append({"success": s.success, "decision_steps": jnp.asarray(t, jnp.int32), "metrics": s.metrics})
         else:
-            outs += _side_by_side(env, policy, keys[i:i + b], executed_steps, b)
+            outs += _side_by_side(env, policy, keys[i : i + b], executed_steps, b)
     return jax.tree.map(lambda *x: jnp.stack(x), *outs)
 
 
@@ -239,8 +256,13 @@ def _side_by_side(env: Env, policy, keys, executed_steps: int, width: int) -> li
                 sub = k_pol[i]
             subs.append(sub)
         rows = list(range(n)) + [0] * (width - n)
-        chunks = np.asarray(_policy_rows(policy, jax.tree.map(lambda *x: jnp.stack(x), *[states[r] for r in rows]),
-                                         jnp.stack([subs[r] for r in rows])))
+        chunks = np.asarray(
+            _policy_rows(
+                policy,
+                jax.tree.map(lambda *x: jnp.stack(x), *[states[r] for r in rows]),
+                jnp.stack([subs[r] for r in rows]),
+            )
+        )
         for i in range(n):
             if not alive[i]:
                 continue
@@ -250,8 +272,10 @@ def _side_by_side(env: Env, policy, keys, executed_steps: int, width: int) -> li
                     break
             t[i] += 1
             alive[i] = float(states[i].done) <= 0 and t[i] < env.max_decisions
-    return [{"success": s.success, "decision_steps": jnp.asarray(ti, jnp.int32), "metrics": s.metrics}
-            for s, ti in zip(states, t)]
+    return [
+        {"success": s.success, "decision_steps": jnp.asarray(ti, jnp.int32), "metrics": s.metrics}
+        for s, ti in zip(states, t)
+    ]
 
 
 def stop_reason(state: State) -> str | None:
@@ -260,6 +284,17 @@ def stop_reason(state: State) -> str | None:
     return FAULTS.get(int(state.info["fault"]))
 
 
-__all__ = ["TASKS", "Env", "EnvConfig", "State",
-           "call_policy", "default_config", "episode", "make", "rollout", "run_episode", "scripted_expert",
-           "stop_reason"]
+__all__ = [
+    "TASKS",
+    "Env",
+    "EnvConfig",
+    "State",
+    "call_policy",
+    "default_config",
+    "episode",
+    "make",
+    "rollout",
+    "run_episode",
+    "scripted_expert",
+    "stop_reason",
+]

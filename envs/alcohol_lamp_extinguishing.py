@@ -54,8 +54,8 @@ N_TOP, N_LOW, LOW_DZ = 12, 8, 0.008
 N_SKIRT, CLEARANCE, WALL_T = 16, 0.001, 0.0015
 SKIRT_H, ROOF_Z = 0.012, 0.010
 KNOB_R, KNOB_HALF, KNOB_Z = 0.006, 0.004, 0.028
-GRASP_Z = 0.045               # nominal TCP height above the cap's mouth
-DEPTH_OK = 0.009              # mouth below the collar's top: seated (10 mm) less a margin
+GRASP_Z = 0.045  # nominal TCP height above the cap's mouth
+DEPTH_OK = 0.009  # mouth below the collar's top: seated (10 mm) less a margin
 F_RIM, JAM_STEPS = 3.0, 6
 UPRIGHT_LAMP = float(np.cos(np.deg2rad(25.0)))
 UPRIGHT_CAP = float(np.cos(np.deg2rad(10.0)))
@@ -66,51 +66,68 @@ CONTACT = 'solref="0.004 1" solimp="0.99 0.999 0.0005"'
 def lamp_xml() -> str:
     bx, by, bz = BASE_HALF
     glass = 'rgba="0.75 0.85 0.95 0.55"'
-    g = [f'<geom name="lamp_base" type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" contype="{BIT_PAD | BIT_C}" '
-         f'conaffinity="0" {CONTACT} rgba="0 0 0 0"/>',
-         f'<geom type="ellipsoid" size="{bx} {by} {bz + 0.008}" pos="0 0 {bz}" contype="0" conaffinity="0" {glass}/>',
-         f'<geom type="cylinder" size="0.011 0.008" pos="0 0 {2 * bz + 0.008}" contype="0" conaffinity="0" {glass}/>',
-         f'<geom type="cylinder" size="{COLLAR_R} 0.008" pos="0 0 {COLLAR_Z - 0.008}" contype="0" conaffinity="0" '
-         f'rgba="0.7 0.6 0.3 1"/>',
-         '<geom type="cylinder" size="0.002 0.004" pos="0 0 0.079" contype="0" conaffinity="0" rgba="0.95 0.95 0.9 1"/>',
-         '<geom type="ellipsoid" size="0.004 0.004 0.010" pos="0 0 0.092" contype="0" conaffinity="0" '
-         'rgba="1 0.55 0.1 0.6"/>']
+    g = [
+        f'<geom name="lamp_base" type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" contype="{BIT_PAD | BIT_C}" '
+        f'conaffinity="0" {CONTACT} rgba="0 0 0 0"/>',
+        f'<geom type="ellipsoid" size="{bx} {by} {bz + 0.008}" pos="0 0 {bz}" contype="0" conaffinity="0" {glass}/>',
+        f'<geom type="cylinder" size="0.011 0.008" pos="0 0 {2 * bz + 0.008}" contype="0" conaffinity="0" {glass}/>',
+        f'<geom type="cylinder" size="{COLLAR_R} 0.008" pos="0 0 {COLLAR_Z - 0.008}" contype="0" conaffinity="0" '
+        f'rgba="0.7 0.6 0.3 1"/>',
+        '<geom type="cylinder" size="0.002 0.004" pos="0 0 0.079" contype="0" conaffinity="0" rgba="0.95 0.95 0.9 1"/>',
+        '<geom type="ellipsoid" size="0.004 0.004 0.010" pos="0 0 0.092" contype="0" conaffinity="0" '
+        'rgba="1 0.55 0.1 0.6"/>',
+    ]
     for n, z in ((N_TOP, COLLAR_Z - RHO), (N_LOW, COLLAR_Z - LOW_DZ)):
         for i in range(n):
             a = 2 * np.pi * i / n
             r = COLLAR_R - RHO
-            g.append(f'<geom type="sphere" size="{RHO}" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} {z:.6f}" '
-                     f'contype="{BIT_A}" conaffinity="0" {CONTACT} rgba="0.7 0.6 0.3 1"/>')
+            g.append(
+                f'<geom type="sphere" size="{RHO}" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} {z:.6f}" '
+                f'contype="{BIT_A}" conaffinity="0" {CONTACT} rgba="0.7 0.6 0.3 1"/>'
+            )
     m = 0.3
-    return ('<body name="lamp" pos="0 0 0.75"><freejoint name="lamp"/>'
-            f'<inertial pos="0 0 0.022" mass="{m}" diaginertia="3e-4 3e-4 3e-4"/>'
-            f'<site name="collar_top" pos="0 0 {COLLAR_Z}" size="0.001"/>' + "".join(g) + "</body>\n")
+    return (
+        '<body name="lamp" pos="0 0 0.75"><freejoint name="lamp"/>'
+        f'<inertial pos="0 0 0.022" mass="{m}" diaginertia="3e-4 3e-4 3e-4"/>'
+        f'<site name="collar_top" pos="0 0 {COLLAR_Z}" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def cap_xml() -> str:
     rin = COLLAR_R + CLEARANCE
     ceramic = 'rgba="0.55 0.2 0.15 1"'
-    g = box_ring(N_SKIRT, rin, WALL_T, 0.0, SKIRT_H, f'contype="0" conaffinity="{BIT_A}" {CONTACT} {ceramic}',
-                 phase=0.5)
-    g.append(f'<geom type="box" size="{rin * 0.95:.5f} {rin * 0.95:.5f} 0.001" pos="0 0 {ROOF_Z + 0.001}" '
-             f'contype="0" conaffinity="{BIT_A}" {CONTACT} {ceramic}/>')
-    for i in range(3):                # feet: what the cap stands on, mouth down, on the table
+    g = box_ring(
+        N_SKIRT, rin, WALL_T, 0.0, SKIRT_H, f'contype="0" conaffinity="{BIT_A}" {CONTACT} {ceramic}', phase=0.5
+    )
+    g.append(
+        f'<geom type="box" size="{rin * 0.95:.5f} {rin * 0.95:.5f} 0.001" pos="0 0 {ROOF_Z + 0.001}" '
+        f'contype="0" conaffinity="{BIT_A}" {CONTACT} {ceramic}/>'
+    )
+    for i in range(3):  # feet: what the cap stands on, mouth down, on the table
         a = 2 * np.pi * i / 3
         r = rin + WALL_T
-        g.append(f'<geom type="sphere" size="0.001" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} 0.001" '
-                 f'contype="{BIT_C}" conaffinity="0" {CONTACT} {ceramic}/>')
-    g.append(f'<geom type="ellipsoid" size="{rin + 2 * WALL_T} {rin + 2 * WALL_T} 0.010" pos="0 0 {SKIRT_H}" '
-             f'contype="0" conaffinity="0" {ceramic}/>')
-    g.append(f'<geom name="cap_knob" type="capsule" size="{KNOB_R} {KNOB_HALF}" pos="0 0 {KNOB_Z}" '
-             f'contype="{BIT_PAD}" conaffinity="0" condim="4" friction="1.2 0.01 0.0001" {CONTACT} {ceramic}/>')
-    return ('<body name="cap" pos="0 0.2 0.8"><freejoint name="cap"/>'
-            '<inertial pos="0 0 0.012" mass="0.025" diaginertia="3e-6 3e-6 2e-6"/>'
-            '<site name="mouth" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n")
+        g.append(
+            f'<geom type="sphere" size="0.001" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} 0.001" '
+            f'contype="{BIT_C}" conaffinity="0" {CONTACT} {ceramic}/>'
+        )
+    g.append(
+        f'<geom type="ellipsoid" size="{rin + 2 * WALL_T} {rin + 2 * WALL_T} 0.010" pos="0 0 {SKIRT_H}" '
+        f'contype="0" conaffinity="0" {ceramic}/>'
+    )
+    g.append(
+        f'<geom name="cap_knob" type="capsule" size="{KNOB_R} {KNOB_HALF}" pos="0 0 {KNOB_Z}" '
+        f'contype="{BIT_PAD}" conaffinity="0" condim="4" friction="1.2 0.01 0.0001" {CONTACT} {ceramic}/>'
+    )
+    return (
+        '<body name="cap" pos="0 0.2 0.8"><freejoint name="cap"/>'
+        '<inertial pos="0 0 0.012" mass="0.025" diaginertia="3e-6 3e-6 2e-6"/>'
+        '<site name="mouth" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 class AlcoholLampExtinguishing(Env):
     name = "alcohol_lamp_extinguishing"
-    view_object, view_target = ('cap',), ('lamp',)   # what its cameras must show (envs/cameras.py)
+    view_object, view_target = ("cap",), ("lamp",)  # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
     instruction = "put out the alcohol lamp with its cap"
 
@@ -118,7 +135,7 @@ class AlcoholLampExtinguishing(Env):
     class Config(Env.Config):
         tolerance_m: float = TOLERANCE
         max_decisions: int = 120
-        grip_force: float = 40.0          # N per jaw (PGI-140-80 minimum setting: a glass cap)
+        grip_force: float = 40.0  # N per jaw (PGI-140-80 minimum setting: a glass cap)
 
     def objects(self):
         return self.table_plane() + lamp_xml() + cap_xml()
@@ -141,10 +158,12 @@ class AlcoholLampExtinguishing(Env):
         ok = jnp.linalg.norm(cand - pl, axis=-1) > 0.12
         pc = cand[jnp.argmax(ok)]
         z = self.table_z
-        qpos = qpos.at[self.lamp_q:self.lamp_q + 7].set(
-            jnp.concatenate([jnp.array([pl[0], pl[1], z]), yaw_quat(jax.random.uniform(ky1, (), maxval=2 * jnp.pi))]))
-        qpos = qpos.at[self.cap_q:self.cap_q + 7].set(
-            jnp.concatenate([jnp.array([pc[0], pc[1], z]), yaw_quat(jax.random.uniform(ky2, (), maxval=2 * jnp.pi))]))
+        qpos = qpos.at[self.lamp_q : self.lamp_q + 7].set(
+            jnp.concatenate([jnp.array([pl[0], pl[1], z]), yaw_quat(jax.random.uniform(ky1, (), maxval=2 * jnp.pi))])
+        )
+        qpos = qpos.at[self.cap_q : self.cap_q + 7].set(
+            jnp.concatenate([jnp.array([pc[0], pc[1], z]), yaw_quat(jax.random.uniform(ky2, (), maxval=2 * jnp.pi))])
+        )
         info.update(rim_steps=jnp.zeros((), jnp.int32), jammed=jnp.zeros((), bool), phase=jnp.zeros((), jnp.int32))
         return qpos, info
 
@@ -156,14 +175,28 @@ class AlcoholLampExtinguishing(Env):
         Rc = d.xmat[self.cap_b]
         top = d.site_xpos[self.collar_site]
         Rl = d.xmat[self.lamp_b]
-        rel = Rc.T @ (tcp - mouth)                 # TCP in the cap frame
-        off = Rl.T @ (mouth - top)                 # cap mouth in the lamp frame, from the collar's top
-        return dict(tcp=tcp, R=Rt, mouth=mouth, Rc=Rc, top=top, Rl=Rl, grasp_rel=rel,
-                    lateral=jnp.linalg.norm(off[:2]), depth=-off[2], closure=self.ee_state(d, s)[0])
+        rel = Rc.T @ (tcp - mouth)  # TCP in the cap frame
+        off = Rl.T @ (mouth - top)  # cap mouth in the lamp frame, from the collar's top
+        return dict(
+            tcp=tcp,
+            R=Rt,
+            mouth=mouth,
+            Rc=Rc,
+            top=top,
+            Rl=Rl,
+            grasp_rel=rel,
+            lateral=jnp.linalg.norm(off[:2]),
+            depth=-off[2],
+            closure=self.ee_state(d, s)[0],
+        )
 
     def _grasped(self, g):
-        return ((g["closure"] > 0.7) & (jnp.linalg.norm(g["grasp_rel"][:2]) < 0.004)
-                & (g["grasp_rel"][2] > 0.03) & (g["grasp_rel"][2] < 0.06))
+        return (
+            (g["closure"] > 0.7)
+            & (jnp.linalg.norm(g["grasp_rel"][:2]) < 0.004)
+            & (g["grasp_rel"][2] > 0.03)
+            & (g["grasp_rel"][2] < 0.06)
+        )
 
     def task_update(self, d, info):
         g = self.geometry(d)
@@ -179,8 +212,14 @@ class AlcoholLampExtinguishing(Env):
 
     def privileged(self, d, info):
         g = self.geometry(d)
-        return jnp.concatenate([d.qpos[self.cap_q:self.cap_q + 7], d.qpos[self.lamp_q:self.lamp_q + 7],
-                                g["grasp_rel"][2:3], jnp.stack([info["phase"], info["rim_steps"]]).astype(jnp.float32)])
+        return jnp.concatenate(
+            [
+                d.qpos[self.cap_q : self.cap_q + 7],
+                d.qpos[self.lamp_q : self.lamp_q + 7],
+                g["grasp_rel"][2:3],
+                jnp.stack([info["phase"], info["rim_steps"]]).astype(jnp.float32),
+            ]
+        )
 
     def offsets(self, d, info):
         """TCP to the nominal grasp point, TCP to the collar's top, cap mouth to the collar's top."""
@@ -193,8 +232,13 @@ class AlcoholLampExtinguishing(Env):
 
     def success(self, d, info):
         g = self.geometry(d)
-        return ((g["depth"] >= DEPTH_OK) & (g["lateral"] <= self.tolerance_m) & (g["Rc"][2, 2] > UPRIGHT_CAP)
-                & self._upright(d) & ~info["jammed"])
+        return (
+            (g["depth"] >= DEPTH_OK)
+            & (g["lateral"] <= self.tolerance_m)
+            & (g["Rc"][2, 2] > UPRIGHT_CAP)
+            & self._upright(d)
+            & ~info["jammed"]
+        )
 
     def failed(self, d, info):
         lamp_off = d.xpos[self.lamp_b][2] < self.table_z - 0.02
@@ -203,9 +247,15 @@ class AlcoholLampExtinguishing(Env):
 
     def task_metrics(self, d, info):
         g = self.geometry(d)
-        return {"depth": g["depth"], "lateral": g["lateral"], "phase": info["phase"], "jammed": info["jammed"],
-                "rim_steps": info["rim_steps"], "lamp_upright": d.xmat[self.lamp_b][2, 2],
-                "grasp_height": g["grasp_rel"][2]}
+        return {
+            "depth": g["depth"],
+            "lateral": g["lateral"],
+            "phase": info["phase"],
+            "jammed": info["jammed"],
+            "rim_steps": info["rim_steps"],
+            "lamp_upright": d.xmat[self.lamp_b][2, 2],
+            "grasp_height": g["grasp_rel"][2],
+        }
 
     def operator_view(self, d, info):
         """Critical: the cap in hand within 2 cm of the lamp's axis, its mouth not yet 2 mm below the
@@ -234,8 +284,9 @@ def expert(env: AlcoholLampExtinguishing, params, state, rng, horizon: int = 10)
     tcp, mouth = g["tcp"], g["mouth"]
     grasped = state.info["phase"] >= 1
     goal_free, grip_free, v_free = pick(env, state, tcp, mouth, g["Rc"], params["grasp_z"])
-    mouth_goal, v_held, _ = insert(state, mouth, g["top"], g["depth"], g["lateral"], params["lateral_error_m"],
-                                   sink=ROOF_Z + 0.002, lift=0.02)
+    mouth_goal, v_held, _ = insert(
+        state, mouth, g["top"], g["depth"], g["lateral"], params["lateral_error_m"], sink=ROOF_Z + 0.002, lift=0.02
+    )
     goal = jnp.where(grasped, tcp + (mouth_goal - mouth), goal_free)
     vmax = jnp.where(grasped, v_held, v_free)
     grip = jnp.where(grasped, 1.0, grip_free)

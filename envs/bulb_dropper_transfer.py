@@ -69,36 +69,36 @@ TOLERANCE = 0.006
 # dropper, in its own frame: origin at the tip's lowest point, z up the barrel
 R_TIP, TIP_TOP = 0.0015, 0.022
 R_BARREL, BARREL = 0.0035, (0.025, 0.075)
-Z_BULB = 0.092                 # bulb centre above the tip
+Z_BULB = 0.092  # bulb centre above the tip
 BULB = (0.0075, 0.0075, 0.013)  # bulb half sizes (visual ellipsoid)
 WALL_R, WALL_HALF = 0.004, 0.006
-STROKE = 0.005                 # bulb wall travel at full squeeze
-K_BULB = 600.0                 # N/m: about 3 N for a full squeeze
-V_BULB = 1.0                   # mL displaced by a full squeeze
-SLACK = 0.03                   # fraction of the stroke taken up before anything is displaced
-V_CAP = 1.5                    # mL the barrel holds
+STROKE = 0.005  # bulb wall travel at full squeeze
+K_BULB = 600.0  # N/m: about 3 N for a full squeeze
+V_BULB = 1.0  # mL displaced by a full squeeze
+SLACK = 0.03  # fraction of the stroke taken up before anything is displaced
+V_CAP = 1.5  # mL the barrel holds
 # dropper bulb centre in the TCP frame (the thumb/index pinch)
 BULB_IN_TCP = (0.004, -0.002, -0.006)
 # hand commands [thumb_rot, thumb_flex, index, middle, ring, little]
 HOLD = (1.0, 0.18, 0.5, 0.5, 0.5, 0.5)
 SQUEEZE_FLEX = 0.45
-HOLD_MIN = 0.25                # mean holding-finger flexion below which the dropper is let go
+HOLD_MIN = 0.25  # mean holding-finger flexion below which the dropper is let go
 # source beaker (inner radius, wall ring, rim and floor heights above the table)
 SRC_R, SRC_N, SRC_WALL = 0.020, 24, 0.002
-SRC_RIM, SRC_FLOOR = 0.060, 0.0        # the beaker's floor is the bench (table plane)
-V_SRC0 = 15.0                  # mL
+SRC_RIM, SRC_FLOOR = 0.060, 0.0  # the beaker's floor is the bench (table plane)
+V_SRC0 = 15.0  # mL
 # target flask neck
 NECK_N = 16
-NECK_RC, NECK_WALL = 0.0097, 0.0025      # inner ring centres and capsule radius
-LIP_RC = 0.0137                          # outer (lip) ring
+NECK_RC, NECK_WALL = 0.0097, 0.0025  # inner ring centres and capsule radius
+LIP_RC = 0.0137  # outer (lip) ring
 TGT_RIM, NECK_LEN, LIP_LEN = 0.100, 0.035, 0.006
-BORE = NECK_RC - NECK_WALL               # radius of the bore at the capsules
+BORE = NECK_RC - NECK_WALL  # radius of the bore at the capsules
 DEPTH_OK = 0.005
-DEPTH_DISPENSE = 0.010         # the expert's tip depth below the rim when it squeezes
-DEPTH_IN = 0.003               # tip counts as inside the neck below this
+DEPTH_DISPENSE = 0.010  # the expert's tip depth below the rim when it squeezes
+DEPTH_IN = 0.003  # tip counts as inside the neck below this
 V_OK = 0.8
 SPILL_MAX = 0.1
-SUB_MIN = 0.001                # tip counts as submerged this far below the surface
+SUB_MIN = 0.001  # tip counts as submerged this far below the surface
 REGION_CENTER = (0.0, 0.15)
 CONTACT = 'solref="0.004 1" solimp="0.99 0.999 0.0005"'
 
@@ -108,8 +108,10 @@ def _ring(n, rc, r, z0, z1, contact_bits, rgba):
     for i in range(n):
         a = 2 * np.pi * (i + 0.5) / n
         x, y = rc * np.cos(a), rc * np.sin(a)
-        out.append(f'<geom type="capsule" size="{r}" fromto="{x:.6f} {y:.6f} {z0:.6f} {x:.6f} {y:.6f} {z1:.6f}" '
-                   f'contype="0" conaffinity="{contact_bits}" {CONTACT} rgba="{rgba}"/>')
+        out.append(
+            f'<geom type="capsule" size="{r}" fromto="{x:.6f} {y:.6f} {z0:.6f} {x:.6f} {y:.6f} {z1:.6f}" '
+            f'contype="0" conaffinity="{contact_bits}" {CONTACT} rgba="{rgba}"/>'
+        )
     return out
 
 
@@ -122,35 +124,38 @@ def dropper_xml(pos, quat) -> str:
     wy = BULB[1] - w
     # inertia above a real 10 g dropper's: the weld's stiffness scales with it, and at the real value the
     # thumb's push twisted the dropper in the hand
-    return (f'<body name="dropper" pos="{pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f}" '
-            f'quat="{quat[0]} {quat[1]} {quat[2]} {quat[3]}"><freejoint name="dropper"/>'
-            '<inertial pos="0 0 0.06" mass="0.01" diaginertia="2e-5 2e-5 5e-6"/>'
-            '<site name="tip" pos="0 0 0" size="0.001"/>'
-            f'<geom name="dropper_tip" type="capsule" size="{R_TIP}" fromto="0 0 {R_TIP} 0 0 {TIP_TOP}" '
-            f'contype="{BIT_A}" conaffinity="0" friction="0.3 0.005 0.0001" {CONTACT} {glass}/>'
-            f'<geom name="dropper_barrel" type="capsule" size="{R_BARREL}" fromto="0 0 {BARREL[0]} 0 0 {BARREL[1]}" '
-            f'contype="{BIT_A}" conaffinity="0" friction="0.3 0.005 0.0001" {CONTACT} {glass}/>'
-            f'<geom type="ellipsoid" size="{BULB[0]} {BULB[1]} {BULB[2]}" pos="0 0 {Z_BULB}" contype="0" '
-            f'conaffinity="0" {rubber}/>'
-            f'<body name="bulb_wall" pos="0 {wy:.6f} {Z_BULB}">'
-            f'<joint name="bulb" type="slide" axis="0 -1 0" range="0 {STROKE}" stiffness="{K_BULB}" '
-            f'damping="2" armature="0.05" solreflimit="0.004 1" solimplimit="0.99 0.999 0.0005"/>'
-            '<inertial pos="0 0 0" mass="0.001" diaginertia="1e-8 1e-8 1e-8"/>'
-            f'<geom name="bulb_wall" type="capsule" size="{w} {WALL_HALF}" contype="{BIT_PAD}" conaffinity="0" '
-            f'priority="1" friction="1 0.005 0.0001" {CONTACT} {rubber}/></body>'
-            '</body>\n')
+    return (
+        f'<body name="dropper" pos="{pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f}" '
+        f'quat="{quat[0]} {quat[1]} {quat[2]} {quat[3]}"><freejoint name="dropper"/>'
+        '<inertial pos="0 0 0.06" mass="0.01" diaginertia="2e-5 2e-5 5e-6"/>'
+        '<site name="tip" pos="0 0 0" size="0.001"/>'
+        f'<geom name="dropper_tip" type="capsule" size="{R_TIP}" fromto="0 0 {R_TIP} 0 0 {TIP_TOP}" '
+        f'contype="{BIT_A}" conaffinity="0" friction="0.3 0.005 0.0001" {CONTACT} {glass}/>'
+        f'<geom name="dropper_barrel" type="capsule" size="{R_BARREL}" fromto="0 0 {BARREL[0]} 0 0 {BARREL[1]}" '
+        f'contype="{BIT_A}" conaffinity="0" friction="0.3 0.005 0.0001" {CONTACT} {glass}/>'
+        f'<geom type="ellipsoid" size="{BULB[0]} {BULB[1]} {BULB[2]}" pos="0 0 {Z_BULB}" contype="0" '
+        f'conaffinity="0" {rubber}/>'
+        f'<body name="bulb_wall" pos="0 {wy:.6f} {Z_BULB}">'
+        f'<joint name="bulb" type="slide" axis="0 -1 0" range="0 {STROKE}" stiffness="{K_BULB}" '
+        f'damping="2" armature="0.05" solreflimit="0.004 1" solimplimit="0.99 0.999 0.0005"/>'
+        '<inertial pos="0 0 0" mass="0.001" diaginertia="1e-8 1e-8 1e-8"/>'
+        f'<geom name="bulb_wall" type="capsule" size="{w} {WALL_HALF}" contype="{BIT_PAD}" conaffinity="0" '
+        f'priority="1" friction="1 0.005 0.0001" {CONTACT} {rubber}/></body>'
+        "</body>\n"
+    )
 
 
 def beaker_xml() -> str:
     glass = "0.8 0.9 1 0.35"
     g = _ring(SRC_N, SRC_R + SRC_WALL, SRC_WALL, SRC_FLOOR, SRC_RIM - SRC_WALL, BIT_A, glass)
-    return ('<body name="beaker" pos="0 0 0.75">'
-            '<joint name="beaker_x" type="slide" axis="1 0 0" frictionloss="20" damping="50" armature="1"/>'
-            '<joint name="beaker_y" type="slide" axis="0 1 0" frictionloss="20" damping="50" armature="1"/>'
-            '<inertial pos="0 0 0.02" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>'
-            f'<site name="beaker_floor" pos="0 0 {SRC_FLOOR}" size="0.001"/>'
-            f'<site name="beaker_rim" pos="0 0 {SRC_RIM}" size="0.001"/>'
-            + "".join(g) + "</body>\n")
+    return (
+        '<body name="beaker" pos="0 0 0.75">'
+        '<joint name="beaker_x" type="slide" axis="1 0 0" frictionloss="20" damping="50" armature="1"/>'
+        '<joint name="beaker_y" type="slide" axis="0 1 0" frictionloss="20" damping="50" armature="1"/>'
+        '<inertial pos="0 0 0.02" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>'
+        f'<site name="beaker_floor" pos="0 0 {SRC_FLOOR}" size="0.001"/>'
+        f'<site name="beaker_rim" pos="0 0 {SRC_RIM}" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def flask_xml() -> str:
@@ -159,23 +164,26 @@ def flask_xml() -> str:
     g = _ring(NECK_N, NECK_RC, NECK_WALL, z1 - NECK_LEN, z1, BIT_A, glass)
     g += _ring(NECK_N, LIP_RC, NECK_WALL, z1 - LIP_LEN, z1, BIT_A, glass)
     belly_h = (z1 - NECK_LEN) / 2
-    g.append(f'<geom type="ellipsoid" size="0.035 0.035 {belly_h:.4f}" pos="0 0 {belly_h:.4f}" contype="0" '
-             f'conaffinity="0" rgba="{glass}"/>')
-    return ('<body name="flask" pos="0 0 0.75">'
-            '<joint name="flask_x" type="slide" axis="1 0 0" frictionloss="20" damping="50" armature="1"/>'
-            '<joint name="flask_y" type="slide" axis="0 1 0" frictionloss="20" damping="50" armature="1"/>'
-            '<inertial pos="0 0 0.04" mass="0.2" diaginertia="1e-4 1e-4 1e-4"/>'
-            f'<site name="rim" pos="0 0 {TGT_RIM}" size="0.001"/>'
-            + "".join(g) + "</body>\n")
+    g.append(
+        f'<geom type="ellipsoid" size="0.035 0.035 {belly_h:.4f}" pos="0 0 {belly_h:.4f}" contype="0" '
+        f'conaffinity="0" rgba="{glass}"/>'
+    )
+    return (
+        '<body name="flask" pos="0 0 0.75">'
+        '<joint name="flask_x" type="slide" axis="1 0 0" frictionloss="20" damping="50" armature="1"/>'
+        '<joint name="flask_y" type="slide" axis="0 1 0" frictionloss="20" damping="50" armature="1"/>'
+        '<inertial pos="0 0 0.04" mass="0.2" diaginertia="1e-4 1e-4 1e-4"/>'
+        f'<site name="rim" pos="0 0 {TGT_RIM}" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 class BulbDropperTransfer(Env):
     name = "bulb_dropper_transfer"
-    view_object, view_target = ('dropper',), ('beaker', 'flask')   # what its cameras must show (envs/cameras.py)
+    view_object, view_target = ("dropper",), ("beaker", "flask")  # what its cameras must show (envs/cameras.py)
     platform = "ur5e_l20"
     instruction = "aspirate liquid from the beaker with the bulb dropper and dispense it into the flask"
-    keep_robot_geoms = ("thumb_dist",)   # the only hand geom that touches anything: the bulb wall
-    operator_interface = "master"          # long sequence with hand actuation (Section III-D)
+    keep_robot_geoms = ("thumb_dist",)  # the only hand geom that touches anything: the bulb wall
+    operator_interface = "master"  # long sequence with hand actuation (Section III-D)
 
     @dataclasses.dataclass(frozen=True)
     class Config(Env.Config):
@@ -188,33 +196,48 @@ class BulbDropperTransfer(Env):
         """Dropper pose (tip position, quaternion) in the palm (= flange) frame: hanging from the pinch."""
         tcp = np.asarray(get_end_effector("linker_l20").tcp.xyz)
         pos = tcp + np.asarray(BULB_IN_TCP) + np.array([0.0, 0.0, Z_BULB])
-        return pos, np.array([0.0, 1.0, 0.0, 0.0])       # dropper z up = tool -z
+        return pos, np.array([0.0, 1.0, 0.0, 0.0])  # dropper z up = tool -z
 
     def objects(self):
         pos, quat = self._dropper_in_palm()
-        weld = (f'<weld name="hold" body1="l20_palm" body2="dropper" relpose="{pos[0]:.6f} {pos[1]:.6f} '
-                f'{pos[2]:.6f} {quat[0]} {quat[1]} {quat[2]} {quat[3]}" solref="0.005 1" '
-                'solimp="0.99 0.999 0.0005"/>')
+        weld = (
+            f'<weld name="hold" body1="l20_palm" body2="dropper" relpose="{pos[0]:.6f} {pos[1]:.6f} '
+            f'{pos[2]:.6f} {quat[0]} {quat[1]} {quat[2]} {quat[3]}" solref="0.005 1" '
+            'solimp="0.99 0.999 0.0005"/>'
+        )
         body = self.table_plane() + dropper_xml((0.0, 0.2, 1.0), (1, 0, 0, 0)) + beaker_xml() + flask_xml()
         return Fragment(body, equality=[weld])
 
     def _ids(self, m):
         n = Names(m)
         self.dropper_q, self.bulb_q = n.qpos("dropper"), n.qpos("bulb")
-        self.beaker_q, self.flask_q = n.qpos("beaker_x"), n.qpos("flask_x")     # x then y
+        self.beaker_q, self.flask_q = n.qpos("beaker_x"), n.qpos("flask_x")  # x then y
         self.dropper_b, self.palm_b = n.body("dropper"), n.body("l20_palm")
         self.tip_site, self.rim_site = n.site("tip"), n.site("rim")
         self.floor_site = n.site("beaker_floor")
         self.weld = n.equality("hold")
         s = self.slots[0]
         self.hold_q = np.asarray(s.ee_qadr[3:])
-        self.hand_q = {c: n.qpos(f"l20_{c}") for c in ("thumb_rot", "thumb_flex", "thumb_dist", "index_flex",
-                                                    "index_dist", "middle_flex", "middle_dist", "ring_flex",
-                                                    "ring_dist", "little_flex", "little_dist")}
+        self.hand_q = {
+            c: n.qpos(f"l20_{c}")
+            for c in (
+                "thumb_rot",
+                "thumb_flex",
+                "thumb_dist",
+                "index_flex",
+                "index_dist",
+                "middle_flex",
+                "middle_dist",
+                "ring_flex",
+                "ring_dist",
+                "little_flex",
+                "little_dist",
+            )
+        }
         self.table_z = self.scene_table_height()
 
     def start_tcp_offset(self):
-        return np.array([[0.0, 0.0, -0.12]])          # dropper tip about 18 cm above the bench
+        return np.array([[0.0, 0.0, -0.12]])  # dropper tip about 18 cm above the bench
 
     # -- reset ---------------------------------------------------------------------
     def reset_task(self, rng, qpos, info):
@@ -225,7 +248,7 @@ class BulbDropperTransfer(Env):
         cand = c + jax.random.uniform(kf, (8, 2), minval=-half, maxval=half)
         ok = jnp.linalg.norm(cand - pb, axis=-1) > 0.11
         pf = cand[jnp.argmax(ok)]
-        qpos = qpos.at[self.beaker_q:self.beaker_q + 2].set(pb).at[self.flask_q:self.flask_q + 2].set(pf)
+        qpos = qpos.at[self.beaker_q : self.beaker_q + 2].set(pb).at[self.flask_q : self.flask_q + 2].set(pf)
         s = self.slots[0]
         g0 = jnp.asarray(HOLD)
         qpos = qpos.at[s.ee_qadr].set(g0 * s.ee_range)
@@ -237,7 +260,7 @@ class BulbDropperTransfer(Env):
         Rp = dk.xmat[self.palm_b]
         tip = dk.xpos[self.palm_b] + Rp @ jnp.asarray(pos)
         q = _quat_mul(dk.xquat[self.palm_b], jnp.asarray(quat))
-        qpos = qpos.at[self.dropper_q:self.dropper_q + 7].set(jnp.concatenate([tip, q]))
+        qpos = qpos.at[self.dropper_q : self.dropper_q + 7].set(jnp.concatenate([tip, q]))
         info[f"g0_{s.arm.prefix}"] = g0
         z = jnp.zeros(())
         info.update(v_src=z + V_SRC0, v_drop=z, v_tgt=z, v_spill=z, c_prev=z, phase=jnp.zeros((), jnp.int32))
@@ -260,27 +283,36 @@ class BulbDropperTransfer(Env):
         tip = d.site_xpos[self.tip_site]
         rim = d.site_xpos[self.rim_site]
         floor = d.site_xpos[self.floor_site]
-        surface = floor[2] + info["v_src"] * 1e-6 / (np.pi * SRC_R ** 2)
+        surface = floor[2] + info["v_src"] * 1e-6 / (np.pi * SRC_R**2)
         lat_src = jnp.linalg.norm((tip - floor)[:2])
         lateral = jnp.linalg.norm((tip - rim)[:2])
         depth = rim[2] - tip[2]
         # the first 3% of the stroke is slack: wall jitter under arm accelerations pumps nothing
         c = jnp.clip((d.qpos[self.bulb_q] / STROKE - SLACK) / (1.0 - SLACK), 0.0, 1.0)
-        return dict(tcp=tcp, R=R, tip=tip, rim=rim, floor=floor, surface=surface, lateral=lateral, depth=depth,
-                    lat_src=lat_src, compression=c,
-                    submerged=(tip[2] < surface - SUB_MIN) & (lat_src < SRC_R) & (tip[2] > floor[2] - 0.002),
-                    in_neck=(depth >= DEPTH_IN) & (lateral < BORE - R_TIP + 0.0005),
-                    held=d.eq_active[self.weld])
+        return dict(
+            tcp=tcp,
+            R=R,
+            tip=tip,
+            rim=rim,
+            floor=floor,
+            surface=surface,
+            lateral=lateral,
+            depth=depth,
+            lat_src=lat_src,
+            compression=c,
+            submerged=(tip[2] < surface - SUB_MIN) & (lat_src < SRC_R) & (tip[2] > floor[2] - 0.002),
+            in_neck=(depth >= DEPTH_IN) & (lateral < BORE - R_TIP + 0.0005),
+            held=d.eq_active[self.weld],
+        )
 
     def task_update(self, d, info):
         g = self.geometry(d, info)
         info = dict(info)
         dc = g["compression"] - info["c_prev"]
-        out = jnp.maximum(dc, 0.0) * V_BULB                     # squeezed: liquid first
+        out = jnp.maximum(dc, 0.0) * V_BULB  # squeezed: liquid first
         expelled = jnp.minimum(out, info["v_drop"])
-        intake = jnp.maximum(-dc, 0.0) * V_BULB                 # released: liquid if submerged, else air
-        drawn = jnp.where(g["submerged"], jnp.minimum(intake, jnp.minimum(info["v_src"], V_CAP - info["v_drop"])),
-                          0.0)
+        intake = jnp.maximum(-dc, 0.0) * V_BULB  # released: liquid if submerged, else air
+        drawn = jnp.where(g["submerged"], jnp.minimum(intake, jnp.minimum(info["v_src"], V_CAP - info["v_drop"])), 0.0)
         to_src = jnp.where(g["submerged"], expelled, 0.0)
         to_tgt = jnp.where(g["in_neck"] & ~g["submerged"], expelled, 0.0)
         info["v_drop"] = info["v_drop"] - expelled + drawn
@@ -294,16 +326,25 @@ class BulbDropperTransfer(Env):
 
     def privileged(self, d, info):
         g = self.geometry(d, info)
-        dq = d.qpos[self.dropper_q:self.dropper_q + 7]
+        dq = d.qpos[self.dropper_q : self.dropper_q + 7]
         vol = jnp.stack([info["v_src"], info["v_drop"], info["v_tgt"], info["v_spill"]])
-        return jnp.concatenate([dq, g["tip"], g["floor"], g["surface"][None],
-                                g["compression"][None], vol, g["held"][None].astype(jnp.float32),
-                                info["phase"][None].astype(jnp.float32)])
+        return jnp.concatenate(
+            [
+                dq,
+                g["tip"],
+                g["floor"],
+                g["surface"][None],
+                g["compression"][None],
+                vol,
+                g["held"][None].astype(jnp.float32),
+                info["phase"][None].astype(jnp.float32),
+            ]
+        )
 
     def offsets(self, d, info):
         """TCP to the dropper, tip to the source well's floor, tip to the target neck's rim."""
         g = self.geometry(d, info)
-        return [d.qpos[self.dropper_q:self.dropper_q + 3] - g["tcp"], g["floor"] - g["tip"], g["rim"] - g["tip"]]
+        return [d.qpos[self.dropper_q : self.dropper_q + 3] - g["tcp"], g["floor"] - g["tip"], g["rim"] - g["tip"]]
 
     def success(self, d, info):
         g = self.geometry(d, info)
@@ -314,9 +355,16 @@ class BulbDropperTransfer(Env):
 
     def task_metrics(self, d, info):
         g = self.geometry(d, info)
-        return {"depth": g["depth"], "lateral": g["lateral"], "phase": info["phase"], "compression": g["compression"],
-                "v_drop": info["v_drop"], "v_tgt": info["v_tgt"], "v_spill": info["v_spill"],
-                "dropped": ~g["held"]}
+        return {
+            "depth": g["depth"],
+            "lateral": g["lateral"],
+            "phase": info["phase"],
+            "compression": g["compression"],
+            "v_drop": info["v_drop"],
+            "v_tgt": info["v_tgt"],
+            "v_spill": info["v_spill"],
+            "dropped": ~g["held"],
+        }
 
     def operator_view(self, d, info):
         """Critical: dropper loaded, tip within 2 cm of the neck axis and not yet 5 mm into the neck.
@@ -326,9 +374,14 @@ class BulbDropperTransfer(Env):
         err = g["rim"] - g["tip"]
         dip = jnp.array([g["floor"][0], g["floor"][1], dip_z(g)])
         disp = g["rim"] - jnp.array([0.0, 0.0, DEPTH_DISPENSE])
-        progress = (jnp.where(loaded, 1.0 - jnp.linalg.norm(disp - g["tip"]),
-                              -jnp.linalg.norm(dip - g["tip"]) + 0.05 * g["compression"])
-                    + 2.0 * info["v_tgt"] / V_BULB)
+        progress = (
+            jnp.where(
+                loaded,
+                1.0 - jnp.linalg.norm(disp - g["tip"]),
+                -jnp.linalg.norm(dip - g["tip"]) + 0.05 * g["compression"],
+            )
+            + 2.0 * info["v_tgt"] / V_BULB
+        )
         critical = loaded & (jnp.linalg.norm(err[:2]) < 0.02) & (g["depth"] < DEPTH_OK)
         return {"critical": critical, "error": err, "progress": progress}
 
@@ -336,8 +389,14 @@ class BulbDropperTransfer(Env):
 def _quat_mul(a, b):
     w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
     w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
-    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return jnp.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def dip_z(g):
@@ -347,7 +406,7 @@ def dip_z(g):
 
 # -- scripted expert ------------------------------------------------------------
 DEFAULT_PARAMS = {"squeeze": SQUEEZE_FLEX, "dispense_depth": DEPTH_DISPENSE}
-TRAVEL_Z = TGT_RIM + 0.03       # tip height above the table for moves between vessels
+TRAVEL_Z = TGT_RIM + 0.03  # tip height above the table for moves between vessels
 
 
 def expert(env: BulbDropperTransfer, params, state, rng, horizon: int = 10):
@@ -374,12 +433,12 @@ def expert(env: BulbDropperTransfer, params, state, rng, horizon: int = 10):
         z = jnp.where(far, z_far, jnp.where(exy > jnp.where(descending, 3 * near, near), z_align, goal_z))
         xy = jnp.where(far & (tip[2] < travel - 0.005), tip[:2], goal_xy)
         return jnp.concatenate([xy, z[None]]), exy
+
     # empty: to the dip point, squeeze there, release there
     dip_xy = g["floor"][:2]
     goal_a, e_a = towards(dip_xy, dip_z(g), env.table_z + SRC_RIM, 0.003)
     at_dip = (e_a < 0.004) & (tip[2] < g["surface"] - 0.003)
-    thumb_a = jnp.where(at_dip, jnp.where(squeezing, jnp.where(c < 0.95, 1.0, 0.0), jnp.where(c > 0.05, 0.0, 1.0)),
-                        0.0)
+    thumb_a = jnp.where(at_dip, jnp.where(squeezing, jnp.where(c < 0.95, 1.0, 0.0), jnp.where(c > 0.05, 0.0, 1.0)), 0.0)
     goal_a = jnp.where(at_dip, tip, goal_a)
     # loaded: over the neck (plus error), down into it, squeeze once deep enough
     aim = g["rim"][:2] + lateral_offset(state, params["lateral_error_m"])[:2]
@@ -390,8 +449,9 @@ def expert(env: BulbDropperTransfer, params, state, rng, horizon: int = 10):
     thumb_b = jnp.where((g["lateral"] < BORE) & (g["depth"] > params["dispense_depth"] - 0.001), 1.0, 0.0)
     goal = jnp.where(loaded, goal_b, goal_a)
     thumb = jnp.where(loaded, thumb_b, thumb_a)
-    slow = jnp.where(loaded, (e_b < 0.003) & (tip[2] < g["rim"][2] + 0.03),
-                     (e_a < 0.004) & (tip[2] < env.table_z + SRC_RIM + 0.01))
+    slow = jnp.where(
+        loaded, (e_b < 0.003) & (tip[2] < g["rim"][2] + 0.03), (e_a < 0.004) & (tip[2] < env.table_z + SRC_RIM + 0.01)
+    )
     vmax = jnp.where(slow, 0.004, 0.01)
     arm = env.arm_deltas(d, s, tip, g["R"], goal, vmax, horizon)
     hand = jnp.asarray(HOLD).at[1].set(jnp.where(thumb > 0.5, params["squeeze"], HOLD[1]))

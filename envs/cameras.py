@@ -49,10 +49,12 @@ def camera_report(env: Env, state: State, size: int | None = None) -> dict:
     out = {}
     for cam in env.scene.cameras:
         b = body_shares(env.mj_model, seg[cam])
-        share = lambda names: float(sum(v for k, v in b.items() if k in names))  # noqa: E731
-        out[cam] = {"rgb": rgb[cam], "bodies": b,
-                    "shares": {"object": share(env.view_object), "target": share(env.view_target),
-                               "gripper": share(tool)}}
+        groups = {"object": env.view_object, "target": env.view_target, "gripper": tool}
+        out[cam] = {
+            "rgb": rgb[cam],
+            "bodies": b,
+            "shares": {g: float(sum(v for k, v in b.items() if k in names)) for g, names in groups.items()},
+        }
     return out
 
 
@@ -79,13 +81,16 @@ class ExpertEpisode:
     def as_rollout(episodes: list[ExpertEpisode]) -> dict:
         """What ``envs.rollout(..., num_envs=len(episodes))`` returns for these episodes (numpy)."""
         fin = [e.final for e in episodes]
-        return {"success": np.stack([np.asarray(s.success) for s in fin]),
-                "decision_steps": np.asarray([e.decisions for e in episodes]),
-                "metrics": {k: np.stack([np.asarray(s.metrics[k]) for s in fin]) for k in fin[0].metrics}}
+        return {
+            "success": np.stack([np.asarray(s.success) for s in fin]),
+            "decision_steps": np.asarray([e.decisions for e in episodes]),
+            "metrics": {k: np.stack([np.asarray(s.metrics[k]) for s in fin]) for k in fin[0].metrics},
+        }
 
 
-def expert_episode(env: Env, seed: int = 0, executed_steps: int = 3, *, num_envs: int = 1, index: int = 0,
-                   **expert_kw) -> ExpertEpisode:
+def expert_episode(
+    env: Env, seed: int = 0, executed_steps: int = 3, *, num_envs: int = 1, index: int = 0, **expert_kw
+) -> ExpertEpisode:
     """The task's scripted expert (``expert_kw``: its error and failure knobs) for one episode:
     episode ``index`` of ``envs.rollout(env, expert, jax.random.key(seed), num_envs)``, so an env
     test checks the same episode's outcome and what its cameras saw."""

@@ -51,7 +51,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -60,7 +60,6 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from acob.sharding import committed
 from robots import mjx_arm, so3
 from robots.control import Gains
 from robots.interface import SafetyLimits, state_vector
@@ -87,9 +86,9 @@ ROT_SHARE = 1.0 / 3.0
 
 # Collision bits used by the task files (robots/_xml.py: robot geoms contype 2,
 # conaffinity 1, so they touch every geom whose contype has bit 1).
-BIT_PAD = 1          # what the gripper pads / fingers touch
+BIT_PAD = 1  # what the gripper pads / fingers touch
 BIT_ROBOT = 2
-BIT_A = 4            # task-specific classes
+BIT_A = 4  # task-specific classes
 BIT_B = 8
 BIT_C = 16
 
@@ -116,22 +115,22 @@ class EnvConfig:
     ``envs.make(name, **overrides)`` builds ``ENV(default_config().replace(**overrides))``.
     Frozen and hashable: it is the key under which envs share compiled functions."""
 
-    max_decisions: int = 100            # decisions per episode (the task's Table II horizon)
-    tolerance_m: float = 1e-3           # the task's precision (success, the operator's threshold)
+    max_decisions: int = 100  # decisions per episode (the task's Table II horizon)
+    tolerance_m: float = 1e-3  # the task's precision (success, the operator's threshold)
     tolerance_rad: float | None = None  # its angular precision about z, where Table II gives one
-    variation_m: tuple = (0.4, 0.4)     # extent of the objects' random placement, m
-    render: bool = False                # obs["images"] from every camera (host callback)
+    variation_m: tuple = (0.4, 0.4)  # extent of the objects' random placement, m
+    render: bool = False  # obs["images"] from every camera (host callback)
     image_size: int = 224
-    executed_steps: int = 3             # H_e: control periods a decision executes
-    timestep: float = 0.002             # physics step, s
-    substeps: int | None = None         # physics steps per control period; None: 1 / (CONTROL_HZ timestep)
-    arm_reset_m: float = 0.03           # each arm starts within +- this of its nominal start TCP, m
+    executed_steps: int = 3  # H_e: control periods a decision executes
+    timestep: float = 0.002  # physics step, s
+    substeps: int | None = None  # physics steps per control period; None: 1 / (CONTROL_HZ timestep)
+    arm_reset_m: float = 0.03  # each arm starts within +- this of its nominal start TCP, m
     solver_iterations: int = 6
     # MJX allocates solver rows for every candidate contact of every colliding geom pair; a task
     # built from many small primitives sets this to keep only the nearest candidates (MJX's
     # max_contact_points numeric, per contact dimension). C MuJoCo ignores it.
     max_contact_points: int | None = None
-    gains: Gains | None = None          # None: the task's default_gains(arm)
+    gains: Gains | None = None  # None: the task's default_gains(arm)
 
     def __post_init__(self):
         object.__setattr__(self, "max_decisions", int(self.max_decisions))
@@ -152,8 +151,11 @@ def _compiler_options():
     # The optimisation level is XLA's default (3), given explicitly so that a process-wide
     # XLA_FLAGS asking for cheap compiles (the test suite's, tests/conftest.py) does not also make
     # the physics slower to run (a stopper step about 5x at level 0, measured on two CPU cores).
-    return ({"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 3}
-            if jax.default_backend() == "cpu" else None)
+    return (
+        {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 3}
+        if jax.default_backend() == "cpu"
+        else None
+    )
 
 
 def expert_path(p, goal, vmax, horizon, share=1.0):
@@ -162,10 +164,12 @@ def expert_path(p, goal, vmax, horizon, share=1.0):
     rest of the chunk is still); with share < 1 every step takes the same share of the
     remaining error, so that the step a state is given does not depend on where in its
     decision it falls (the law is the same from every state)."""
+
     def body(cur, _):
         dp = goal - cur
         dp = dp * jnp.minimum(share, vmax / jnp.maximum(jnp.linalg.norm(dp), 1e-12))
         return cur + dp, dp
+
     return jax.lax.scan(body, p, None, length=horizon)[1]
 
 
@@ -177,13 +181,25 @@ def ramp(x, lo, hi):
     return t * t * (3.0 - 2.0 * t)
 
 
+def _commit(tree):
+    """``tree`` with every array not yet committed to a device put on the default device (a
+    ``jax.default_device`` context wins); a tree already committed is returned as it is. The learner
+    has the same rule for its state (acob.sharding.committed); the sim imports nothing of the learner."""
+    if all(getattr(x, "committed", False) for x in jax.tree.leaves(tree)):
+        return tree
+    dev = jax.config.jax_default_device or jax.devices()[0]
+    if isinstance(dev, str):
+        dev = jax.devices(dev)[0]
+    return jax.tree.map(lambda x: x if getattr(x, "committed", False) else jax.device_put(x, dev), tree)
+
+
 def jit(fn, **kwargs):
     """jax.jit with the env compiler options of this backend (use it for anything that steps MJX).
 
     XLA takes compiler options only for a top-level computation, so inside another trace (a
     user's jit, vmap or eval_shape of ``env.jit_step``) the function is jitted without them.
 
-    Top-level calls commit their arguments to the default device first (acob.sharding.committed):
+    Top-level calls commit their arguments to the default device first (``_commit``):
     else a state fresh from a reset and one returned by a step would each compile the whole MJX
     step, about 35 s on two CPU cores. ``call.eval_shape`` traces through the same cache as the call.
     """
@@ -195,19 +211,21 @@ def jit(fn, **kwargs):
     def call(*args, **kw):
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kw))):
             return nested(*args, **kw)
-        args, kw = committed((args, kw))
+        args, kw = _commit((args, kw))
         try:
             return top(*args, **kw)
         except ValueError as e:  # inside a trace with concrete arguments only
             if "compiler_options" not in str(e):
                 raise
             return nested(*args, **kw)
+
     call.eval_shape = top.eval_shape
     return call
 
 
-def box_ring(n: int, r_in: float, wall_t: float, z0: float, height: float, attrs: str, phase: float = 0.0,
-             center=(0.0, 0.0)) -> list:
+def box_ring(
+    n: int, r_in: float, wall_t: float, z0: float, height: float, attrs: str, phase: float = 0.0, center=(0.0, 0.0)
+) -> list:
     """MJCF geoms of a polygonal wall: ``n`` boxes (half thickness ``wall_t``) whose inner faces are
     tangent to a circle of radius ``r_in`` about a vertical axis through ``center`` (body frame),
     from ``z0`` up ``height``; box i faces the angle 2 pi (i + phase) / n. Neighbours overlap at
@@ -218,9 +236,11 @@ def box_ring(n: int, r_in: float, wall_t: float, z0: float, height: float, attrs
     out = []
     for i in range(n):
         a = 2 * np.pi * (i + phase) / n
-        out.append(f'<geom type="box" size="{wall_t} {half_w:.6f} {height / 2}" pos="{center[0] + r * np.cos(a):.6f} '
-                   f'{center[1] + r * np.sin(a):.6f} {z0 + height / 2}" quat="{np.cos(a / 2):.8f} 0 0 {np.sin(a / 2):.8f}" '
-                   f'{attrs}/>')
+        out.append(
+            f'<geom type="box" size="{wall_t} {half_w:.6f} {height / 2}" pos="{center[0] + r * np.cos(a):.6f} '
+            f'{center[1] + r * np.sin(a):.6f} {z0 + height / 2}" quat="{np.cos(a / 2):.8f} 0 0 {np.sin(a / 2):.8f}" '
+            f"{attrs}/>"
+        )
     return out
 
 
@@ -251,10 +271,13 @@ def batch_map(fn: Callable, *args, mode: str = "auto"):
 
 def quat_to_mat(q):
     w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def yaw_quat(yaw):
@@ -301,11 +324,13 @@ def _rendered(env: Env, plain, traced):
     """``plain`` (a compiled reset or step without cameras) followed by the env's images rendered
     on the host; inside a trace, ``traced`` (the env's own reset or step, a host callback
     rendering in it)."""
+
     @functools.wraps(traced)
     def call(*args):
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
             return traced(*args)
         return env.with_host_images(plain(*map(_strip_images, args)))
+
     call.physics = plain
     return call
 
@@ -319,11 +344,11 @@ class Env:
     instruction = ""
     # objects that must not touch the robot's arm links: arm-link and housing collisions are off
     keep_robot_geoms = ("pad",)
-    operator_interface = "keyboard"        # how the simulated operator corrects (envs/operator.py)
-    view_object: tuple[str, ...] = ()      # bodies of the manipulated object, and of its target
-    view_target: tuple[str, ...] = ()      # (envs/cameras.py: what the cameras must show)
-    work_area = (-0.06, 0.09, 0.14)        # where the external camera looks: m from the table top's centre
-    Config = EnvConfig                     # the task's options, with its defaults
+    operator_interface = "keyboard"  # how the simulated operator corrects (envs/operator.py)
+    view_object: tuple[str, ...] = ()  # bodies of the manipulated object, and of its target
+    view_target: tuple[str, ...] = ()  # (envs/cameras.py: what the cameras must show)
+    work_area = (-0.06, 0.09, 0.14)  # where the external camera looks: m from the table top's centre
+    Config = EnvConfig  # the task's options, with its defaults
 
     @classmethod
     def default_config(cls) -> EnvConfig:
@@ -334,12 +359,16 @@ class Env:
         cfg = self.config
         self.render_images = cfg.render
         self.limits = SafetyLimits()
-        self.scene: Scene = platform(self.platform, objects=self.objects(), timestep=cfg.timestep,
-                                     work_area=self.work_area)
+        self.scene: Scene = platform(
+            self.platform, objects=self.objects(), timestep=cfg.timestep, work_area=self.work_area
+        )
         xml = self.scene.xml
         if cfg.max_contact_points is not None:
-            xml = xml.replace("</mujoco>", f'  <custom><numeric name="max_contact_points" '
-                                           f'data="{int(cfg.max_contact_points)}"/></custom>\n</mujoco>')
+            xml = xml.replace(
+                "</mujoco>",
+                f'  <custom><numeric name="max_contact_points" '
+                f'data="{int(cfg.max_contact_points)}"/></custom>\n</mujoco>',
+            )
         m = mujoco.MjModel.from_xml_string(xml)
         m.opt.iterations, m.opt.ls_iterations = cfg.solver_iterations, 6
         self._configure_collisions(m)
@@ -459,13 +488,16 @@ class Env:
     def table_plane(self) -> str:
         """A collision plane on the table top (planes collide with every primitive in MJX)."""
         z = self.scene_table_height()
-        return (f'<geom name="table_plane" type="plane" size="0.6 0.4 0.01" pos="0 0 {z}" rgba="0 0 0 0" '
-                f'contype="{BIT_PAD}" conaffinity="{BIT_PAD | BIT_ROBOT | BIT_A | BIT_B | BIT_C}" '
-                f'solref="0.004 1" solimp="0.99 0.999 0.0005"/>\n')
+        return (
+            f'<geom name="table_plane" type="plane" size="0.6 0.4 0.01" pos="0 0 {z}" rgba="0 0 0 0" '
+            f'contype="{BIT_PAD}" conaffinity="{BIT_PAD | BIT_ROBOT | BIT_A | BIT_B | BIT_C}" '
+            f'solref="0.004 1" solimp="0.99 0.999 0.0005"/>\n'
+        )
 
     @staticmethod
     def scene_table_height() -> float:
         from robots.scene import Table
+
         return Table().height
 
     def _home_tcp_poses(self):
@@ -495,6 +527,7 @@ class Env:
     def _physics(self, d, targets):
         """``substeps`` physics steps towards ``targets``; -> (data, each arm's wrist (force, torque)
         averaged over the substeps: what the safety layer monitors)."""
+
         def sub(carry, _):
             d, acc = carry
             ctrl = d.ctrl
@@ -503,6 +536,7 @@ class Env:
             d = mjx.step(self.mx, d.replace(ctrl=ctrl))
             acc = [(f + w[0], t + w[1]) for (f, t), w in zip(acc, (self.wrench(d, s) for s in self.slots))]
             return (d, acc), None
+
         zero = [(jnp.zeros(3), jnp.zeros(3)) for _ in self.slots]
         (d, acc), _ = jax.lax.scan(sub, (d, zero), None, length=self.substeps)
         return d, [(f / self.substeps, t / self.substeps) for f, t in acc]
@@ -530,8 +564,11 @@ class Env:
         noise = jax.random.uniform(k_arm, (len(self.slots), 3), minval=-self.arm_reset_m, maxval=self.arm_reset_m)
         targets = [(jnp.asarray(p + off0[i]) + noise[i], jnp.asarray(R)) for i, (p, R) in enumerate(self._home_tcp)]
         qpos = mjx_arm.ik(self.mx, self._data0, qpos, self.slots, targets)
-        info = {"steps": jnp.zeros((), jnp.int32), "episode_seed": jax.random.bits(k_ep, (), jnp.uint32),
-                "fault": jnp.zeros((), jnp.int32)}
+        info = {
+            "steps": jnp.zeros((), jnp.int32),
+            "episode_seed": jax.random.bits(k_ep, (), jnp.uint32),
+            "fault": jnp.zeros((), jnp.int32),
+        }
         qpos, info = self.reset_task(k_task, qpos, info)
         ctrl = jnp.zeros(self.mx.nu)
         g0 = []
@@ -539,8 +576,9 @@ class Env:
             g = info.get(f"g0_{s.arm.prefix}", jnp.zeros(s.n_g))
             ctrl = ctrl.at[s.ee_act].set(mjx_arm.ee_ctrl(s, g))
             g0.append(g)
-        d = mjx.forward(self.mx, self.place_mocap(self._data0.replace(qpos=qpos, qvel=jnp.zeros(self.mx.nv),
-                                                                      ctrl=ctrl), info))
+        d = mjx.forward(
+            self.mx, self.place_mocap(self._data0.replace(qpos=qpos, qvel=jnp.zeros(self.mx.nv), ctrl=ctrl), info)
+        )
         for s, g in zip(self.slots, g0):
             p, R, *_ = self.arm_state(d, s)
             info[f"p0_{s.arm.prefix}"], info[f"R0_{s.arm.prefix}"] = p, R
@@ -560,8 +598,9 @@ class Env:
         for s, sl in zip(self.slots, self.action_slices()):
             p, R, *_ = self.arm_state(d, s)
             P = s.arm.prefix
-            p_des, R_des, why = mjx_arm.guarded_target(p, R, action[sl], info[f"fmon_{P}"], info[f"tmon_{P}"],
-                                                       self.limits)
+            p_des, R_des, why = mjx_arm.guarded_target(
+                p, R, action[sl], info[f"fmon_{P}"], info[f"tmon_{P}"], self.limits
+            )
             fault = jnp.maximum(fault, why)
             checked.append((p, R, p_des, R_des))
         hold = fault != mjx_arm.FAULT_NONE
@@ -582,8 +621,10 @@ class Env:
 
     def execute(self, state: State, actions) -> State:
         """Steps through actions [k, action_size]; once done, the state stays as it is."""
+
         def one(s, a):
             return tree_where(s.done > 0, s, self.step(s, a)), None
+
         return jax.lax.scan(one, state, actions)[0]
 
     # One compiled reset and control period per physics config, shared by demo recording, the
@@ -613,7 +654,8 @@ class Env:
         metrics["fault"] = info["fault"].astype(jnp.float32)  # robots.mjx_arm.FAULTS: why the arm was stopped
         # Ended by the time limit alone (a truncation: the task neither succeeded nor failed).
         metrics["truncated"] = (timeout & (succ <= 0) & ~fail & (info["fault"] == mjx_arm.FAULT_NONE)).astype(
-            jnp.float32)
+            jnp.float32
+        )
         return State(d, obs, succ, done, succ, metrics, info)
 
     # -- observations ---------------------------------------------------------
@@ -648,7 +690,8 @@ class Env:
         offs = [jnp.asarray(o, jnp.float32) for o in self.offsets(d, info)]
         fine = [jnp.tanh(o / s) for s in OFFSET_SCALES for o in offs]
         return jnp.concatenate(tcp + turn + cmd + offs + fine + [jnp.ravel(self.privileged(d, info))]).astype(
-            jnp.float32)
+            jnp.float32
+        )
 
     # -- helpers for experts ------------------------------------------------------
     def world_to_base(self, d, s: ArmSlot, v_world):

@@ -46,16 +46,16 @@ import numpy as np
 from .core import BIT_A, BIT_B, BIT_PAD, box_ring
 from .vial_transfer import CONTACT, PITCH, VialTransfer, expert, rack_xml, source_rack_xml
 
-HALF = 0.00625                 # the cuvette's half width
+HALF = 0.00625  # the cuvette's half width
 HEIGHT = 0.045
-RHO = 0.00005                  # the edge spheres: small, so that a corner turned 4 degrees lands on the rim
-CORNER_R = 0.0015              # the grasped corner capsules
-CLEARANCE = 0.00032            # socket face clearance
+RHO = 0.00005  # the edge spheres: small, so that a corner turned 4 degrees lands on the rim
+CORNER_R = 0.0015  # the grasped corner capsules
+CLEARANCE = 0.00032  # socket face clearance
 WALL_T = 0.0015
 SOCKET_H = 0.012
 DEPTH_OK = 0.010
-GRASP_Z = 0.042                # TCP above the cuvette's bottom (jaw tips 17 mm above it, 5 mm over the rim when seated)
-OPEN = 1.0 - 0.022 / 0.080     # 22 mm between the jaws: clears the cuvette's diagonal (17.7 mm) at any yaw
+GRASP_Z = 0.042  # TCP above the cuvette's bottom (jaw tips 17 mm above it, 5 mm over the rim when seated)
+OPEN = 1.0 - 0.022 / 0.080  # 22 mm between the jaws: clears the cuvette's diagonal (17.7 mm) at any yaw
 RACK_HALF = PITCH / 2 + HALF + CLEARANCE + 2 * WALL_T + 0.002
 CUVETTES = ("cuvette_a", "cuvette_b")
 GLASS = "0.85 0.93 0.98 0.22"
@@ -67,51 +67,70 @@ def cuvette_xml(name: str, bit: int, liquid_rgba: str) -> str:
     ts = np.linspace(-r, r, 4)
     pts = {(round(x, 9), round(y, 9)) for t in ts for x, y in ((t, -r), (t, r), (-r, t), (r, t))}
     for x, y in sorted(pts):
-        g.append(f'<geom type="sphere" size="{RHO}" pos="{x:.6f} {y:.6f} {RHO}" contype="{bit}" conaffinity="0" '
-                 f'{CONTACT} rgba="{GLASS}"/>')
+        g.append(
+            f'<geom type="sphere" size="{RHO}" pos="{x:.6f} {y:.6f} {RHO}" contype="{bit}" conaffinity="0" '
+            f'{CONTACT} rgba="{GLASS}"/>'
+        )
     # grasped by the jaws (and what lands on the table if knocked over); they stop 1 mm above the
     # bottom so that only the edge spheres carry a standing cuvette
     c = HALF - CORNER_R
     half_len = (HEIGHT - 0.001 - 2 * CORNER_R) / 2
     for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
-        g.append(f'<geom type="capsule" size="{CORNER_R} {half_len:.6f}" pos="{sx * c:.6f} {sy * c:.6f} '
-                 f'{0.001 + CORNER_R + half_len:.6f}" contype="{BIT_PAD}" conaffinity="0" condim="4" '
-                 f'friction="1.2 0.01 0.0001" {CONTACT} rgba="0 0 0 0"/>')
+        g.append(
+            f'<geom type="capsule" size="{CORNER_R} {half_len:.6f}" pos="{sx * c:.6f} {sy * c:.6f} '
+            f'{0.001 + CORNER_R + half_len:.6f}" contype="{BIT_PAD}" conaffinity="0" condim="4" '
+            f'friction="1.2 0.01 0.0001" {CONTACT} rgba="0 0 0 0"/>'
+        )
     # drawn: clear walls, frosted faces across the grasp axis, the liquid, a dark rim at the top
     vis = 'contype="0" conaffinity="0"'
-    g.append(f'<geom type="box" size="{HALF} {HALF} {HEIGHT / 2 - 0.0005}" pos="0 0 {HEIGHT / 2 + 0.0005}" {vis} '
-             f'rgba="{GLASS}"/>')
+    g.append(
+        f'<geom type="box" size="{HALF} {HALF} {HEIGHT / 2 - 0.0005}" pos="0 0 {HEIGHT / 2 + 0.0005}" {vis} '
+        f'rgba="{GLASS}"/>'
+    )
     for sx in (1, -1):
-        g.append(f'<geom type="box" size="0.0003 {HALF - 0.001} 0.016" pos="{sx * (HALF - 0.0002):.6f} 0 0.022" {vis} '
-                 f'rgba="0.92 0.93 0.95 0.75"/>')
-    g.append(f'<geom type="box" size="{HALF - 0.0012} {HALF - 0.0012} 0.009" pos="0 0 0.011" {vis} rgba="{liquid_rgba}"/>')
+        g.append(
+            f'<geom type="box" size="0.0003 {HALF - 0.001} 0.016" pos="{sx * (HALF - 0.0002):.6f} 0 0.022" {vis} '
+            f'rgba="0.92 0.93 0.95 0.75"/>'
+        )
+    g.append(
+        f'<geom type="box" size="{HALF - 0.0012} {HALF - 0.0012} 0.009" pos="0 0 0.011" {vis} rgba="{liquid_rgba}"/>'
+    )
     g += box_ring(4, HALF - 0.0008, 0.0004, HEIGHT - 0.002, 0.002, f'{vis} rgba="0.15 0.2 0.25 0.9"')
     m = 0.010
-    ixx = m * ((2 * HALF) ** 2 + HEIGHT ** 2) / 12
-    return (f'<body name="{name}" pos="0 0 0.8"><freejoint name="{name}"/>'
-            f'<inertial pos="0 0 {HEIGHT / 2}" mass="{m}" diaginertia="{ixx:.3e} {ixx:.3e} {m * (2 * HALF) ** 2 / 6:.3e}"/>'
-            f'<site name="{name}_bottom" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n")
+    ixx = m * ((2 * HALF) ** 2 + HEIGHT**2) / 12
+    return (
+        f'<body name="{name}" pos="0 0 0.8"><freejoint name="{name}"/>'
+        f'<inertial pos="0 0 {HEIGHT / 2}" mass="{m}" diaginertia="{ixx:.3e} {ixx:.3e} {m * (2 * HALF) ** 2 / 6:.3e}"/>'
+        f'<site name="{name}_bottom" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def _square(cx, cy, z0, height, affinity, rgba):
     """A square socket wall: four boxes whose faces stand CLEARANCE outside the cuvette's."""
-    return box_ring(4, HALF + CLEARANCE, WALL_T, z0, height,
-                    f'contype="0" conaffinity="{affinity}" {CONTACT} rgba="{rgba}"', center=(cx, cy))
+    return box_ring(
+        4,
+        HALF + CLEARANCE,
+        WALL_T,
+        z0,
+        height,
+        f'contype="0" conaffinity="{affinity}" {CONTACT} rgba="{rgba}"',
+        center=(cx, cy),
+    )
 
 
 class CuvetteTransfer(VialTransfer):
     name = "cuvette_transfer"
-    view_object, view_target = ('cuvette_a', 'cuvette_b'), ('rack',)   # what its cameras must show (envs/cameras.py)
+    view_object, view_target = ("cuvette_a", "cuvette_b"), ("rack",)  # what its cameras must show (envs/cameras.py)
     instruction = "transfer the two glass cuvettes into the diagonal slots of the other rack"
     parts = CUVETTES
     socket_h = SOCKET_H
     depth_ok = DEPTH_OK
     seated_depth = SOCKET_H - 0.0005
-    lift = HEIGHT + 0.005          # carried bottom over the rim: clears a seated cuvette's top (33 mm)
+    lift = HEIGHT + 0.005  # carried bottom over the rim: clears a seated cuvette's top (33 mm)
     grasp_z = GRASP_Z
-    hover = 0.05                   # the jaw tips 4 mm over a seated cuvette's top while moving over it
-    approach_xy = 0.004            # the open jaws leave 4.75 mm a side
-    descend_v = 0.005              # down the 50 mm from the hover without drifting 4 mm sideways
+    hover = 0.05  # the jaw tips 4 mm over a seated cuvette's top while moving over it
+    approach_xy = 0.004  # the open jaws leave 4.75 mm a side
+    descend_v = 0.005  # down the 50 mm from the hover without drifting 4 mm sideways
     open_closure = OPEN
     rack_gap = 0.09
     part_yaw = (-np.deg2rad(2.0), np.deg2rad(2.0))
@@ -126,15 +145,23 @@ class CuvetteTransfer(VialTransfer):
         max_decisions: int = 260
 
     def objects(self):
-        return (self.table_plane()
-                + rack_xml(_square, RACK_HALF, SOCKET_H, CUVETTES, "0.8 0.88 0.95 0.35", "0.55 0.7 0.85 0.6")
-                + source_rack_xml(_square, RACK_HALF, "0.75 0.8 0.85 0.5")
-                + cuvette_xml("cuvette_a", BIT_A, "0.2 0.4 0.9 0.8") + cuvette_xml("cuvette_b", BIT_B, "0.9 0.25 0.2 0.8"))
+        return (
+            self.table_plane()
+            + rack_xml(_square, RACK_HALF, SOCKET_H, CUVETTES, "0.8 0.88 0.95 0.35", "0.55 0.7 0.85 0.6")
+            + source_rack_xml(_square, RACK_HALF, "0.75 0.8 0.85 0.5")
+            + cuvette_xml("cuvette_a", BIT_A, "0.2 0.4 0.9 0.8")
+            + cuvette_xml("cuvette_b", BIT_B, "0.9 0.25 0.2 0.8")
+        )
 
     def task_metrics(self, d, info):
         g = self.geometry(d)
-        return {**super().task_metrics(d, info), "yaw_a": g["yaw"][0], "yaw_b": g["yaw"][1],
-                "upright_a": g["upright"][0], "upright_b": g["upright"][1]}
+        return {
+            **super().task_metrics(d, info),
+            "yaw_a": g["yaw"][0],
+            "yaw_b": g["yaw"][1],
+            "upright_a": g["upright"][0],
+            "upright_b": g["upright"][1],
+        }
 
     def privileged(self, d, info):
         """vial_transfer's vector, then the yaw still to turn: the current cuvette's from its socket and

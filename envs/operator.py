@@ -9,8 +9,9 @@ expert, without error) by more than the tolerance, or the proposal advances
 along the insertion axis while the held part is misaligned by more than the
 tolerance (laterally, or about z where the view gives a ``yaw_error`` and
 the task an angular ``tolerance_rad``; such a task's proposal also may not
-turn the TCP about z by more than that tolerance away from the intent). "Lateral" is perpendicular to that axis: straight down unless the
-view gives an ``axis`` (tube brushing inserts sideways). It also takes
+turn the TCP about z by more than that tolerance away from the intent).
+"Lateral" is perpendicular to that axis: straight down unless the view gives
+an ``axis`` (tube brushing inserts sideways). It also takes
 over when progress has stalled for ``stall_decisions`` decisions, and in any
 phase when the proposal's gripper/hand command over the executed steps
 differs from the intent's by more than half its range (closing on nothing,
@@ -78,7 +79,6 @@ import numpy as np
 
 from .core import ROT_STEP
 
-
 # How eager the tolerance take-over is (SimulatedOperator's ``takeover``; see the module docstring).
 TAKEOVER_RULES = ("deviation", "imminent")
 # "imminent": how close along the insertion axis (m) a misaligned part may come before the
@@ -91,22 +91,33 @@ class Keyboard:
     # Per axis: all three at once stay within the experts' fastest 1 cm per control step.
     coarse_m: float = 0.005
     fine_m: float = 0.0002
-    coarse_rad: float = ROT_STEP       # the experts' largest turn per control step
+    coarse_rad: float = ROT_STEP  # the experts' largest turn per control step
     fine_rad: float = 0.002
 
 
-@dataclass
+@dataclass(frozen=True)
 class MasterArm:
-    tremor_m: float = 0.0003        # std of the hand's offset from the intended pose, m
-    tremor_corr: float = 0.8        # per-step correlation of that offset (AR(1))
-    tremor_rad: float = 0.003       # std of the rotational offset, rad
-    scale_error: float = 0.02       # master-to-slave mapping error (fraction)
+    tremor_m: float = 0.0003  # std of the hand's offset from the intended pose, m
+    tremor_corr: float = 0.8  # per-step correlation of that offset (AR(1))
+    tremor_rad: float = 0.003  # std of the rotational offset, rad
+    scale_error: float = 0.02  # master-to-slave mapping error (fraction)
 
 
 class SimulatedOperator:
-    def __init__(self, env, interface: str | None = None, executed_steps: int = 3, stall_decisions: int = 8,
-                 min_hold: int = 2, max_hold: int = 40, keyboard: Keyboard | None = None,
-                 master: MasterArm = MasterArm(), expert=None, limits=None, takeover: str = "deviation"):
+    def __init__(
+        self,
+        env,
+        interface: str | None = None,
+        executed_steps: int = 3,
+        stall_decisions: int = 8,
+        min_hold: int = 2,
+        max_hold: int = 40,
+        keyboard: Keyboard | None = None,
+        master: MasterArm = MasterArm(),
+        expert=None,
+        limits=None,
+        takeover: str = "deviation",
+    ):
         from . import scripted_expert
 
         if takeover not in TAKEOVER_RULES:
@@ -124,8 +135,10 @@ class SimulatedOperator:
         # (lo, hi) per action dim, env units: every command is clipped to it (None: unclipped).
         self.limits = None if limits is None else tuple(np.asarray(x, np.float64) for x in limits)
         if self.limits is not None and any(x.shape != (env.action_size,) for x in self.limits):
-            raise ValueError(f"operator limits must be two arrays of shape ({env.action_size},), got "
-                             f"{[x.shape for x in self.limits]}")
+            raise ValueError(
+                f"operator limits must be two arrays of shape ({env.action_size},), got "
+                f"{[x.shape for x in self.limits]}"
+            )
         intent = expert or scripted_expert(env.name, 0.0, env=env)
         self._intent = jax.jit(lambda st: intent(st, jax.random.key(0)))
         self._view = jax.jit(lambda st: env.operator_view(st.data, st.info))
@@ -143,7 +156,7 @@ class SimulatedOperator:
         self.hold_for_phase = False
         self.progress: list[float] = []
         self.progress_at_takeover = -np.inf
-        self.tremor = np.zeros((len(self.env.slots), 6))      # master hand offset, world
+        self.tremor = np.zeros((len(self.env.slots), 6))  # master hand offset, world
         self.records: list[dict] = []
 
     @property
@@ -155,13 +168,17 @@ class SimulatedOperator:
         """World TCP displacement of each arm over the executed steps of a base-frame chunk."""
         out = []
         for i, sl in enumerate(self.env.action_slices()):
-            out.append(Rb[i] @ chunk[:self.executed_steps, sl][:, :3].sum(0))
+            out.append(Rb[i] @ chunk[: self.executed_steps, sl][:, :3].sum(0))
         return np.stack(out)
 
     def _turn(self, chunk, Rb):
         """Each arm's rotation about world z over the executed steps of a base-frame chunk (rad)."""
-        return np.array([(Rb[i] @ chunk[:self.executed_steps, sl][:, 3:6].sum(0))[2]
-                         for i, sl in enumerate(self.env.action_slices())])
+        return np.array(
+            [
+                (Rb[i] @ chunk[: self.executed_steps, sl][:, 3:6].sum(0))[2]
+                for i, sl in enumerate(self.env.action_slices())
+            ]
+        )
 
     @staticmethod
     def _axis(view):
@@ -177,8 +194,9 @@ class SimulatedOperator:
         """Per arm with a gripper/hand (dims past its six): proposal minus intent over the
         executed steps."""
         h = self.executed_steps
-        return [proposal[:h, sl][:, 6:] - intent[:h, sl][:, 6:]
-                for sl in self.env.action_slices() if sl.stop - sl.start > 6]
+        return [
+            proposal[:h, sl][:, 6:] - intent[:h, sl][:, 6:] for sl in self.env.action_slices() if sl.stop - sl.start > 6
+        ]
 
     def _grip_deviation(self, proposal, intent) -> float:
         """Largest difference of the gripper/hand command between the proposal and the intent."""
@@ -204,8 +222,11 @@ class SimulatedOperator:
         misaligned = np.linalg.norm(self._lateral(view["error"], axis)) > tol or self._yaw_off(view, 1.0)
         advancing = np.max(dp @ axis) > 0.0005
         tol_rad = getattr(self.env, "tolerance_rad", None)
-        turn_dev = tol_rad is not None and "yaw_error" in view and np.max(np.abs(
-            self._turn(proposal, Rb) - self._turn(intent, Rb))) > tol_rad
+        turn_dev = (
+            tol_rad is not None
+            and "yaw_error" in view
+            and np.max(np.abs(self._turn(proposal, Rb) - self._turn(intent, Rb))) > tol_rad
+        )
         return bool(lateral_dev > tol or turn_dev or (advancing and misaligned))
 
     def _fails_next(self, view, proposal, intent, Rb) -> bool:
@@ -247,17 +268,21 @@ class SimulatedOperator:
         kb, out = self.keyboard, np.array(intent, dtype=np.float64)
         for i, sl in enumerate(self.env.action_slices()):
             R = Rb[i]
-            want_p = intent[:, sl][:, :3] @ R.T              # intended world deltas, rows
+            want_p = intent[:, sl][:, :3] @ R.T  # intended world deltas, rows
             want_r = intent[:, sl][:, 3:6] @ R.T
             rem_p, rem_r = want_p.sum(0), want_r.sum(0)
             for k in range(len(intent)):
-                step_p = np.where(np.abs(rem_p) >= kb.coarse_m, kb.coarse_m,
-                                  np.where(np.abs(rem_p) >= kb.fine_m / 2, kb.fine_m, 0.0)) * np.sign(rem_p)
-                step_r = np.where(np.abs(rem_r) >= kb.coarse_rad, kb.coarse_rad,
-                                  np.where(np.abs(rem_r) >= kb.fine_rad / 2, kb.fine_rad, 0.0)) * np.sign(rem_r)
+                step_p = np.where(
+                    np.abs(rem_p) >= kb.coarse_m, kb.coarse_m, np.where(np.abs(rem_p) >= kb.fine_m / 2, kb.fine_m, 0.0)
+                ) * np.sign(rem_p)
+                step_r = np.where(
+                    np.abs(rem_r) >= kb.coarse_rad,
+                    kb.coarse_rad,
+                    np.where(np.abs(rem_r) >= kb.fine_rad / 2, kb.fine_rad, 0.0),
+                ) * np.sign(rem_r)
                 rem_p, rem_r = rem_p - step_p, rem_r - step_r
-                out[k, sl.start:sl.start + 3] = R.T @ step_p
-                out[k, sl.start + 3:sl.start + 6] = R.T @ step_r
+                out[k, sl.start : sl.start + 3] = R.T @ step_p
+                out[k, sl.start + 3 : sl.start + 6] = R.T @ step_r
         return out
 
     def _master(self, intent, Rb, np_rng):
@@ -272,8 +297,8 @@ class SimulatedOperator:
                 self.tremor[i, :3] = a * old[:3] + innov * np_rng.normal(0.0, ma.tremor_m, 3)
                 self.tremor[i, 3:] = a * old[3:] + innov * np_rng.normal(0.0, ma.tremor_rad, 3)
                 d = self.tremor[i] - old
-                out[k, sl.start:sl.start + 3] = intent[k, sl][:3] * scale + R.T @ d[:3]
-                out[k, sl.start + 3:sl.start + 6] = intent[k, sl][3:6] * scale + d[3:]
+                out[k, sl.start : sl.start + 3] = intent[k, sl][:3] * scale + R.T @ d[:3]
+                out[k, sl.start + 3 : sl.start + 6] = intent[k, sl][3:6] * scale + d[3:]
         return out
 
     # -- the call the actor makes ------------------------------------------------------
@@ -286,7 +311,7 @@ class SimulatedOperator:
             lateral = np.linalg.norm(self._lateral(view["error"], self._axis(view)))
             aligned = lateral <= 0.5 * self._tolerance(view) and not self._yaw_off(view, 0.5)
             return bool((not view["critical"]) or (aligned and not violates))
-        if self.phase_at_takeover is not None:   # stall: the phase it took over in is done
+        if self.phase_at_takeover is not None:  # stall: the phase it took over in is done
             return bool(float(view["phase"]) > self.phase_at_takeover and not violates)
         return bool(self.progress[-1] > self.progress_at_takeover + 0.005 and not violates)
 
@@ -306,8 +331,11 @@ class SimulatedOperator:
             if self.active:
                 self.hold, self.progress_at_takeover = 0, self.progress[-1]
                 self.phase_at_takeover = float(view["phase"]) if "phase" in view else None
-                self.hold_for_phase = (self.takeover == "imminent" and self.reason == "tolerance"
-                                       and self._grip_fails(view, proposal, intent))
+                self.hold_for_phase = (
+                    self.takeover == "imminent"
+                    and self.reason == "tolerance"
+                    and self._grip_fails(view, proposal, intent)
+                )
                 self.last_takeover = self.reason
         elif (self.hold >= self.min_hold and self._recovered(view, violates)) or self.hold >= self.max_hold:
             self.active, self.reason = False, None
@@ -324,7 +352,14 @@ class SimulatedOperator:
         # What the operator meant this chunk to do (the intent, within the limits) while in
         # control: the same source as the demonstrations' clean labels (stream.task_io).
         self.last_intent = intent.astype(np.float32) if self.active else None
-        self.records.append({"step": len(self.records), "intervened": self.active, "reason": self.reason,
-                             "takeover": self.last_takeover is not None, "proposal": proposal.astype(np.float32),
-                             "executed": command[:self.executed_steps].copy()})
+        self.records.append(
+            {
+                "step": len(self.records),
+                "intervened": self.active,
+                "reason": self.reason,
+                "takeover": self.last_takeover is not None,
+                "proposal": proposal.astype(np.float32),
+                "executed": command[: self.executed_steps].copy(),
+            }
+        )
         return self.active, command

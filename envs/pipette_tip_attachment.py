@@ -67,17 +67,17 @@ from .rubber_stopper_insertion import insert
 TOLERANCE = 0.00025
 # pipette, in its own frame: origin at the nozzle's bottom centre, z up the pipette
 R_NOZ, RHO, N_NOZ = 0.0025, 0.0001, 16
-NOZ_Z = 0.070                 # TCP (handle centre) above the nozzle bottom
+NOZ_Z = 0.070  # TCP (handle centre) above the nozzle bottom
 R_HANDLE, HANDLE_HALF = 0.007, 0.025
 # tip, in its own frame: origin at the collar's bottom (on the box plate), z up
 N_BORE, CLEARANCE, WALL_T = 16, 0.0002, 0.0006
-FLOOR_Z, RIM_Z = 0.002, 0.010             # bore floor and rim above the collar bottom
+FLOOR_Z, RIM_Z = 0.002, 0.010  # bore floor and rim above the collar bottom
 BORE_DEPTH = RIM_Z - FLOOR_Z
-DEPTH_OK = 0.007              # nozzle bottom below the rim: on the floor (8 mm) less a margin
+DEPTH_OK = 0.007  # nozzle bottom below the rim: on the floor (8 mm) less a margin
 # tip box, in its own frame: origin at the box's bottom centre
 PITCH, ROWS, COLS = 0.009, 3, 5
 BOX_HALF = (0.030, 0.020, 0.024)
-PLATE_Z = 0.050               # top of the plate above the box bottom
+PLATE_Z = 0.050  # top of the plate above the box bottom
 F_ATTACH, F_CRUSH, F_RIM = 8.0, 25.0, 3.0
 JAM_STEPS = 6
 REGION_CENTER = (0.0, 0.14)
@@ -98,50 +98,68 @@ def pipette_xml() -> str:
     for i in range(N_NOZ):
         a = 2 * np.pi * i / N_NOZ
         r = R_NOZ - RHO
-        g.append(f'<geom type="sphere" size="{RHO}" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} {RHO}" '
-                 f'contype="{BIT_A}" conaffinity="0" {CONTACT} rgba="0.85 0.85 0.8 1"/>')
-    g.append(f'<geom type="cylinder" size="{R_NOZ} 0.0125" pos="0 0 0.0125" contype="0" conaffinity="0" '
-             f'rgba="0.85 0.85 0.8 1"/>')
-    g.append('<geom type="cylinder" size="0.005 0.008" pos="0 0 0.033" contype="0" conaffinity="0" '
-             'rgba="0.3 0.5 0.8 1"/>')
-    g.append(f'<geom type="box" size="{R_HANDLE} {R_HANDLE} {HANDLE_HALF}" pos="0 0 {NOZ_Z}" contype="0" '
-             f'conaffinity="0" rgba="0.3 0.5 0.8 1"/>')
-    g.append(f'<geom type="cylinder" size="0.004 0.01" pos="0 0 {NOZ_Z + HANDLE_HALF + 0.015}" contype="0" '
-             f'conaffinity="0" rgba="0.9 0.9 0.9 1"/>')
-    return ('<body name="pipette" pos="0 0.2 1.0"><freejoint name="pipette"/>'
-            f'<inertial pos="0 0 {NOZ_Z}" mass="0.03" diaginertia="2e-5 2e-5 2e-6"/>'
-            '<site name="nozzle" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n")
+        g.append(
+            f'<geom type="sphere" size="{RHO}" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} {RHO}" '
+            f'contype="{BIT_A}" conaffinity="0" {CONTACT} rgba="0.85 0.85 0.8 1"/>'
+        )
+    g.append(
+        f'<geom type="cylinder" size="{R_NOZ} 0.0125" pos="0 0 0.0125" contype="0" conaffinity="0" '
+        f'rgba="0.85 0.85 0.8 1"/>'
+    )
+    g.append(
+        '<geom type="cylinder" size="0.005 0.008" pos="0 0 0.033" contype="0" conaffinity="0" rgba="0.3 0.5 0.8 1"/>'
+    )
+    g.append(
+        f'<geom type="box" size="{R_HANDLE} {R_HANDLE} {HANDLE_HALF}" pos="0 0 {NOZ_Z}" contype="0" '
+        f'conaffinity="0" rgba="0.3 0.5 0.8 1"/>'
+    )
+    g.append(
+        f'<geom type="cylinder" size="0.004 0.01" pos="0 0 {NOZ_Z + HANDLE_HALF + 0.015}" contype="0" '
+        f'conaffinity="0" rgba="0.9 0.9 0.9 1"/>'
+    )
+    return (
+        '<body name="pipette" pos="0 0.2 1.0"><freejoint name="pipette"/>'
+        f'<inertial pos="0 0 {NOZ_Z}" mass="0.03" diaginertia="2e-5 2e-5 2e-6"/>'
+        '<site name="nozzle" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def tip_xml() -> str:
     rin = R_NOZ + CLEARANCE
     g = box_ring(N_BORE, rin, WALL_T, FLOOR_Z, BORE_DEPTH, f'contype="0" conaffinity="{BIT_A}" {CONTACT} {BLUE}')
-    g.append(f'<geom type="box" size="{rin:.5f} {rin:.5f} 0.001" pos="0 0 {FLOOR_Z - 0.001}" contype="0" '
-             f'conaffinity="{BIT_A}" {CONTACT} {BLUE}/>')
+    g.append(
+        f'<geom type="box" size="{rin:.5f} {rin:.5f} 0.001" pos="0 0 {FLOOR_Z - 0.001}" contype="0" '
+        f'conaffinity="{BIT_A}" {CONTACT} {BLUE}/>'
+    )
     g.append(f'<geom type="cylinder" size="0.0042 0.001" pos="0 0 0.001" contype="0" conaffinity="0" {BLUE}/>')
     g.append(f'<geom type="cylinder" size="0.0015 0.02" pos="0 0 -0.02" contype="0" conaffinity="0" {BLUE}/>')
-    return ('<body name="tip" mocap="true" pos="0 0.2 0.9">'
-            f'<site name="tip_rim" pos="0 0 {RIM_Z}" size="0.001"/>' + "".join(g) + "</body>\n")
+    return (
+        '<body name="tip" mocap="true" pos="0 0.2 0.9">'
+        f'<site name="tip_rim" pos="0 0 {RIM_Z}" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def tip_box_xml() -> str:
     bx, by, bz = BOX_HALF
-    g = [f'<geom type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" contype="0" conaffinity="0" '
-         f'rgba="0.35 0.35 0.4 0.9"/>',
-         f'<geom type="box" size="{bx + 0.002} {by + 0.002} 0.001" pos="0 0 {PLATE_Z - 0.001}" contype="0" '
-         f'conaffinity="0" rgba="0.5 0.5 0.55 1"/>']
-    for x, y in holes():            # the other tips: drawn only (the target's twin hides inside it)
-        g.append(f'<geom type="cylinder" size="0.0040 0.0045" pos="{x:.4f} {y:.4f} {PLATE_Z + 0.0045}" contype="0" '
-                 f'conaffinity="0" rgba="0.92 0.92 0.9 0.8"/>')
+    g = [
+        f'<geom type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" contype="0" conaffinity="0" rgba="0.35 0.35 0.4 0.9"/>',
+        f'<geom type="box" size="{bx + 0.002} {by + 0.002} 0.001" pos="0 0 {PLATE_Z - 0.001}" contype="0" '
+        f'conaffinity="0" rgba="0.5 0.5 0.55 1"/>',
+    ]
+    for x, y in holes():  # the other tips: drawn only (the target's twin hides inside it)
+        g.append(
+            f'<geom type="cylinder" size="0.0040 0.0045" pos="{x:.4f} {y:.4f} {PLATE_Z + 0.0045}" contype="0" '
+            f'conaffinity="0" rgba="0.92 0.92 0.9 0.8"/>'
+        )
     return '<body name="tip_box" mocap="true" pos="0 0 0.75">' + "".join(g) + "</body>\n"
 
 
 class PipetteTipAttachment(Env):
     name = "pipette_tip_attachment"
-    view_object, view_target = ('pipette',), ('tip', 'tip_box')   # what its cameras must show (envs/cameras.py)
+    view_object, view_target = ("pipette",), ("tip", "tip_box")  # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
     instruction = "attach a pipette tip from the tip box to the pipette"
-    keep_robot_geoms = ()                  # the welded pipette's nozzle is the only tool contact
+    keep_robot_geoms = ()  # the welded pipette's nozzle is the only tool contact
 
     @dataclasses.dataclass(frozen=True)
     class Config(Env.Config):
@@ -152,13 +170,15 @@ class PipetteTipAttachment(Env):
     def _pipette_in_housing(self):
         """Pipette pose (nozzle position, quaternion) in the gripper housing (= flange) frame."""
         tcp = np.asarray(get_end_effector("pgi_140_80").tcp.xyz)
-        return tcp + np.array([0.0, 0.0, NOZ_Z]), np.array([0.0, 1.0, 0.0, 0.0])   # pipette z up = tool -z
+        return tcp + np.array([0.0, 0.0, NOZ_Z]), np.array([0.0, 1.0, 0.0, 0.0])  # pipette z up = tool -z
 
     def objects(self):
         pos, quat = self._pipette_in_housing()
-        weld = (f'<weld name="hold" body1="pgi_housing" body2="pipette" relpose="{pos[0]:.6f} {pos[1]:.6f} '
-                f'{pos[2]:.6f} {quat[0]} {quat[1]} {quat[2]} {quat[3]}" solref="0.004 1" '
-                'solimp="0.99 0.999 0.0005"/>')
+        weld = (
+            f'<weld name="hold" body1="pgi_housing" body2="pipette" relpose="{pos[0]:.6f} {pos[1]:.6f} '
+            f'{pos[2]:.6f} {quat[0]} {quat[1]} {quat[2]} {quat[3]}" solref="0.004 1" '
+            'solimp="0.99 0.999 0.0005"/>'
+        )
         return Fragment(self.table_plane() + tip_box_xml() + tip_xml() + pipette_xml(), equality=[weld])
 
     def _ids(self, m):
@@ -173,7 +193,7 @@ class PipetteTipAttachment(Env):
         self.table_z = self.scene_table_height()
 
     def start_tcp_offset(self):
-        return np.array([[0.0, 0.0, -0.12]])      # nozzle about 13 cm above the table, 13 cm beside the box
+        return np.array([[0.0, 0.0, -0.12]])  # nozzle about 13 cm above the table, 13 cm beside the box
 
     def reset_task(self, rng, qpos, info):
         kb, ky, kh = jax.random.split(rng, 3)
@@ -195,11 +215,18 @@ class PipetteTipAttachment(Env):
         pos, quat = self._pipette_in_housing()
         Rh = dk.xmat[self.housing_b]
         p = dk.xpos[self.housing_b] + Rh @ jnp.asarray(pos)
-        qpos = qpos.at[self.pipette_q:self.pipette_q + 7].set(
-            jnp.concatenate([p, _quat_mul(dk.xquat[self.housing_b], jnp.asarray(quat))]))
+        qpos = qpos.at[self.pipette_q : self.pipette_q + 7].set(
+            jnp.concatenate([p, _quat_mul(dk.xquat[self.housing_b], jnp.asarray(quat))])
+        )
         info[f"g0_{s.arm.prefix}"] = jnp.ones(1)
-        info.update(attached=jnp.zeros((), bool), crushed=jnp.zeros((), bool), jammed=jnp.zeros((), bool),
-                    rim_steps=jnp.zeros((), jnp.int32), peak_force=jnp.zeros(()), phase=jnp.zeros((), jnp.int32))
+        info.update(
+            attached=jnp.zeros((), bool),
+            crushed=jnp.zeros((), bool),
+            jammed=jnp.zeros((), bool),
+            rim_steps=jnp.zeros((), jnp.int32),
+            peak_force=jnp.zeros(()),
+            phase=jnp.zeros((), jnp.int32),
+        )
         return qpos, info
 
     def place_mocap(self, d, info):
@@ -213,7 +240,7 @@ class PipetteTipAttachment(Env):
         tcp, Rt = self.tcp_world(d, s)
         nozzle = d.site_xpos[self.nozzle_site]
         rim = d.site_xpos[self.rim_site]
-        off = d.xmat[self.tip_b].T @ (nozzle - rim)       # nozzle bottom in the tip frame, from the rim centre
+        off = d.xmat[self.tip_b].T @ (nozzle - rim)  # nozzle bottom in the tip frame, from the rim centre
         return dict(tcp=tcp, R=Rt, nozzle=nozzle, rim=rim, lateral=jnp.linalg.norm(off[:2]), depth=-off[2])
 
     def force(self, d):
@@ -237,9 +264,15 @@ class PipetteTipAttachment(Env):
         return info
 
     def privileged(self, d, info):
-        return jnp.concatenate([d.qpos[self.pipette_q:self.pipette_q + 7], info["tip_pose"], info["box_pose"],
-                                self.force(d)[None] / F_ATTACH,
-                                jnp.stack([info["phase"], info["rim_steps"]]).astype(jnp.float32)])
+        return jnp.concatenate(
+            [
+                d.qpos[self.pipette_q : self.pipette_q + 7],
+                info["tip_pose"],
+                info["box_pose"],
+                self.force(d)[None] / F_ATTACH,
+                jnp.stack([info["phase"], info["rim_steps"]]).astype(jnp.float32),
+            ]
+        )
 
     def offsets(self, d, info):
         """TCP to the rim, nozzle to the rim, nozzle to the bore floor."""
@@ -249,17 +282,29 @@ class PipetteTipAttachment(Env):
 
     def success(self, d, info):
         g = self.geometry(d)
-        return (info["attached"] & (g["depth"] >= DEPTH_OK) & (g["lateral"] <= self.tolerance_m)
-                & ~info["crushed"] & ~info["jammed"])
+        return (
+            info["attached"]
+            & (g["depth"] >= DEPTH_OK)
+            & (g["lateral"] <= self.tolerance_m)
+            & ~info["crushed"]
+            & ~info["jammed"]
+        )
 
     def failed(self, d, info):
         return info["crushed"] | info["jammed"]
 
     def task_metrics(self, d, info):
         g = self.geometry(d)
-        return {"depth": g["depth"], "lateral": g["lateral"], "phase": info["phase"], "attached": info["attached"],
-                "crushed": info["crushed"], "jammed": info["jammed"], "rim_steps": info["rim_steps"],
-                "peak_force": info["peak_force"]}
+        return {
+            "depth": g["depth"],
+            "lateral": g["lateral"],
+            "phase": info["phase"],
+            "attached": info["attached"],
+            "crushed": info["crushed"],
+            "jammed": info["jammed"],
+            "rim_steps": info["rim_steps"],
+            "peak_force": info["peak_force"],
+        }
 
     def operator_view(self, d, info):
         """Critical: the nozzle within 2 cm of the tip axis and not yet 2 mm into the bore.
@@ -273,7 +318,7 @@ class PipetteTipAttachment(Env):
 
 # -- scripted expert ------------------------------------------------------------
 DEFAULT_PARAMS = {"press_step_m": 0.0035}
-LIFT = 0.015                  # nozzle height over the rim while moving over the box
+LIFT = 0.015  # nozzle height over the rim while moving over the box
 
 
 def expert(env: PipetteTipAttachment, params, state, rng, horizon: int = 10):
@@ -288,8 +333,16 @@ def expert(env: PipetteTipAttachment, params, state, rng, horizon: int = 10):
     s = env.slots[0]
     g = env.geometry(d)
     tcp, nozzle = g["tcp"], g["nozzle"]
-    goal, v, inside = insert(state, nozzle, g["rim"], g["depth"], g["lateral"], params["lateral_error_m"],
-                             sink=BORE_DEPTH + 2.0 * params["press_step_m"], lift=LIFT)
+    goal, v, inside = insert(
+        state,
+        nozzle,
+        g["rim"],
+        g["depth"],
+        g["lateral"],
+        params["lateral_error_m"],
+        sink=BORE_DEPTH + 2.0 * params["press_step_m"],
+        lift=LIFT,
+    )
     at_floor = inside * ramp(g["depth"], BORE_DEPTH - 0.0015, BORE_DEPTH - 0.0005)
     v = v + at_floor * (params["press_step_m"] - v)
     arm = env.arm_deltas(d, s, tcp, g["R"], tcp + (goal - nozzle), v, horizon)

@@ -36,10 +36,11 @@ def select_gl() -> str:
     import ctypes.util
 
     from mujoco.rendering.classic import gl_context
+
     at_import = getattr(gl_context, "_MUJOCO_GL", os.environ.get("MUJOCO_GL", "")).lower()
     if _GL_SELECTED or at_import or sys.platform != "linux":
         return _GL_SELECTED or at_import or "default"
-    name = os.environ.get("MUJOCO_GL", "").lower()        # set after mujoco was imported
+    name = os.environ.get("MUJOCO_GL", "").lower()  # set after mujoco was imported
     if name not in ("egl", "osmesa"):
         if os.environ.get("DISPLAY"):
             _GL_SELECTED = "glfw"
@@ -51,9 +52,10 @@ def select_gl() -> str:
             from mujoco.egl import GLContext
         else:
             from mujoco.osmesa import GLContext
-    except ImportError as e:      # PyOpenGL already bound to another platform
-        raise RuntimeError(f"cannot load the {name} GL backend ({e}); set MUJOCO_GL and "
-                           f"PYOPENGL_PLATFORM before importing mujoco") from e
+    except ImportError as e:  # PyOpenGL already bound to another platform
+        raise RuntimeError(
+            f"cannot load the {name} GL backend ({e}); set MUJOCO_GL and PYOPENGL_PLATFORM before importing mujoco"
+        ) from e
     gl_context.GLContext = GLContext
     os.environ["MUJOCO_GL"] = _GL_SELECTED = name
     return name
@@ -83,7 +85,7 @@ class Renderer:
             self._data = mujoco.MjData(m)
         md = self._data
         md.qpos[:] = np.asarray(data.qpos)
-        if m.nmocap:          # bodies a task places per episode (e.g. a drawn rack)
+        if m.nmocap:  # bodies a task places per episode (e.g. a drawn rack)
             md.mocap_pos[:] = np.asarray(data.mocap_pos)
             md.mocap_quat[:] = np.asarray(data.mocap_quat)
         mujoco.mj_forward(m, md)
@@ -132,4 +134,5 @@ def camera_images(renderer: Renderer, d):
 
     def host(qpos, mocap_pos, mocap_quat):
         return stacked_images(renderer, _Frame(qpos, mocap_pos, mocap_quat))
+
     return jax.pure_callback(host, shape, d.qpos, d.mocap_pos, d.mocap_quat, vmap_method="sequential")

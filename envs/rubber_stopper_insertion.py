@@ -32,19 +32,19 @@ import numpy as np
 
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_PAD, ROT_SHARE, Env, box_ring, quat_to_mat, ramp, yaw_quat
+from .core import BIT_A, BIT_B, BIT_PAD, ROT_SHARE, Env, box_ring, ramp, yaw_quat
 
 R_PLUG = 0.004
 RHO = 0.00025
 N_PLUG = 12
 N_NECK = 16
-CLEARANCE = 0.0003            # face clearance of the neck polygon
+CLEARANCE = 0.0003  # face clearance of the neck polygon
 HEAD_R, HEAD_Z, HEAD_HALF = 0.009, 0.021, 0.005
-GRASP_Z = 0.038               # nominal TCP height above the plug bottom
+GRASP_Z = 0.038  # nominal TCP height above the plug bottom
 CRUSH_Z = 0.046
-GRASP_TOLERANCE = 0.003       # the operator's lateral tolerance while the jaws approach the head
+GRASP_TOLERANCE = 0.003  # the operator's lateral tolerance while the jaws approach the head
 BODY_HALF = (0.02, 0.02, 0.03)
-RIM_Z = 0.065                 # rim height above the bottle base
+RIM_Z = 0.065  # rim height above the bottle base
 NECK_DEPTH = 0.016
 FLOOR_DEPTH = 0.010
 DEPTH_OK = 0.008
@@ -57,35 +57,54 @@ def stopper_xml() -> str:
     for i in range(N_PLUG):
         a = 2 * np.pi * i / N_PLUG
         r = R_PLUG - RHO
-        g.append(f'<geom type="sphere" size="{RHO}" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} {RHO}" '
-                 f'contype="{BIT_A}" conaffinity="0" {CONTACT} rgba="0.8 0.3 0.2 1"/>')
-    g.append(f'<geom type="cylinder" size="{R_PLUG} 0.005" pos="0 0 0.005" contype="0" conaffinity="0" '
-             f'rgba="0.8 0.3 0.2 1"/>')
-    g.append(f'<geom name="stopper_head" type="capsule" size="{HEAD_R} {HEAD_HALF}" pos="0 0 {HEAD_Z}" '
-             f'contype="{BIT_PAD}" conaffinity="0" friction="1.2 0.01 0.0001" {CONTACT} rgba="0.8 0.3 0.2 1"/>')
-    return ('<body name="stopper" pos="0 0.2 0.8"><freejoint name="stopper"/>'
-            '<inertial pos="0 0 0.018" mass="0.012" diaginertia="2e-6 2e-6 6e-7"/>'
-            '<site name="plug_bottom" pos="0 0 0" size="0.001"/>'
-            + "".join(g) + "</body>\n")
+        g.append(
+            f'<geom type="sphere" size="{RHO}" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} {RHO}" '
+            f'contype="{BIT_A}" conaffinity="0" {CONTACT} rgba="0.8 0.3 0.2 1"/>'
+        )
+    g.append(
+        f'<geom type="cylinder" size="{R_PLUG} 0.005" pos="0 0 0.005" contype="0" conaffinity="0" '
+        f'rgba="0.8 0.3 0.2 1"/>'
+    )
+    g.append(
+        f'<geom name="stopper_head" type="capsule" size="{HEAD_R} {HEAD_HALF}" pos="0 0 {HEAD_Z}" '
+        f'contype="{BIT_PAD}" conaffinity="0" friction="1.2 0.01 0.0001" {CONTACT} rgba="0.8 0.3 0.2 1"/>'
+    )
+    return (
+        '<body name="stopper" pos="0 0.2 0.8"><freejoint name="stopper"/>'
+        '<inertial pos="0 0 0.018" mass="0.012" diaginertia="2e-6 2e-6 6e-7"/>'
+        '<site name="plug_bottom" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def bottle_xml() -> str:
     bx, by, bz = BODY_HALF
-    g = [f'<geom name="bottle_body" type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" contype="{BIT_PAD | BIT_B}" '
-         f'conaffinity="0" {CONTACT} rgba="0.6 0.4 0.2 0.6"/>']
-    g += box_ring(N_NECK, R_PLUG + CLEARANCE, 0.002, RIM_Z - NECK_DEPTH, NECK_DEPTH,
-                  f'contype="0" conaffinity="{BIT_A}" {CONTACT} rgba="0.6 0.4 0.2 0.8"')
-    g.append(f'<geom type="box" size="0.006 0.006 0.003" pos="0 0 {RIM_Z - FLOOR_DEPTH - 0.003}" contype="0" '
-             f'conaffinity="{BIT_A}" {CONTACT} rgba="0.3 0.3 0.3 1"/>')
-    I = 0.25 * (bx ** 2 + bz ** 2) / 3 * 4
-    return (f'<body name="bottle" pos="0 0 0.75"><freejoint name="bottle"/>'
-            f'<inertial pos="0 0 {bz}" mass="0.25" diaginertia="{I:.3e} {I:.3e} {0.25 * 8 * bx * bx / 6:.3e}"/>'
-            f'<site name="rim" pos="0 0 {RIM_Z}" size="0.001"/>' + "".join(g) + "</body>\n")
+    g = [
+        f'<geom name="bottle_body" type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" contype="{BIT_PAD | BIT_B}" '
+        f'conaffinity="0" {CONTACT} rgba="0.6 0.4 0.2 0.6"/>'
+    ]
+    g += box_ring(
+        N_NECK,
+        R_PLUG + CLEARANCE,
+        0.002,
+        RIM_Z - NECK_DEPTH,
+        NECK_DEPTH,
+        f'contype="0" conaffinity="{BIT_A}" {CONTACT} rgba="0.6 0.4 0.2 0.8"',
+    )
+    g.append(
+        f'<geom type="box" size="0.006 0.006 0.003" pos="0 0 {RIM_Z - FLOOR_DEPTH - 0.003}" contype="0" '
+        f'conaffinity="{BIT_A}" {CONTACT} rgba="0.3 0.3 0.3 1"/>'
+    )
+    I = 0.25 * (bx**2 + bz**2) / 3 * 4
+    return (
+        f'<body name="bottle" pos="0 0 0.75"><freejoint name="bottle"/>'
+        f'<inertial pos="0 0 {bz}" mass="0.25" diaginertia="{I:.3e} {I:.3e} {0.25 * 8 * bx * bx / 6:.3e}"/>'
+        f'<site name="rim" pos="0 0 {RIM_Z}" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 class RubberStopperInsertion(Env):
     name = "rubber_stopper_insertion"
-    view_object, view_target = ('stopper',), ('bottle',)   # what its cameras must show (envs/cameras.py)
+    view_object, view_target = ("stopper",), ("bottle",)  # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
     instruction = "insert the rubber stopper into the reagent bottle"
 
@@ -93,7 +112,7 @@ class RubberStopperInsertion(Env):
     class Config(Env.Config):
         tolerance_m: float = 0.0005
         max_decisions: int = 140
-        grip_force: float = 40.0          # N per jaw (PGI-140-80 minimum setting: a rubber part)
+        grip_force: float = 40.0  # N per jaw (PGI-140-80 minimum setting: a rubber part)
 
     def objects(self):
         return self.table_plane() + stopper_xml() + bottle_xml()
@@ -116,10 +135,12 @@ class RubberStopperInsertion(Env):
         ok = jnp.linalg.norm(cand - pb, axis=-1) > 0.1
         ps = cand[jnp.argmax(ok)]
         z = self.table_z
-        qpos = qpos.at[self.bottle_q:self.bottle_q + 7].set(
-            jnp.concatenate([jnp.array([pb[0], pb[1], z]), yaw_quat(jax.random.uniform(ky1, (), maxval=2 * jnp.pi))]))
-        qpos = qpos.at[self.stopper_q:self.stopper_q + 7].set(
-            jnp.concatenate([jnp.array([ps[0], ps[1], z]), yaw_quat(jax.random.uniform(ky2, (), maxval=2 * jnp.pi))]))
+        qpos = qpos.at[self.bottle_q : self.bottle_q + 7].set(
+            jnp.concatenate([jnp.array([pb[0], pb[1], z]), yaw_quat(jax.random.uniform(ky1, (), maxval=2 * jnp.pi))])
+        )
+        qpos = qpos.at[self.stopper_q : self.stopper_q + 7].set(
+            jnp.concatenate([jnp.array([ps[0], ps[1], z]), yaw_quat(jax.random.uniform(ky2, (), maxval=2 * jnp.pi))])
+        )
         info["crushed"] = jnp.zeros((), bool)
         info["phase"] = jnp.zeros((), jnp.int32)
         return qpos, info
@@ -132,14 +153,28 @@ class RubberStopperInsertion(Env):
         Rs = d.xmat[self.stopper_b]
         rim = d.site_xpos[self.rim_site]
         Rb = d.xmat[self.bottle_b]
-        rel = Rs.T @ (tcp - plug)                 # TCP in the stopper frame
-        off = Rb.T @ (plug - rim)                 # plug bottom in the bottle frame, from the rim centre
-        return dict(tcp=tcp, R=Rt, plug=plug, Rs=Rs, rim=rim, Rb=Rb, grasp_rel=rel,
-                    lateral=jnp.linalg.norm(off[:2]), depth=-off[2], closure=self.ee_state(d, s)[0])
+        rel = Rs.T @ (tcp - plug)  # TCP in the stopper frame
+        off = Rb.T @ (plug - rim)  # plug bottom in the bottle frame, from the rim centre
+        return dict(
+            tcp=tcp,
+            R=Rt,
+            plug=plug,
+            Rs=Rs,
+            rim=rim,
+            Rb=Rb,
+            grasp_rel=rel,
+            lateral=jnp.linalg.norm(off[:2]),
+            depth=-off[2],
+            closure=self.ee_state(d, s)[0],
+        )
 
     def _grasped(self, g):
-        return ((g["closure"] > 0.7) & (jnp.linalg.norm(g["grasp_rel"][:2]) < 0.004)
-                & (g["grasp_rel"][2] > 0.015) & (g["grasp_rel"][2] < 0.06))
+        return (
+            (g["closure"] > 0.7)
+            & (jnp.linalg.norm(g["grasp_rel"][:2]) < 0.004)
+            & (g["grasp_rel"][2] > 0.015)
+            & (g["grasp_rel"][2] < 0.06)
+        )
 
     def task_update(self, d, info):
         g = self.geometry(d)
@@ -152,8 +187,8 @@ class RubberStopperInsertion(Env):
 
     def privileged(self, d, info):
         g = self.geometry(d)
-        sq = d.qpos[self.stopper_q:self.stopper_q + 7]
-        bq = d.qpos[self.bottle_q:self.bottle_q + 7]
+        sq = d.qpos[self.stopper_q : self.stopper_q + 7]
+        bq = d.qpos[self.bottle_q : self.bottle_q + 7]
         return jnp.concatenate([sq, bq, g["grasp_rel"][2:3], info["phase"][None].astype(jnp.float32)])
 
     def offsets(self, d, info):
@@ -173,8 +208,13 @@ class RubberStopperInsertion(Env):
 
     def task_metrics(self, d, info):
         g = self.geometry(d)
-        return {"depth": g["depth"], "lateral": g["lateral"], "phase": info["phase"],
-                "grasp_height": g["grasp_rel"][2], "crushed": info["crushed"]}
+        return {
+            "depth": g["depth"],
+            "lateral": g["lateral"],
+            "phase": info["phase"],
+            "grasp_height": g["grasp_rel"][2],
+            "crushed": info["crushed"],
+        }
 
     def operator_view(self, d, info):
         """Two critical phases: approaching the grasp (TCP within 3 cm of the grasp point, jaws not
@@ -193,8 +233,13 @@ class RubberStopperInsertion(Env):
         inserting = grasped & (jnp.linalg.norm(err[:2]) < 0.02) & (g["depth"] < 0.002)
         approaching = ~grasped & (jnp.linalg.norm(to_grasp) < 0.03)
         tolerance = jnp.where(grasped, self.tolerance_m, GRASP_TOLERANCE)
-        return {"critical": inserting | approaching, "error": err, "progress": progress,
-                "phase": info["phase"].astype(jnp.float32), "tolerance": tolerance}
+        return {
+            "critical": inserting | approaching,
+            "error": err,
+            "progress": progress,
+            "phase": info["phase"].astype(jnp.float32),
+            "tolerance": tolerance,
+        }
 
 
 # -- scripted expert ------------------------------------------------------------
@@ -207,8 +252,8 @@ def lateral_offset(state, magnitude):
 DEFAULT_PARAMS = {"grasp_z": GRASP_Z}
 
 
-HOVER = 0.06                  # TCP height over the grasp point while far from it
-LIFT = 0.02                   # plug height over the rim while carrying
+HOVER = 0.06  # TCP height over the grasp point while far from it
+LIFT = 0.02  # plug height over the rim while carrying
 
 
 def pick(env: Env, state, tcp, part, R_part, grasp_z, extra_error=0.0):
@@ -252,7 +297,7 @@ def insert(state, part, rim, depth, lateral, lateral_error_m, sink, lift=LIFT, e
     target = rim + lateral_offset(state, lateral_error_m)
     en = jnp.maximum(jnp.linalg.norm((target - part)[:2]), extra_error)
     h = -sink + (sink + 0.002) * ramp(en, 0.0001, 0.00015) + (lift - 0.002) * ramp(en, 0.0003, 0.004)
-    inside = ramp(depth, 0.0, 0.001) * (1.0 - ramp(lateral, 0.001, 0.002))   # below the rim, over the axis
+    inside = ramp(depth, 0.0, 0.001) * (1.0 - ramp(lateral, 0.001, 0.002))  # below the rim, over the axis
     h = inside * -sink + (1.0 - inside) * h
     goal = jnp.array([target[0], target[1], rim[2] + h])
     hold_xy = ramp(en, 0.004, 0.008) * (1.0 - ramp(part[2], rim[2] + lift - 0.01, rim[2] + lift - 0.005))
@@ -276,13 +321,22 @@ def expert(env: RubberStopperInsertion, params, state, rng, horizon: int = 10):
     tcp, plug = g["tcp"], g["plug"]
     grasped = state.info["phase"] >= 1
     goal_free, grip_free, v_free = pick(env, state, tcp, plug, g["Rs"], params["grasp_z"])
-    plug_goal, v_held, _ = insert(state, plug, g["rim"], g["depth"], g["lateral"], params["lateral_error_m"],
-                                  sink=FLOOR_DEPTH + 0.002)
+    plug_goal, v_held, _ = insert(
+        state, plug, g["rim"], g["depth"], g["lateral"], params["lateral_error_m"], sink=FLOOR_DEPTH + 0.002
+    )
     goal = jnp.where(grasped, tcp + (plug_goal - plug), goal_free)
     vmax = jnp.where(grasped, v_held, v_free)
     grip = jnp.where(grasped, 1.0, grip_free)
-    arm = env.arm_deltas(d, s, tcp, g["R"], goal, vmax, horizon,  # keeping the tool's home orientation
-                         rot_share=ROT_SHARE)
+    arm = env.arm_deltas(
+        d,
+        s,
+        tcp,
+        g["R"],
+        goal,
+        vmax,
+        horizon,  # keeping the tool's home orientation
+        rot_share=ROT_SHARE,
+    )
     return jnp.concatenate([arm, jnp.full((horizon, 1), grip)], -1)
 
 

@@ -55,53 +55,61 @@ from robots.sim import Names
 
 from .core import BIT_PAD, Env
 
-BIT_BORE = 32                 # tip ring vs bore walls only (the table plane ignores it)
-R_OUT, R_IN = 0.008, 0.007    # tube radii
+BIT_BORE = 32  # tip ring vs bore walls only (the table plane ignores it)
+R_OUT, R_IN = 0.008, 0.007  # tube radii
 TUBE_LEN = 0.150
-BOTTOM = 0.142                # inner bottom, from the mouth
+BOTTOM = 0.142  # inner bottom, from the mouth
 N_WALL = 12
-WALL_HALF = 0.001             # radial half thickness of the wall boxes (7-9 mm: the rim face)
+WALL_HALF = 0.001  # radial half thickness of the wall boxes (7-9 mm: the rim face)
 CLEARANCE = 0.00325
-TIP_R = R_IN - CLEARANCE      # outer radius of the tip ring
+TIP_R = R_IN - CLEARANCE  # outer radius of the tip ring
 RHO = 0.0005
 N_TIP = 12
-HEAD_LEN = 0.070              # bristles behind the tip
+HEAD_LEN = 0.070  # bristles behind the tip
 HANDLE_R = 0.008
-HANDLE = (0.080, 0.190)       # handle span along the brush, from the tip
-GRASP_TUBE = -0.075           # left TCP along the tube (from the mouth) at the grasp: its centre of mass
-GRASP_BRUSH = 0.130           # right TCP along the brush (from the tip): its centre of mass
-GRASP_DZ = 0.020              # TCP above the object axis at the grasp (fingertips clear the table)
+HANDLE = (0.080, 0.190)  # handle span along the brush, from the tip
+GRASP_TUBE = -0.075  # left TCP along the tube (from the mouth) at the grasp: its centre of mass
+GRASP_BRUSH = 0.130  # right TCP along the brush (from the tip): its centre of mass
+GRASP_DZ = 0.020  # TCP above the object axis at the grasp (fingertips clear the table)
 DEEP, SHALLOW = 0.100, 0.040  # stroke depths of the tip
 N_STROKES = 3
 SLIP_FAIL = 0.020
-STANDOFF = 0.030              # tip in front of the mouth before insertion
-ENTRY = 0.006                 # the slow, aligned entry starts this far in front of the mouth
-TUBE_REGION = (-0.30, 0.15)   # mouth, left variation centre
-BRUSH_REGION = (0.10, 0.15)   # tip, right variation centre
-HOLD_MOUTH = (-0.10, 0.15, 0.10)   # the mouth's hold pose (z above the table)
+STANDOFF = 0.030  # tip in front of the mouth before insertion
+ENTRY = 0.006  # the slow, aligned entry starts this far in front of the mouth
+TUBE_REGION = (-0.30, 0.15)  # mouth, left variation centre
+BRUSH_REGION = (0.10, 0.15)  # tip, right variation centre
+HOLD_MOUTH = (-0.10, 0.15, 0.10)  # the mouth's hold pose (z above the table)
 CONTACT = 'solref="0.004 1" solimp="0.99 0.999 0.0005"'
 
 
 def tube_xml() -> str:
     half = (TUBE_LEN - 2 * R_OUT) / 2
-    g = [f'<geom name="tube_glass" type="capsule" size="{R_OUT} {half}" pos="{-TUBE_LEN / 2} 0 0" '
-         f'euler="0 1.5707963 0" contype="{BIT_PAD}" conaffinity="0" '
-         f'{CONTACT} rgba="0.8 0.9 1 0.3"/>']
+    g = [
+        f'<geom name="tube_glass" type="capsule" size="{R_OUT} {half}" pos="{-TUBE_LEN / 2} 0 0" '
+        f'euler="0 1.5707963 0" contype="{BIT_PAD}" conaffinity="0" '
+        f'{CONTACT} rgba="0.8 0.9 1 0.3"/>'
+    ]
     r = R_IN + WALL_HALF
     half_w = (R_IN + 2 * WALL_HALF) * np.tan(np.pi / N_WALL) * 1.05
     for i in range(N_WALL):
         a = 2 * np.pi * i / N_WALL
         # box local x along the tube, y radial, z tangential
         q = (np.cos(a / 2), np.sin(a / 2), 0.0, 0.0)
-        g.append(f'<geom type="box" size="{BOTTOM / 2} {WALL_HALF} {half_w:.6f}" pos="{-BOTTOM / 2} '
-                 f'{r * np.cos(a):.6f} {r * np.sin(a):.6f}" quat="{q[0]:.8f} {q[1]:.8f} 0 0" contype="0" '
-                 f'conaffinity="{BIT_BORE}" condim="1" {CONTACT} rgba="0 0 0 0"/>')
-    g.append(f'<geom name="tube_bottom" type="box" size="0.001 {R_IN} {R_IN}" pos="{-BOTTOM - 0.001} 0 0" '
-             f'contype="0" conaffinity="{BIT_BORE}" condim="1" {CONTACT} rgba="0 0 0 0"/>')
-    I_ax, I_tr = 0.012 * R_OUT ** 2, 0.012 * TUBE_LEN ** 2 / 12
-    return ('<body name="tube" pos="-0.3 0.15 0.758"><freejoint name="tube"/>'
-            f'<inertial pos="{-TUBE_LEN / 2} 0 0" mass="0.012" diaginertia="{I_ax:.3e} {I_tr:.3e} {I_tr:.3e}"/>'
-            '<site name="tube_mouth" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n")
+        g.append(
+            f'<geom type="box" size="{BOTTOM / 2} {WALL_HALF} {half_w:.6f}" pos="{-BOTTOM / 2} '
+            f'{r * np.cos(a):.6f} {r * np.sin(a):.6f}" quat="{q[0]:.8f} {q[1]:.8f} 0 0" contype="0" '
+            f'conaffinity="{BIT_BORE}" condim="1" {CONTACT} rgba="0 0 0 0"/>'
+        )
+    g.append(
+        f'<geom name="tube_bottom" type="box" size="0.001 {R_IN} {R_IN}" pos="{-BOTTOM - 0.001} 0 0" '
+        f'contype="0" conaffinity="{BIT_BORE}" condim="1" {CONTACT} rgba="0 0 0 0"/>'
+    )
+    I_ax, I_tr = 0.012 * R_OUT**2, 0.012 * TUBE_LEN**2 / 12
+    return (
+        '<body name="tube" pos="-0.3 0.15 0.758"><freejoint name="tube"/>'
+        f'<inertial pos="{-TUBE_LEN / 2} 0 0" mass="0.012" diaginertia="{I_ax:.3e} {I_tr:.3e} {I_tr:.3e}"/>'
+        '<site name="tube_mouth" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def brush_xml() -> str:
@@ -109,38 +117,48 @@ def brush_xml() -> str:
     for i in range(N_TIP):
         a = 2 * np.pi * i / N_TIP
         r = TIP_R - RHO
-        g.append(f'<geom type="sphere" size="{RHO}" pos="{RHO} {r * np.cos(a):.6f} {r * np.sin(a):.6f}" '
-                 f'contype="{BIT_BORE}" conaffinity="0" condim="1" {CONTACT} rgba="0.7 0.7 0.7 1"/>')
-    g.append(f'<geom type="cylinder" size="{R_IN + 0.001} {HEAD_LEN / 2}" pos="{HEAD_LEN / 2 + 0.002} 0 0" '
-             f'euler="0 1.5707963 0" contype="0" conaffinity="0" rgba="0.95 0.95 0.85 0.6"/>')
-    g.append(f'<geom type="cylinder" size="0.001 {(HANDLE[0] + 0.005) / 2}" pos="{(HANDLE[0] + 0.005) / 2} 0 0" '
-             f'euler="0 1.5707963 0" contype="0" conaffinity="0" rgba="0.5 0.5 0.5 1"/>')
+        g.append(
+            f'<geom type="sphere" size="{RHO}" pos="{RHO} {r * np.cos(a):.6f} {r * np.sin(a):.6f}" '
+            f'contype="{BIT_BORE}" conaffinity="0" condim="1" {CONTACT} rgba="0.7 0.7 0.7 1"/>'
+        )
+    g.append(
+        f'<geom type="cylinder" size="{R_IN + 0.001} {HEAD_LEN / 2}" pos="{HEAD_LEN / 2 + 0.002} 0 0" '
+        f'euler="0 1.5707963 0" contype="0" conaffinity="0" rgba="0.95 0.95 0.85 0.6"/>'
+    )
+    g.append(
+        f'<geom type="cylinder" size="0.001 {(HANDLE[0] + 0.005) / 2}" pos="{(HANDLE[0] + 0.005) / 2} 0 0" '
+        f'euler="0 1.5707963 0" contype="0" conaffinity="0" rgba="0.5 0.5 0.5 1"/>'
+    )
     h = (HANDLE[1] - HANDLE[0] - 2 * HANDLE_R) / 2
-    g.append(f'<geom name="brush_handle" type="capsule" size="{HANDLE_R} {h}" pos="{sum(HANDLE) / 2} 0 0" '
-             f'euler="0 1.5707963 0" contype="{BIT_PAD}" conaffinity="0" '
-             f'{CONTACT} rgba="0.2 0.4 0.8 1"/>')
+    g.append(
+        f'<geom name="brush_handle" type="capsule" size="{HANDLE_R} {h}" pos="{sum(HANDLE) / 2} 0 0" '
+        f'euler="0 1.5707963 0" contype="{BIT_PAD}" conaffinity="0" '
+        f'{CONTACT} rgba="0.2 0.4 0.8 1"/>'
+    )
     m, com = 0.02, GRASP_BRUSH
-    I_ax, I_tr = 0.5 * m * HANDLE_R ** 2, m * (HANDLE[1] ** 2) / 12
-    return ('<body name="brush" pos="0.1 0.15 0.758"><freejoint name="brush"/>'
-            f'<inertial pos="{com} 0 0" mass="{m}" diaginertia="{I_ax:.3e} {I_tr:.3e} {I_tr:.3e}"/>'
-            '<site name="brush_tip" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n")
+    I_ax, I_tr = 0.5 * m * HANDLE_R**2, m * (HANDLE[1] ** 2) / 12
+    return (
+        '<body name="brush" pos="0.1 0.15 0.758"><freejoint name="brush"/>'
+        f'<inertial pos="{com} 0 0" mass="{m}" diaginertia="{I_ax:.3e} {I_tr:.3e} {I_tr:.3e}"/>'
+        '<site name="brush_tip" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 class TubeBrushing(Env):
     name = "tube_brushing"
-    view_object, view_target = ('brush',), ('tube',)   # what its cameras must show (envs/cameras.py)
-    work_area = (-0.08, 0.12, 0.14)                     # between the two arms' tools
+    view_object, view_target = ("brush",), ("tube",)  # what its cameras must show (envs/cameras.py)
+    work_area = (-0.08, 0.12, 0.14)  # between the two arms' tools
     platform = "dual_ur5e_pgi"
     instruction = "hold the test tube with the left arm and brush its inside with the right arm"
-    operator_interface = "master"                   # long bimanual sequence (Section III-D)
+    operator_interface = "master"  # long bimanual sequence (Section III-D)
 
     @dataclasses.dataclass(frozen=True)
     class Config(Env.Config):
         tolerance_m: float = 0.00325
         max_decisions: int = 250
-        variation_m: tuple = ((0.10, 0.10), (0.15, 0.10))      # left (tube), right (brush)
-        grip_force: tuple = (40.0, 60.0)        # N per jaw: glass at the minimum, the brush handle
-        start_drop_m: float = 0.15              # start TCPs this much below home, nearer the table
+        variation_m: tuple = ((0.10, 0.10), (0.15, 0.10))  # left (tube), right (brush)
+        grip_force: tuple = (40.0, 60.0)  # N per jaw: glass at the minimum, the brush handle
+        start_drop_m: float = 0.15  # start TCPs this much below home, nearer the table
 
     def objects(self):
         return self.table_plane() + tube_xml() + brush_xml()
@@ -164,9 +182,10 @@ class TubeBrushing(Env):
         pt = jnp.asarray(TUBE_REGION) + jax.random.uniform(kt, (2,), minval=-half_l, maxval=half_l)
         pb = jnp.asarray(BRUSH_REGION) + jax.random.uniform(kb, (2,), minval=-half_r, maxval=half_r)
         unit = jnp.array([1.0, 0.0, 0.0, 0.0])
-        qpos = qpos.at[self.tube_q:self.tube_q + 7].set(jnp.concatenate([jnp.array([pt[0], pt[1], z + R_OUT]), unit]))
-        qpos = qpos.at[self.brush_q:self.brush_q + 7].set(
-            jnp.concatenate([jnp.array([pb[0], pb[1], z + HANDLE_R]), unit]))
+        qpos = qpos.at[self.tube_q : self.tube_q + 7].set(jnp.concatenate([jnp.array([pt[0], pt[1], z + R_OUT]), unit]))
+        qpos = qpos.at[self.brush_q : self.brush_q + 7].set(
+            jnp.concatenate([jnp.array([pb[0], pb[1], z + HANDLE_R]), unit])
+        )
         info["strokes"] = jnp.zeros((), jnp.int32)
         info["armed"] = jnp.ones((), bool)
         info["tube_ref"] = jnp.zeros(3)
@@ -186,16 +205,36 @@ class TubeBrushing(Env):
         tcp_r, R_r = self.tcp_world(d, sr)
         mouth, Rt = d.site_xpos[self.mouth_site], d.xmat[self.tube_b]
         tip, Rb = d.site_xpos[self.tip_site], d.xmat[self.brush_b]
-        off = Rt.T @ (tip - mouth)                    # tip in the tube frame (x out of the mouth)
-        return dict(tcp_l=tcp_l, R_l=R_l, tcp_r=tcp_r, R_r=R_r, mouth=mouth, Rt=Rt, tip=tip, Rb=Rb,
-                    rel_l=Rt.T @ (tcp_l - mouth), rel_r=Rb.T @ (tcp_r - tip),
-                    depth=-off[0], lateral=jnp.linalg.norm(off[1:]), off=off,
-                    closure_l=self.ee_state(d, sl)[0], closure_r=self.ee_state(d, sr)[0])
+        off = Rt.T @ (tip - mouth)  # tip in the tube frame (x out of the mouth)
+        return dict(
+            tcp_l=tcp_l,
+            R_l=R_l,
+            tcp_r=tcp_r,
+            R_r=R_r,
+            mouth=mouth,
+            Rt=Rt,
+            tip=tip,
+            Rb=Rb,
+            rel_l=Rt.T @ (tcp_l - mouth),
+            rel_r=Rb.T @ (tcp_r - tip),
+            depth=-off[0],
+            lateral=jnp.linalg.norm(off[1:]),
+            off=off,
+            closure_l=self.ee_state(d, sl)[0],
+            closure_r=self.ee_state(d, sr)[0],
+        )
 
     @staticmethod
     def _between_jaws(rel, lo, hi, closure):
-        return ((closure > 0.7) & (closure < 0.97) & (jnp.abs(rel[1]) < 0.006) & (rel[2] > 0.005)
-                & (rel[2] < 0.04) & (rel[0] > lo) & (rel[0] < hi))
+        return (
+            (closure > 0.7)
+            & (closure < 0.97)
+            & (jnp.abs(rel[1]) < 0.006)
+            & (rel[2] > 0.005)
+            & (rel[2] < 0.04)
+            & (rel[0] > lo)
+            & (rel[0] < hi)
+        )
 
     def holding(self, g):
         tube = self._between_jaws(g["rel_l"], -TUBE_LEN + 0.01, -0.01, g["closure_l"])
@@ -221,16 +260,22 @@ class TubeBrushing(Env):
         info["armed"] = jnp.where(reached, False, info["armed"] | (g["depth"] <= SHALLOW))
         info["phase"] = jnp.where(tube & brush, jnp.where(inside, 2, 1), 0)
         info["max_depth"] = jnp.maximum(info["max_depth"], jnp.where(brush, g["depth"], -1.0))
-        on_rim = ((jnp.abs(g["depth"]) < 0.001) & (g["lateral"] > CLEARANCE + 0.0005)
-                  & (g["lateral"] < R_IN + 2 * WALL_HALF + TIP_R))
+        on_rim = (
+            (jnp.abs(g["depth"]) < 0.001)
+            & (g["lateral"] > CLEARANCE + 0.0005)
+            & (g["lateral"] < R_IN + 2 * WALL_HALF + TIP_R)
+        )
         info["rim_hit"] = info["rim_hit"] | (brush & on_rim)
         return info
 
     def privileged(self, d, info):
-        g = self.geometry(d)
-        return jnp.concatenate([d.qpos[self.tube_q:self.tube_q + 7], d.qpos[self.brush_q:self.brush_q + 7],
-                                jnp.stack([info["strokes"], info["armed"], info["phase"]]).astype(
-                                    jnp.float32)])
+        return jnp.concatenate(
+            [
+                d.qpos[self.tube_q : self.tube_q + 7],
+                d.qpos[self.brush_q : self.brush_q + 7],
+                jnp.stack([info["strokes"], info["armed"], info["phase"]]).astype(jnp.float32),
+            ]
+        )
 
     def offsets(self, d, info):
         """Each TCP relative to the part it picks (in the part's frame, as the grasp checks
@@ -241,8 +286,13 @@ class TubeBrushing(Env):
     def success(self, d, info):
         g = self.geometry(d)
         tube, _ = self.holding(g)
-        return ((info["strokes"] >= N_STROKES) & (g["depth"] >= DEEP) & (g["lateral"] <= self.tolerance_m)
-                & tube & ~self.failed(d, info))
+        return (
+            (info["strokes"] >= N_STROKES)
+            & (g["depth"] >= DEEP)
+            & (g["lateral"] <= self.tolerance_m)
+            & tube
+            & ~self.failed(d, info)
+        )
 
     def failed(self, d, info):
         low = jnp.minimum(d.site_xpos[self.mouth_site][2], d.site_xpos[self.tip_site][2]) < self.table_z - 0.02
@@ -250,9 +300,16 @@ class TubeBrushing(Env):
 
     def task_metrics(self, d, info):
         g = self.geometry(d)
-        return {"depth": g["depth"], "lateral": g["lateral"], "strokes": info["strokes"], "phase": info["phase"],
-                "slip": info["slip"], "dropped": info["dropped"], "max_depth": info["max_depth"],
-                "rim_hit": info["rim_hit"]}
+        return {
+            "depth": g["depth"],
+            "lateral": g["lateral"],
+            "strokes": info["strokes"],
+            "phase": info["phase"],
+            "slip": info["slip"],
+            "dropped": info["dropped"],
+            "max_depth": info["max_depth"],
+            "rim_hit": info["rim_hit"],
+        }
 
     def hold_mouth(self):
         x, y, z = HOLD_MOUTH
@@ -270,15 +327,18 @@ class TubeBrushing(Env):
         grasp_t = g["mouth"] + g["Rt"] @ jnp.array([GRASP_TUBE, 0.0, GRASP_DZ])
         grasp_b = g["tip"] + g["Rb"] @ jnp.array([GRASP_BRUSH, 0.0, GRASP_DZ])
         tube, brush = self.holding(g)
-        reach = -(jnp.where(tube, 0.0, jnp.linalg.norm(grasp_t - g["tcp_l"]))
-                  + jnp.where(brush, 0.0, jnp.linalg.norm(grasp_b - g["tcp_r"])))
+        reach = -(
+            jnp.where(tube, 0.0, jnp.linalg.norm(grasp_t - g["tcp_l"]))
+            + jnp.where(brush, 0.0, jnp.linalg.norm(grasp_b - g["tcp_r"]))
+        )
         standoff = g["mouth"] - axis * STANDOFF
         carry = 1.0 - jnp.linalg.norm(self.hold_mouth() - g["mouth"]) - jnp.linalg.norm(standoff - g["tip"])
         # travel along the strokes: each in-stroke and out-stroke is (DEEP - SHALLOW), the first in-stroke DEEP
         k, armed = info["strokes"], info["armed"].astype(jnp.int32)
         done_travel = jnp.where(k > 0, DEEP + (2 * k - 2 + armed) * (DEEP - SHALLOW), 0.0)
-        leg = jnp.where(info["armed"], jnp.where(info["strokes"] > 0, DEEP - SHALLOW, DEEP) - (DEEP - g["depth"]),
-                        DEEP - g["depth"])
+        leg = jnp.where(
+            info["armed"], jnp.where(info["strokes"] > 0, DEEP - SHALLOW, DEEP) - (DEEP - g["depth"]), DEEP - g["depth"]
+        )
         stroking = 2.0 + done_travel + jnp.clip(leg, 0.0, DEEP)
         progress = jnp.where(info["phase"] == 2, stroking, jnp.where(held, carry, reach))
         err = g["mouth"] - g["tip"]
@@ -297,7 +357,7 @@ def lateral_offset(state, magnitude, e1, e2):
 DEFAULT_PARAMS = {"stroke_depth": DEEP + 0.008, "stroke_speed": 0.006}
 
 
-PRESHAPE = 0.5                # jaws 40 mm apart on the way down: a short close on the 16 mm objects
+PRESHAPE = 0.5  # jaws 40 mm apart on the way down: a short close on the 16 mm objects
 
 
 def _pick(tcp, grasp_pt, g_cmd, closure, up):
@@ -307,8 +367,9 @@ def _pick(tcp, grasp_pt, g_cmd, closure, up):
     at_grasp = jnp.linalg.norm(grasp_pt - tcp) < 0.0015
     closing = g_cmd > 0.5
     missed = closing & (closure > 0.95)
-    goal = jnp.where(e_xy > 0.002,
-                     jnp.where(tcp[2] < hover[2] - 0.01, jnp.array([tcp[0], tcp[1], hover[2]]), hover), grasp_pt)
+    goal = jnp.where(
+        e_xy > 0.002, jnp.where(tcp[2] < hover[2] - 0.01, jnp.array([tcp[0], tcp[1], hover[2]]), hover), grasp_pt
+    )
     goal = jnp.where(closing & ~missed, tcp, goal)
     grip = jnp.where(missed, 0.0, jnp.where(at_grasp | closing, 1.0, PRESHAPE))
     vmax = jnp.where(e_xy > 0.002, 0.01, jnp.where(jnp.linalg.norm(grasp_pt - tcp) > 0.01, 0.006, 0.003))
@@ -337,8 +398,9 @@ def expert(env: TubeBrushing, params, state, rng, horizon: int = 10):
     hold = env.hold_mouth()
     lift_z = hold[2]
     e_hold = jnp.linalg.norm((hold - g["mouth"])[:2])
-    mouth_goal = jnp.where((e_hold > 0.01) & (g["mouth"][2] < lift_z - 0.01),
-                           jnp.array([g["mouth"][0], g["mouth"][1], lift_z]), hold)
+    mouth_goal = jnp.where(
+        (e_hold > 0.01) & (g["mouth"][2] < lift_z - 0.01), jnp.array([g["mouth"][0], g["mouth"][1], lift_z]), hold
+    )
     v_hold = jnp.where(jnp.linalg.norm(hold - g["mouth"]) > 0.01, 0.01, 0.002)
     goal_l = jnp.where(tube, g["tcp_l"] + mouth_goal - g["mouth"], goal_pick_l)
     v_l = jnp.where(tube, v_hold, v_pick_l)
@@ -346,17 +408,17 @@ def expert(env: TubeBrushing, params, state, rng, horizon: int = 10):
     # right arm
     grasp_b = g["tip"] + g["Rb"] @ jnp.array([GRASP_BRUSH, 0.0, GRASP_DZ])
     goal_pick_r, grip_pick_r, v_pick_r = _pick(g["tcp_r"], grasp_b, info[f"g_{sr.arm.prefix}"][0], g["closure_r"], up)
-    out = Rt[:, 0]                                   # out of the mouth
+    out = Rt[:, 0]  # out of the mouth
     err = lateral_offset(state, params["lateral_error_m"], Rt[:, 1], Rt[:, 2])
-    line0 = g["mouth"] + err                         # the insertion line: line0 - s * out, s = depth
+    line0 = g["mouth"] + err  # the insertion line: line0 - s * out, s = depth
     rel = g["tip"] - line0
-    s_now = -jnp.dot(rel, out)                       # tip depth along the line
+    s_now = -jnp.dot(rel, out)  # tip depth along the line
     perp = rel + s_now * out
     en = jnp.linalg.norm(perp)
     at_hold = tube & (jnp.linalg.norm(hold - g["mouth"]) < 0.005)
     wait = hold + jnp.array([0.06, 0.0, 0.0])
     stroke_goal = jnp.where(info["armed"], params["stroke_depth"], SHALLOW - 0.008)
-    front = s_now < -ENTRY                          # in front of the mouth
+    front = s_now < -ENTRY  # in front of the mouth
     inside = s_now >= 0.005
     # in front: towards a point on the line just outside the mouth, correcting sideways on the way,
     # except close to the mouth and far off the line (back off to the standoff first)

@@ -53,16 +53,16 @@ from .operator import Keyboard
 from .rubber_stopper_insertion import insert, lateral_offset, pick
 from .vial_transfer import yaw_offset
 
-HALF = (0.040, 0.012, 0.020)          # rack half sizes: length, width, height
+HALF = (0.040, 0.012, 0.020)  # rack half sizes: length, width, height
 RHO = 0.00005
-CAP_R = 0.0015                        # grasp capsules
+CAP_R = 0.0015  # grasp capsules
 CLEARANCE = 0.0003
 WALL_T, WALL_H = 0.0015, 0.012
-BASE_H = 0.010                        # loader base: its top is the slot's floor
+BASE_H = 0.010  # loader base: its top is the slot's floor
 DEPTH_OK = 0.010
 SEATED = WALL_H - 0.0005
-GRASP_Z = 0.045                       # TCP above the rack's bottom (jaw tips 20 mm above it, 8 mm over the rim seated)
-LIFT = 0.02                           # carried bottom over the rim
+GRASP_Z = 0.045  # TCP above the rack's bottom (jaw tips 20 mm above it, 8 mm over the rim seated)
+LIFT = 0.02  # carried bottom over the rim
 JAM_STEPS, DAMAGE_N = 6, 30.0
 UPRIGHT_OK = float(np.cos(np.deg2rad(1.0)))
 UPRIGHT_FAIL = float(np.cos(np.deg2rad(10.0)))
@@ -78,46 +78,58 @@ def rack_xml() -> str:
     pts = {(round(x, 9), round(s * ry, 9)) for x in np.linspace(-rx, rx, 9) for s in (-1, 1)}
     pts |= {(round(s * rx, 9), round(y, 9)) for y in np.linspace(-ry, ry, 4) for s in (-1, 1)}
     for x, y in sorted(pts):
-        g.append(f'<geom type="sphere" size="{RHO}" pos="{x:.6f} {y:.6f} {RHO}" contype="{BIT_A}" conaffinity="0" '
-                 f'{CONTACT} rgba="0.55 0.75 0.9 1"/>')
+        g.append(
+            f'<geom type="sphere" size="{RHO}" pos="{x:.6f} {y:.6f} {RHO}" contype="{BIT_A}" conaffinity="0" '
+            f'{CONTACT} rgba="0.55 0.75 0.9 1"/>'
+        )
     half_len = (2 * hz - 0.001 - 2 * CAP_R) / 2
     for x in (-(hx - CAP_R), -0.006, 0.006, hx - CAP_R):
         for s in (-1, 1):
-            g.append(f'<geom type="capsule" size="{CAP_R} {half_len:.6f}" pos="{x:.6f} {s * (hy - CAP_R):.6f} '
-                     f'{0.001 + CAP_R + half_len:.6f}" contype="{BIT_PAD}" conaffinity="0" condim="4" '
-                     f'friction="1.2 0.01 0.0001" {CONTACT} rgba="0 0 0 0"/>')
+            g.append(
+                f'<geom type="capsule" size="{CAP_R} {half_len:.6f}" pos="{x:.6f} {s * (hy - CAP_R):.6f} '
+                f'{0.001 + CAP_R + half_len:.6f}" contype="{BIT_PAD}" conaffinity="0" condim="4" '
+                f'friction="1.2 0.01 0.0001" {CONTACT} rgba="0 0 0 0"/>'
+            )
     vis = 'contype="0" conaffinity="0"'
     g.append(f'<geom type="box" size="{hx} {hy} {hz - 0.0005}" pos="0 0 {hz + 0.0005}" {vis} rgba="0.55 0.75 0.9 1"/>')
-    for x in (-0.028, -0.016, 0.016, 0.028):          # the tubes (the middle left free for the jaws)
+    for x in (-0.028, -0.016, 0.016, 0.028):  # the tubes (the middle left free for the jaws)
         for y, cap in ((-0.006, "0.95 0.8 0.2 1"), (0.006, "0.3 0.75 0.35 1")):
-            g.append(f'<geom type="cylinder" size="0.0045 0.010" pos="{x} {y} {2 * hz + 0.010}" {vis} '
-                     f'rgba="0.92 0.92 0.9 0.7"/>')
+            g.append(
+                f'<geom type="cylinder" size="0.0045 0.010" pos="{x} {y} {2 * hz + 0.010}" {vis} '
+                f'rgba="0.92 0.92 0.9 0.7"/>'
+            )
             g.append(f'<geom type="cylinder" size="0.0052 0.002" pos="{x} {y} {2 * hz + 0.021}" {vis} rgba="{cap}"/>')
     m = 0.08
-    I = [m * (b ** 2 + c ** 2) / 3 for b, c in ((hy, hz), (hx, hz), (hx, hy))]
-    return ('<body name="rack" pos="0 0 0.8"><freejoint name="rack"/>'
-            f'<inertial pos="0 0 {hz}" mass="{m}" diaginertia="{I[0]:.3e} {I[1]:.3e} {I[2]:.3e}"/>'
-            '<site name="rack_bottom" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n")
+    I = [m * (b**2 + c**2) / 3 for b, c in ((hy, hz), (hx, hz), (hx, hy))]
+    return (
+        '<body name="rack" pos="0 0 0.8"><freejoint name="rack"/>'
+        f'<inertial pos="0 0 {hz}" mass="{m}" diaginertia="{I[0]:.3e} {I[1]:.3e} {I[2]:.3e}"/>'
+        '<site name="rack_bottom" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def loader_xml() -> str:
     hx, hy, _ = HALF
-    ix, iy = hx + CLEARANCE, hy + CLEARANCE                     # the pocket's inner half sizes
+    ix, iy = hx + CLEARANCE, hy + CLEARANCE  # the pocket's inner half sizes
     ox, oy = ix + 2 * WALL_T, iy + 2 * WALL_T
     walls = f'contype="0" conaffinity="{BIT_A}" {CONTACT} rgba="0.35 0.38 0.42 1"'
     z = BASE_H + WALL_H / 2
-    g = [f'<geom type="box" size="{ox + 0.015} {oy + 0.012} {BASE_H / 2}" pos="0 0 {BASE_H / 2}" {walls}/>',
-         f'<geom type="box" size="{ox} {WALL_T} {WALL_H / 2}" pos="0 {iy + WALL_T} {z}" {walls}/>',
-         f'<geom type="box" size="{ox} {WALL_T} {WALL_H / 2}" pos="0 {-(iy + WALL_T)} {z}" {walls}/>',
-         f'<geom type="box" size="{WALL_T} {iy} {WALL_H / 2}" pos="{ix + WALL_T} 0 {z}" {walls}/>',
-         f'<geom type="box" size="{WALL_T} {iy} {WALL_H / 2}" pos="{-(ix + WALL_T)} 0 {z}" {walls}/>']
-    return ('<body name="loader" mocap="true" pos="0 0.3 0.75">'
-            f'<site name="slot_rim" pos="0 0 {BASE_H + WALL_H}" size="0.001"/>' + "".join(g) + "</body>\n")
+    g = [
+        f'<geom type="box" size="{ox + 0.015} {oy + 0.012} {BASE_H / 2}" pos="0 0 {BASE_H / 2}" {walls}/>',
+        f'<geom type="box" size="{ox} {WALL_T} {WALL_H / 2}" pos="0 {iy + WALL_T} {z}" {walls}/>',
+        f'<geom type="box" size="{ox} {WALL_T} {WALL_H / 2}" pos="0 {-(iy + WALL_T)} {z}" {walls}/>',
+        f'<geom type="box" size="{WALL_T} {iy} {WALL_H / 2}" pos="{ix + WALL_T} 0 {z}" {walls}/>',
+        f'<geom type="box" size="{WALL_T} {iy} {WALL_H / 2}" pos="{-(ix + WALL_T)} 0 {z}" {walls}/>',
+    ]
+    return (
+        '<body name="loader" mocap="true" pos="0 0.3 0.75">'
+        f'<site name="slot_rim" pos="0 0 {BASE_H + WALL_H}" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 class TubeRackLoading(Env):
     name = "tube_rack_loading"
-    view_object, view_target = ('rack',), ('loader',)   # what its cameras must show (envs/cameras.py)
+    view_object, view_target = ("rack",), ("loader",)  # what its cameras must show (envs/cameras.py)
     platform = "fr3_pgi"
     instruction = "load the tube rack into the slot"
 
@@ -127,8 +139,8 @@ class TubeRackLoading(Env):
         tolerance_rad: float = float(np.deg2rad(0.3))
         max_decisions: int = 150
         solver_iterations: int = 12
-        max_contact_points: int | None = 200   # seated: 22 floor, up to 22 wall and the jaws
-        grip_force: float = 60.0               # N per jaw: a loaded polypropylene rack
+        max_contact_points: int | None = 200  # seated: 22 floor, up to 22 wall and the jaws
+        grip_force: float = 60.0  # N per jaw: a loaded polypropylene rack
 
     # The operator's coarse key steps: 1.5 mm (the default 4 mm a step drops the rack into the slot
     # at 60 mm/s, where it tilts and jams) and 0.02 rad: at the default ROT_STEP (0.013) the
@@ -172,10 +184,14 @@ class TubeRackLoading(Env):
         # yaws about the tool's home heading: the jaws turn at most 45 degrees to grasp, 75 to load
         yr = self.home_heading + jax.random.uniform(ky1, (), minval=-RACK_YAW, maxval=RACK_YAW)
         yl = self.home_heading + jax.random.uniform(ky2, (), minval=-LOADER_YAW, maxval=LOADER_YAW)
-        qpos = qpos.at[self.rack_q:self.rack_q + 7].set(jnp.concatenate([jnp.array([pr[0], pr[1], z]), yaw_quat(yr)]))
+        qpos = qpos.at[self.rack_q : self.rack_q + 7].set(jnp.concatenate([jnp.array([pr[0], pr[1], z]), yaw_quat(yr)]))
         info["loader_pose"] = jnp.concatenate([jnp.array([pl[0], pl[1], z]), yaw_quat(yl)])
-        info.update(rim_steps=jnp.zeros((), jnp.int32), jammed=jnp.zeros((), bool), damaged=jnp.zeros((), bool),
-                    phase=jnp.zeros((), jnp.int32))
+        info.update(
+            rim_steps=jnp.zeros((), jnp.int32),
+            jammed=jnp.zeros((), bool),
+            damaged=jnp.zeros((), bool),
+            phase=jnp.zeros((), jnp.int32),
+        )
         return qpos, info
 
     def start_tcp_offset(self):
@@ -183,8 +199,10 @@ class TubeRackLoading(Env):
 
     def place_mocap(self, d, info):
         p = info["loader_pose"]
-        return d.replace(mocap_pos=d.mocap_pos.at[self.loader_mocap].set(p[:3]),
-                         mocap_quat=d.mocap_quat.at[self.loader_mocap].set(p[3:]))
+        return d.replace(
+            mocap_pos=d.mocap_pos.at[self.loader_mocap].set(p[:3]),
+            mocap_quat=d.mocap_quat.at[self.loader_mocap].set(p[3:]),
+        )
 
     # -- geometry ---------------------------------------------------------------
     def geometry(self, d):
@@ -194,14 +212,29 @@ class TubeRackLoading(Env):
         rim, Rl = d.site_xpos[self.rim_site], d.site_xmat[self.rim_site].reshape(3, 3)
         rel = Rk.T @ (tcp - bottom)
         off = Rl.T @ (bottom - rim)
-        return dict(tcp=tcp, R=Rt, bottom=bottom, Rk=Rk, rim=rim, Rl=Rl, grasp_rel=rel,
-                    lateral=jnp.linalg.norm(off[:2]), depth=-off[2], closure=self.ee_state(d, s)[0],
-                    yaw=wrap(heading(Rk) - heading(Rl), np.pi), grasp_yaw=wrap(heading(Rk) - heading(Rt), np.pi),
-                    upright=Rk[2, 2])
+        return dict(
+            tcp=tcp,
+            R=Rt,
+            bottom=bottom,
+            Rk=Rk,
+            rim=rim,
+            Rl=Rl,
+            grasp_rel=rel,
+            lateral=jnp.linalg.norm(off[:2]),
+            depth=-off[2],
+            closure=self.ee_state(d, s)[0],
+            yaw=wrap(heading(Rk) - heading(Rl), np.pi),
+            grasp_yaw=wrap(heading(Rk) - heading(Rt), np.pi),
+            upright=Rk[2, 2],
+        )
 
     def _grasped(self, g):
-        return ((g["closure"] > 0.65) & (jnp.linalg.norm(g["grasp_rel"][:2]) < 0.004)
-                & (g["grasp_rel"][2] > 0.03) & (g["grasp_rel"][2] < 0.06))
+        return (
+            (g["closure"] > 0.65)
+            & (jnp.linalg.norm(g["grasp_rel"][:2]) < 0.004)
+            & (g["grasp_rel"][2] > 0.03)
+            & (g["grasp_rel"][2] < 0.06)
+        )
 
     def on_rim(self, d):
         c = d._impl.contact
@@ -209,7 +242,9 @@ class TubeRackLoading(Env):
         r1, r2 = role[c.geom[:, 0]], role[c.geom[:, 1]]
         vertical = (jnp.abs(c.frame[:, 0, 2]) > 0.9) & (c.dist < 1e-4)
         rim_z = d.site_xpos[self.rim_site][2]
-        return jnp.any(vertical & (jnp.minimum(r1, r2) == 1) & (jnp.maximum(r1, r2) == 2) & (c.pos[:, 2] > rim_z - 0.0005))
+        return jnp.any(
+            vertical & (jnp.minimum(r1, r2) == 1) & (jnp.maximum(r1, r2) == 2) & (c.pos[:, 2] > rim_z - 0.0005)
+        )
 
     def task_update(self, d, info):
         g = self.geometry(d)
@@ -229,9 +264,16 @@ class TubeRackLoading(Env):
         rack's from the slot and the jaws' from the rack; rad, and squashed at 0.3 degrees)."""
         g = self.geometry(d)
         yaw = jnp.stack([g["yaw"], g["grasp_yaw"]])
-        return jnp.concatenate([d.qpos[self.rack_q:self.rack_q + 7], info["loader_pose"], g["grasp_rel"][2:3],
-                                jnp.stack([info["phase"], info["rim_steps"]]).astype(jnp.float32),
-                                yaw, jnp.tanh(yaw / self.tolerance_rad)])
+        return jnp.concatenate(
+            [
+                d.qpos[self.rack_q : self.rack_q + 7],
+                info["loader_pose"],
+                g["grasp_rel"][2:3],
+                jnp.stack([info["phase"], info["rim_steps"]]).astype(jnp.float32),
+                yaw,
+                jnp.tanh(yaw / self.tolerance_rad),
+            ]
+        )
 
     def offsets(self, d, info):
         """TCP to the nominal grasp point, TCP to the slot's rim centre, rack bottom to the rim centre."""
@@ -241,19 +283,32 @@ class TubeRackLoading(Env):
 
     def success(self, d, info):
         g = self.geometry(d)
-        return ((g["depth"] >= DEPTH_OK) & (g["lateral"] <= self.tolerance_m) & (jnp.abs(g["yaw"]) <= self.tolerance_rad)
-                & (g["upright"] > UPRIGHT_OK) & ~self._grasped(g) & ~info["jammed"] & ~info["damaged"])
+        return (
+            (g["depth"] >= DEPTH_OK)
+            & (g["lateral"] <= self.tolerance_m)
+            & (jnp.abs(g["yaw"]) <= self.tolerance_rad)
+            & (g["upright"] > UPRIGHT_OK)
+            & ~self._grasped(g)
+            & ~info["jammed"]
+            & ~info["damaged"]
+        )
 
     def failed(self, d, info):
         g = self.geometry(d)
-        return (info["jammed"] | info["damaged"] | (g["upright"] < UPRIGHT_FAIL)
-                | (g["bottom"][2] < self.table_z - 0.02))
+        return info["jammed"] | info["damaged"] | (g["upright"] < UPRIGHT_FAIL) | (g["bottom"][2] < self.table_z - 0.02)
 
     def task_metrics(self, d, info):
         g = self.geometry(d)
-        return {"depth": g["depth"], "lateral": g["lateral"], "yaw": g["yaw"], "upright": g["upright"],
-                "phase": info["phase"], "rim_steps": info["rim_steps"], "jammed": info["jammed"],
-                "damaged": info["damaged"]}
+        return {
+            "depth": g["depth"],
+            "lateral": g["lateral"],
+            "yaw": g["yaw"],
+            "upright": g["upright"],
+            "phase": info["phase"],
+            "rim_steps": info["rim_steps"],
+            "jammed": info["jammed"],
+            "damaged": info["damaged"],
+        }
 
     def operator_view(self, d, info):
         """Critical: the rack in hand within 2 cm of the slot's axis, not yet 2 mm in. Progress:
@@ -286,18 +341,27 @@ def expert(env: TubeRackLoading, params, state, rng, horizon: int = 10):
     held = state.info["phase"] >= 1
     turn_free = g["grasp_yaw"]
     turn_held = (yaw_offset(state, params["yaw_error_rad"]) - g["yaw"]) * (g["depth"] < 0.001)
-    goal_free, grip_free, v_free = pick(env, state, tcp, bottom, g["Rk"], params["grasp_z"],
-                                        extra_error=HALF[0] * jnp.abs(turn_free))
-    part_goal, v_held, _ = insert(state, bottom, g["rim"], g["depth"], g["lateral"], params["lateral_error_m"],
-                                  sink=WALL_H + params["press_m"], lift=LIFT, extra_error=HALF[0] * jnp.abs(turn_held))
+    goal_free, grip_free, v_free = pick(
+        env, state, tcp, bottom, g["Rk"], params["grasp_z"], extra_error=HALF[0] * jnp.abs(turn_free)
+    )
+    part_goal, v_held, _ = insert(
+        state,
+        bottom,
+        g["rim"],
+        g["depth"],
+        g["lateral"],
+        params["lateral_error_m"],
+        sink=WALL_H + params["press_m"],
+        lift=LIFT,
+        extra_error=HALF[0] * jnp.abs(turn_held),
+    )
     in_slot = (g["depth"] >= SEATED) & (g["lateral"] < 0.002)
     # seated: centre and square it in the slot's play (landing can push it 0.2 mm aside or turn it
     # 0.4 degrees), then hold still and let go (rising while the pads still touch would drag it)
     aim = (g["rim"] + lateral_offset(state, params["lateral_error_m"]) - bottom).at[2].set(0.0)
     square = yaw_offset(state, params["yaw_error_rad"]) - g["yaw"]
     centred = (jnp.linalg.norm(aim) < 0.0001) & (jnp.abs(square) < 0.0005)
-    goal = jnp.where(in_slot, tcp + aim * (held & ~centred),
-                     jnp.where(held, tcp + (part_goal - bottom), goal_free))
+    goal = jnp.where(in_slot, tcp + aim * (held & ~centred), jnp.where(held, tcp + (part_goal - bottom), goal_free))
     release = in_slot & (centred | ~held)
     # set it down gently: ``set_down_speed`` times the insertion speed over the last 5 mm to the floor
     v_held = v_held * (1.0 + (params["set_down_speed"] - 1.0) * ramp(g["depth"], WALL_H - 0.008, WALL_H - 0.005))

@@ -73,24 +73,24 @@ VIAL_H = 0.032
 RHO = 0.00015
 N_RING = 16
 N_SOCKET = 16
-CLEARANCE = 0.00025           # face clearance of the socket polygon
-WALL_T = 0.0015               # socket wall half thickness
-SOCKET_H = 0.010              # wall height above the floor
-PLATE_H = 0.008               # rack plate thickness (its top is the socket floor)
+CLEARANCE = 0.00025  # face clearance of the socket polygon
+WALL_T = 0.0015  # socket wall half thickness
+SOCKET_H = 0.010  # wall height above the floor
+PLATE_H = 0.008  # rack plate thickness (its top is the socket floor)
 PITCH = 0.024
 RACK_HALF = 0.027
-SLOTS = ((-PITCH / 2, -PITCH / 2), (PITCH / 2, PITCH / 2))     # vial A, vial B (rack frame)
+SLOTS = ((-PITCH / 2, -PITCH / 2), (PITCH / 2, PITCH / 2))  # vial A, vial B (rack frame)
 OTHER_SLOTS = ((PITCH / 2, -PITCH / 2), (-PITCH / 2, PITCH / 2))
-GRASP_Z = 0.040               # nominal TCP height above the vial bottom (jaw tips 15 mm above it)
-OPEN = 1.0 - 0.018 / 0.080    # pre-grasp / release closure: 18 mm between the jaws
+GRASP_Z = 0.040  # nominal TCP height above the vial bottom (jaw tips 15 mm above it)
+OPEN = 1.0 - 0.018 / 0.080  # pre-grasp / release closure: 18 mm between the jaws
 DEPTH_OK = 0.008
 SEATED = SOCKET_H - 0.0005
-LIFT = 0.035                  # carry height of the vial bottom above the rim (clears a seated vial)
+LIFT = 0.035  # carry height of the vial bottom above the rim (clears a seated vial)
 BREAK_N = 15.0
-JAM_STEPS = 6                 # control steps (0.4 s in all) standing on the rim in hand: jammed
+JAM_STEPS = 6  # control steps (0.4 s in all) standing on the rim in hand: jammed
 UPRIGHT_COS = float(np.cos(np.deg2rad(30.0)))
 CONTACT = 'solref="0.004 1" solimp="0.99 0.999 0.0005"'
-REGION_CENTER = (0.0, 0.18)        # the FR3 reaches down with its tool vertical from about 0.33 m
+REGION_CENTER = (0.0, 0.18)  # the FR3 reaches down with its tool vertical from about 0.33 m
 VIALS = ("vial_a", "vial_b")
 BITS = (BIT_A, BIT_B)
 
@@ -100,48 +100,77 @@ def vial_xml(name: str, bit: int, rgba: str) -> str:
     for i in range(N_RING):
         a = 2 * np.pi * (i + 0.5) / N_RING
         r = VIAL_R - RHO
-        g.append(f'<geom type="sphere" size="{RHO}" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} {RHO}" '
-                 f'contype="{bit}" conaffinity="0" {CONTACT} rgba="0.85 0.9 0.95 0.6"/>')
+        g.append(
+            f'<geom type="sphere" size="{RHO}" pos="{r * np.cos(a):.6f} {r * np.sin(a):.6f} {RHO}" '
+            f'contype="{bit}" conaffinity="0" {CONTACT} rgba="0.85 0.9 0.95 0.6"/>'
+        )
     # grasped by the jaws (and what falls on the table if knocked over); the bottom cap stays 1 mm
     # above the ring so that only the ring carries the vial when it stands
     half = (VIAL_H - 2 * VIAL_R - 0.001) / 2
-    g.append(f'<geom name="{name}_body" type="capsule" size="{VIAL_R} {half:.6f}" '
-             f'pos="0 0 {VIAL_R + 0.001 + half:.6f}" contype="{BIT_PAD}" conaffinity="0" condim="4" '
-             f'friction="1.2 0.01 0.0001" {CONTACT} rgba="0.85 0.9 0.95 0.5"/>')
-    g.append(f'<geom type="cylinder" size="{VIAL_R + 0.0002} 0.004" pos="0 0 {VIAL_H - 0.004}" contype="0" '
-             f'conaffinity="0" rgba="{rgba}"/>')
+    g.append(
+        f'<geom name="{name}_body" type="capsule" size="{VIAL_R} {half:.6f}" '
+        f'pos="0 0 {VIAL_R + 0.001 + half:.6f}" contype="{BIT_PAD}" conaffinity="0" condim="4" '
+        f'friction="1.2 0.01 0.0001" {CONTACT} rgba="0.85 0.9 0.95 0.5"/>'
+    )
+    g.append(
+        f'<geom type="cylinder" size="{VIAL_R + 0.0002} 0.004" pos="0 0 {VIAL_H - 0.004}" contype="0" '
+        f'conaffinity="0" rgba="{rgba}"/>'
+    )
     m = 0.006
-    ixx = m * (3 * VIAL_R ** 2 + VIAL_H ** 2) / 12
-    return (f'<body name="{name}" pos="0 0 0.8"><freejoint name="{name}"/>'
-            f'<inertial pos="0 0 {VIAL_H / 2}" mass="{m}" diaginertia="{ixx:.3e} {ixx:.3e} {m * VIAL_R ** 2 / 2:.3e}"/>'
-            f'<site name="{name}_bottom" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n")
+    ixx = m * (3 * VIAL_R**2 + VIAL_H**2) / 12
+    return (
+        f'<body name="{name}" pos="0 0 0.8"><freejoint name="{name}"/>'
+        f'<inertial pos="0 0 {VIAL_H / 2}" mass="{m}" diaginertia="{ixx:.3e} {ixx:.3e} {m * VIAL_R**2 / 2:.3e}"/>'
+        f'<site name="{name}_bottom" pos="0 0 0" size="0.001"/>' + "".join(g) + "</body>\n"
+    )
 
 
 def _ring(cx, cy, z0, height, affinity, rgba):
     """Socket wall: boxes with faces tangent to a circle CLEARANCE outside the vial."""
-    return box_ring(N_SOCKET, VIAL_R + CLEARANCE, WALL_T, z0, height,
-                    f'contype="0" conaffinity="{affinity}" {CONTACT} rgba="{rgba}"', center=(cx, cy))
+    return box_ring(
+        N_SOCKET,
+        VIAL_R + CLEARANCE,
+        WALL_T,
+        z0,
+        height,
+        f'contype="0" conaffinity="{affinity}" {CONTACT} rgba="{rgba}"',
+        center=(cx, cy),
+    )
 
 
-def rack_xml(ring=_ring, half=RACK_HALF, socket_h=SOCKET_H, parts=VIALS, plate_rgba="0.2 0.45 0.7 1",
-             wall_rgba="0.2 0.45 0.7 0.9") -> str:
+def rack_xml(
+    ring=_ring,
+    half=RACK_HALF,
+    socket_h=SOCKET_H,
+    parts=VIALS,
+    plate_rgba="0.2 0.45 0.7 1",
+    wall_rgba="0.2 0.45 0.7 0.9",
+) -> str:
     """The target rack: a plate (its top the socket floor) with the parts' two diagonal sockets,
     whose walls collide with their own part only, and the two drawn off-diagonal ones.
     ``ring(cx, cy, z0, height, affinity, rgba)`` builds one socket's wall."""
     h = half
-    g = [f'<geom name="rack_plate" type="box" size="{h} {h} {PLATE_H / 2}" pos="0 0 {PLATE_H / 2}" '
-         f'contype="{BIT_PAD | BIT_C}" conaffinity="{BIT_A | BIT_B}" {CONTACT} rgba="{plate_rgba}"/>']
+    g = [
+        f'<geom name="rack_plate" type="box" size="{h} {h} {PLATE_H / 2}" pos="0 0 {PLATE_H / 2}" '
+        f'contype="{BIT_PAD | BIT_C}" conaffinity="{BIT_A | BIT_B}" {CONTACT} rgba="{plate_rgba}"/>'
+    ]
     for (x, y), bit in zip(SLOTS, BITS):
         g += ring(x, y, PLATE_H, socket_h, bit, wall_rgba)
     for x, y in OTHER_SLOTS:
         g += ring(x, y, PLATE_H, socket_h, 0, wall_rgba)
-    sites = "".join(f'<site name="slot_{v[-1]}_rim" pos="{x} {y} {PLATE_H + socket_h}" size="0.001"/>'
-                    for v, (x, y) in zip(parts, SLOTS))
+    sites = "".join(
+        f'<site name="slot_{v[-1]}_rim" pos="{x} {y} {PLATE_H + socket_h}" size="0.001"/>'
+        for v, (x, y) in zip(parts, SLOTS)
+    )
     m = 0.4
-    I = float(f"{m * (2 * h) ** 2 / 6:.3e}")     # rounded first: MuJoCo checks A + B >= C as written
-    return (f'<body name="rack" pos="0 0 0.75"><freejoint name="rack"/>'
-            f'<inertial pos="0 0 {PLATE_H / 2}" mass="{m}" diaginertia="{I:.3e} {I:.3e} {2 * I:.3e}"/>'
-            + sites + "".join(g) + "</body>\n")
+    I = float(f"{m * (2 * h) ** 2 / 6:.3e}")  # rounded first: MuJoCo checks A + B >= C as written
+    return (
+        f'<body name="rack" pos="0 0 0.75"><freejoint name="rack"/>'
+        f'<inertial pos="0 0 {PLATE_H / 2}" mass="{m}" diaginertia="{I:.3e} {I:.3e} {2 * I:.3e}"/>'
+        + sites
+        + "".join(g)
+        + "</body>\n"
+    )
 
 
 def source_rack_xml(ring=_ring, half=RACK_HALF, rgba="0.7 0.7 0.72 1") -> str:
@@ -150,14 +179,16 @@ def source_rack_xml(ring=_ring, half=RACK_HALF, rgba="0.7 0.7 0.72 1") -> str:
     for x, y in SLOTS + OTHER_SLOTS:
         g += ring(x, y, 0.0, 0.012, 0, rgba)
     h = half
-    return (f'<body name="source_rack" mocap="true" pos="0 0 0.75">'
-            f'<geom type="box" size="{h} {h} 0.0005" pos="0 0 0.0005" contype="0" conaffinity="0" '
-            f'rgba="{rgba}"/>' + "".join(g) + "</body>\n")
+    return (
+        f'<body name="source_rack" mocap="true" pos="0 0 0.75">'
+        f'<geom type="box" size="{h} {h} 0.0005" pos="0 0 0.0005" contype="0" conaffinity="0" '
+        f'rgba="{rgba}"/>' + "".join(g) + "</body>\n"
+    )
 
 
 class VialTransfer(Env):
     name = "vial_transfer"
-    view_object, view_target = ('vial_a', 'vial_b'), ('rack',)   # what its cameras must show (envs/cameras.py)
+    view_object, view_target = ("vial_a", "vial_b"), ("rack",)  # what its cameras must show (envs/cameras.py)
     platform = "fr3_pgi"
     instruction = "transfer the two 2 mL vials into the diagonal slots of the other rack"
     # What a transfer of other parts between racks (cuvette_transfer) changes: the parts, the
@@ -171,13 +202,13 @@ class VialTransfer(Env):
     seated_depth = SEATED
     lift = LIFT
     grasp_z = GRASP_Z
-    hover = 0.03                  # TCP over the grasp point while far from it: jaws clear a seated part
-    approach_xy = 0.003           # lateral TCP error within which the open jaws go down over a part
-    descend_v = 0.01              # speed down from the hover (m a control step; faster drifts sideways)
+    hover = 0.03  # TCP over the grasp point while far from it: jaws clear a seated part
+    approach_xy = 0.003  # lateral TCP error within which the open jaws go down over a part
+    descend_v = 0.01  # speed down from the hover (m a control step; faster drifts sideways)
     open_closure = OPEN
     break_n = BREAK_N
     region_center = REGION_CENTER
-    rack_gap = 0.12               # least distance between the racks' centres at reset, m
+    rack_gap = 0.12  # least distance between the racks' centres at reset, m
     part_yaw = (0.0, 2 * np.pi)
     part_yaw_follows_rack = False
     yaw_period = None
@@ -189,12 +220,17 @@ class VialTransfer(Env):
         # With the default 6 the solver occasionally fails to converge when both vials touch their
         # sockets at once and kicks the seated vial out.
         solver_iterations: int = 12
-        max_contact_points: int | None = 160   # of about 600 candidates; at most about 130 within 0.5 mm
-        grip_force: float = 40.0               # N per jaw (PGI-140-80 minimum setting: glass)
+        max_contact_points: int | None = 160  # of about 600 candidates; at most about 130 within 0.5 mm
+        grip_force: float = 40.0  # N per jaw (PGI-140-80 minimum setting: glass)
 
     def objects(self):
-        return (self.table_plane() + rack_xml() + source_rack_xml()
-                + vial_xml("vial_a", BIT_A, "0.15 0.3 0.8 1") + vial_xml("vial_b", BIT_B, "0.8 0.2 0.2 1"))
+        return (
+            self.table_plane()
+            + rack_xml()
+            + source_rack_xml()
+            + vial_xml("vial_a", BIT_A, "0.15 0.3 0.8 1")
+            + vial_xml("vial_b", BIT_B, "0.8 0.2 0.2 1")
+        )
 
     def _ids(self, m):
         n = Names(m)
@@ -208,8 +244,11 @@ class VialTransfer(Env):
         role = np.zeros(m.ngeom, np.int32)
         for k, bit in enumerate(BITS):
             role[(m.geom_bodyid == self.vial_b[k]) & (m.geom_type == mujoco.mjtGeom.mjGEOM_SPHERE)] = 1 + k
-            role[(m.geom_bodyid == self.rack_b) & (m.geom_type == mujoco.mjtGeom.mjGEOM_BOX)
-                 & (m.geom_conaffinity == bit)] = 3 + k
+            role[
+                (m.geom_bodyid == self.rack_b)
+                & (m.geom_type == mujoco.mjtGeom.mjGEOM_BOX)
+                & (m.geom_conaffinity == bit)
+            ] = 3 + k
         self.geom_role = role
         for s in self.slots:
             m.actuator_forcerange[s.ee_act] = (-self.grip_force, self.grip_force)
@@ -225,8 +264,7 @@ class VialTransfer(Env):
         ps = cand[jnp.argmax(ok)]
         z = self.table_z
         yt, ys = jax.random.uniform(ky1, (), maxval=2 * jnp.pi), jax.random.uniform(ky2, (), maxval=2 * jnp.pi)
-        qpos = qpos.at[self.rack_q:self.rack_q + 7].set(
-            jnp.concatenate([jnp.array([pt[0], pt[1], z]), yaw_quat(yt)]))
+        qpos = qpos.at[self.rack_q : self.rack_q + 7].set(jnp.concatenate([jnp.array([pt[0], pt[1], z]), yaw_quat(yt)]))
         cs, sn = jnp.cos(ys), jnp.sin(ys)
         Rs = jnp.array([[cs, -sn], [sn, cs]])
         yv = jax.random.uniform(kv, (2,), minval=self.part_yaw[0], maxval=self.part_yaw[1])
@@ -234,7 +272,7 @@ class VialTransfer(Env):
             yv = yv + ys
         for i, q in enumerate(self.vial_q):
             p = ps + Rs @ jnp.asarray(SLOTS[i])
-            qpos = qpos.at[q:q + 7].set(jnp.concatenate([jnp.array([p[0], p[1], z]), yaw_quat(yv[i])]))
+            qpos = qpos.at[q : q + 7].set(jnp.concatenate([jnp.array([p[0], p[1], z]), yaw_quat(yv[i])]))
         info["source"] = jnp.concatenate([ps, ys[None]])
         info["broken"] = jnp.zeros((), bool)
         info["rim_steps"] = jnp.zeros((), jnp.int32)
@@ -248,25 +286,28 @@ class VialTransfer(Env):
         return np.array([[0.0, 0.10, -0.20]])
 
     def _finish(self, d, info, first=False):
-        if first:         # the drawn source rack goes where this episode put the vials
+        if first:  # the drawn source rack goes where this episode put the vials
             p = jnp.array([info["source"][0], info["source"][1], self.table_z])
-            d = d.replace(mocap_pos=d.mocap_pos.at[self.source_mocap].set(p),
-                          mocap_quat=d.mocap_quat.at[self.source_mocap].set(yaw_quat(info["source"][2])))
+            d = d.replace(
+                mocap_pos=d.mocap_pos.at[self.source_mocap].set(p),
+                mocap_quat=d.mocap_quat.at[self.source_mocap].set(yaw_quat(info["source"][2])),
+            )
         return super()._finish(d, info, first)
 
     # -- geometry ---------------------------------------------------------------
     def geometry(self, d):
         s = self.slots[0]
         tcp, Rt = self.tcp_world(d, s)
-        bottom = d.site_xpos[self.bottom_site]                    # (2, 3)
-        Rv = d.xmat[self.vial_b]                                   # (2, 3, 3)
+        bottom = d.site_xpos[self.bottom_site]  # (2, 3)
+        Rv = d.xmat[self.vial_b]  # (2, 3, 3)
         rim = d.site_xpos[self.rim_site]
         Rr = d.xmat[self.rack_b]
-        rel = jnp.einsum("kji,kj->ki", Rv, tcp[None] - bottom)    # TCP in each vial's frame
-        off = (bottom - rim) @ Rr                                  # vial bottom in the rack frame, from the rim
+        rel = jnp.einsum("kji,kj->ki", Rv, tcp[None] - bottom)  # TCP in each vial's frame
+        off = (bottom - rim) @ Rr  # vial bottom in the rack frame, from the rim
         closure = self.ee_state(d, s)[0]
-        grasped = ((closure > 0.82) & (jnp.linalg.norm(rel[:, :2], axis=-1) < 0.003)
-                   & (rel[:, 2] > 0.025) & (rel[:, 2] < 0.06))
+        grasped = (
+            (closure > 0.82) & (jnp.linalg.norm(rel[:, :2], axis=-1) < 0.003) & (rel[:, 2] > 0.025) & (rel[:, 2] < 0.06)
+        )
         # yaw errors, wrapped to the footprint's period: each part from its socket (rack) and the
         # tool's from each part (the jaws squeeze along the tool's y axis, across two faces)
         if self.yaw_period is None:
@@ -274,21 +315,43 @@ class VialTransfer(Env):
         else:
             yaw = wrap(heading(Rv) - heading(Rr), self.yaw_period)
             grasp_yaw = wrap(heading(Rv) - heading(Rt), self.yaw_period)
-        return dict(tcp=tcp, R=Rt, bottom=bottom, Rv=Rv, rim=rim, Rr=Rr, grasp_rel=rel,
-                    lateral=jnp.linalg.norm(off[:, :2], axis=-1), depth=-off[:, 2], closure=closure,
-                    grasped=grasped, upright=Rv[:, 2, 2], yaw=yaw, grasp_yaw=grasp_yaw)
+        return dict(
+            tcp=tcp,
+            R=Rt,
+            bottom=bottom,
+            Rv=Rv,
+            rim=rim,
+            Rr=Rr,
+            grasp_rel=rel,
+            lateral=jnp.linalg.norm(off[:, :2], axis=-1),
+            depth=-off[:, 2],
+            closure=closure,
+            grasped=grasped,
+            upright=Rv[:, 2, 2],
+            yaw=yaw,
+            grasp_yaw=grasp_yaw,
+        )
 
     def on_rim(self, d):
         """Per vial: its bottom ring stands on the top face of its socket wall (a contact at rim height
         whose normal is within 25 degrees of vertical; edge contacts of a vial entering the socket are
         slanted further)."""
-        c = d._impl.contact           # MJX's contact list (JAX implementation)
+        c = d._impl.contact  # MJX's contact list (JAX implementation)
         role = jnp.asarray(self.geom_role)
         r1, r2 = role[c.geom[:, 0]], role[c.geom[:, 1]]
         vertical = (jnp.abs(c.frame[:, 0, 2]) > 0.9) & (c.dist < 1e-4)
         rim_z = d.site_xpos[self.rim_site][:, 2]
-        return jnp.stack([jnp.any(vertical & (jnp.minimum(r1, r2) == 1 + k) & (jnp.maximum(r1, r2) == 3 + k)
-                                  & (c.pos[:, 2] > rim_z[k] - 0.0005)) for k in range(2)])
+        return jnp.stack(
+            [
+                jnp.any(
+                    vertical
+                    & (jnp.minimum(r1, r2) == 1 + k)
+                    & (jnp.maximum(r1, r2) == 3 + k)
+                    & (c.pos[:, 2] > rim_z[k] - 0.0005)
+                )
+                for k in range(2)
+            ]
+        )
 
     def task_update(self, d, info):
         g = self.geometry(d)
@@ -312,9 +375,8 @@ class VialTransfer(Env):
     def privileged(self, d, info):
         g = self.geometry(d)
         k = info["current"]
-        poses = [d.qpos[q:q + 7] for q in self.vial_q] + [d.qpos[self.rack_q:self.rack_q + 7]]
-        return jnp.concatenate(poses + [g["grasp_rel"][k, 2:3],
-                                        jnp.stack([k, info["phase"]]).astype(jnp.float32)])
+        poses = [d.qpos[q : q + 7] for q in self.vial_q] + [d.qpos[self.rack_q : self.rack_q + 7]]
+        return jnp.concatenate(poses + [g["grasp_rel"][k, 2:3], jnp.stack([k, info["phase"]]).astype(jnp.float32)])
 
     def offsets(self, d, info):
         """TCP to the current vial's bottom, TCP to its socket rim, vial bottom to the rim."""
@@ -338,9 +400,17 @@ class VialTransfer(Env):
 
     def task_metrics(self, d, info):
         g = self.geometry(d)
-        return {"depth_a": g["depth"][0], "depth_b": g["depth"][1], "lateral_a": g["lateral"][0],
-                "lateral_b": g["lateral"][1], "placed": jnp.sum(self._in_slot(g)), "phase": info["phase"],
-                "broken": info["broken"], "jammed": info["jammed"], "rim_steps": info["rim_steps"]}
+        return {
+            "depth_a": g["depth"][0],
+            "depth_b": g["depth"][1],
+            "lateral_a": g["lateral"][0],
+            "lateral_b": g["lateral"][1],
+            "placed": jnp.sum(self._in_slot(g)),
+            "phase": info["phase"],
+            "broken": info["broken"],
+            "jammed": info["jammed"],
+            "rim_steps": info["rim_steps"],
+        }
 
     def operator_view(self, d, info):
         """Critical: the current vial in hand within 2 cm of its socket axis and not yet 2 mm in.
@@ -351,8 +421,9 @@ class VialTransfer(Env):
         err = g["rim"][k] - g["bottom"][k]
         grasp_pt = g["bottom"][k] + g["Rv"][k] @ jnp.array([0.0, 0.0, self.grasp_z])
         seat = g["rim"][k] - jnp.array([0.0, 0.0, self.socket_h])
-        progress = 2.0 * k + jnp.where(held, 1.0 - jnp.linalg.norm(seat - g["bottom"][k]),
-                                       -jnp.linalg.norm(grasp_pt - g["tcp"]))
+        progress = 2.0 * k + jnp.where(
+            held, 1.0 - jnp.linalg.norm(seat - g["bottom"][k]), -jnp.linalg.norm(grasp_pt - g["tcp"])
+        )
         critical = held & (jnp.linalg.norm(err[:2]) < 0.02) & (g["depth"][k] < 0.002)
         return {"critical": critical, "error": err, "progress": progress, "yaw_error": g["yaw"][k]}
 
@@ -398,9 +469,9 @@ def expert(env: VialTransfer, params, state, rng, horizon: int = 10):
     closing = g_cmd > 0.9
     missed = closing & (g["closure"] > 0.95)
     far = e_xy > env.approach_xy  # within it the straight path down keeps the jaws off the part
-    goal_free = jnp.where(far,
-                          jnp.where(tcp[2] < hover[2] - 0.01, jnp.array([tcp[0], tcp[1], hover[2]]), hover),
-                          grasp_pt)
+    goal_free = jnp.where(
+        far, jnp.where(tcp[2] < hover[2] - 0.01, jnp.array([tcp[0], tcp[1], hover[2]]), hover), grasp_pt
+    )
     goal_free = jnp.where(closing & ~missed, tcp, goal_free)
     grip_free = jnp.where(missed, env.open_closure, jnp.where(at_grasp | closing, 1.0, env.open_closure))
     # grasped: lift, carry, align the part over its socket + error, insert, release when seated
@@ -411,20 +482,31 @@ def expert(env: VialTransfer, params, state, rng, horizon: int = 10):
     above = rim[2] + 0.003
     # align above the rim; an overshoot that lands on the rim is realigned there (no push down)
     aligning = ((en > 0.0001) | (jnp.abs(turn_held) > 0.002)) & (depth < 0.001)
-    travel = (en > 0.003) | (jnp.abs(turn_held) > 0.02)   # carry height until over the socket and turned
-    bottom_goal = jnp.where(travel,
-                            jnp.where(bottom[2] < lift_z - 0.005, jnp.array([bottom[0], bottom[1], lift_z]),
-                                      jnp.array([target[0], target[1], lift_z])),
-                            jnp.where(aligning, jnp.array([target[0], target[1], jnp.minimum(bottom[2], above)]),
-                                      jnp.array([target[0], target[1], rim[2] - env.socket_h - 0.002])))
+    travel = (en > 0.003) | (jnp.abs(turn_held) > 0.02)  # carry height until over the socket and turned
+    bottom_goal = jnp.where(
+        travel,
+        jnp.where(
+            bottom[2] < lift_z - 0.005,
+            jnp.array([bottom[0], bottom[1], lift_z]),
+            jnp.array([target[0], target[1], lift_z]),
+        ),
+        jnp.where(
+            aligning,
+            jnp.array([target[0], target[1], jnp.minimum(bottom[2], above)]),
+            jnp.array([target[0], target[1], rim[2] - env.socket_h - 0.002]),
+        ),
+    )
     seated = (depth >= env.seated_depth) & (g["lateral"][k] < 0.002)
     goal_held = jnp.where(seated, tcp, tcp + (bottom_goal - bottom))
-    v_held = jnp.where(travel, 0.01,
-                       jnp.where(aligning, jnp.where(bottom[2] > above + 0.01, 0.006, 0.0015), params["insert_step_m"]))
-    vmax = jnp.where(grasped, v_held, jnp.where(far, 0.01, jnp.where(tcp[2] > grasp_pt[2] + 0.02, env.descend_v, 0.004)))
+    v_held = jnp.where(
+        travel, 0.01, jnp.where(aligning, jnp.where(bottom[2] > above + 0.01, 0.006, 0.0015), params["insert_step_m"])
+    )
+    vmax = jnp.where(
+        grasped, v_held, jnp.where(far, 0.01, jnp.where(tcp[2] > grasp_pt[2] + 0.02, env.descend_v, 0.004))
+    )
     goal = jnp.where(grasped, goal_held, goal_free)
     grip = jnp.where(grasped, jnp.where(seated, env.open_closure, 1.0), grip_free)
-    R_goal = None                 # round parts: the tool's home orientation
+    R_goal = None  # round parts: the tool's home orientation
     if env.yaw_period is not None:
         R_home = jnp.asarray(env._home_tcp[0][1])
         turn = jnp.where(grasped, jnp.where(seated, 0.0, turn_held), turn_free)

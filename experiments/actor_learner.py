@@ -1,6 +1,6 @@
 """Alias of ``python -m stream.launch``: run the actor, the learner, or both on a run directory.
 
-    python -m experiments.actor_learner --run_dir=runs/x --role=both
+python -m experiments.actor_learner --run_dir=runs/x --role=both
 """
 
 import sys

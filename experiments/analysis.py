@@ -1,10 +1,10 @@
 """Loading and summarising run directories and benchmark output, for the notebooks and docs.
 
-    runs = load_runs("runs")           # every directory below with a results.json
-    table = results_table(runs)        # one row per run, the results.json keys
-    rows = table_one(runs)             # Table I's layout: seeds pooled per task and method
-    print(markdown(rows))
-    bench = load_bench("bench.jsonl")  # experiments.bench_stream --out lines
+runs = load_runs("runs")           # every directory below with a results.json
+table = results_table(runs)        # one row per run, the results.json keys
+rows = table_one(runs)             # Table I's layout: seeds pooled per task and method
+print(markdown(rows))
+bench = load_bench("bench.jsonl")  # experiments.bench_stream --out lines
 """
 
 from __future__ import annotations
@@ -18,8 +18,20 @@ import numpy as np
 
 from acob.metrics import wilson_interval
 
-__all__ = ["load_runs", "results_table", "table_one", "markdown", "minutes_to_success", "label", "load_bench",
-           "throughput_curve", "trial_times", "plot_training", "train_command", "write_summary"]
+__all__ = [
+    "load_runs",
+    "results_table",
+    "table_one",
+    "markdown",
+    "minutes_to_success",
+    "label",
+    "load_bench",
+    "throughput_curve",
+    "trial_times",
+    "plot_training",
+    "train_command",
+    "write_summary",
+]
 
 
 def _json(path):
@@ -50,9 +62,20 @@ def label(run: dict) -> str:
 
 
 def results_table(runs: list[dict]) -> list[dict]:
-    keys = ("task", "method", "ablation", "autonomous_success_rate", "wilson_low", "wilson_high",
-            "effective_success_rate", "interventions", "intervention_rate", "mean_success_time_s",
-            "train_robot_minutes", "trials")
+    keys = (
+        "task",
+        "method",
+        "ablation",
+        "autonomous_success_rate",
+        "wilson_low",
+        "wilson_high",
+        "effective_success_rate",
+        "interventions",
+        "intervention_rate",
+        "mean_success_time_s",
+        "train_robot_minutes",
+        "trials",
+    )
     return [{k: run["results"].get(k) for k in keys} for run in runs]
 
 
@@ -82,13 +105,24 @@ def table_one(runs: list[dict], level: float = 0.95) -> list[dict]:
         k, n = map(sum, zip(*(_successes(r["eval"]) for r in rs)))
         k1, n1 = map(sum, zip(*(_successes(r["eval_stage1"]) for r in rs)))
         times = np.concatenate([trial_times(r) for r in rs])
-        row = {"task": task, "method": name, "preset": preset, "obs": obs, "seeds": len(rs), "successes": k,
-               "trials": n, "success_rate": k / n if n else None, "wilson": wilson_interval(k, n) if n else None,
-               "stage1_successes": k1, "stage1_trials": n1, "stage1_success_rate": k1 / n1 if n1 else None,
-               "stage1_wilson": wilson_interval(k1, n1) if n1 else None,
-               "mean_success_time_s": float(times.mean()) if times.size else None,
-               "minutes_to_level": [minutes_to_success(r, level) for r in rs],
-               "robot_minutes": [r["results"].get("train_robot_minutes") for r in rs]}
+        row = {
+            "task": task,
+            "method": name,
+            "preset": preset,
+            "obs": obs,
+            "seeds": len(rs),
+            "successes": k,
+            "trials": n,
+            "success_rate": k / n if n else None,
+            "wilson": wilson_interval(k, n) if n else None,
+            "stage1_successes": k1,
+            "stage1_trials": n1,
+            "stage1_success_rate": k1 / n1 if n1 else None,
+            "stage1_wilson": wilson_interval(k1, n1) if n1 else None,
+            "mean_success_time_s": float(times.mean()) if times.size else None,
+            "minutes_to_level": [minutes_to_success(r, level) for r in rs],
+            "robot_minutes": [r["results"].get("train_robot_minutes") for r in rs],
+        }
         online = any((m or 0) > 0 for m in row["robot_minutes"])
         row["gain"] = row["success_rate"] - row["stage1_success_rate"] if n and n1 and online else None
         rows.append(row)
@@ -99,15 +133,20 @@ def markdown(rows: list[dict]) -> str:
     """``table_one`` rows as a Markdown table (rates in %, Wilson 95% in brackets)."""
     pct = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
     ci = lambda w: "" if w is None else f" [{pct(w[0])}, {pct(w[1])}]"  # noqa: E731
-    out = ["| task | method | preset, obs | seeds | success % [95% CI] | Stage I % [95% CI] | gain (points) | "
-           "mean time (s) | robot min to 95% |", "|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| task | method | preset, obs | seeds | success % [95% CI] | Stage I % [95% CI] | gain (points) | "
+        "mean time (s) | robot min to 95% |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         mins = ", ".join("never" if m is None else f"{m:.1f}" for m in r["minutes_to_level"])
         t = "-" if r["mean_success_time_s"] is None else f"{r['mean_success_time_s']:.1f}"
         gain = "-" if r["gain"] is None else f"{100 * r['gain']:+.0f}"
-        out.append(f"| {r['task']} | {r['method']} | {r['preset']}, {r['obs']} | {r['seeds']} | "
-                   f"{r['successes']}/{r['trials']} = {pct(r['success_rate'])}{ci(r['wilson'])} | "
-                   f"{pct(r['stage1_success_rate'])}{ci(r['stage1_wilson'])} | {gain} | {t} | {mins} |")
+        out.append(
+            f"| {r['task']} | {r['method']} | {r['preset']}, {r['obs']} | {r['seeds']} | "
+            f"{r['successes']}/{r['trials']} = {pct(r['success_rate'])}{ci(r['wilson'])} | "
+            f"{pct(r['stage1_success_rate'])}{ci(r['stage1_wilson'])} | {gain} | {t} | {mins} |"
+        )
     return "\n".join(out)
 
 
@@ -160,21 +199,40 @@ def plot_training(run_dir: str, path: str, control: str | None = None) -> str:
         t = [r["robot_minutes"] for r in rows]
         ax1.plot(t, [r["intervention_rate"] for r in rows], ".", color="tab:red", alpha=0.4, label="intervention rate")
         ax1.plot(t, [r["intervention_rate_rolling"] for r in rows], "-", color="tab:red", label="  (rolling)")
-        ax1.plot(t, [r["autonomous_success_rolling"] for r in rows], "-", color="tab:green",
-                 label="autonomous success (rolling)")
-        ax1.plot(t, [r["effective_success_rolling"] for r in rows], "--", color="tab:blue",
-                 label="effective success (rolling)")
+        ax1.plot(
+            t,
+            [r["autonomous_success_rolling"] for r in rows],
+            "-",
+            color="tab:green",
+            label="autonomous success (rolling)",
+        )
+        ax1.plot(
+            t,
+            [r["effective_success_rolling"] for r in rows],
+            "--",
+            color="tab:blue",
+            label="effective success (rolling)",
+        )
     if ctrl is not None and ctrl["episodes"]:
         t = [r["robot_minutes"] for r in ctrl["episodes"]]
-        ax1.plot(t, [r["autonomous_success_rolling"] for r in ctrl["episodes"]], "-", color="0.45",
-                 label="control: autonomous success (rolling)")
-        ax1.plot(t, [r["intervention_rate_rolling"] for r in ctrl["episodes"]], ":", color="0.45",
-                 label="control: intervention rate (rolling)")
+        ax1.plot(
+            t,
+            [r["autonomous_success_rolling"] for r in ctrl["episodes"]],
+            "-",
+            color="0.45",
+            label="control: autonomous success (rolling)",
+        )
+        ax1.plot(
+            t,
+            [r["intervention_rate_rolling"] for r in ctrl["episodes"]],
+            ":",
+            color="0.45",
+            label="control: intervention rate (rolling)",
+        )
     ax1.set(xlabel="robot minutes (Stage II)", ylim=(-0.05, 1.05), title="Stage II training")
     ax1.legend(fontsize=7, loc="best")
     names, vals, lo, hi, colors = [], [], [], [], []
-    bars = [("Stage I", res, "stage1_autonomous_success_rate", "stage1_wilson_low", "stage1_wilson_high",
-             "tab:gray")]
+    bars = [("Stage I", res, "stage1_autonomous_success_rate", "stage1_wilson_low", "stage1_wilson_high", "tab:gray")]
     if ctrl is not None:
         bars.append(("control", ctrl["results"], "autonomous_success_rate", "wilson_low", "wilson_high", "0.7"))
     bars.append(("Stage II", res, "autonomous_success_rate", "wilson_low", "wilson_high", "tab:green"))
@@ -221,15 +279,31 @@ def write_summary(run_dir: str, machine: str, note: str = "") -> dict:
     def ev(e):
         if not e:
             return None
-        return {"successes": e["successes"], "trials": e["trials"], "rate": e["autonomous_success_rate"],
-                "wilson": [e["wilson_low"], e["wilson_high"]], "mean_success_time_s": e.get("mean_success_time_s")}
+        return {
+            "successes": e["successes"],
+            "trials": e["trials"],
+            "rate": e["autonomous_success_rate"],
+            "wilson": [e["wilson_low"], e["wilson_high"]],
+            "mean_success_time_s": e.get("mean_success_time_s"),
+        }
 
-    out = {"run": os.path.basename(os.path.normpath(run_dir)), "task": res["task"], "method": label(run),
-           "preset": res.get("preset"), "obs": res.get("obs"), "seed": config.get("seed"),
-           "command": train_command(config), "machine": machine, "stage1": ev(run["eval_stage1"]),
-           "final": ev(run["eval"]), "train_robot_minutes": res.get("train_robot_minutes"),
-           "training_episodes": res.get("training_episodes"), "interventions": res.get("interventions"),
-           "minutes_to_95": minutes_to_success(run), "note": note}
+    out = {
+        "run": os.path.basename(os.path.normpath(run_dir)),
+        "task": res["task"],
+        "method": label(run),
+        "preset": res.get("preset"),
+        "obs": res.get("obs"),
+        "seed": config.get("seed"),
+        "command": train_command(config),
+        "machine": machine,
+        "stage1": ev(run["eval_stage1"]),
+        "final": ev(run["eval"]),
+        "train_robot_minutes": res.get("train_robot_minutes"),
+        "training_episodes": res.get("training_episodes"),
+        "interventions": res.get("interventions"),
+        "minutes_to_95": minutes_to_success(run),
+        "note": note,
+    }
     atomic_write(os.path.join(run_dir, "summary.json"), json.dumps(out, indent=1))
     return out
 
@@ -250,6 +324,7 @@ def _rate_trend(run: str) -> str:
 def demo_table(res: dict, control: dict | None = None, wall_s: float | None = None, out: str | None = None) -> str:
     """The demo's table: ACoB's results beside the control arm's (``control``; None: ACoB alone).
     ``out``: the demo's directory (its acob/ and control/ runs give the intervention trends)."""
+
     def rate(r, key, lo, hi):
         v = r.get(key)
         return "n/a" if v is None else f"{v:.2f} [{r[lo]:.2f}, {r[hi]:.2f}]"
@@ -258,24 +333,44 @@ def demo_table(res: dict, control: dict | None = None, wall_s: float | None = No
         return "n/a" if r is None or r.get(key) is None else fmt.format(r[key])
 
     c = control
-    rows = [("", "acob", "control (stage1_only)" if c else ""),
-            ("Stage-I success (Wilson 95%)", rate(res, "stage1_autonomous_success_rate", "stage1_wilson_low",
-                                                  "stage1_wilson_high"), "(the same Stage I)" if c else ""),
-            ("final success (Wilson 95%)", rate(res, "autonomous_success_rate", "wilson_low", "wilson_high"),
-             rate(c, "autonomous_success_rate", "wilson_low", "wilson_high") if c else ""),
-            ("paired trials: gained / lost", f"{res.get('gained_trials')} / {res.get('lost_trials')}",
-             f"{c.get('gained_trials')} / {c.get('lost_trials')}" if c else ""),
-            ("McNemar p (final > Stage I)", num(res, "mcnemar_p", "{:.4f}"), num(c, "mcnemar_p", "{:.4f}") if c else ""),
-            ("operator completion (Stage II)", num(res, "operator_completion"), num(c, "operator_completion") if c else ""),
-            ("interventions (low-level steps)", str(res["interventions"]), str(c["interventions"]) if c else ""),
-            ("intervention rate (last 20 ep.)", f"{res['intervention_rate']:.3f}",
-             f"{c['intervention_rate']:.3f}" if c else ""),
-            ("intervention rate, first -> last 20%", _rate_trend(os.path.join(out, "acob")) if out else "n/a",
-             (_rate_trend(os.path.join(out, "control")) if out else "n/a") if c else ""),
-            ("robot minutes (Stage II)", f"{res['train_robot_minutes']:.2f}",
-             f"{c['train_robot_minutes']:.2f}" if c else ""),
-            ("training episodes", str(res["training_episodes"]), str(c["training_episodes"]) if c else ""),
-            ("trials per evaluation", str(res["trials"]), str(c["trials"]) if c else "")]
+    rows = [
+        ("", "acob", "control (stage1_only)" if c else ""),
+        (
+            "Stage-I success (Wilson 95%)",
+            rate(res, "stage1_autonomous_success_rate", "stage1_wilson_low", "stage1_wilson_high"),
+            "(the same Stage I)" if c else "",
+        ),
+        (
+            "final success (Wilson 95%)",
+            rate(res, "autonomous_success_rate", "wilson_low", "wilson_high"),
+            rate(c, "autonomous_success_rate", "wilson_low", "wilson_high") if c else "",
+        ),
+        (
+            "paired trials: gained / lost",
+            f"{res.get('gained_trials')} / {res.get('lost_trials')}",
+            f"{c.get('gained_trials')} / {c.get('lost_trials')}" if c else "",
+        ),
+        ("McNemar p (final > Stage I)", num(res, "mcnemar_p", "{:.4f}"), num(c, "mcnemar_p", "{:.4f}") if c else ""),
+        ("operator completion (Stage II)", num(res, "operator_completion"), num(c, "operator_completion") if c else ""),
+        ("interventions (low-level steps)", str(res["interventions"]), str(c["interventions"]) if c else ""),
+        (
+            "intervention rate (last 20 ep.)",
+            f"{res['intervention_rate']:.3f}",
+            f"{c['intervention_rate']:.3f}" if c else "",
+        ),
+        (
+            "intervention rate, first -> last 20%",
+            _rate_trend(os.path.join(out, "acob")) if out else "n/a",
+            (_rate_trend(os.path.join(out, "control")) if out else "n/a") if c else "",
+        ),
+        (
+            "robot minutes (Stage II)",
+            f"{res['train_robot_minutes']:.2f}",
+            f"{c['train_robot_minutes']:.2f}" if c else "",
+        ),
+        ("training episodes", str(res["training_episodes"]), str(c["training_episodes"]) if c else ""),
+        ("trials per evaluation", str(res["trials"]), str(c["trials"]) if c else ""),
+    ]
     if wall_s is not None:
         rows.append(("wall time (this command)", f"{wall_s / 60:.1f} min", ""))
     w = max(len(r[0]) for r in rows)

@@ -12,10 +12,8 @@ import os
 
 from absl import flags
 
-from experiments import cli
-
 from acob.config import PRESETS
-
+from experiments import cli
 from experiments.logs import quiet_library_logs
 from experiments.pipeline import TrainConfig, train
 from experiments.robots_bench import bench_robots
@@ -37,10 +35,25 @@ def main(argv):
     if any(n < 1 for n in robots):
         raise ValueError(f"--num_robots must be positive integers, got {_ROBOTS.value}")
     prep = os.path.join(_OUT.value, "prepared")
-    train(prep, TrainConfig(task=_TASK.value, preset=_PRESET.value, robot_minutes=0.0, demos=_DEMOS.value,
-                            il_steps=20, eval_trials=0, max_decisions=_MAX_DECISIONS.value))
-    res = bench_robots(os.path.join(prep, "stream"), robots, episodes_per_robot=_EPISODES.value,
-                       work=os.path.join(_OUT.value, "work"), loop=_LOOP.value)
+    train(
+        prep,
+        TrainConfig(
+            task=_TASK.value,
+            preset=_PRESET.value,
+            robot_minutes=0.0,
+            demos=_DEMOS.value,
+            il_steps=20,
+            eval_trials=0,
+            max_decisions=_MAX_DECISIONS.value,
+        ),
+    )
+    res = bench_robots(
+        os.path.join(prep, "stream"),
+        robots,
+        episodes_per_robot=_EPISODES.value,
+        work=os.path.join(_OUT.value, "work"),
+        loop=_LOOP.value,
+    )
     print(json.dumps({"task": _TASK.value, "preset": _PRESET.value, "rows": res}, indent=1), flush=True)
 
 

@@ -19,10 +19,9 @@ import jax
 import jax.numpy as jnp
 from absl import flags
 
-from experiments import cli
-
 import envs
 from envs.core import batch_map
+from experiments import cli
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("task", "rubber_stopper_insertion", "task name (envs.TASKS)")
@@ -59,15 +58,28 @@ def main(_):
         times.append(time.perf_counter() - t0)
     dt = min(times)
     physics = n * k * env.substeps / dt
-    print(json.dumps({
-        "task": FLAGS.task, "num_envs": n, "mode": FLAGS.mode, "backend": jax.default_backend(),
-        "device": str(jax.devices()[0].device_kind), "substeps": env.substeps, "timestep": env.timestep,
-        "executed_steps": FLAGS.executed_steps, "physics_steps_per_s": round(physics, 1),
-        "control_steps_per_s": round(n * k / dt, 2), "decision_steps_per_s": round(n * FLAGS.decisions / dt, 3),
-        "realtime_factor": round(physics * env.timestep / n, 3), "seconds_per_repeat": round(dt, 3),
-        "reset_compile_s": round(t_reset, 1), "step_compile_s": round(t_compile, 1),
-        "ncon": int(jnp.size(state.data._impl.contact.dist) // n) if hasattr(state.data, "_impl") else None,
-    }))
+    print(
+        json.dumps(
+            {
+                "task": FLAGS.task,
+                "num_envs": n,
+                "mode": FLAGS.mode,
+                "backend": jax.default_backend(),
+                "device": str(jax.devices()[0].device_kind),
+                "substeps": env.substeps,
+                "timestep": env.timestep,
+                "executed_steps": FLAGS.executed_steps,
+                "physics_steps_per_s": round(physics, 1),
+                "control_steps_per_s": round(n * k / dt, 2),
+                "decision_steps_per_s": round(n * FLAGS.decisions / dt, 3),
+                "realtime_factor": round(physics * env.timestep / n, 3),
+                "seconds_per_repeat": round(dt, 3),
+                "reset_compile_s": round(t_reset, 1),
+                "step_compile_s": round(t_compile, 1),
+                "ncon": int(jnp.size(state.data._impl.contact.dist) // n) if hasattr(state.data, "_impl") else None,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

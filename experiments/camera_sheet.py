@@ -20,8 +20,9 @@ from experiments.logs import quiet_library_logs
 _SIZE = flags.DEFINE_integer("size", 128, "Image size in pixels.")
 _OUT = flags.DEFINE_string("out", "docs/figures/cameras.png", "Where to save the sheet.")
 _TASKS = flags.DEFINE_list("tasks", [], "Tasks (default: every implemented task).")
-_BEFORE_END = flags.DEFINE_integer("before_end", CRITICAL_BEFORE_END,
-                                   "Critical phase: decisions before the expert's episode ends.")
+_BEFORE_END = flags.DEFINE_integer(
+    "before_end", CRITICAL_BEFORE_END, "Critical phase: decisions before the expert's episode ends."
+)
 _SEED = flags.DEFINE_integer("seed", 0, "Reset seed.")
 
 
@@ -40,9 +41,16 @@ def main(argv):
         for label, s in (("reset", s0), ("critical", s1)):
             rep = camera_report(env, s)
             rows.append((task, label, rep))
-            print(json.dumps({"task": task, "phase": label,
-                              **{c: {k: round(v, 4) for k, v in r["shares"].items()} for c, r in rep.items()}}),
-                  flush=True)
+            print(
+                json.dumps(
+                    {
+                        "task": task,
+                        "phase": label,
+                        **{c: {k: round(v, 4) for k, v in r["shares"].items()} for c, r in rep.items()},
+                    }
+                ),
+                flush=True,
+            )
     from PIL import Image, ImageDraw
 
     size = _SIZE.value
@@ -51,7 +59,7 @@ def main(argv):
     draw = ImageDraw.Draw(sheet)
     for i, (task, label, rep) in enumerate(rows):
         draw.text((4, i * size + size // 2 - 6), f"{task}\n{label}", fill="black")
-        for j, (cam, r) in enumerate(rep.items()):
+        for j, r in enumerate(rep.values()):
             sheet.paste(Image.fromarray(np.asarray(r["rgb"])), (200 + j * size, i * size))
     sheet.save(_OUT.value)
     print(f"saved {_OUT.value}")

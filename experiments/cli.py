@@ -14,9 +14,7 @@ import sys
 
 from absl import app, flags
 
-from experiments import cli
 from experiments.logs import quiet_library_logs
-
 from robots.interface import UnsafeCommand
 from stream.context_store import ContextStoreError
 from stream.policy import CorruptPolicy
@@ -24,8 +22,16 @@ from stream.policy import CorruptPolicy
 __all__ = ["USER_ERRORS", "run", "message"]
 
 # Errors that describe the input or the run's files, not a bug of the code.
-USER_ERRORS = (ValueError, KeyError, OSError, TimeoutError, FloatingPointError, ContextStoreError, CorruptPolicy,
-               UnsafeCommand)
+USER_ERRORS = (
+    ValueError,
+    KeyError,
+    OSError,
+    TimeoutError,
+    FloatingPointError,
+    ContextStoreError,
+    CorruptPolicy,
+    UnsafeCommand,
+)
 
 
 def message(e: BaseException) -> str:
@@ -49,4 +55,5 @@ def run(main) -> None:
             prog = sys.argv[0].rsplit("/", 1)[-1].removesuffix(".py")
             print(f"{prog}: error: {message(e)} (--verbosity=1 shows the traceback)", file=sys.stderr, flush=True)
             sys.exit(1)
+
     app.run(guarded)

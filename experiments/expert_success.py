@@ -19,16 +19,19 @@ import jax
 import numpy as np
 from absl import flags
 
-from experiments import cli
-
 import envs
+from experiments import cli
 
 _TASKS = flags.DEFINE_list("tasks", list(envs.TASKS), "Tasks.")
 _NUM_ENVS = flags.DEFINE_integer("num_envs", 64, "Randomised resets per setting.")
 _FACTORS = flags.DEFINE_list("factors", ["0", "0.5", "2"], "Lateral errors as multiples of the tolerance.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of the resets.")
-_AXES = flags.DEFINE_list("axes", ["both"], "For tasks with an angular tolerance: which errors each factor "
-                          "scales: both, lateral, yaw (one row per axis setting).")
+_AXES = flags.DEFINE_list(
+    "axes",
+    ["both"],
+    "For tasks with an angular tolerance: which errors each factor "
+    "scales: both, lateral, yaw (one row per axis setting).",
+)
 
 
 def _errors(env, factor, axes):
@@ -51,19 +54,30 @@ def main(argv):
         for axes in axes_list:
             for f in map(float, _FACTORS.value):
                 if f == 0.0 and axes != axes_list[0]:
-                    continue              # no error: the same run whichever axes
+                    continue  # no error: the same run whichever axes
                 lateral, extra = _errors(env, f, axes)
                 policy = envs.scripted_expert(task, lateral, env=env, **extra)
                 t0 = time.perf_counter()
-                out = jax.tree.map(np.asarray, envs.rollout(env, policy, jax.random.key(_SEED.value),
-                                                            num_envs=_NUM_ENVS.value))
-                row = {"task": task, "lateral_error_factor": f, "tolerance_m": env.tolerance_m,
-                       "num_envs": _NUM_ENVS.value, "success_rate": float(out["success"].mean()),
-                       "mean_decision_steps": float(out["decision_steps"].mean()),
-                       "seconds": time.perf_counter() - t0, "device": jax.devices()[0].device_kind}
+                out = jax.tree.map(
+                    np.asarray, envs.rollout(env, policy, jax.random.key(_SEED.value), num_envs=_NUM_ENVS.value)
+                )
+                row = {
+                    "task": task,
+                    "lateral_error_factor": f,
+                    "tolerance_m": env.tolerance_m,
+                    "num_envs": _NUM_ENVS.value,
+                    "success_rate": float(out["success"].mean()),
+                    "mean_decision_steps": float(out["decision_steps"].mean()),
+                    "seconds": time.perf_counter() - t0,
+                    "device": jax.devices()[0].device_kind,
+                }
                 if env.tolerance_rad is not None:
-                    row.update(axes=axes, tolerance_rad=env.tolerance_rad, lateral_error_m=lateral,
-                               yaw_error_rad=extra["yaw_error_rad"])
+                    row.update(
+                        axes=axes,
+                        tolerance_rad=env.tolerance_rad,
+                        lateral_error_m=lateral,
+                        yaw_error_rad=extra["yaw_error_rad"],
+                    )
                 print(json.dumps(row), flush=True)
 
 

@@ -77,13 +77,23 @@ class StepBuffer:
 
     def sample(self, rng: np.random.Generator, n: int) -> dict:
         if self._cat is None:
-            self._cat = ({k: np.concatenate(v) for k, v in self.obs.items()}, np.asarray(self.idx),
-                         np.asarray(self.next_idx), np.stack(self.action), np.asarray(self.reward),
-                         np.asarray(self.done))
+            self._cat = (
+                {k: np.concatenate(v) for k, v in self.obs.items()},
+                np.asarray(self.idx),
+                np.asarray(self.next_idx),
+                np.stack(self.action),
+                np.asarray(self.reward),
+                np.asarray(self.done),
+            )
         obs, idx, nxt, act, rew, done = self._cat
         i = rng.integers(0, len(idx), n)
-        return {"obs": {k: v[idx[i]] for k, v in obs.items()}, "next": {k: v[nxt[i]] for k, v in obs.items()},
-                "action": act[i], "reward": rew[i], "done": done[i]}
+        return {
+            "obs": {k: v[idx[i]] for k, v in obs.items()},
+            "next": {k: v[nxt[i]] for k, v in obs.items()},
+            "action": act[i],
+            "reward": rew[i],
+            "done": done[i],
+        }
 
 
 def _raw_obs(state, use_images: bool) -> dict:
@@ -95,11 +105,22 @@ def _raw_obs(state, use_images: bool) -> dict:
 
 def _batch(io, demo: StepBuffer, replay: StepBuffer, rng, batch: int) -> StepBatch:
     parts = [demo.sample(rng, batch // 2), replay.sample(rng, batch - batch // 2)]
-    cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
-    obs = lambda key: io.obs_from(*[np.concatenate([p[key][n] for p in parts])  # noqa: E731
-                                    for n in ("q", "privileged", "images") if n in parts[0][key]])
-    return StepBatch(obs=obs("obs"), action=jnp.asarray(cat("action")), reward=jnp.asarray(cat("reward")),
-                     next_obs=obs("next"), done=jnp.asarray(cat("done")), mask=jnp.ones((batch,), jnp.float32))
+
+    def cat(k):
+        return np.concatenate([p[k] for p in parts])
+
+    def obs(key):
+        names = [n for n in ("q", "privileged", "images") if n in parts[0][key]]
+        return io.obs_from(*[np.concatenate([p[key][n] for p in parts]) for n in names])
+
+    return StepBatch(
+        obs=obs("obs"),
+        action=jnp.asarray(cat("action")),
+        reward=jnp.asarray(cat("reward")),
+        next_obs=obs("next"),
+        done=jnp.asarray(cat("done")),
+        mask=jnp.ones((batch,), jnp.float32),
+    )
 
 
 def sac_policy(act, io, sac_state, state, rng):
@@ -120,17 +141,32 @@ def _demo_episodes(demos_dir: str, io, use_images: bool):
         yield obs, np.asarray(io.to_model(e["actions"][:, None]))[:, 0], rewards, done
 
 
-def run_hil_serl(out: str, *, task: str, env_overrides: dict, io, demos_dir: str, robot_minutes: float,
-                 updates_per_robot_s: float, use_images: bool = False, sac: SACConfig = SACConfig(), seed: int = 0,
-                 operator_takeover: str = "deviation", on_episode=None, log=print):
+def run_hil_serl(
+    out: str,
+    *,
+    task: str,
+    env_overrides: dict,
+    io,
+    demos_dir: str,
+    robot_minutes: float,
+    updates_per_robot_s: float,
+    use_images: bool = False,
+    sac: SACConfig = SACConfig(),
+    seed: int = 0,
+    operator_takeover: str = "deviation",
+    on_episode=None,
+    log=print,
+):
     """Runs (or resumes) the online stage in ``out/stream``; returns (env, act, final SAC state).
     ``operator_takeover``: the simulated operator's take-over rule (envs.operator.TAKEOVER_RULES)."""
     stream_dir = os.path.join(out, "stream")
-    env = single_step_env(task, env_overrides, **({"render": True, "image_size": io.cfg.image_size}
-                                                  if use_images else {}))
+    env = single_step_env(
+        task, env_overrides, **({"render": True, "image_size": io.cfg.image_size} if use_images else {})
+    )
     scale = env_overrides.get("executed_steps", envs.default_config(task).executed_steps)  # operator counts, in steps
-    operator = OperatorAdapter(env, 1, stall_decisions=8 * scale, min_hold=2 * scale, max_hold=40 * scale,
-                               takeover=operator_takeover)
+    operator = OperatorAdapter(
+        env, 1, stall_decisions=8 * scale, min_hold=2 * scale, max_hold=40 * scale, takeover=operator_takeover
+    )
     example = io.obs(env.jit_reset(jax.random.key(0)))
     graphs, state = init_sac(sac, example, env.action_size, jax.random.key(seed + 1))
     learner = make_sac_learner(graphs)
@@ -139,13 +175,14 @@ def run_hil_serl(out: str, *, task: str, env_overrides: dict, io, demos_dir: str
         demo.add_episode(obs, actions, rewards, done)
     exp_log = ExperienceLog(stream_dir)
     robot_steps = 0
-    for i, ep in exp_log.new_episodes():  # a restart: both buffers from the committed episodes
+    for _, ep in exp_log.new_episodes():  # a restart: both buffers from the committed episodes
         obs = {k[4:]: ep[k] for k in ep if k.startswith("obs_")}
         replay.add_episode(obs, ep["a_exec"], ep["rewards"][:, 0], ep["done"])
         demo.add_episode(obs, ep["a_exec"], ep["rewards"][:, 0], ep["done"], keep=ep["intervened"] > 0)
         robot_steps += len(ep["a_exec"])
-    mgr = ocp.CheckpointManager(os.path.abspath(os.path.join(stream_dir, "checkpoints")),
-                                options=ocp.CheckpointManagerOptions(max_to_keep=2))
+    mgr = ocp.CheckpointManager(
+        os.path.abspath(os.path.join(stream_dir, "checkpoints")), options=ocp.CheckpointManagerOptions(max_to_keep=2)
+    )
     if mgr.latest_step() is not None:
         state = restore(mgr, mgr.latest_step(), state, os.path.join(stream_dir, "checkpoints"))
     updates = int(state.step)
@@ -156,8 +193,9 @@ def run_hil_serl(out: str, *, task: str, env_overrides: dict, io, demos_dir: str
         """The CTA cycles the committed robot time allows (once replay holds a step)."""
         target = math.ceil(updates_per_robot_s * robot_steps / 15.0 - 1e-9)
         while len(replay) and updates < target:
-            state, _ = learner.cta_cycle(state, _batch(io, demo, replay, np_rng, sac.batch),
-                                         jax.random.fold_in(key, 10**9 + updates))
+            state, _ = learner.cta_cycle(
+                state, _batch(io, demo, replay, np_rng, sac.batch), jax.random.fold_in(key, 10**9 + updates)
+            )
             updates += 1
         return state, updates
 
@@ -187,15 +225,25 @@ def run_hil_serl(out: str, *, task: str, env_overrides: dict, io, demos_dir: str
             obs = {k: np.stack([o[k] for o in obs_l]) for k in obs_l[0]}
             acts, rews, dones, intv = (np.asarray(x, np.float32) for x in (act_l, rew_l, done_l, intv_l))
             t = len(acts)
-            exp_log.write({**{f"obs_{k}": v for k, v in obs.items()}, "a_exec": acts, "rewards": rews[:, None],
-                           "done": dones, "intervened": intv, "n_exec": np.ones(t, np.float32),
-                           "success": np.full(t, float(s.success), np.float32)})
+            exp_log.write(
+                {
+                    **{f"obs_{k}": v for k, v in obs.items()},
+                    "a_exec": acts,
+                    "rewards": rews[:, None],
+                    "done": dones,
+                    "intervened": intv,
+                    "n_exec": np.ones(t, np.float32),
+                    "success": np.full(t, float(s.success), np.float32),
+                }
+            )
             replay.add_episode(obs, acts, rews, dones)
             demo.add_episode(obs, acts, rews, dones, keep=intv > 0)
             state, updates = catch_up(state, updates)  # the first episode's, made once replay has data
             mgr.save(updates, args=ocp.args.StandardSave(state), force=True)
-            log(f"hil_serl: episode {e} success={bool(s.success)} steps={t} interventions={int(intv.sum())} "
-                f"updates={updates}")
+            log(
+                f"hil_serl: episode {e} success={bool(s.success)} steps={t} interventions={int(intv.sum())} "
+                f"updates={updates}"
+            )
             if on_episode is not None:
                 on_episode({"episode": e, "success": bool(s.success)})
             e += 1

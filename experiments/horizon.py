@@ -27,13 +27,33 @@ __all__ = ["HORIZON_TASKS", "HORIZONS", "CHUNK_HORIZONS", "horizon_study"]
 HORIZON_TASKS = ("rubber_stopper_insertion", "vial_transfer", "tube_brushing")
 HORIZONS = (1, 2, 3, 5, 10)
 CHUNK_HORIZONS = (3,)
-COLUMNS = ("task", "action_frame", "executed_steps", "successes", "trials", "autonomous_success_rate", "wilson_low",
-           "wilson_high", "rel_rmse_executed", "run")
+COLUMNS = (
+    "task",
+    "action_frame",
+    "executed_steps",
+    "successes",
+    "trials",
+    "autonomous_success_rate",
+    "wilson_low",
+    "wilson_high",
+    "rel_rmse_executed",
+    "run",
+)
 
 
-def horizon_study(out: str, tasks=HORIZON_TASKS, horizons=HORIZONS, chunk_horizons=CHUNK_HORIZONS, *,
-                  preset: str = "small", eval_trials: int = 20, il_steps: int | None = None, num_demos: int | None = None,
-                  seed: int = 0, log=print) -> list[dict]:
+def horizon_study(
+    out: str,
+    tasks=HORIZON_TASKS,
+    horizons=HORIZONS,
+    chunk_horizons=CHUNK_HORIZONS,
+    *,
+    preset: str = "small",
+    eval_trials: int = 20,
+    il_steps: int | None = None,
+    num_demos: int | None = None,
+    seed: int = 0,
+    log=print,
+) -> list[dict]:
     """Runs (or resumes: every run directory is a resumable ``experiments.train`` run) the study;
     writes ``horizon.json`` and ``horizon.csv`` under ``out`` after each run; returns the rows."""
     rows = []
@@ -42,21 +62,43 @@ def horizon_study(out: str, tasks=HORIZON_TASKS, horizons=HORIZONS, chunk_horizo
         collect_demos(task, demos, num_demos or budget(task).stage1_demos, seed=seed + DEMO_SEED, log=log)
         for frame, he in [("step", h) for h in horizons] + [("chunk", h) for h in chunk_horizons]:
             run = os.path.join(out, task, f"he{he}" if frame == "step" else f"chunk_he{he}")
-            tc = TrainConfig(task=task, preset=preset, robot_minutes=0.0, demos=demos, num_demos=num_demos,
-                             il_steps=il_steps, eval_trials=eval_trials, executed_steps=int(he), seed=seed,
-                             action_frame=frame, action_power=1.0)  # the study as measured: linear maps
+            tc = TrainConfig(
+                task=task,
+                preset=preset,
+                robot_minutes=0.0,
+                demos=demos,
+                num_demos=num_demos,
+                il_steps=il_steps,
+                eval_trials=eval_trials,
+                executed_steps=int(he),
+                seed=seed,
+                action_frame=frame,
+                action_power=1.0,
+            )  # the study as measured: linear maps
             train(run, tc, log=log)
             with open(os.path.join(run, "stage1_fit.json")) as f:
                 fit = json.load(f)
             with open(os.path.join(run, "eval_stage1.json")) as f:
                 ev = json.load(f)
-            rows.append({"task": task, "action_frame": frame, "executed_steps": int(he), "successes": ev["successes"],
-                         "trials": ev["trials"], "autonomous_success_rate": ev["autonomous_success_rate"],
-                         "wilson_low": ev["wilson_low"], "wilson_high": ev["wilson_high"],
-                         "rel_rmse_executed": fit["rel_rmse_executed"], "run": os.path.relpath(run, out)})
+            rows.append(
+                {
+                    "task": task,
+                    "action_frame": frame,
+                    "executed_steps": int(he),
+                    "successes": ev["successes"],
+                    "trials": ev["trials"],
+                    "autonomous_success_rate": ev["autonomous_success_rate"],
+                    "wilson_low": ev["wilson_low"],
+                    "wilson_high": ev["wilson_high"],
+                    "rel_rmse_executed": fit["rel_rmse_executed"],
+                    "run": os.path.relpath(run, out),
+                }
+            )
             _write(out, rows)
-            log(f"horizon study: {task} {frame}-wise H_e={he}: {ev['successes']}/{ev['trials']}, "
-                f"relative RMSE {fit['rel_rmse_executed']:.3f}")
+            log(
+                f"horizon study: {task} {frame}-wise H_e={he}: {ev['successes']}/{ev['trials']}, "
+                f"relative RMSE {fit['rel_rmse_executed']:.3f}"
+            )
     return rows
 
 

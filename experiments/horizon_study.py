@@ -17,8 +17,11 @@ from experiments.horizon import CHUNK_HORIZONS, HORIZON_TASKS, HORIZONS, horizon
 _OUT = flags.DEFINE_string("out", None, "Study directory.", required=True)
 _TASKS = flags.DEFINE_list("tasks", list(HORIZON_TASKS), "Tasks.")
 _HORIZONS = flags.DEFINE_list("horizons", [str(h) for h in HORIZONS], "Executed horizons H_e.")
-_CHUNK = flags.DEFINE_list("chunk_horizons", [str(h) for h in CHUNK_HORIZONS],
-                           "Executed horizons of the chunk-wise delta policies (empty: none).")
+_CHUNK = flags.DEFINE_list(
+    "chunk_horizons",
+    [str(h) for h in CHUNK_HORIZONS],
+    "Executed horizons of the chunk-wise delta policies (empty: none).",
+)
 _PRESET = flags.DEFINE_string("preset", "small", "Model preset.")
 _TRIALS = flags.DEFINE_integer("eval_trials", 20, "Autonomous trials per policy.", lower_bound=1)
 _IL_STEPS = flags.DEFINE_integer("il_steps", None, "Stage-I steps (default: Table II).", lower_bound=1)
@@ -35,9 +38,17 @@ def main(argv):
         except ValueError:
             raise ValueError(f"--{flag.name}={','.join(flag.value)}: expected integers") from None
 
-    rows = horizon_study(_OUT.value, _TASKS.value, ints(_HORIZONS), ints(_CHUNK), preset=_PRESET.value,
-                         eval_trials=_TRIALS.value, il_steps=_IL_STEPS.value, num_demos=_NUM_DEMOS.value,
-                         seed=_SEED.value)
+    rows = horizon_study(
+        _OUT.value,
+        _TASKS.value,
+        ints(_HORIZONS),
+        ints(_CHUNK),
+        preset=_PRESET.value,
+        eval_trials=_TRIALS.value,
+        il_steps=_IL_STEPS.value,
+        num_demos=_NUM_DEMOS.value,
+        seed=_SEED.value,
+    )
     print(json.dumps(rows, indent=1))
 
 

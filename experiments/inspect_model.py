@@ -1,16 +1,15 @@
 """Print parameter counts per component of a preset as one JSON object.
 
-    python -m experiments.inspect_model --preset=pi05
+python -m experiments.inspect_model --preset=pi05
 """
 
 import json
 
 from absl import flags
 
-from experiments import cli
-
 from acob.config import get_preset
 from acob.inspect import param_counts
+from experiments import cli
 
 _PRESET = flags.DEFINE_string("preset", "tiny", "Model preset: tiny, small or pi05.")
 

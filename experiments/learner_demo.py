@@ -1,15 +1,14 @@
 """Stage I + Stage II of ACoB on the synthetic precision problem (acob.synthetic); prints what it learned.
 
-    python -m experiments.learner_demo --preset=tiny --cycles=400
+python -m experiments.learner_demo --preset=tiny --cycles=400
 """
 
 import json
 
 from absl import flags
 
-from experiments import cli
-
 from acob.synthetic import SyntheticConfig, run
+from experiments import cli
 
 _PRESET = flags.DEFINE_string("preset", "tiny", "Model preset.")
 _CYCLES = flags.DEFINE_integer("cycles", SyntheticConfig.cycles, "Stage-II CTA cycles.")

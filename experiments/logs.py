@@ -63,8 +63,9 @@ def _len_field(num: int, data: bytes) -> bytes:
     return _field(num, 2, _varint(len(data)) + data)
 
 
-def _event(wall_time: float, step: int, *, file_version: str | None = None, tag: str | None = None,
-           value: float | None = None) -> bytes:
+def _event(
+    wall_time: float, step: int, *, file_version: str | None = None, tag: str | None = None, value: float | None = None
+) -> bytes:
     # Event: wall_time = 1 (double), step = 2 (int64), file_version = 3, summary = 5.
     msg = _field(1, 1, struct.pack("<d", wall_time)) + _field(2, 0, _varint(step & (2**64 - 1)))
     if file_version is not None:
@@ -121,12 +122,12 @@ def _parse(buf: bytes) -> dict:
         if wire == 0:
             val, i = _read_varint(buf, i)
         elif wire == 1:
-            val, i = buf[i:i + 8], i + 8
+            val, i = buf[i : i + 8], i + 8
         elif wire == 5:
-            val, i = buf[i:i + 4], i + 4
+            val, i = buf[i : i + 4], i + 4
         elif wire == 2:
             n, i = _read_varint(buf, i)
-            val, i = buf[i:i + n], i + n
+            val, i = buf[i : i + n], i + n
         else:
             raise ValueError(f"unsupported protobuf wire type {wire}")
         out.setdefault(num, []).append(val)
@@ -139,12 +140,12 @@ def read_events(path: str) -> list[tuple[int, str, float]]:
     while i < len(data):
         if len(data) - i < 12:
             raise ValueError(f"{path}: truncated record header at byte {i}")
-        header = data[i:i + 8]
+        header = data[i : i + 8]
         (n,) = struct.unpack("<Q", header)
-        if struct.unpack("<I", data[i + 8:i + 12])[0] != _masked(crc32c(header)):
+        if struct.unpack("<I", data[i + 8 : i + 12])[0] != _masked(crc32c(header)):
             raise ValueError(f"{path}: bad length CRC at byte {i}")
-        body = data[i + 12:i + 12 + n]
-        if len(body) < n or struct.unpack("<I", data[i + 12 + n:i + 16 + n])[0] != _masked(crc32c(body)):
+        body = data[i + 12 : i + 12 + n]
+        if len(body) < n or struct.unpack("<I", data[i + 12 + n : i + 16 + n])[0] != _masked(crc32c(body)):
             raise ValueError(f"{path}: bad or truncated data at byte {i}")
         i += 16 + n
         ev = _parse(body)
@@ -212,8 +213,7 @@ class Progress:
         self._last = now
         frac = min(done / self.total, 1.0) if self.total > 0 else 1.0
         bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
-        line = (f"{self.label} [{bar}] {done:.4g}/{self.total:.4g}{self.unit} "
-                f"{now - self.t0:.0f}s {note}")
+        line = f"{self.label} [{bar}] {done:.4g}/{self.total:.4g}{self.unit} {now - self.t0:.0f}s {note}"
         self.stream.write(("\r" + line + "\033[K") if self.tty else line + "\n")
         self.stream.flush()
 

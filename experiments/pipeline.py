@@ -33,30 +33,57 @@ import jax
 import numpy as np
 
 import envs
-from envs.operator import TAKEOVER_RULES
 from acob.atomic import atomic_write
 from acob.config import get_preset
 from acob.lora import from_pure, lora_is_zero
 from acob.metrics import episode_metrics, mcnemar_p, paired_counts, rolling_mean
 from acob.normalize import load_stats
 from acob.state import init_il
+from envs.operator import TAKEOVER_RULES
 from experiments.hil_serl import make_eval_policy, run_hil_serl
 from experiments.logs import Progress, ScalarLog, write_csv
 from experiments.methods import method_spec
-from experiments.stage1 import (PolicyFn, action_fit, demo_dataset, evaluate_policy, make_policy, restore_stage1,
-                                train_stage1)
+from experiments.stage1 import (
+    PolicyFn,
+    action_fit,
+    demo_dataset,
+    evaluate_policy,
+    make_policy,
+    restore_stage1,
+    train_stage1,
+)
 from experiments.tasks import budget
 from stream.actor_loop import ActorConfig
 from stream.buffers import TAKEOVER_REASONS, ExperienceLog
 from stream.collect import record_demos
 from stream.launch import actor_main, init_run, learner_main, load_run
 from stream.learner_loop import StreamConfig, run_paths
-from stream.task_io import (ACTION_FRAMES, CORRECTION_LABELS, TaskIO, chunk_frame_stats, model_overrides, preload_demos,
-                            preloaded_episodes)
 from stream.policy import FileTransport, unflatten
+from stream.task_io import (
+    ACTION_FRAMES,
+    CORRECTION_LABELS,
+    TaskIO,
+    chunk_frame_stats,
+    model_overrides,
+    preload_demos,
+    preloaded_episodes,
+)
 
-__all__ = ["DEMO_SEED", "EVAL_SEED", "collect_demos", "TrainConfig", "il_steps_for", "image_overrides", "run_spec", "train", "evaluate_run", "evaluate_lora",
-           "stage1_fit", "stage2_episodes", "RESULT_KEYS"]
+__all__ = [
+    "DEMO_SEED",
+    "EVAL_SEED",
+    "collect_demos",
+    "TrainConfig",
+    "il_steps_for",
+    "image_overrides",
+    "run_spec",
+    "train",
+    "evaluate_run",
+    "evaluate_lora",
+    "stage1_fit",
+    "stage2_episodes",
+    "RESULT_KEYS",
+]
 
 OBS_KINDS = ("privileged", "images")
 # Demonstrations are recorded from seed + DEMO_SEED: resets unlike the evaluation trials'.
@@ -64,9 +91,20 @@ DEMO_SEED = 7919
 # Both evaluations of a run (Stage I and final) draw their trials from seed + EVAL_SEED: the same
 # resets, so they are paired trial by trial (mcnemar_p in results.json).
 EVAL_SEED = 1
-RESULT_KEYS = ("task", "method", "ablation", "autonomous_success_rate", "effective_success_rate", "interventions",
-               "intervention_rate", "mean_success_time_s", "train_robot_minutes", "trials", "wilson_low",
-               "wilson_high")
+RESULT_KEYS = (
+    "task",
+    "method",
+    "ablation",
+    "autonomous_success_rate",
+    "effective_success_rate",
+    "interventions",
+    "intervention_rate",
+    "mean_success_time_s",
+    "train_robot_minutes",
+    "trials",
+    "wilson_low",
+    "wilson_high",
+)
 
 
 def _strict(obj):
@@ -97,8 +135,9 @@ def collect_demos(task: str, out: str, episodes: int | None = None, log=print, *
     episodes = budget(task).stage1_demos if episodes is None else int(episodes)
     prog = Progress(f"demos {task}", episodes, " ep")
     try:
-        return record_demos(task, out, episodes, on_progress=lambda have, tried: prog.update(have, f"attempts {tried}"),
-                            log=log, **kw)
+        return record_demos(
+            task, out, episodes, on_progress=lambda have, tried: prog.update(have, f"attempts {tried}"), log=log, **kw
+        )
     finally:
         prog.close()
 
@@ -108,7 +147,7 @@ def collect_demos(task: str, out: str, episodes: int | None = None, log=print, *
 class TrainConfig:
     """One training run: Stage I, then Stage II for ``robot_minutes`` (methods/ablations by name).
 
-        python -m experiments.train --task=rubber_stopper_insertion --preset=small --robot_minutes=45 --out=runs/rsi
+    python -m experiments.train --task=rubber_stopper_insertion --preset=small --robot_minutes=45 --out=runs/rsi
     """
 
     task: str = "rubber_stopper_insertion"
@@ -165,8 +204,10 @@ class TrainConfig:
         if self.executed_steps is not None:
             # Another H_e keeps the task's episode length in control steps (its time limit).
             d = envs.default_config(self.task)
-            out = {"executed_steps": int(self.executed_steps),
-                   "max_decisions": -(-d.max_decisions * d.executed_steps // int(self.executed_steps))}
+            out = {
+                "executed_steps": int(self.executed_steps),
+                "max_decisions": -(-d.max_decisions * d.executed_steps // int(self.executed_steps)),
+            }
         if self.max_decisions is not None:
             out["max_decisions"] = int(self.max_decisions)
         return out
@@ -179,43 +220,69 @@ class TrainConfig:
         if self.robot_minutes < 0:
             raise ValueError(f"robot_minutes must be >= 0, got {self.robot_minutes}")
         if self.executed_steps is not None and self.executed_steps > get_preset(self.preset).horizon:
-            raise ValueError(f"executed_steps={self.executed_steps} exceeds the {self.preset} preset's chunk of "
-                             f"{get_preset(self.preset).horizon} actions")
+            raise ValueError(
+                f"executed_steps={self.executed_steps} exceeds the {self.preset} preset's chunk of "
+                f"{get_preset(self.preset).horizon} actions"
+            )
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.action_frame == "chunk" and self.robot_minutes > 0:
-            raise ValueError("action_frame='chunk' is Stage I only (the horizon study): the stream's actor and "
-                             "learner act in step-wise deltas; use --robot_minutes=0")
+            raise ValueError(
+                "action_frame='chunk' is Stage I only (the horizon study): the stream's actor and "
+                "learner act in step-wise deltas; use --robot_minutes=0"
+            )
         if not 0.0 < self.action_power <= 1.0:
             raise ValueError(f"action_power must be in (0, 1], got {self.action_power}")
         if self.action_power != 1.0 and self.action_frame != "step":
-            raise ValueError(f"action_frame='chunk' maps actions linearly: pass action_power=1 (--action_power=1), "
-                             f"got {self.action_power}")
+            raise ValueError(
+                f"action_frame='chunk' maps actions linearly: pass action_power=1 (--action_power=1), "
+                f"got {self.action_power}"
+            )
         if self.correction_label not in CORRECTION_LABELS:
             raise ValueError(f"correction_label must be one of {CORRECTION_LABELS}, got {self.correction_label!r}")
         if self.operator_takeover not in TAKEOVER_RULES:
             raise ValueError(f"operator_takeover must be one of {TAKEOVER_RULES}, got {self.operator_takeover!r}")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
-        for name, low in (("num_demos", 1), ("il_steps", 1), ("il_batch", 1), ("il_warmup", 0), ("batch", 1),
-                          ("warmup_steps", 0), ("n_pub", 1), ("eval_trials", 0), ("num_robots", 1), ("max_decisions", 1),
-                          ("image_shift", 0), ("image_size", 8), ("executed_steps", 1), ("offline_cycles", 0)):
+        for name, low in (
+            ("num_demos", 1),
+            ("il_steps", 1),
+            ("il_batch", 1),
+            ("il_warmup", 0),
+            ("batch", 1),
+            ("warmup_steps", 0),
+            ("n_pub", 1),
+            ("eval_trials", 0),
+            ("num_robots", 1),
+            ("max_decisions", 1),
+            ("image_shift", 0),
+            ("image_size", 8),
+            ("executed_steps", 1),
+            ("offline_cycles", 0),
+        ):
             v = getattr(self, name)
             if v is not None and v < low:
                 raise ValueError(f"{name} must be >= {low}, got {v}")
         if self.actor_lr is not None and not self.actor_lr > 0:
             raise ValueError(f"actor_lr must be > 0, got {self.actor_lr}")
         if not self.il_lr > 0 or (self.updates_per_robot_s is not None and not self.updates_per_robot_s > 0):
-            raise ValueError(f"il_lr and updates_per_robot_s must be > 0, got {self.il_lr} and "
-                             f"{self.updates_per_robot_s}")
+            raise ValueError(
+                f"il_lr and updates_per_robot_s must be > 0, got {self.il_lr} and {self.updates_per_robot_s}"
+            )
 
     @classmethod
     def load(cls, path: str) -> TrainConfig:
         """A run's config.json, checked (the file's path names any problem)."""
         try:
             with open(path) as f:
-                return cls(**{"action_power": 1.0, "correction_label": "executed", "operator_takeover": "deviation",
-                              **json.load(f)})
+                return cls(
+                    **{
+                        "action_power": 1.0,
+                        "correction_label": "executed",
+                        "operator_takeover": "deviation",
+                        **json.load(f),
+                    }
+                )
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: no such file (is this a run directory of experiments.train?)") from None
         except (ValueError, TypeError, KeyError) as e:
@@ -230,7 +297,7 @@ def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20)
     """Per-episode training metrics (Section IV-A) from the committed experience, in commit order."""
     log = ExperienceLog(stream_dir)
     rows, minutes, cumulative, completed = [], 0.0, 0, 0
-    for i in log.indices()[preloaded_episodes(stream_dir):]:  # demonstrations placed in the buffers are not robot time
+    for i in log.indices()[preloaded_episodes(stream_dir) :]:  # demonstrations placed in the buffers are not robot time
         with np.load(os.path.join(log.dir, f"ep_{i:08d}.npz"), allow_pickle=False) as z:
             n_exec = z["n_exec"] if "n_exec" in z.files else np.full(len(z["intervened"]), 1.0)
             intervened, success = z["intervened"], bool(z["success"][0] > 0)
@@ -246,9 +313,20 @@ def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20)
         completed += success
         reasons = {f"takeovers_{r}": int(np.sum(takeover == k + 1)) for k, r in enumerate(TAKEOVER_REASONS)}
         # operator_completion: share of the Stage-II episodes so far that ended in success, assisted or not.
-        rows.append({"episode": len(rows), "robot": robot, "policy_step_first": int(steps[0]),
-                     "policy_step_last": int(steps[-1]), "robot_minutes": minutes, "low_level_steps": low, **m, **reasons,
-                     "cumulative_interventions": cumulative, "operator_completion": completed / (len(rows) + 1)})
+        rows.append(
+            {
+                "episode": len(rows),
+                "robot": robot,
+                "policy_step_first": int(steps[0]),
+                "policy_step_last": int(steps[-1]),
+                "robot_minutes": minutes,
+                "low_level_steps": low,
+                **m,
+                **reasons,
+                "cumulative_interventions": cumulative,
+                "operator_completion": completed / (len(rows) + 1),
+            }
+        )
     for key in ("autonomous_success", "effective_success", "intervention_rate"):
         roll = rolling_mean([r[key] for r in rows], window) if rows else []
         for r, v in zip(rows, roll):
@@ -266,25 +344,50 @@ def _log_episode(out: str, scalars: ScalarLog, prog: Progress, note: str = "") -
     rows = stage2_episodes(os.path.join(out, "stream"))
     write_csv(os.path.join(out, "episodes.csv"), rows)
     r = rows[-1]
-    scalars.write(r["episode"], {f"train/{k}": r[k] for k in (
-        "robot_minutes", "autonomous_success", "effective_success", "interventions", "intervention_rate",
-        "cumulative_interventions", "autonomous_success_rolling", "effective_success_rolling",
-        "intervention_rate_rolling")})
+    scalars.write(
+        r["episode"],
+        {
+            f"train/{k}": r[k]
+            for k in (
+                "robot_minutes",
+                "autonomous_success",
+                "effective_success",
+                "interventions",
+                "intervention_rate",
+                "cumulative_interventions",
+                "autonomous_success_rolling",
+                "effective_success_rolling",
+                "intervention_rate_rolling",
+            )
+        },
+    )
     scalars.flush()
-    prog.update(r["robot_minutes"], f"ep {r['episode']} auto {r['autonomous_success_rolling']:.2f} "
-                f"intv {r['intervention_rate_rolling']:.2f} {note}")
+    prog.update(
+        r["robot_minutes"],
+        f"ep {r['episode']} auto {r['autonomous_success_rolling']:.2f} "
+        f"intv {r['intervention_rate_rolling']:.2f} {note}",
+    )
     return r
 
 
-def _hil_serl(out: str, tc: TrainConfig, r: "RunSetup", *, robot_minutes: float, scalars=None, log=print):
+def _hil_serl(out: str, tc: TrainConfig, r: RunSetup, *, robot_minutes: float, scalars=None, log=print):
     """hil_serl's online stage (experiments.hil_serl), or with robot_minutes=0 its saved state."""
     prog = Progress("hil_serl", tc.robot_minutes, " robot min") if scalars is not None else None
     try:
-        return run_hil_serl(out, task=tc.task, env_overrides=tc.env_overrides, io=r.io, demos_dir=r.demos,
-                            robot_minutes=robot_minutes, updates_per_robot_s=tc.updates_per_robot_s or 2.0,
-                            use_images=tc.use_images, seed=tc.seed, operator_takeover=tc.operator_takeover,
-                            log=lambda s: None,
-                            on_episode=None if prog is None else lambda e: _log_episode(out, scalars, prog))
+        return run_hil_serl(
+            out,
+            task=tc.task,
+            env_overrides=tc.env_overrides,
+            io=r.io,
+            demos_dir=r.demos,
+            robot_minutes=robot_minutes,
+            updates_per_robot_s=tc.updates_per_robot_s or 2.0,
+            use_images=tc.use_images,
+            seed=tc.seed,
+            operator_takeover=tc.operator_takeover,
+            log=lambda s: None,
+            on_episode=None if prog is None else lambda e: _log_episode(out, scalars, prog),
+        )
     finally:
         if prog is not None:
             prog.close()
@@ -327,8 +430,7 @@ def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log) -> dic
             # (a real robot would have run while they were computed), unless it stops progressing.
             target = tc.updates_per_robot_s * _robot_minutes(stream_dir) * 60.0 + spec.offline_cycles
             box["t_metrics"] = time.perf_counter()
-            while (th.is_alive() and box.get("step", 0) < target
-                   and time.perf_counter() - box["t_metrics"] < 60.0):
+            while th.is_alive() and box.get("step", 0) < target and time.perf_counter() - box["t_metrics"] < 60.0:
                 time.sleep(0.1)
     finally:
         stop.set()
@@ -351,23 +453,29 @@ def _final_lora(stream_dir: str, like):
 class RunSetup:
     """Everything a training run is built from: its method, env, demonstrations and models."""
 
-    spec: object           # experiments.methods.MethodSpec
+    spec: object  # experiments.methods.MethodSpec
     preset: str
-    env: object            # envs.core.Env
-    demos: str             # the demonstrations directory
-    overrides: dict        # ModelConfig fields the task fixes (stream.task_io.model_overrides)
-    cfg: object            # acob.config.ModelConfig
+    env: object  # envs.core.Env
+    demos: str  # the demonstrations directory
+    overrides: dict  # ModelConfig fields the task fixes (stream.task_io.model_overrides)
+    cfg: object  # acob.config.ModelConfig
     io: TaskIO
-    graphs: object         # acob.state.Graphs
-    il: object             # acob.state.ILState (fresh: restore_stage1 loads a trained one)
+    graphs: object  # acob.state.Graphs
+    il: object  # acob.state.ILState (fresh: restore_stage1 loads a trained one)
 
 
 def run_spec(tc: TrainConfig):
     """The run's MethodSpec: its method's, with the run's Stage-I schedule and Stage-II rate."""
     spec = method_spec(tc.method, tc.ablation)
-    spec = dataclasses.replace(spec, acob=spec.acob.replace(
-        il_lr=tc.il_lr, il_warmup_steps=tc.il_warmup, il_decay_steps=il_steps_for(tc),
-        **({} if tc.actor_lr is None else {"actor_lr": float(tc.actor_lr)})))
+    spec = dataclasses.replace(
+        spec,
+        acob=spec.acob.replace(
+            il_lr=tc.il_lr,
+            il_warmup_steps=tc.il_warmup,
+            il_decay_steps=il_steps_for(tc),
+            **({} if tc.actor_lr is None else {"actor_lr": float(tc.actor_lr)}),
+        ),
+    )
     if tc.offline_cycles is not None:
         if spec.offline is None:
             raise ValueError(f"offline_cycles: method {tc.method!r} has no offline stage (conrft has)")
@@ -382,23 +490,34 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
     preset = tc.preset
     image_kw = image_overrides(get_preset(preset), tc.image_size) if tc.use_images else {}
     image_size = image_kw.get("image_size", get_preset(preset).image_size)
-    env = envs.make(tc.task, **tc.env_overrides, **(
-        {"render": True, "image_size": image_size} if tc.use_images else {}))
+    env = envs.make(
+        tc.task, **tc.env_overrides, **({"render": True, "image_size": image_size} if tc.use_images else {})
+    )
     demos = tc.demos or os.path.join(out, "demos")
     want = tc.num_demos or (b.sft_demos if spec.sft_budget else b.stage1_demos)
-    if not os.path.exists(os.path.join(demos, "meta.json")) or _read_json(
-            os.path.join(demos, "meta.json"))["episodes"] < want:
+    if (
+        not os.path.exists(os.path.join(demos, "meta.json"))
+        or _read_json(os.path.join(demos, "meta.json"))["episodes"] < want
+    ):
         if not collect:
             if not os.path.exists(os.path.join(demos, "meta.json")):
-                raise FileNotFoundError(f"{demos} holds no demonstrations (their norm stats define the model's "
-                                        f"action space)")
+                raise FileNotFoundError(
+                    f"{demos} holds no demonstrations (their norm stats define the model's action space)"
+                )
         elif tc.demos:
             log(f"train: {demos} holds fewer than {want} demonstrations; using what it has")
         else:
-            collect_demos(tc.task, demos, want, seed=tc.seed + DEMO_SEED, env_overrides=tc.env_overrides,
-                          render=tc.use_images, image_size=image_size, log=log)
-    overrides = {**model_overrides(env, get_preset(preset), use_images=tc.use_images), **image_kw,
-                 **dict(spec.model)}
+            collect_demos(
+                tc.task,
+                demos,
+                want,
+                seed=tc.seed + DEMO_SEED,
+                env_overrides=tc.env_overrides,
+                render=tc.use_images,
+                image_size=image_size,
+                log=log,
+            )
+    overrides = {**model_overrides(env, get_preset(preset), use_images=tc.use_images), **image_kw, **dict(spec.model)}
     cfg = get_preset(preset, **overrides)
     stats = load_stats(os.path.join(demos, "norm_stats.json"))
     chunk_stats = None
@@ -407,11 +526,19 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
         if not os.path.exists(path):
             _write_json(path, chunk_frame_stats(demos, cfg))
         chunk_stats = _read_json(path)
-    io = TaskIO(env, cfg, stats, use_images=tc.use_images, action_frame=tc.action_frame, chunk_stats=chunk_stats,
-                action_power=tc.action_power)
+    io = TaskIO(
+        env,
+        cfg,
+        stats,
+        use_images=tc.use_images,
+        action_frame=tc.action_frame,
+        chunk_stats=chunk_stats,
+        action_power=tc.action_power,
+    )
     graphs, il = init_il(cfg, spec.acob, jax.random.key(tc.seed), use_images=tc.use_images)
-    return RunSetup(spec=spec, preset=preset, env=env, demos=demos, overrides=overrides, cfg=cfg, io=io,
-                    graphs=graphs, il=il)
+    return RunSetup(
+        spec=spec, preset=preset, env=env, demos=demos, overrides=overrides, cfg=cfg, io=io, graphs=graphs, il=il
+    )
 
 
 def image_overrides(cfg, image_size: int | None) -> dict:
@@ -423,8 +550,10 @@ def image_overrides(cfg, image_size: int | None) -> dict:
         return {}
     patch, rem = divmod(cfg.patch_size * image_size, cfg.image_size)
     if rem or patch < 1:
-        raise ValueError(f"--image_size={image_size}: must be a multiple of {cfg.image_size // cfg.patch_size} "
-                         f"(the preset's {cfg.image_size // cfg.patch_size} patches a side)")
+        raise ValueError(
+            f"--image_size={image_size}: must be a multiple of {cfg.image_size // cfg.patch_size} "
+            f"(the preset's {cfg.image_size // cfg.patch_size} patches a side)"
+        )
     return {"image_size": int(image_size), "patch_size": int(patch)}
 
 
@@ -436,9 +565,25 @@ def il_steps_for(tc: TrainConfig) -> int:
 
 
 # What a Stage I depends on: two runs that agree on these train the same Stage-I policy.
-STAGE1_FIELDS = ("task", "preset", "demos", "num_demos", "il_steps", "il_batch", "il_lr", "il_warmup", "obs",
-                 "image_shift", "image_size", "executed_steps", "action_frame", "action_power", "max_decisions",
-                 "eval_trials", "seed")
+STAGE1_FIELDS = (
+    "task",
+    "preset",
+    "demos",
+    "num_demos",
+    "il_steps",
+    "il_batch",
+    "il_lr",
+    "il_warmup",
+    "obs",
+    "image_shift",
+    "image_size",
+    "executed_steps",
+    "action_frame",
+    "action_power",
+    "max_decisions",
+    "eval_trials",
+    "seed",
+)
 
 
 def _copy_stage1(src: str, out: str, tc: TrainConfig, log) -> None:
@@ -475,20 +620,23 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
     os.makedirs(out, exist_ok=True)
     cfg_path = os.path.join(out, "config.json")
     if tc.demos is not None and not os.path.exists(os.path.join(tc.demos, "meta.json")):
-        raise FileNotFoundError(f"--demos={tc.demos}: no demonstrations there (no meta.json); record them with "
-                                f"python -m experiments.collect_demos --task={tc.task} --out={tc.demos}")
+        raise FileNotFoundError(
+            f"--demos={tc.demos}: no demonstrations there (no meta.json); record them with "
+            f"python -m experiments.collect_demos --task={tc.task} --out={tc.demos}"
+        )
     if os.path.exists(cfg_path):
         prev = TrainConfig.load(cfg_path)
         if prev != tc:
-            raise ValueError(f"{out} holds a run with a different config; use a new --out or the same flags\n"
-                             f"  existing: {prev}\n  given:    {tc}")
+            raise ValueError(
+                f"{out} holds a run with a different config; use a new --out or the same flags\n"
+                f"  existing: {prev}\n  given:    {tc}"
+            )
     else:
         _write_json(cfg_path, dataclasses.asdict(tc))
     if tc.stage1_from:
         _copy_stage1(tc.stage1_from, out, tc, log)
     r = _setup(out, tc, log)
     spec, env, demos, cfg, io, graphs, il = r.spec, r.env, r.demos, r.cfg, r.io, r.graphs, r.il
-    b = budget(tc.task)
     scalars = ScalarLog(out)
     try:
         # Stage I: full-parameter flow-matching imitation (hil_serl starts from scratch instead).
@@ -496,23 +644,40 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
             steps = il_steps_for(tc)
             data = demo_dataset(demos, io, cfg.horizon)
             prog = Progress("stage I", steps, " steps")
-            il = train_stage1(graphs, il, spec.acob, data, io, steps=steps, batch=tc.il_batch,
-                              ckpt_dir=os.path.join(out, "stage1"), seed=tc.seed, progress=prog,
-                              image_shift=tc.image_shift,
-                              on_metrics=lambda s, m: scalars.write(s, {f"stage1/{k}": float(v) for k, v in m.items()}))
+            il = train_stage1(
+                graphs,
+                il,
+                spec.acob,
+                data,
+                io,
+                steps=steps,
+                batch=tc.il_batch,
+                ckpt_dir=os.path.join(out, "stage1"),
+                seed=tc.seed,
+                progress=prog,
+                image_shift=tc.image_shift,
+                on_metrics=lambda s, m: scalars.write(s, {f"stage1/{k}": float(v) for k, v in m.items()}),
+            )
             prog.close()
             fit_path = os.path.join(out, "stage1_fit.json")
             if not os.path.exists(fit_path):
                 fit = action_fit(graphs, il, io, data, seed=tc.seed)
                 _write_json(fit_path, fit)
-                log(f"stage I: chunk MSE {fit['chunk_mse']:.4f} (predicting the mean: "
-                    f"{fit['chunk_mse_predict_mean']:.4f}); R^2 per dim " + " ".join(f"{r:.2f}" for r in fit["r2"]))
+                log(
+                    f"stage I: chunk MSE {fit['chunk_mse']:.4f} (predicting the mean: "
+                    f"{fit['chunk_mse_predict_mean']:.4f}); R^2 per dim " + " ".join(f"{r:.2f}" for r in fit["r2"])
+                )
         fn = PolicyFn(graphs, io)
         stage1_eval_path = os.path.join(out, "eval_stage1.json")
         if tc.eval_trials and spec.stage1 and not os.path.exists(stage1_eval_path):
-            ev = evaluate_policy(env, make_policy(fn, graphs, io, il.params, il.lora["expert"]), tc.eval_trials,
-                                 seed=tc.seed + EVAL_SEED, executed_steps=env.executed_steps,
-                                 num_robots=tc.num_robots)
+            ev = evaluate_policy(
+                env,
+                make_policy(fn, graphs, io, il.params, il.lora["expert"]),
+                tc.eval_trials,
+                seed=tc.seed + EVAL_SEED,
+                executed_steps=env.executed_steps,
+                num_robots=tc.num_robots,
+            )
             ev["seed"] = tc.seed + EVAL_SEED
             _write_json(stage1_eval_path, ev)
             log(f"stage I: autonomous success {ev['autonomous_success_rate']:.2f} over {ev['trials']} trials")
@@ -520,28 +685,63 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
         if spec.agent == "sac":
             _hil_serl(out, tc, r, robot_minutes=tc.robot_minutes, scalars=scalars, log=log)
         elif spec.online and tc.action_frame == "step":
-            ac = ActorConfig(executed_steps=env.executed_steps, max_decisions=env.max_decisions, seed=tc.seed,
-                             num_robots=tc.num_robots)
-            sc = StreamConfig(batch=tc.batch, warmup_steps=tc.warmup_steps, n_pub=tc.n_pub,
-                              checkpoint_every=100, updates_per_robot_s=tc.updates_per_robot_s, seed=tc.seed,
-                              lockstep=tc.lockstep and tc.updates_per_robot_s is not None,
-                              unpaced_episodes=_read_json(os.path.join(demos, "meta.json"))["episodes"],
-                              offline_cycles=spec.offline_cycles)
-            init_run(stream_dir, preset=r.preset, env_factory="task",
-                     model_overrides=r.overrides, acob=spec.acob, acob_offline=spec.offline, stream=sc, actor=ac,
-                     il_state=il, seed=tc.seed,
-                     use_images=tc.use_images, active_cameras=range(len(env.scene.cameras)) if tc.use_images else None,
-                     extra={"task": tc.task, "env_overrides": tc.env_overrides,
-                            "norm_stats": os.path.abspath(os.path.join(demos, "norm_stats.json")),
-                            "action_power": tc.action_power, "correction_label": tc.correction_label,
-                            "operator_takeover": tc.operator_takeover})
+            ac = ActorConfig(
+                executed_steps=env.executed_steps,
+                max_decisions=env.max_decisions,
+                seed=tc.seed,
+                num_robots=tc.num_robots,
+            )
+            sc = StreamConfig(
+                batch=tc.batch,
+                warmup_steps=tc.warmup_steps,
+                n_pub=tc.n_pub,
+                checkpoint_every=100,
+                updates_per_robot_s=tc.updates_per_robot_s,
+                seed=tc.seed,
+                lockstep=tc.lockstep and tc.updates_per_robot_s is not None,
+                unpaced_episodes=_read_json(os.path.join(demos, "meta.json"))["episodes"],
+                offline_cycles=spec.offline_cycles,
+            )
+            init_run(
+                stream_dir,
+                preset=r.preset,
+                env_factory="task",
+                model_overrides=r.overrides,
+                acob=spec.acob,
+                acob_offline=spec.offline,
+                stream=sc,
+                actor=ac,
+                il_state=il,
+                seed=tc.seed,
+                use_images=tc.use_images,
+                active_cameras=range(len(env.scene.cameras)) if tc.use_images else None,
+                extra={
+                    "task": tc.task,
+                    "env_overrides": tc.env_overrides,
+                    "norm_stats": os.path.abspath(os.path.join(demos, "norm_stats.json")),
+                    "action_power": tc.action_power,
+                    "correction_label": tc.correction_label,
+                    "operator_takeover": tc.operator_takeover,
+                },
+            )
             codec = load_run(stream_dir).codec
-            preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, env.executed_steps,
-                           as_corrections=spec.demo_fraction > 0)
+            preload_demos(
+                stream_dir,
+                demos,
+                cfg,
+                spec.acob,
+                il,
+                graphs,
+                io,
+                codec,
+                env.executed_steps,
+                as_corrections=spec.demo_fraction > 0,
+            )
             learner_summary = _run_stage2(out, tc, spec, scalars, log)
             if learner_summary:
-                scalars.write(int(learner_summary.get("step", 0)), {
-                    "system/cta_per_s": learner_summary.get("cta_per_s", 0.0)})
+                scalars.write(
+                    int(learner_summary.get("step", 0)), {"system/cta_per_s": learner_summary.get("cta_per_s", 0.0)}
+                )
     finally:
         scalars.close()
     if not tc.eval_trials:
@@ -550,8 +750,16 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
 
 
 # ---- evaluation and results ---------------------------------------------------------------------------
-def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: int = 0, reuse: bool = False,
-                 num_robots: int | None = None, log=print) -> dict:
+def evaluate_run(
+    run: str,
+    trials: int = 20,
+    *,
+    seed: int | None = None,
+    video: int = 0,
+    reuse: bool = False,
+    num_robots: int | None = None,
+    log=print,
+) -> dict:
     """Autonomous trials of the run's final policy; writes eval.json and results.json.
 
     ``seed``: of the trial resets; default the run's seed + EVAL_SEED, the Stage-I evaluation's,
@@ -560,8 +768,9 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: 
     their resets are the same at any number.
     """
     if not os.path.exists(os.path.join(run, "config.json")):
-        raise FileNotFoundError(f"{run} is not a training run directory (no config.json); pass the --out of "
-                                f"experiments.train")
+        raise FileNotFoundError(
+            f"{run} is not a training run directory (no config.json); pass the --out of experiments.train"
+        )
     tc = TrainConfig.load(os.path.join(run, "config.json"))
     seed = tc.seed + EVAL_SEED if seed is None else int(seed)
     r = _setup(run, tc, log, collect=False)
@@ -583,7 +792,10 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: 
     if reuse and os.path.exists(eval_path) and not video:
         prev = _read_json(eval_path)
         if (prev.get("policy_version"), prev.get("trials"), prev.get("seed")) == (
-                None if version is None else list(version), trials, seed):
+            None if version is None else list(version),
+            trials,
+            seed,
+        ):
             return summarize(run)
     s1_path = os.path.join(run, "eval_stage1.json")
     # The final policy is Stage I's when Stage II never ran or never changed it (the stage1_only
@@ -596,14 +808,17 @@ def evaluate_run(run: str, trials: int = 20, *, seed: int | None = None, video: 
         ev = dict(s1, reused_stage1_evaluation=True)
     else:
         policy = make_policy(None, graphs, io, il.params, lora)
-        ev = evaluate_policy(env, policy, trials, seed=seed, executed_steps=env.executed_steps,
-                             num_robots=num_robots or tc.num_robots)
+        ev = evaluate_policy(
+            env, policy, trials, seed=seed, executed_steps=env.executed_steps, num_robots=num_robots or tc.num_robots
+        )
     ev["policy_version"], ev["seed"] = (None if version is None else list(version)), seed
     if video:
         ev["videos"] = _record_videos(run, env, policy, video, seed)
     _write_json(eval_path, ev)
-    log(f"evaluate: autonomous success {ev['autonomous_success_rate']:.2f} "
-        f"[{ev['wilson_low']:.2f}, {ev['wilson_high']:.2f}] over {trials} trials (policy v{version})")
+    log(
+        f"evaluate: autonomous success {ev['autonomous_success_rate']:.2f} "
+        f"[{ev['wilson_low']:.2f}, {ev['wilson_high']:.2f}] over {trials} trials (policy v{version})"
+    )
     return summarize(run)
 
 
@@ -630,8 +845,10 @@ def _evaluate_sac(run: str, tc: TrainConfig, r: RunSetup, trials: int, seed: int
     ev = evaluate_policy(env, make_eval_policy(act, r.io, state), trials, seed=seed, executed_steps=1)
     ev["policy_version"], ev["seed"] = version, seed
     _write_json(eval_path, ev)
-    log(f"evaluate: autonomous success {ev['autonomous_success_rate']:.2f} "
-        f"[{ev['wilson_low']:.2f}, {ev['wilson_high']:.2f}] over {trials} trials (SAC update {version[0]})")
+    log(
+        f"evaluate: autonomous success {ev['autonomous_success_rate']:.2f} "
+        f"[{ev['wilson_low']:.2f}, {ev['wilson_high']:.2f}] over {trials} trials (SAC update {version[0]})"
+    )
     return summarize(run)
 
 
@@ -663,7 +880,7 @@ def _record_videos(run: str, env, policy, n: int, seed: int) -> list[str]:
         s = env.jit_reset(k_reset)
         frames = {c: [im] for c, im in env.render(s.data).items()}
         for t in range(env.max_decisions):
-            for a in np.asarray(act(s, jax.random.fold_in(k_pol, t)))[:env.executed_steps]:
+            for a in np.asarray(act(s, jax.random.fold_in(k_pol, t)))[: env.executed_steps]:
                 s = step(s, a)
                 for c, im in env.render(s.data).items():
                     frames[c].append(im)
@@ -678,14 +895,24 @@ def _record_videos(run: str, env, policy, n: int, seed: int) -> list[str]:
 def paired_comparison(stage1: dict, final: dict) -> dict:
     """``mcnemar_p`` (exact, one-sided: the final policy better than Stage I) and the discordant
     counts, where both evaluations ran the same trials (same seed and count); else nulls."""
-    paired = (bool(stage1) and bool(final) and stage1.get("seed") is not None
-              and stage1.get("seed") == final.get("seed") and stage1.get("trials") == final.get("trials")
-              and "success" in stage1 and "success" in final)
+    paired = (
+        bool(stage1)
+        and bool(final)
+        and stage1.get("seed") is not None
+        and stage1.get("seed") == final.get("seed")
+        and stage1.get("trials") == final.get("trials")
+        and "success" in stage1
+        and "success" in final
+    )
     if not paired:
         return {"paired_trials": 0, "mcnemar_p": None, "gained_trials": None, "lost_trials": None}
     gained, lost = paired_counts(stage1["success"], final["success"])
-    return {"paired_trials": int(final["trials"]), "mcnemar_p": mcnemar_p(stage1["success"], final["success"]),
-            "gained_trials": gained, "lost_trials": lost}
+    return {
+        "paired_trials": int(final["trials"]),
+        "mcnemar_p": mcnemar_p(stage1["success"], final["success"]),
+        "gained_trials": gained,
+        "lost_trials": lost,
+    }
 
 
 def summarize(run: str) -> dict:
@@ -693,12 +920,17 @@ def summarize(run: str) -> dict:
     tc = TrainConfig.load(os.path.join(run, "config.json"))
     rows = stage2_episodes(os.path.join(run, "stream")) if os.path.isdir(os.path.join(run, "stream")) else []
     ev = _read_json(os.path.join(run, "eval.json")) if os.path.exists(os.path.join(run, "eval.json")) else {}
-    ev1 = (_read_json(os.path.join(run, "eval_stage1.json"))
-           if os.path.exists(os.path.join(run, "eval_stage1.json")) else {})
+    ev1 = (
+        _read_json(os.path.join(run, "eval_stage1.json"))
+        if os.path.exists(os.path.join(run, "eval_stage1.json"))
+        else {}
+    )
     last = rows[-1] if rows else {}
     nan = float("nan")
     res = {
-        "task": tc.task, "method": tc.method, "ablation": tc.ablation,
+        "task": tc.task,
+        "method": tc.method,
+        "ablation": tc.ablation,
         "autonomous_success_rate": ev.get("autonomous_success_rate", nan),
         # Without online training (bc_only, pi0_bc) there are no assisted episodes: effective = autonomous.
         "effective_success_rate": last.get("effective_success_rolling", ev.get("autonomous_success_rate", nan)),
@@ -707,11 +939,16 @@ def summarize(run: str) -> dict:
         "operator_completion": last.get("operator_completion", nan),
         "mean_success_time_s": ev.get("mean_success_time_s", nan),
         "train_robot_minutes": last.get("robot_minutes", 0.0),
-        "trials": ev.get("trials", 0), "wilson_low": ev.get("wilson_low", nan),
+        "trials": ev.get("trials", 0),
+        "wilson_low": ev.get("wilson_low", nan),
         "wilson_high": ev.get("wilson_high", nan),
         "stage1_autonomous_success_rate": ev1.get("autonomous_success_rate", nan),
-        "stage1_wilson_low": ev1.get("wilson_low", nan), "stage1_wilson_high": ev1.get("wilson_high", nan),
-        "preset": tc.preset, "obs": tc.obs, "training_episodes": len(rows), "num_robots": tc.num_robots,
+        "stage1_wilson_low": ev1.get("wilson_low", nan),
+        "stage1_wilson_high": ev1.get("wilson_high", nan),
+        "preset": tc.preset,
+        "obs": tc.obs,
+        "training_episodes": len(rows),
+        "num_robots": tc.num_robots,
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     res.update(paired_comparison(ev1, ev))

@@ -90,20 +90,34 @@ def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20
             if os.path.exists(os.path.join(run_dir, READY_MARKER)) and box.get("cycles", 0) > 1:
                 break
         else:
-            raise RuntimeError(f"bench_robots: the learner in {run_dir} was not updating after "
-                               f"{max_warmup_passes} passes of {n} episodes")
+            raise RuntimeError(
+                f"bench_robots: the learner in {run_dir} was not updating after "
+                f"{max_warmup_passes} passes of {n} episodes"
+            )
         c0, b0 = box["cycles"], box["busy"]
         wall, minutes = _timed(run_dir, n, episodes)
         c1, busy = box["cycles"], box["busy"] - b0  # the timed pass's cycles only
     finally:
         stop.set()
         th.join()
-    return {"wall_s": wall, "robot_minutes": minutes, "s_per_robot_minute": wall / minutes,
-            "cta_cycles": c1 - c0, "learner_share": min(busy / max(wall, 1e-9), 1.0)}
+    return {
+        "wall_s": wall,
+        "robot_minutes": minutes,
+        "s_per_robot_minute": wall / minutes,
+        "cta_cycles": c1 - c0,
+        "learner_share": min(busy / max(wall, 1e-9), 1.0),
+    }
 
 
-def bench_robots(stream_dir: str, robots=(1, 2, 4, 8), *, episodes_per_robot: int = 2, work: str | None = None,
-                 loop: bool = True, log=print) -> dict:
+def bench_robots(
+    stream_dir: str,
+    robots=(1, 2, 4, 8),
+    *,
+    episodes_per_robot: int = 2,
+    work: str | None = None,
+    loop: bool = True,
+    log=print,
+) -> dict:
     """{N: {"actor": {...}, "loop": {...}}} for each N of ``robots`` (see the module docstring);
     ``stream_dir``: a prepared run's stream directory, copied per N and phase under ``work``."""
     if not os.path.exists(os.path.join(stream_dir, "run.json")):
@@ -118,7 +132,13 @@ def bench_robots(stream_dir: str, robots=(1, 2, 4, 8), *, episodes_per_robot: in
         if loop:
             row["loop"] = _whole_loop(_copy(stream_dir, os.path.join(work, f"loop_{n}")), n, episodes)
         out[n] = row
-        log(f"bench_robots: N={n}: actor {row['actor']['s_per_robot_minute']:.1f} s per robot minute"
-            + (f", whole loop {row['loop']['s_per_robot_minute']:.1f} (learner share "
-               f"{row['loop']['learner_share']:.2f})" if loop else ""))
+        log(
+            f"bench_robots: N={n}: actor {row['actor']['s_per_robot_minute']:.1f} s per robot minute"
+            + (
+                f", whole loop {row['loop']['s_per_robot_minute']:.1f} (learner share "
+                f"{row['loop']['learner_share']:.2f})"
+                if loop
+                else ""
+            )
+        )
     return out

@@ -31,12 +31,21 @@ from acob.types import ILBatch
 from stream.demos import action_chunks, load_demos
 from stream.task_io import TaskIO
 
-__all__ = ["demo_dataset", "random_shift", "action_fit", "restore_stage1", "train_stage1", "PolicyFn",
-           "make_policy", "evaluate_policy"]
+__all__ = [
+    "demo_dataset",
+    "random_shift",
+    "action_fit",
+    "restore_stage1",
+    "train_stage1",
+    "PolicyFn",
+    "make_policy",
+    "evaluate_policy",
+]
 
 
-def demo_dataset(demos_dir: str, io: TaskIO, horizon: int, max_episodes: int | None = None,
-                 stride: int | None = None) -> dict:
+def demo_dataset(
+    demos_dir: str, io: TaskIO, horizon: int, max_episodes: int | None = None, stride: int | None = None
+) -> dict:
     """-> {"state" [N, S], "privileged" [N, P] (raw), "actions" [N, H, D] (model space)}, and with
     ``io.use_images`` "images" [N, C, h, w, 3] uint8 (the env's cameras, in its order).
 
@@ -69,8 +78,10 @@ def demo_dataset(demos_dir: str, io: TaskIO, horizon: int, max_episodes: int | N
         out["images"] = np.concatenate(images)
         size = io.cfg.image_size
         if out["images"].shape[2:4] != (size, size):
-            raise ValueError(f"demonstration images are {out['images'].shape[2:4]}, the model takes "
-                             f"{size}x{size}; record them at the model's image size")
+            raise ValueError(
+                f"demonstration images are {out['images'].shape[2:4]}, the model takes "
+                f"{size}x{size}; record them at the model's image size"
+            )
     out["episodes"] = len(eps)
     return out
 
@@ -95,8 +106,9 @@ def random_shift(images: np.ndarray, pad: int, rng: np.random.Generator) -> np.n
 
 
 def _manager(path: str, save_every: int) -> ocp.CheckpointManager:
-    return ocp.CheckpointManager(os.path.abspath(path), options=ocp.CheckpointManagerOptions(
-        max_to_keep=2, save_interval_steps=save_every))
+    return ocp.CheckpointManager(
+        os.path.abspath(path), options=ocp.CheckpointManagerOptions(max_to_keep=2, save_interval_steps=save_every)
+    )
 
 
 def restore_stage1(ckpt_dir: str, il: ILState) -> ILState:
@@ -110,9 +122,22 @@ def restore_stage1(ckpt_dir: str, il: ILState) -> ILState:
     return il
 
 
-def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, steps: int, batch: int,
-                 ckpt_dir: str, seed: int = 0, save_every: int = 500, on_metrics=None, progress=None,
-                 image_shift: int = 0) -> ILState:
+def train_stage1(
+    graphs: Graphs,
+    il: ILState,
+    acob,
+    data: dict,
+    io: TaskIO,
+    *,
+    steps: int,
+    batch: int,
+    ckpt_dir: str,
+    seed: int = 0,
+    save_every: int = 500,
+    on_metrics=None,
+    progress=None,
+    image_shift: int = 0,
+) -> ILState:
     """Runs Stage I to ``steps`` total updates (resuming from ``ckpt_dir``); returns the trained state.
 
     ``image_shift``: pixels of random-shift augmentation (``random_shift``) on every training
@@ -134,8 +159,10 @@ def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, s
     while step < steps:
         idx = rng.integers(0, n, batch)
         images = random_shift(data["images"][idx], image_shift, rng) if "images" in data else None
-        b = ILBatch(obs=io.obs_from(data["state"][idx], data["privileged"][idx], images),
-                    actions=jnp.asarray(data["actions"][idx]))
+        b = ILBatch(
+            obs=io.obs_from(data["state"][idx], data["privileged"][idx], images),
+            actions=jnp.asarray(data["actions"][idx]),
+        )
         il, m = learner.il_step(il, b, jax.random.fold_in(key, step))
         step += 1
         if step % every == 0 or step == steps:
@@ -155,8 +182,9 @@ def train_stage1(graphs: Graphs, il: ILState, acob, data: dict, io: TaskIO, *, s
     return il
 
 
-def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_samples: int = 512, seed: int = 0,
-               batch: int = 128) -> dict:
+def action_fit(
+    graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_samples: int = 512, seed: int = 0, batch: int = 128
+) -> dict:
     """How well the Stage-I policy reproduces the demonstrations' chunks (model space).
 
     Samples each chunk with the policy (prefix once, Euler steps, fresh noise) and compares it
@@ -174,7 +202,7 @@ def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_sampl
 
     preds = []
     for i in range(0, n, batch):
-        r = rows[i:i + batch]
+        r = rows[i : i + batch]
         obs = io.obs_from(data["state"][r], data["privileged"][r], data["images"][r] if "images" in data else None)
         preds.append(np.asarray(predict(il.params, il.lora["expert"], obs, jax.random.key(seed + i))))
     pred, target = np.concatenate(preds), np.asarray(data["actions"][rows])
@@ -184,12 +212,21 @@ def action_fit(graphs: Graphs, il: ILState, io: TaskIO, data: dict, *, max_sampl
     first = ((pred[:, 0] - target[:, 0]) ** 2).mean(0)
     first_mean = ((target[:, 0] - mean) ** 2).mean(0)
     he = int(io.env.executed_steps)
-    rel_exec = float(np.sqrt(((pred[:, :he] - target[:, :he]) ** 2).mean()
-                             / max(((target[:, :he] - mean) ** 2).mean(), 1e-12)))
+    rel_exec = float(
+        np.sqrt(((pred[:, :he] - target[:, :he]) ** 2).mean() / max(((target[:, :he] - mean) ** 2).mean(), 1e-12))
+    )
     r2 = lambda a, b: (1.0 - a / np.maximum(b, 1e-12)).tolist()  # noqa: E731
-    return {"samples": int(n), "mse": mse.tolist(), "mse_predict_mean": mse_mean.tolist(), "r2": r2(mse, mse_mean),
-            "r2_first_step": r2(first, first_mean), "chunk_mse": float(mse.mean()),
-            "chunk_mse_predict_mean": float(mse_mean.mean()), "executed_steps": he, "rel_rmse_executed": rel_exec}
+    return {
+        "samples": int(n),
+        "mse": mse.tolist(),
+        "mse_predict_mean": mse_mean.tolist(),
+        "r2": r2(mse, mse_mean),
+        "r2_first_step": r2(first, first_mean),
+        "chunk_mse": float(mse.mean()),
+        "chunk_mse_predict_mean": float(mse_mean.mean()),
+        "executed_steps": he,
+        "rel_rmse_executed": rel_exec,
+    }
 
 
 class PolicyFn:
@@ -199,8 +236,9 @@ class PolicyFn:
         self.graphs, self.io = graphs, io
         # Equal configs and statistics give the same program: policies built separately (Stage-I
         # evaluation, final evaluation) then share one compile.
-        stats = np.concatenate([np.asarray(x).ravel() for x in (io.a_lo, io.a_span, io.s_lo, io.s_span,
-                                                                  io.p_mean, io.p_std)])
+        stats = np.concatenate(
+            [np.asarray(x).ravel() for x in (io.a_lo, io.a_span, io.s_lo, io.s_span, io.p_mean, io.p_std)]
+        )
         self._key = (graphs.model, graphs.feature_dim, id(io.env), io.use_images, io.action_power, stats.tobytes())
 
     def __hash__(self):
@@ -220,23 +258,41 @@ def make_policy(fn: PolicyFn | None, graphs: Graphs, io: TaskIO, params, lora) -
     return Partial(fn, params["prefix"], params["expert"], lora)
 
 
-def evaluate_policy(env, policy, trials: int, seed: int = 0, executed_steps: int = 3,
-                    control_hz: float = 15.0, num_robots: int | None = None) -> dict:
+def evaluate_policy(
+    env,
+    policy,
+    trials: int,
+    seed: int = 0,
+    executed_steps: int = 3,
+    control_hz: float = 15.0,
+    num_robots: int | None = None,
+) -> dict:
     """Autonomous trials (no operator): success rate, Wilson 95% interval, mean successful-trial time.
     ``num_robots``: trials side by side (envs.rollout's batch); a trial's reset and noise depend on
     its index only."""
     if trials < 1:
         raise ValueError(f"trials must be positive, got {trials}")
-    out = jax.tree.map(np.asarray, envs.rollout(env, policy, jax.random.key(seed), num_envs=trials,
-                                                executed_steps=executed_steps, batch=num_robots))
+    out = jax.tree.map(
+        np.asarray,
+        envs.rollout(
+            env, policy, jax.random.key(seed), num_envs=trials, executed_steps=executed_steps, batch=num_robots
+        ),
+    )
     success = out["success"] > 0
     k = int(success.sum())
     lo, hi = wilson_interval(k, trials)
     times = out["decision_steps"][success] * executed_steps / control_hz
-    return {"trials": trials, "successes": k, "autonomous_success_rate": k / trials, "wilson_low": lo,
-            "executed_steps": int(executed_steps),
-            "wilson_high": hi, "mean_success_time_s": float(times.mean()) if k else float("nan"),
-            "success": success.astype(int).tolist(), "decision_steps": out["decision_steps"].astype(int).tolist(),
-            # Each trial's task metrics at its end (phase reached, depth, lateral error, failure
-            # flags): what a failed trial got wrong.
-            "final_metrics": {k: np.round(np.asarray(v, np.float64), 6).tolist() for k, v in out["metrics"].items()}}
+    return {
+        "trials": trials,
+        "successes": k,
+        "autonomous_success_rate": k / trials,
+        "wilson_low": lo,
+        "executed_steps": int(executed_steps),
+        "wilson_high": hi,
+        "mean_success_time_s": float(times.mean()) if k else float("nan"),
+        "success": success.astype(int).tolist(),
+        "decision_steps": out["decision_steps"].astype(int).tolist(),
+        # Each trial's task metrics at its end (phase reached, depth, lateral error, failure
+        # flags): what a failed trial got wrong.
+        "final_metrics": {k: np.round(np.asarray(v, np.float64), 6).tolist() for k, v in out["metrics"].items()},
+    }

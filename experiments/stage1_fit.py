@@ -8,12 +8,10 @@ Prints JSON and writes it to ``<run>/stage1_fit_<name of the demo dir>.json``.
 """
 
 import json
-import os
 
 from absl import flags
 
 from experiments import cli
-
 from experiments.logs import quiet_library_logs
 from experiments.pipeline import stage1_fit
 

@@ -2,6 +2,7 @@
 
 The env-to-model bridge (TaskIO, model_overrides, the actor's env) lives in ``stream.task_io``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -37,5 +38,3 @@ def budget(task: str) -> TaskBudget:
     if task not in TABLE_II:
         raise KeyError(f"task {task!r} is not in Table II; known: {sorted(TABLE_II)}")
     return TABLE_II[task]
-
-

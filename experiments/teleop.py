@@ -41,11 +41,19 @@ import numpy as np
 from absl import flags, logging
 
 from experiments import cli
-
 from robots import so3
 from robots.interface import Representation, SafeCommander
-from robots.teleop import (KeyboardTeleop, MasterTeleop, MisalignedMaster, MjSlave, OperatorScript, ScriptedKeys,
-                           SimMaster, SlaveKinematics, Tremor)
+from robots.teleop import (
+    KeyboardTeleop,
+    MasterTeleop,
+    MisalignedMaster,
+    MjSlave,
+    OperatorScript,
+    ScriptedKeys,
+    SimMaster,
+    SlaveKinematics,
+    Tremor,
+)
 from stream.demos import DemoWriter
 
 DT = 1.0 / 15.0
@@ -56,8 +64,11 @@ DEFAULT_KEYS = {
 }
 # Operator intent for the simulated master: joint offsets (rad) from where the operator grabs it.
 DEFAULT_MASTER = {
-    "demo": [(1.5, [0.10, -0.06, 0.08, 0.02, 0.0, 0.10], None), (0.5, [0.10, -0.06, 0.08, 0.02, 0.0, 0.10], 1.0),
-             (1.0, [0.10, -0.10, 0.12, 0.04, 0.0, 0.10], None)],
+    "demo": [
+        (1.5, [0.10, -0.06, 0.08, 0.02, 0.0, 0.10], None),
+        (0.5, [0.10, -0.06, 0.08, 0.02, 0.0, 0.10], 1.0),
+        (1.0, [0.10, -0.10, 0.12, 0.04, 0.0, 0.10], None),
+    ],
     "correct": [(1.0, [0.04, -0.03, 0.03, 0.0, 0.02, 0.05], None), (0.4, [0.04, -0.03, 0.03, 0.0, 0.02, 0.05], None)],
 }
 
@@ -65,27 +76,30 @@ DEFAULT_MASTER = {
 @dataclasses.dataclass
 class Config:
     task: str = "rubber_stopper_insertion"
-    interface: str = "keyboard"          # keyboard | master_sim | master_hw
+    interface: str = "keyboard"  # keyboard | master_sim | master_hw
     out: str = "/tmp/teleop_demos"
-    mode: str = "demo"                   # demo | correct
-    sim: str = "auto"                    # auto | mjx | mujoco
+    mode: str = "demo"  # demo | correct
+    sim: str = "auto"  # auto | mjx | mujoco
     headless: bool = True
-    keys: str = ""                       # scripted key sequence; "" = the default for the mode
+    keys: str = ""  # scripted key sequence; "" = the default for the mode
     layout: str = "nav"
     episodes: int = 1
-    steps: int = 0                       # control steps per episode; 0 = the script's length (600 live)
+    steps: int = 0  # control steps per episode; 0 = the script's length (600 live)
     seed: int = 0
     master_scale: float = 0.5
     tremor_rad: float = 0.001
     tremor_hz: float = 9.0
-    takeover_step: int = 12              # scripted master take-over (mode=correct)
+    takeover_step: int = 12  # scripted master take-over (mode=correct)
     policy_error_m: float = 0.002
-    port: str = "/dev/ttyUSB0"           # master_hw
-    realtime: bool = False               # pace headless runs at 15 Hz too
+    port: str = "/dev/ttyUSB0"  # master_hw
+    realtime: bool = False  # pace headless runs at 15 Hz too
 
     def check(self):
-        for name, allowed in (("interface", ("keyboard", "master_sim", "master_hw")), ("mode", ("demo", "correct")),
-                              ("sim", ("auto", "mjx", "mujoco"))):
+        for name, allowed in (
+            ("interface", ("keyboard", "master_sim", "master_hw")),
+            ("mode", ("demo", "correct")),
+            ("sim", ("auto", "mjx", "mujoco")),
+        ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.interface == "master_hw" and self.headless:
@@ -98,12 +112,12 @@ class Config:
 class Obs:
     state: np.ndarray
     privileged: np.ndarray
-    p: np.ndarray            # TCP in the arm base frame
+    p: np.ndarray  # TCP in the arm base frame
     R: np.ndarray
-    q: np.ndarray            # arm joint angles
+    q: np.ndarray  # arm joint angles
     done: bool
     success: bool
-    stop_reason: str | None = None   # why the safety layer stopped the arm (the episode ends)
+    stop_reason: str | None = None  # why the safety layer stopped the arm (the episode ends)
 
 
 class PlainSim:
@@ -117,7 +131,7 @@ class PlainSim:
         self.mounted = self.slave.scene.arms[0]
         self.m, self.d = self.slave.m, self.slave.d
         self.action_size = self.slave.action_size
-        self.base_R = self.d.xmat[self.slave.arm.base].reshape(3, 3).copy()      # base axes in world
+        self.base_R = self.d.xmat[self.slave.arm.base].reshape(3, 3).copy()  # base axes in world
 
     def reset(self, seed: int) -> Obs:
         self.slave.reset()
@@ -138,7 +152,7 @@ class PlainSim:
         return self.observe()
 
     def sync_viewer(self):
-        pass                                     # the viewer shows self.d itself
+        pass  # the viewer shows self.d itself
 
 
 class MjxSim:
@@ -149,6 +163,7 @@ class MjxSim:
         import mujoco
 
         import envs
+
         self.jax, self.mujoco, self.envs = jax, mujoco, envs
         self.env = envs.make(task)
         self.name, self.instruction = task, self.env.instruction
@@ -162,7 +177,7 @@ class MjxSim:
         self._reset, self._step = jax.jit(self.env.reset), jax.jit(self.env.step)
         policy = envs.scripted_expert(task, policy_error_m, env=self.env)
         self._policy = jax.jit(lambda s, k: policy(s, k))
-        mujoco.mj_forward(self.m, self.d)                 # the base is fixed: any pose gives its axes
+        mujoco.mj_forward(self.m, self.d)  # the base is fixed: any pose gives its axes
         self.base_R = self.d.xmat[self.slot.base].reshape(3, 3).copy()
 
     def reset(self, seed: int) -> Obs:
@@ -178,8 +193,16 @@ class MjxSim:
         # Eq. 21 x_rel is the base-frame delta from the episode start: undo it for the absolute pose
         p, R = p0 + x[:3], so3.exp(x[3:6]) @ R0
         q = np.asarray(s.data.qpos)[self.slot.qadr].astype(float)
-        return Obs(x, np.asarray(s.obs["privileged"], float), p, R, q, bool(s.done > 0), bool(s.success > 0),
-                   self.envs.stop_reason(s))
+        return Obs(
+            x,
+            np.asarray(s.obs["privileged"], float),
+            p,
+            R,
+            q,
+            bool(s.done > 0),
+            bool(s.success > 0),
+            self.envs.stop_reason(s),
+        )
 
     def policy_chunk(self, obs: Obs, t: int) -> np.ndarray:
         return np.asarray(self._policy(self.s, self.jax.random.fold_in(self.key, t)), float)
@@ -197,11 +220,15 @@ def make_sim(cfg: Config):
     if cfg.sim in ("auto", "mjx"):
         try:
             return MjxSim(cfg.task, cfg.policy_error_m)
-        except Exception as e:        # envs/ may lack the task; the plain scene still exercises the interfaces
+        except Exception as e:  # envs/ may lack the task; the plain scene still exercises the interfaces
             if cfg.sim == "mjx":
                 raise
-            logging.warning("task %s unavailable in envs/ (%s: %s); recording in the plain ur5e_pgi scene",
-                            cfg.task, type(e).__name__, e)
+            logging.warning(
+                "task %s unavailable in envs/ (%s: %s); recording in the plain ur5e_pgi scene",
+                cfg.task,
+                type(e).__name__,
+                e,
+            )
     return PlainSim()
 
 
@@ -211,7 +238,9 @@ class Live:
 
     def __init__(self, sim):
         import mujoco.viewer
+
         from robots.teleop.keyboard import KEYCODES
+
         self.codes = {KEYCODES["INSERT"]: "take_over", KEYCODES["DELETE"]: "hand_back"}
         self.keyboard = None
         self.pending: list[str] = []
@@ -266,8 +295,9 @@ def record_episode(cfg: Config, sim, ep: int, live: Live | None = None, hw=None)
     kb = script = tele = device = None
     if cfg.interface == "keyboard":
         # the task frame is the world: columns = world axes in the arm base frame
-        kb = KeyboardTeleop(Representation(n_gripper=sim.action_size - 6), layout=cfg.layout, task_R=sim.base_R.T,
-                            always_engaged=demo)
+        kb = KeyboardTeleop(
+            Representation(n_gripper=sim.action_size - 6), layout=cfg.layout, task_R=sim.base_R.T, always_engaged=demo
+        )
         if live is not None:
             live.keyboard = kb
         if cfg.headless or cfg.keys:
@@ -309,8 +339,9 @@ def record_episode(cfg: Config, sim, ep: int, live: Live | None = None, hw=None)
         else:
             if cfg.interface == "master_sim":
                 # the simulated operator reaches for the master at ``start`` and lets go ``hold`` steps later
-                events = (["take_over"] if t >= start and taken is None else []) + \
-                         (["hand_back"] if not demo and taken is not None and t == taken + hold else [])
+                events = (["take_over"] if t >= start and taken is None else []) + (
+                    ["hand_back"] if not demo and taken is not None and t == taken + hold else []
+                )
             else:
                 events = live.events()
             if demo and t == 0 and "take_over" not in events:
@@ -333,7 +364,7 @@ def record_episode(cfg: Config, sim, ep: int, live: Live | None = None, hw=None)
             u_op = tele.action(obs.p, obs.R) if engaged else None
         u = u_op if engaged else proposal
         if u is None:
-            raise RuntimeError("demo mode without an engaged operator")          # cannot happen: demos engage at t = 0
+            raise RuntimeError("demo mode without an engaged operator")  # cannot happen: demos engage at t = 0
         u = commander.clip_action(u)
         if kb is not None:
             kb.sync(u)
@@ -352,9 +383,15 @@ def record_episode(cfg: Config, sim, ep: int, live: Live | None = None, hw=None)
             pace(sim)
         if obs.done:
             break
-    return {"state": np.array(states), "privileged": np.array(privs), "actions": np.array(rec["actions"]),
-            "proposal": np.array(rec["proposal"]), "intervened": np.array(rec["intervened"]),
-            "success": obs.success, "stop_reason": obs.stop_reason}
+    return {
+        "state": np.array(states),
+        "privileged": np.array(privs),
+        "actions": np.array(rec["actions"]),
+        "proposal": np.array(rec["proposal"]),
+        "intervened": np.array(rec["intervened"]),
+        "success": obs.success,
+        "stop_reason": obs.stop_reason,
+    }
 
 
 def record(cfg: Config) -> dict:
@@ -365,16 +402,23 @@ def record(cfg: Config) -> dict:
     hw = None
     if cfg.interface == "master_hw":
         from robots.teleop import DynamixelMaster
-        hw = DynamixelMaster(cfg.port)          # opened once: its port outlives the episodes
+
+        hw = DynamixelMaster(cfg.port)  # opened once: its port outlives the episodes
     summary = {"out": cfg.out, "task": sim.name, "interface": cfg.interface, "mode": cfg.mode, "episodes": []}
     try:
         for ep in range(cfg.episodes):
             e = record_episode(cfg, sim, ep, live, hw)
             why = e.pop("stop_reason")
             idx = writer.add_episode(**e)
-            summary["episodes"].append({"index": idx, "steps": len(e["actions"]),
-                                        "intervened_steps": int(e["intervened"].sum()), "success": bool(e["success"]),
-                                        "stop_reason": why})
+            summary["episodes"].append(
+                {
+                    "index": idx,
+                    "steps": len(e["actions"]),
+                    "intervened_steps": int(e["intervened"].sum()),
+                    "success": bool(e["success"]),
+                    "stop_reason": why,
+                }
+            )
             if why is not None:
                 logging.warning("episode %d: the safety layer stopped the arm: %s", idx, why)
     finally:

@@ -27,19 +27,25 @@ def rpy_matrix(rpy) -> np.ndarray:
     """URDF convention: R = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
     r, p, y = (float(a) for a in rpy)
     cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 def rpy_quat(rpy) -> tuple[float, float, float, float]:
     """(w, x, y, z) of qz(yaw) * qy(pitch) * qx(roll), the same rotation as rpy_matrix."""
     r, p, y = (0.5 * float(a) for a in rpy)
     cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return (cy * cp * cr + sy * sp * sr, cy * cp * sr - sy * sp * cr,
-            cy * sp * cr + sy * cp * sr, sy * cp * cr - cy * sp * sr)
+    return (
+        cy * cp * cr + sy * sp * sr,
+        cy * cp * sr - sy * sp * cr,
+        cy * sp * cr + sy * cp * sr,
+        sy * cp * cr - cy * sp * sr,
+    )
 
 
 @dataclass(frozen=True)
@@ -83,9 +89,8 @@ class Fragment:
 
     SECTIONS = ("asset", "tendon", "equality", "contact", "actuator", "sensor")
 
-    def __add__(self, other: "Fragment") -> "Fragment":
-        return Fragment(self.body + other.body,
-                        *(getattr(self, s) + getattr(other, s) for s in self.SECTIONS))
+    def __add__(self, other: Fragment) -> Fragment:
+        return Fragment(self.body + other.body, *(getattr(self, s) + getattr(other, s) for s in self.SECTIONS))
 
     def sections(self) -> str:
         out = []

@@ -27,14 +27,14 @@ Capsule = tuple[tuple[float, float, float], tuple[float, float, float], float]  
 class Link:
     name: str
     joint: str
-    origin: Pose                 # parent link frame -> this link (joint) frame at q = 0
+    origin: Pose  # parent link frame -> this link (joint) frame at q = 0
     lower: float
     upper: float
-    effort: float                # peak joint torque, N m (motor ctrlrange)
-    velocity: float              # rad/s (URDF limit; MuJoCo does not enforce it)
+    effort: float  # peak joint torque, N m (motor ctrlrange)
+    velocity: float  # rad/s (URDF limit; MuJoCo does not enforce it)
     mass: float
-    com: tuple[float, float, float]            # in this link frame
-    inertia: tuple[float, ...]   # ixx iyy izz ixy ixz iyz about the COM, link-frame axes
+    com: tuple[float, float, float]  # in this link frame
+    inertia: tuple[float, ...]  # ixx iyy izz ixy ixz iyz about the COM, link-frame axes
     capsules: tuple[Capsule, ...] = ()
     damping: float = 0.0
     armature: float = 0.0
@@ -58,14 +58,14 @@ class ArmSpec:
 
     name: str
     links: tuple[Link, ...]
-    flange: Pose                           # last link frame -> tool flange
+    flange: Pose  # last link frame -> tool flange
     base_capsules: tuple[Capsule, ...] = ()
-    home: tuple[float, ...] = ()           # a well-conditioned configuration
+    home: tuple[float, ...] = ()  # a well-conditioned configuration
     prefix: str = ""
     notes: str = ""
 
     # -- names ------------------------------------------------------------
-    def with_prefix(self, prefix: str) -> "ArmSpec":
+    def with_prefix(self, prefix: str) -> ArmSpec:
         return dataclasses.replace(self, prefix=prefix)
 
     @property
@@ -110,8 +110,10 @@ class ArmSpec:
 
     # -- MJCF -------------------------------------------------------------
     def _geoms(self, caps, indent: str) -> str:
-        return "".join(f'{indent}<geom type="capsule" fromto="{vec(a)} {vec(b)}" size="{num(r)}" '
-                       f'rgba="0.7 0.7 0.75 1"/>\n' for a, b, r in caps)
+        return "".join(
+            f'{indent}<geom type="capsule" fromto="{vec(a)} {vec(b)}" size="{num(r)}" rgba="0.7 0.7 0.75 1"/>\n'
+            for a, b, r in caps
+        )
 
     def mjcf_fragment(self, mount: Pose = Pose(), ee=None) -> Fragment:
         """The arm as a fragment for a larger scene: base body at ``mount`` in its parent.
@@ -128,18 +130,21 @@ class ArmSpec:
         for l in self.links:
             out.append(f'{ind}<body name="{p}{l.name}" {l.origin.mjcf()}>\n')
             ind += "  "
-            out.append(f'{ind}<joint name="{p}{l.joint}" type="hinge" axis="0 0 1" '
-                       f'range="{num(l.lower)} {num(l.upper)}" damping="{num(l.damping)}" '
-                       f'armature="{num(l.armature)}"/>\n')
-            out.append(f'{ind}<inertial pos="{vec(l.com)}" mass="{num(l.mass)}" '
-                       f'fullinertia="{vec(l.inertia)}"/>\n')
+            out.append(
+                f'{ind}<joint name="{p}{l.joint}" type="hinge" axis="0 0 1" '
+                f'range="{num(l.lower)} {num(l.upper)}" damping="{num(l.damping)}" '
+                f'armature="{num(l.armature)}"/>\n'
+            )
+            out.append(f'{ind}<inertial pos="{vec(l.com)}" mass="{num(l.mass)}" fullinertia="{vec(l.inertia)}"/>\n')
             out.append(self._geoms(l.capsules, ind))
         out.append(f'{ind}<site name="{self.flange_site}" {self.flange.mjcf()} size="0.005" rgba="1 0 0 1"/>\n')
         frag = Fragment()
         if ee is not None:
-            out.append(f'{ind}<body name="{p}ee_mount" {self.flange.mjcf()}>\n'
-                       f'{ind}  <site name="{p}ft" size="0.004" rgba="0 1 0 1"/>\n'
-                       f'{ind}  <site name="{p}tcp" {ee.tcp.mjcf()} size="0.004" rgba="0 0 1 1"/>\n')
+            out.append(
+                f'{ind}<body name="{p}ee_mount" {self.flange.mjcf()}>\n'
+                f'{ind}  <site name="{p}ft" size="0.004" rgba="0 1 0 1"/>\n'
+                f'{ind}  <site name="{p}tcp" {ee.tcp.mjcf()} size="0.004" rgba="0 0 1 1"/>\n'
+            )
             frag = ee.fragment(p, indent=ind + "  ")
             out.append(frag.body)
             out.append(f"{ind}</body>\n")
@@ -147,10 +152,13 @@ class ArmSpec:
             ind = ind[:-2]
             out.append(f"{ind}</body>\n")
         out.append("    </body>\n")
-        motors = [f'<motor name="{a}" joint="{j}" ctrlrange="{num(-l.effort)} {num(l.effort)}"/>'
-                  for a, j, l in zip(self.actuator_names, self.joint_names, self.links)]
-        return Fragment("".join(out), frag.asset, frag.tendon, frag.equality, frag.contact,
-                        motors + frag.actuator, frag.sensor)
+        motors = [
+            f'<motor name="{a}" joint="{j}" ctrlrange="{num(-l.effort)} {num(l.effort)}"/>'
+            for a, j, l in zip(self.actuator_names, self.joint_names, self.links)
+        ]
+        return Fragment(
+            "".join(out), frag.asset, frag.tendon, frag.equality, frag.contact, motors + frag.actuator, frag.sensor
+        )
 
     def mjcf(self, ee=None, *, timestep: float = 0.002) -> str:
         """Standalone MJCF: the arm on a fixed base at the world origin, joint torque motors."""
@@ -168,15 +176,18 @@ class ArmSpec:
                 f'  <link name="{p}{l.name}">\n    <inertial>\n      <origin xyz="{vec(l.com)}" rpy="0 0 0"/>\n'
                 f'      <mass value="{num(l.mass)}"/>\n'
                 f'      <inertia ixx="{ixx}" iyy="{iyy}" izz="{izz}" ixy="{ixy}" ixz="{ixz}" iyz="{iyz}"/>\n'
-                f'    </inertial>\n  </link>\n'
+                f"    </inertial>\n  </link>\n"
                 f'  <joint name="{p}{l.joint}" type="revolute">\n    <parent link="{parent}"/>\n'
                 f'    <child link="{p}{l.name}"/>\n    {l.origin.urdf()}\n    <axis xyz="0 0 1"/>\n'
                 f'    <limit lower="{num(l.lower)}" upper="{num(l.upper)}" effort="{num(l.effort)}" '
-                f'velocity="{num(l.velocity)}"/>\n  </joint>\n')
+                f'velocity="{num(l.velocity)}"/>\n  </joint>\n'
+            )
             parent = p + l.name
-        out.append(f'  <link name="{self.flange_site}"/>\n  <joint name="{self.flange_site}_joint" type="fixed">\n'
-                   f'    <parent link="{parent}"/>\n    <child link="{self.flange_site}"/>\n'
-                   f'    {self.flange.urdf()}\n  </joint>\n</robot>\n')
+        out.append(
+            f'  <link name="{self.flange_site}"/>\n  <joint name="{self.flange_site}_joint" type="fixed">\n'
+            f'    <parent link="{parent}"/>\n    <child link="{self.flange_site}"/>\n'
+            f"    {self.flange.urdf()}\n  </joint>\n</robot>\n"
+        )
         return "".join(out)
 
     # -- plain-numpy kinematics (used for checks and by the scene builder) --

@@ -22,15 +22,15 @@ from .so3 import namespace
 class Gains:
     """Controller gains; UR force mode (Eq. 19) uses kp, kv, kr, kw, sat_p, sat_v; FR3 (Eq. 20) all."""
 
-    kp: float = 3000.0          # N/m
-    kv: float = 120.0           # N s/m
-    kr: float = 120.0           # N m/rad
-    kw: float = 6.0             # N m s/rad
-    sat_p: float = 0.02         # m
-    sat_v: float = 0.5          # m/s
-    sat_r: float = 0.3          # rad (Eq. 20 error saturation, rotational part)
-    kn: float = 10.0            # null-space stiffness, N m/rad (Eq. 20)
-    dn: float = 2.0             # null-space damping
+    kp: float = 3000.0  # N/m
+    kv: float = 120.0  # N s/m
+    kr: float = 120.0  # N m/rad
+    kw: float = 6.0  # N m s/rad
+    sat_p: float = 0.02  # m
+    sat_v: float = 0.5  # m/s
+    sat_r: float = 0.3  # rad (Eq. 20 error saturation, rotational part)
+    kn: float = 10.0  # null-space stiffness, N m/rad (Eq. 20)
+    dn: float = 2.0  # null-space damping
 
 
 def sat(x, b):
@@ -114,8 +114,9 @@ def joint_torque(law: str, gains: Gains, J, bias, p_des, R_des, p, R, v, omega, 
     J, the pose and twist are in the controller's reference frame (the arm base)."""
     g = gains
     if law == "ur_force_mode":
-        w = ur_force_mode_wrench(p_des, R_des, p, R, v, omega, kp=g.kp, kv=g.kv, kr=g.kr, kw=g.kw,
-                                 sat_p=g.sat_p, sat_v=g.sat_v, f_c=1.0)
+        w = ur_force_mode_wrench(
+            p_des, R_des, p, R, v, omega, kp=g.kp, kv=g.kv, kr=g.kr, kw=g.kw, sat_p=g.sat_p, sat_v=g.sat_v, f_c=1.0
+        )
         return J.T @ w + bias
     if law != "franka_impedance":
         raise ValueError(f"law must be 'ur_force_mode' or 'franka_impedance', got {law!r}")
@@ -123,5 +124,6 @@ def joint_torque(law: str, gains: Gains, J, bias, p_des, R_des, p, R, v, omega, 
     kp = xp.array([g.kp] * 3 + [g.kr] * 3)
     kd = xp.array([g.kv] * 3 + [g.kw] * 3)
     sat = xp.array([g.sat_p] * 3 + [g.sat_r] * 3)
-    return franka_impedance_torque(J, p_des, R_des, p, R, v, omega, q, dq, xp.asarray(q_home), bias,
-                                   kp=kp, kd=kd, kn=g.kn, dn=g.dn, sat=sat)
+    return franka_impedance_torque(
+        J, p_des, R_des, p, R, v, omega, q, dq, xp.asarray(q_home), bias, kp=kp, kd=kd, kn=g.kn, dn=g.dn, sat=sat
+    )

@@ -122,12 +122,12 @@ class Representation:
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    max_translation: float = 0.01      # m per control step (0.15 m/s at 15 Hz)
-    max_rotation: float = 0.05         # rad per control step
-    workspace_lo: tuple[float, float, float] = (-0.8, -0.8, 0.0)    # TCP box in the base frame, m
+    max_translation: float = 0.01  # m per control step (0.15 m/s at 15 Hz)
+    max_rotation: float = 0.05  # rad per control step
+    workspace_lo: tuple[float, float, float] = (-0.8, -0.8, 0.0)  # TCP box in the base frame, m
     workspace_hi: tuple[float, float, float] = (0.8, 0.8, 0.8)
-    max_force: float = 40.0            # N; above it motion stops
-    max_torque: float = 4.0            # N m
+    max_force: float = 40.0  # N; above it motion stops
+    max_torque: float = 4.0  # N m
 
 
 class UnsafeCommand(ValueError):
@@ -143,7 +143,7 @@ class SafeCommander:
 
     def __init__(self, rep: Representation = Representation(), limits: SafetyLimits = SafetyLimits()):
         self.rep, self.limits = rep, limits
-        self.stopped: str | None = None           # why the force stop latched, if it has
+        self.stopped: str | None = None  # why the force stop latched, if it has
 
     def reset(self) -> None:
         """Clear a latched force stop (an operator's or the episode reset's decision)."""
@@ -171,8 +171,10 @@ class SafeCommander:
             raise UnsafeCommand(f"{name} rotates {dr:.4g} rad in one step, limit {L.max_rotation} rad")
         lo, hi = np.asarray(L.workspace_lo), np.asarray(L.workspace_hi)
         if np.any(p_to < lo) or np.any(p_to > hi):
-            raise UnsafeCommand(f"{name} target {np.round(p_to, 4).tolist()} leaves the workspace box "
-                                f"{list(L.workspace_lo)}..{list(L.workspace_hi)}")
+            raise UnsafeCommand(
+                f"{name} target {np.round(p_to, 4).tolist()} leaves the workspace box "
+                f"{list(L.workspace_lo)}..{list(L.workspace_hi)}"
+            )
 
     def targets(self, actions, p_ref, R_ref):
         """Checked targets for H_e actions (H_e, action_dim) from the horizon-start TCP pose.
@@ -183,7 +185,7 @@ class SafeCommander:
         """
         if self.stopped:
             raise ForceStop(f"force stop latched ({self.stopped}); call reset() before commanding motion")
-        if len(actions) < 1 or np.ndim(actions[0]) != 1:       # rows are checked one by one below
+        if len(actions) < 1 or np.ndim(actions[0]) != 1:  # rows are checked one by one below
             raise UnsafeCommand(f"actions must be a sequence of H_e >= 1 vectors of {self.rep.action_dim}")
         actions = np.stack([self.check_action(u, f"action[{k}]") for k, u in enumerate(actions)])
         p_ref, R_ref = np.asarray(p_ref, float), np.asarray(R_ref, float)
@@ -198,7 +200,7 @@ class SafeCommander:
         """Why the measured external wrench is over a limit, or None when it is not."""
         f, mu = np.asarray(force, float), np.asarray(torque, float)
         if not (np.all(np.isfinite(f)) and np.all(np.isfinite(mu))):
-            return "non-finite wrench reading"      # a broken sensor is treated as a contact alarm
+            return "non-finite wrench reading"  # a broken sensor is treated as a contact alarm
         if np.linalg.norm(f) > self.limits.max_force:
             return f"|force| {np.linalg.norm(f):.3g} N > {self.limits.max_force} N"
         if np.linalg.norm(mu) > self.limits.max_torque:

@@ -30,8 +30,8 @@ from .sim import Names, arm_ids, in_base_frame, mjx_site_state, wrist_wrench
 class ArmSlot:
     """Static ids of one mounted arm in the compiled model (numpy; closed over under jit)."""
 
-    arm: object                 # robots.scene.MountedArm
-    controller: str             # "ur_force_mode" | "franka_impedance" (robots.control.joint_torque)
+    arm: object  # robots.scene.MountedArm
+    controller: str  # "ur_force_mode" | "franka_impedance" (robots.control.joint_torque)
     base: int
     tcp: int
     ft: int
@@ -42,11 +42,11 @@ class ArmSlot:
     dadr: np.ndarray
     motors: np.ndarray
     ee_act: np.ndarray
-    ee_kind: str                # "pgi" | "l20"
+    ee_kind: str  # "pgi" | "l20"
     ee_ctrl_offset: np.ndarray
     ee_ctrl_scale: np.ndarray
-    ee_tendon: int              # PGI opening-width tendon
-    ee_qadr: np.ndarray         # L20 actuated joints
+    ee_tendon: int  # PGI opening-width tendon
+    ee_qadr: np.ndarray  # L20 actuated joints
     ee_range: np.ndarray
     home: np.ndarray
     gains: Gains
@@ -56,7 +56,7 @@ class ArmSlot:
         return len(self.ee_act)
 
     @property
-    def action_size(self) -> int:         # this arm's part of u_t and q_t (Eq. 21)
+    def action_size(self) -> int:  # this arm's part of u_t and q_t (Eq. 21)
         return Representation(n_gripper=self.n_g).action_dim
 
     @property
@@ -76,10 +76,19 @@ def arm_slot(m: mujoco.MjModel, arm, gains: Gains) -> ArmSlot:
     else:
         ee_qadr = np.array([m.jnt_qposadr[n.joint(f"{arm.prefix}l20_{c}")] for c in ee.cmd_names])
         ee_range = np.asarray(ee.ranges, float)
-    return ArmSlot(arm=arm, controller="franka_impedance" if arm.arm == "fr3" else "ur_force_mode",
-                   **arm_ids(m, arm), ee_kind=kind, ee_ctrl_offset=off, ee_ctrl_scale=one - off,
-                   ee_tendon=tendon, ee_qadr=ee_qadr, ee_range=ee_range, home=np.asarray(spec.home, float),
-                   gains=gains)
+    return ArmSlot(
+        arm=arm,
+        controller="franka_impedance" if arm.arm == "fr3" else "ur_force_mode",
+        **arm_ids(m, arm),
+        ee_kind=kind,
+        ee_ctrl_offset=off,
+        ee_ctrl_scale=one - off,
+        ee_tendon=tendon,
+        ee_qadr=ee_qadr,
+        ee_range=ee_range,
+        home=np.asarray(spec.home, float),
+        gains=gains,
+    )
 
 
 # -- measurement -----------------------------------------------------------------
@@ -117,8 +126,21 @@ def ee_ctrl(s: ArmSlot, g):
 def torque(mx, d, s: ArmSlot, p_des, R_des):
     """The arm's motor torques towards a base-frame target under its controller (Eq. 19 or 20)."""
     p, R, v, w, J = tcp_state(mx, d, s)
-    return joint_torque(s.controller, s.gains, J, d.qfrc_bias[s.dadr], p_des, R_des, p, R, v, w,
-                        q=d.qpos[s.qadr], dq=d.qvel[s.dadr], q_home=s.home)
+    return joint_torque(
+        s.controller,
+        s.gains,
+        J,
+        d.qfrc_bias[s.dadr],
+        p_des,
+        R_des,
+        p,
+        R,
+        v,
+        w,
+        q=d.qpos[s.qadr],
+        dq=d.qvel[s.dadr],
+        q_home=s.home,
+    )
 
 
 def clip_norm(x, limit):
@@ -143,8 +165,11 @@ def guarded_target(p, R, u, force, torque, limits: SafetyLimits = SafetyLimits()
     """
     finite = jnp.all(jnp.isfinite(u))
     wrench_ok = jnp.all(jnp.isfinite(force)) & jnp.all(jnp.isfinite(torque))
-    over = ~wrench_ok | (jnp.linalg.norm(jnp.where(wrench_ok, force, 0.0)) > limits.max_force) | (
-        jnp.linalg.norm(jnp.where(wrench_ok, torque, 0.0)) > limits.max_torque)
+    over = (
+        ~wrench_ok
+        | (jnp.linalg.norm(jnp.where(wrench_ok, force, 0.0)) > limits.max_force)
+        | (jnp.linalg.norm(jnp.where(wrench_ok, torque, 0.0)) > limits.max_torque)
+    )
     p_des, R_des = step_target(p, R, jnp.where(finite, u, 0.0), limits)
     p_des = jnp.clip(p_des, jnp.asarray(limits.workspace_lo), jnp.asarray(limits.workspace_hi))
     fault = jnp.where(~finite, FAULT_NONFINITE, jnp.where(over, FAULT_FORCE, FAULT_NONE)).astype(jnp.int32)
@@ -162,6 +187,7 @@ def step_target(p, R, u, limits: SafetyLimits = SafetyLimits()):
 def ik(mx, d, qpos, slots, targets_world, iters: int = 12):
     """Damped least squares on the arms' joints from ``qpos`` towards world TCP poses (p, R), one
     per slot; ``d`` is any mjx.Data of the model (its qpos is replaced)."""
+
     def it(qpos, _):
         dd = mjx.com_pos(mx, mjx.kinematics(mx, d.replace(qpos=qpos)))
         for s, (pt, Rt) in zip(slots, targets_world):
@@ -171,4 +197,5 @@ def ik(mx, d, qpos, slots, targets_world, iters: int = 12):
             dq = J.T @ jnp.linalg.solve(J @ J.T + 1e-4 * jnp.eye(6), e)
             qpos = qpos.at[s.qadr].add(dq)
         return qpos, None
+
     return jax.lax.scan(it, qpos, None, length=iters)[0]

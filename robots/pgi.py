@@ -30,11 +30,11 @@ PAD_CONTACT = 'solref="0.004 1" solimp="0.95 0.99 0.001"'
 
 @dataclass(frozen=True)
 class PGI14080:
-    force: float = 140.0          # per-jaw force limit, N
-    kp: float = 10000.0           # servo stiffness on the opening width, N/m
-    damping: float = 1000.0       # jaw joint damping, N s/m (closing speed ~ force / damping)
-    housing: tuple[float, float, float] = (0.0315, 0.0475, 0.07)   # half sizes, m
-    finger: tuple[float, float, float] = (0.01, 0.006, 0.025)       # half sizes, m
+    force: float = 140.0  # per-jaw force limit, N
+    kp: float = 10000.0  # servo stiffness on the opening width, N/m
+    damping: float = 1000.0  # jaw joint damping, N s/m (closing speed ~ force / damping)
+    housing: tuple[float, float, float] = (0.0315, 0.0475, 0.07)  # half sizes, m
+    finger: tuple[float, float, float] = (0.01, 0.006, 0.025)  # half sizes, m
     mass: float = 1.0
 
     name = "pgi_140_80"
@@ -63,7 +63,7 @@ class PGI14080:
         hx, hy, hz = self.housing
         fx, fy, fz = self.finger
         fm = 0.05
-        finger_I = f'{num(fm * (fy**2 + fz**2) / 3)} {num(fm * (fx**2 + fz**2) / 3)} {num(fm * (fx**2 + fy**2) / 3)}'
+        finger_I = f"{num(fm * (fy**2 + fz**2) / 3)} {num(fm * (fx**2 + fz**2) / 3)} {num(fm * (fx**2 + fy**2) / 3)}"
         body = [
             f'{i}<body name="{p}housing">\n',
             f'{i}  <inertial pos="0 0 {num(hz)}" mass="{num(self.mass - 2 * fm)}" '
@@ -80,16 +80,19 @@ class PGI14080:
                 f'{i}    <inertial pos="0 0 0" mass="{num(fm)}" diaginertia="{finger_I}"/>\n',
                 f'{i}    <geom name="{p}{side}_pad" type="box" size="{num(fx)} {num(fy)} {num(fz)}" '
                 f'friction="1.2 0.01 0.0001" {PAD_CONTACT} rgba="0.6 0.6 0.65 1"/>\n',
-                f'{i}  </body>\n',
+                f"{i}  </body>\n",
             ]
         body.append(f"{i}</body>\n")
         return Fragment(
             "".join(body),
-            tendon=[f'<fixed name="{p}width"><joint joint="{p}left" coef="1"/><joint joint="{p}right" coef="1"/>'
-                    f'</fixed>'],
+            tendon=[
+                f'<fixed name="{p}width"><joint joint="{p}left" coef="1"/><joint joint="{p}right" coef="1"/></fixed>'
+            ],
             equality=[f'<joint joint1="{p}left" joint2="{p}right" polycoef="0 1 0 0 0"/>'],
-            actuator=[f'<position name="{p}width" tendon="{p}width" kp="{num(self.kp)}" ctrlrange="0 {num(STROKE)}" '
-                      f'forcerange="{num(-self.force)} {num(self.force)}"/>'],
+            actuator=[
+                f'<position name="{p}width" tendon="{p}width" kp="{num(self.kp)}" ctrlrange="0 {num(STROKE)}" '
+                f'forcerange="{num(-self.force)} {num(self.force)}"/>'
+            ],
         )
 
     def actuator_names(self, prefix: str = "") -> tuple[str, ...]:

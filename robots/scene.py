@@ -31,7 +31,7 @@ def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> str:
     z = pos - target
     z /= np.linalg.norm(z)
     x = np.cross(up, z)
-    if np.linalg.norm(x) < 1e-9:                  # looking along ``up``: any perpendicular will do
+    if np.linalg.norm(x) < 1e-9:  # looking along ``up``: any perpendicular will do
         x = np.cross((1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0), z)
     x /= np.linalg.norm(x)
     return vec(np.concatenate([x, np.cross(z, x)]))
@@ -42,11 +42,13 @@ class Camera:
     name: str
     pos: tuple[float, float, float]
     target: tuple[float, float, float]
-    fovy: float = 58.0                           # degrees, a typical RGB-D camera's vertical field
+    fovy: float = 58.0  # degrees, a typical RGB-D camera's vertical field
 
     def mjcf(self, up=(0.0, 0.0, 1.0)) -> str:
-        return (f'<camera name="{self.name}" mode="fixed" pos="{vec(self.pos)}" '
-                f'xyaxes="{look_at(self.pos, self.target, up)}" fovy="{num(self.fovy)}"/>')
+        return (
+            f'<camera name="{self.name}" mode="fixed" pos="{vec(self.pos)}" '
+            f'xyaxes="{look_at(self.pos, self.target, up)}" fovy="{num(self.fovy)}"/>'
+        )
 
 
 @dataclass(frozen=True)
@@ -56,8 +58,8 @@ class MountedArm:
     arm: str = "ur5e"
     ee: str | None = "pgi_140_80"
     prefix: str = ""
-    base_xyz: tuple[float, float, float] = (0.0, -0.35, 0.0)   # on the table top, relative to its centre
-    base_yaw: float = -np.pi / 2      # a UR5e at home then reaches over the table, towards +y
+    base_xyz: tuple[float, float, float] = (0.0, -0.35, 0.0)  # on the table top, relative to its centre
+    base_yaw: float = -np.pi / 2  # a UR5e at home then reaches over the table, towards +y
     wrist_camera: bool = True
 
     @property
@@ -96,14 +98,16 @@ class MountedArm:
 
 @dataclass(frozen=True)
 class Table:
-    size: tuple[float, float] = (1.2, 0.8)       # top, x by y
+    size: tuple[float, float] = (1.2, 0.8)  # top, x by y
     height: float = 0.75
     thickness: float = 0.04
 
     def mjcf(self) -> str:
         hx, hy, t = self.size[0] / 2, self.size[1] / 2, self.thickness / 2
-        return (f'    <geom name="table" type="box" size="{num(hx)} {num(hy)} {num(t)}" '
-                f'pos="0 0 {num(self.height - t)}" rgba="0.55 0.45 0.35 1" {WORLD_CONTACT}/>\n')
+        return (
+            f'    <geom name="table" type="box" size="{num(hx)} {num(hy)} {num(t)}" '
+            f'pos="0 0 {num(self.height - t)}" rgba="0.55 0.45 0.35 1" {WORLD_CONTACT}/>\n'
+        )
 
 
 @dataclass
@@ -111,7 +115,7 @@ class Scene:
     xml: str
     arms: tuple[MountedArm, ...]
     table: Table
-    cameras: tuple[str, ...] = field(default_factory=tuple)   # every camera, wrist cameras first
+    cameras: tuple[str, ...] = field(default_factory=tuple)  # every camera, wrist cameras first
 
 
 @dataclass(frozen=True)
@@ -131,7 +135,7 @@ class WristMount:
     def camera(self, name: str) -> str:
         pos = np.asarray(self.offset_mm, float) / 1000.0
         a = np.deg2rad(self.pitch_deg)
-        out = np.array([pos[0], pos[1], 0.0]) / max(np.hypot(pos[0], pos[1]), 1e-9)   # away from the axis
+        out = np.array([pos[0], pos[1], 0.0]) / max(np.hypot(pos[0], pos[1]), 1e-9)  # away from the axis
         target = pos + np.cos(a) * np.array([0.0, 0.0, 1.0]) - np.sin(a) * out
         # image "up" = away from the tool axis, so the fingertips appear in the lower half
         return Camera(name, tuple(pos), tuple(target), self.fovy).mjcf(up=tuple(out))
@@ -151,8 +155,14 @@ def _wrist_camera(arm: MountedArm) -> str:
     return WRIST_MOUNTS[arm.ee].camera(arm.wrist_camera_name)
 
 
-def external_camera(target, distance: float = 0.7, azimuth_deg: float = 35.0, elevation_deg: float = 45.0,
-                    fovy: float = 48.0, name: str = "external") -> Camera:
+def external_camera(
+    target,
+    distance: float = 0.7,
+    azimuth_deg: float = 35.0,
+    elevation_deg: float = 45.0,
+    fovy: float = 48.0,
+    name: str = "external",
+) -> Camera:
     """A fixed lab camera ``distance`` m from ``target`` (world), across the table from the arms
     (azimuth from +y towards +x, elevation above the table plane): the task's objects and the TCP
     together, not the whole arm."""
@@ -162,10 +172,17 @@ def external_camera(target, distance: float = 0.7, azimuth_deg: float = 35.0, el
     return Camera(name, tuple(np.round(pos, 4)), tuple(t), fovy)
 
 
-def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
-                cameras: Sequence[Camera] | None = None, table: Table = Table(),
-                timestep: float = 0.002, name: str = "scene", work_area=(-0.06, 0.09, 0.14),
-                external_distance: float | None = None) -> Scene:
+def build_scene(
+    arms: Sequence[MountedArm],
+    *,
+    objects: str | Fragment = "",
+    cameras: Sequence[Camera] | None = None,
+    table: Table = Table(),
+    timestep: float = 0.002,
+    name: str = "scene",
+    work_area=(-0.06, 0.09, 0.14),
+    external_distance: float | None = None,
+) -> Scene:
     """One MJCF scene. ``objects`` is MJCF for the task (worldbody elements, or a Fragment with sections);
     ``work_area`` (m, relative to the table top's centre) is where the external camera looks, from
     ``external_distance`` m (default 0.7, 0.9 for two arms: both TCPs in view)."""
@@ -175,11 +192,13 @@ def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
     parts = objects if isinstance(objects, Fragment) else Fragment(objects)
     # A soft key light from above and behind the arms (its shadow falls away from the work area)
     # and a shadowless fill from the camera side: no hard black shadow over the objects.
-    world = ('    <light name="key" pos="0 -1 2.5" dir="0 0.4 -1" directional="true" diffuse="0.6 0.6 0.6" castshadow="false"/>\n'
-             '    <light name="fill" pos="0.6 1.2 2.0" dir="-0.3 -0.5 -1" directional="true" castshadow="false" '
-             'diffuse="0.45 0.45 0.45"/>\n'
-             f'    <geom name="floor" type="plane" size="8 8 0.1" rgba="0.8 0.8 0.8 1" {WORLD_CONTACT}/>\n'
-             + table.mjcf())
+    world = (
+        '    <light name="key" pos="0 -1 2.5" dir="0 0.4 -1" directional="true" diffuse="0.6 0.6 0.6" '
+        'castshadow="false"/>\n'
+        '    <light name="fill" pos="0.6 1.2 2.0" dir="-0.3 -0.5 -1" directional="true" castshadow="false" '
+        'diffuse="0.45 0.45 0.45"/>\n'
+        f'    <geom name="floor" type="plane" size="8 8 0.1" rgba="0.8 0.8 0.8 1" {WORLD_CONTACT}/>\n' + table.mjcf()
+    )
     arm_parts = Fragment()
     for a in arms:
         x, y, z = a.base_xyz
@@ -189,8 +208,10 @@ def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
             tag = f'<site name="{a.ft_site}"'
             f.body = f.body.replace(tag, _wrist_camera(a) + "\n" + tag, 1)
         if a.ee:
-            f.sensor += [f'<force name="{a.force_sensor}" site="{a.ft_site}"/>',
-                         f'<torque name="{a.torque_sensor}" site="{a.ft_site}"/>']
+            f.sensor += [
+                f'<force name="{a.force_sensor}" site="{a.ft_site}"/>',
+                f'<torque name="{a.torque_sensor}" site="{a.ft_site}"/>',
+            ]
         arm_parts = arm_parts + f
     if cameras is None:
         wx, wy, wz = work_area
@@ -200,10 +221,15 @@ def build_scene(arms: Sequence[MountedArm], *, objects: str | Fragment = "",
     # Shadow map 1024 (MuJoCo's default 4096): with software rendering (OSMesa, CPU) a frame then
     # costs about 35 ms instead of 110 ms per camera; at policy image sizes (up to 224 px) the
     # two render the same shadows, only softer-edged.
-    xml = mjcf_document(name, world, arm_parts + parts, timestep=timestep,
-                        head='\n  <visual><global offwidth="640" offheight="480"/>'
-                             '<headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3"/>'
-                             '<quality shadowsize="1024"/></visual>')
+    xml = mjcf_document(
+        name,
+        world,
+        arm_parts + parts,
+        timestep=timestep,
+        head='\n  <visual><global offwidth="640" offheight="480"/>'
+        '<headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3"/>'
+        '<quality shadowsize="1024"/></visual>',
+    )
     wrist = tuple(a.wrist_camera_name for a in arms if a.ee and a.wrist_camera)
     return Scene(xml, tuple(arms), table, wrist + tuple(c.name for c in cameras))
 
@@ -212,8 +238,10 @@ PLATFORMS = {
     "ur5e_pgi": (MountedArm("ur5e", "pgi_140_80"),),
     "ur5e_l20": (MountedArm("ur5e", "linker_l20"),),
     "fr3_pgi": (MountedArm("fr3", "pgi_140_80", base_xyz=(0.0, -0.35, 0.0), base_yaw=np.pi / 2),),
-    "dual_ur5e_pgi": (MountedArm("ur5e", "pgi_140_80", "left_", (-0.3, -0.35, 0.0)),
-                      MountedArm("ur5e", "pgi_140_80", "right_", (0.4, -0.35, 0.0))),
+    "dual_ur5e_pgi": (
+        MountedArm("ur5e", "pgi_140_80", "left_", (-0.3, -0.35, 0.0)),
+        MountedArm("ur5e", "pgi_140_80", "right_", (0.4, -0.35, 0.0)),
+    ),
 }
 
 
@@ -241,8 +269,9 @@ def end_effector_contacts_only(m, arms: Sequence[MountedArm], keep: Sequence[str
     for a in arms:
         for b in range(m.nbody):
             nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or ""
-            if nm.startswith(a.prefix) and (nm in a.spec.link_names or nm == a.spec.base_name
-                                             or is_end_effector_body(a, nm)):
+            if nm.startswith(a.prefix) and (
+                nm in a.spec.link_names or nm == a.spec.base_name or is_end_effector_body(a, nm)
+            ):
                 robot_bodies.add(b)
     for g in range(m.ngeom):
         nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""

@@ -58,14 +58,22 @@ def arm_ids(m: mujoco.MjModel, arm) -> dict:
     site, the body the sensor carries (``mount``) and the force/torque sensors' data addresses."""
     n, spec = Names(m), arm.spec
     jids = [n.joint(j) for j in spec.joint_names]
-    ids = dict(base=n.body(spec.base_name), tcp=n.site(arm.tcp_site),
-               qadr=np.array([m.jnt_qposadr[j] for j in jids]), dadr=np.array([m.jnt_dofadr[j] for j in jids]),
-               motors=np.array([n.actuator(a) for a in spec.actuator_names]))
+    ids = dict(
+        base=n.body(spec.base_name),
+        tcp=n.site(arm.tcp_site),
+        qadr=np.array([m.jnt_qposadr[j] for j in jids]),
+        dadr=np.array([m.jnt_dofadr[j] for j in jids]),
+        motors=np.array([n.actuator(a) for a in spec.actuator_names]),
+    )
     if arm.ee is not None:
         ft = n.site(arm.ft_site)
-        ids.update(ee_act=np.array([n.actuator(a) for a in arm.ee_actuators]), ft=ft, mount=int(m.site_bodyid[ft]),
-                   f_adr=int(m.sensor_adr[n.sensor(arm.force_sensor)]),
-                   t_adr=int(m.sensor_adr[n.sensor(arm.torque_sensor)]))
+        ids.update(
+            ee_act=np.array([n.actuator(a) for a in arm.ee_actuators]),
+            ft=ft,
+            mount=int(m.site_bodyid[ft]),
+            f_adr=int(m.sensor_adr[n.sensor(arm.force_sensor)]),
+            t_adr=int(m.sensor_adr[n.sensor(arm.torque_sensor)]),
+        )
     return ids
 
 
@@ -85,7 +93,7 @@ def mjx_site_state(m, d, site_id: int):
     from mujoco import mjx
 
     p = d.site_xpos[site_id]
-    jp, jr = mjx.jac(m, d, p, int(m.site_bodyid[site_id]))   # (nv, 3) each: transposed w.r.t. mj_jacSite
+    jp, jr = mjx.jac(m, d, p, int(m.site_bodyid[site_id]))  # (nv, 3) each: transposed w.r.t. mj_jacSite
     J = jnp.concatenate([jp.T, jr.T], 0)
     twist = J @ d.qvel
     return p, d.site_xmat[site_id].reshape(3, 3), twist[:3], twist[3:], J
@@ -110,8 +118,8 @@ def wrist_wrench(m, d, ft: int, f_adr: int, t_adr: int, mount: int, R_base):
     """
     xp = namespace(d.sensordata)
     Rs = d.site_xmat[ft].reshape(3, 3)
-    f_flange = Rs @ d.sensordata[f_adr:f_adr + 3]
-    t_flange = Rs @ d.sensordata[t_adr:t_adr + 3]
+    f_flange = Rs @ d.sensordata[f_adr : f_adr + 3]
+    t_flange = Rs @ d.sensordata[t_adr : t_adr + 3]
     mg = m.body_subtreemass[mount] * m.opt.gravity
     lever = d.subtree_com[mount] - d.site_xpos[ft]
     Rt = R_base.T
@@ -128,7 +136,7 @@ class ArmReader:
 
     def __init__(self, m: mujoco.MjModel, arm):
         self.m, self.arm, self.spec, self.ee = m, arm, arm.spec, arm.end_effector
-        for k, v in arm_ids(m, arm).items():        # base, tcp, qadr, dadr, motors (+ ee_act, ft, ...)
+        for k, v in arm_ids(m, arm).items():  # base, tcp, qadr, dadr, motors (+ ee_act, ft, ...)
             setattr(self, k, v)
 
     def _base(self, d):

@@ -14,7 +14,7 @@ import numpy as np
 try:
     import jax
     import jax.numpy as jnp
-except ImportError:            # the numpy path must not need jax (real-robot hosts)
+except ImportError:  # the numpy path must not need jax (real-robot hosts)
     jax = jnp = None
 
 
@@ -30,17 +30,21 @@ def hat(w):
     xp = namespace(w)
     w = xp.asarray(w)
     z = xp.zeros_like(w[..., 0])
-    return xp.stack([
-        xp.stack([z, -w[..., 2], w[..., 1]], -1),
-        xp.stack([w[..., 2], z, -w[..., 0]], -1),
-        xp.stack([-w[..., 1], w[..., 0], z], -1),
-    ], -2)
+    return xp.stack(
+        [
+            xp.stack([z, -w[..., 2], w[..., 1]], -1),
+            xp.stack([w[..., 2], z, -w[..., 0]], -1),
+            xp.stack([-w[..., 1], w[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
 def vee(W):
     """Inverse of hat, taken from the antisymmetric part (robust to a symmetric error)."""
-    return 0.5 * namespace(W).stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
-                                     W[..., 1, 0] - W[..., 0, 1]], -1)
+    return 0.5 * namespace(W).stack(
+        [W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]], -1
+    )
 
 
 def exp(w):

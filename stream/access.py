@@ -24,12 +24,23 @@ from stream.buffers import ReplayBuffer
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
-__all__ = ["default_budget_bytes", "window_transitions", "learner_can_start", "Sampler", "observation_batch", "retrieve", "Prefetcher",
-           "AccessStats"]
+__all__ = [
+    "default_budget_bytes",
+    "window_transitions",
+    "learner_can_start",
+    "Sampler",
+    "observation_batch",
+    "retrieve",
+    "Prefetcher",
+    "AccessStats",
+]
 
 # Transition fields that come straight from the replay columns (the rest: contexts, masks, obs).
-_COLUMNS = tuple(f.name for f in dataclasses.fields(Transition)
-                 if f.name not in ("rl_mask", "ctx", "ctx_next", "obs", "obs_next", "from_c"))
+_COLUMNS = tuple(
+    f.name
+    for f in dataclasses.fields(Transition)
+    if f.name not in ("rl_mask", "ctx", "ctx_next", "obs", "obs_next", "from_c")
+)
 
 
 def default_budget_bytes(fraction: float = 0.5) -> int:
@@ -89,8 +100,9 @@ class AccessStats:
     batches: int = 0
 
 
-def observation_batch(replay: ReplayBuffer, idx: np.ndarray, stats: AccessStats | None = None,
-                      from_c: np.ndarray | None = None) -> Transition:
+def observation_batch(
+    replay: ReplayBuffer, idx: np.ndarray, stats: AccessStats | None = None, from_c: np.ndarray | None = None
+) -> Transition:
     """Host batch with raw observations instead of contexts (the no_kv_cache mode: the learner
     re-encodes them with its prefix weights). ``from_c``: as ``retrieve``'s."""
     t0 = time.perf_counter()
@@ -103,9 +115,18 @@ def observation_batch(replay: ReplayBuffer, idx: np.ndarray, stats: AccessStats 
     return out
 
 
-def retrieve(replay: ReplayBuffer, idx: np.ndarray, store: ContextStore, codec: ContextCodec, *,
-             need_current: bool, dedup: bool = True, with_obs: bool = False, stats: AccessStats | None = None,
-             from_c: np.ndarray | None = None) -> Transition:
+def retrieve(
+    replay: ReplayBuffer,
+    idx: np.ndarray,
+    store: ContextStore,
+    codec: ContextCodec,
+    *,
+    need_current: bool,
+    dedup: bool = True,
+    with_obs: bool = False,
+    stats: AccessStats | None = None,
+    from_c: np.ndarray | None = None,
+) -> Transition:
     """Host batch (numpy leaves) for transitions ``idx``.
 
     ``need_current`` adds z_t (actor batches); ``dedup=False`` reads each context separately
@@ -127,7 +148,7 @@ def retrieve(replay: ReplayBuffer, idx: np.ndarray, store: ContextStore, codec: 
         recs = store.get(uniq)[inv]
         parts, off = [], 0
         for name, ids, mask in wanted:
-            parts.append((name, recs[off: off + len(ids)], mask))
+            parts.append((name, recs[off : off + len(ids)], mask))
             off += len(ids)
     else:
         parts = [(name, np.stack([store.get([i])[0] for i in ids]), mask) for name, ids, mask in wanted]
@@ -152,16 +173,18 @@ class Prefetcher:
     sharding). ``get()`` returns the next placed batch and accounts the time it blocked.
     """
 
-    def __init__(self, make_host_batch: Callable[[], dict], place: Callable[[dict], dict], *, depth: int = 2,
-                 workers: int = 2):
+    def __init__(
+        self, make_host_batch: Callable[[], dict], place: Callable[[dict], dict], *, depth: int = 2, workers: int = 2
+    ):
         self._make, self._place = make_host_batch, place
         self._host: queue.Queue = queue.Queue(maxsize=depth)
         self._dev: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._error: BaseException | None = None
         self.wait_s = 0.0
-        self._threads = [threading.Thread(target=self._host_loop, daemon=True, name=f"prefetch-cpu-{i}")
-                         for i in range(workers)]
+        self._threads = [
+            threading.Thread(target=self._host_loop, daemon=True, name=f"prefetch-cpu-{i}") for i in range(workers)
+        ]
         self._threads.append(threading.Thread(target=self._device_loop, daemon=True, name="prefetch-device"))
         for th in self._threads:
             th.start()
@@ -205,7 +228,7 @@ class Prefetcher:
                 break
             except queue.Empty:
                 if time.perf_counter() > deadline:
-                    raise TimeoutError(f"no batch within {timeout}s")
+                    raise TimeoutError(f"no batch within {timeout}s") from None
         self.wait_s += time.perf_counter() - t0
         return item
 
@@ -213,4 +236,3 @@ class Prefetcher:
         self._stop.set()
         for th in self._threads:
             th.join(timeout=5)
-

@@ -52,7 +52,8 @@ class ActorEnv:
     stop_reason: Callable[[object], str | None] = lambda state: None
     # Whether a done State ended at the time limit (truncation) rather than in success or failure.
     truncated: Callable[[object], bool] = lambda state: bool(
-        np.asarray(getattr(state, "metrics", {}).get("truncated", 0.0)) > 0)
+        np.asarray(getattr(state, "metrics", {}).get("truncated", 0.0)) > 0
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,8 +119,20 @@ class _Episode:
         self.robot, self.number, self.state, self.t, self.done = robot, number, state, 0, False
         self.keep_observations, self.t0 = keep_observations, time.perf_counter()
         self.ks, self.vs, self.masks, self.feats, self.states, self.raw = [], [], [], [], [], []
-        self.steps = {k: [] for k in ("a_prop", "intervened", "rewards", "done", "truncated", "n_exec", "takeover",
-                                          "policy_epoch", "policy_step")}
+        self.steps = {
+            k: []
+            for k in (
+                "a_prop",
+                "intervened",
+                "rewards",
+                "done",
+                "truncated",
+                "n_exec",
+                "takeover",
+                "policy_epoch",
+                "policy_step",
+            )
+        }
         self.intervention_steps, self.low_level = 0, 0
         self.executed: list[np.ndarray] = []  # every control step's command (env units), whoever issued it
         # Every control step's BC label: the operator's intended command where it was in control
@@ -130,9 +143,9 @@ class _Episode:
 
     def keep(self, obs, ctx, feat, j: int) -> None:
         """Row ``j`` of a batched observation's context, critic inputs and raw observation."""
-        self.ks.append(np.asarray(ctx.k)[:, j:j + 1])
-        self.vs.append(np.asarray(ctx.v)[:, j:j + 1])
-        self.masks.append(np.asarray(ctx.mask)[j:j + 1])
+        self.ks.append(np.asarray(ctx.k)[:, j : j + 1])
+        self.vs.append(np.asarray(ctx.v)[:, j : j + 1])
+        self.masks.append(np.asarray(ctx.mask)[j : j + 1])
         self.feats.append(np.asarray(feat)[j])
         self.states.append(np.asarray(obs.state)[j])
         if self.keep_observations:
@@ -151,11 +164,22 @@ def _env_fns(env):
     return getattr(env, "jit_step", None) or jax.jit(env.step), getattr(env, "jit_reset", None) or jax.jit(env.reset)
 
 
-def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCore, codec: ContextCodec,
-              ac: ActorConfig, *, critic_dims, critic_steps: int | None, correction_eps: float,
-              episodes: int | None = None, stop: threading.Event | None = None,
-              before_episode: Callable[[], None] | None = None,
-              log: Callable[[str], None] = lambda s: None, on_episode: Callable[[dict], None] | None = None) -> list:
+def run_actor(
+    run_dir: str,
+    actor_env: ActorEnv | list[ActorEnv],
+    core: ActorCore,
+    codec: ContextCodec,
+    ac: ActorConfig,
+    *,
+    critic_dims,
+    critic_steps: int | None,
+    correction_eps: float,
+    episodes: int | None = None,
+    stop: threading.Event | None = None,
+    before_episode: Callable[[], None] | None = None,
+    log: Callable[[str], None] = lambda s: None,
+    on_episode: Callable[[dict], None] | None = None,
+) -> list:
     """Runs episodes until ``episodes`` or ``stop``; commits each (Algorithm 1, actor side).
 
     ``actor_env``: one ActorEnv per robot (``ac.num_robots`` of them; one may be passed bare for
@@ -217,21 +241,39 @@ def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCor
         success = bool(ep.state.success)
         extra = jax.tree.map(lambda *x: np.stack(x), *ep.raw) if ep.raw else None  # one Observation [T+1, ...]
         index = commit_episode(
-            exp_log, store, codec,
+            exp_log,
+            store,
+            codec,
             contexts=(np.concatenate(ep.ks, axis=1), np.concatenate(ep.vs, axis=1), np.concatenate(ep.masks, axis=0)),
             steps=EpisodeSteps(**{k: np.stack(v) for k, v in steps.items()}),
-            observations={"feat": np.stack(ep.feats), "state": np.stack(ep.states)}, success=success,
-            critic_dims=critic_dims, critic_steps=critic_steps, eps=correction_eps, extra_obs=extra, robot=ep.robot)
+            observations={"feat": np.stack(ep.feats), "state": np.stack(ep.states)},
+            success=success,
+            critic_dims=critic_dims,
+            critic_steps=critic_steps,
+            eps=correction_eps,
+            extra_obs=extra,
+            robot=ep.robot,
+        )
         versions = sorted({PolicyVersion(int(e), int(s)) for e, s in zip(steps["policy_epoch"], steps["policy_step"])})
-        summary = {"episode": index, "robot": ep.robot, "success": success, "decisions": len(steps["a_exec"]),
-                   "low_level_steps": ep.low_level, "intervention_steps": ep.intervention_steps,
-                   "intervened": any(steps["intervened"]), "policy_versions": versions,
-                   "stop_reason": ae.stop_reason(ep.state), "seconds": time.perf_counter() - ep.t0}
+        summary = {
+            "episode": index,
+            "robot": ep.robot,
+            "success": success,
+            "decisions": len(steps["a_exec"]),
+            "low_level_steps": ep.low_level,
+            "intervention_steps": ep.intervention_steps,
+            "intervened": any(steps["intervened"]),
+            "policy_versions": versions,
+            "stop_reason": ae.stop_reason(ep.state),
+            "seconds": time.perf_counter() - ep.t0,
+        }
         summaries.append(summary)
         if on_episode is not None:
             on_episode(summary)
-        log(f"actor: episode {index} (robot {ep.robot}) success={success} decisions={summary['decisions']} "
-            f"interventions={ep.intervention_steps} policy v{versions[-1]}")
+        log(
+            f"actor: episode {index} (robot {ep.robot}) success={success} decisions={summary['decisions']} "
+            f"interventions={ep.intervention_steps} policy v{versions[-1]}"
+        )
 
     def wanted() -> bool:  # another episode may start: the count asked for is not yet in flight
         in_flight = sum(r is not None for r in robots)
@@ -251,11 +293,14 @@ def run_actor(run_dir: str, actor_env: ActorEnv | list[ActorEnv], core: ActorCor
             first = live[0]  # with one robot: the key of (episode, decision), as always
             ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, first.number * 100_003 + first.t))
             a_prop = np.asarray(a_prop)
-            if not np.all(np.isfinite(a_prop[:len(live)])):  # nothing moves on a broken policy
-                raise FloatingPointError(f"actor: policy version {version} proposed a non-finite chunk at "
-                                         f"episode {first.number}, decision {first.t}; nothing of it was executed")
-            cmds = [_decide(ep, envs_[ep.robot], obs, ctx, feat, a_prop[j], version, j, np_rng)
-                    for j, ep in enumerate(live)]
+            if not np.all(np.isfinite(a_prop[: len(live)])):  # nothing moves on a broken policy
+                raise FloatingPointError(
+                    f"actor: policy version {version} proposed a non-finite chunk at "
+                    f"episode {first.number}, decision {first.t}; nothing of it was executed"
+                )
+            cmds = [
+                _decide(ep, envs_[ep.robot], obs, ctx, feat, a_prop[j], version, j, np_rng) for j, ep in enumerate(live)
+            ]
             if vmapped:
                 _run_batched(live, cmds, envs_, batched, n, ac)
             else:
@@ -284,8 +329,10 @@ def _decide(ep: _Episode, ae: ActorEnv, obs, ctx, feat, a_prop, version, j: int,
     ep.any_label |= label is not None
     ep.steps["takeover"].append(float(TAKEOVER_REASONS.index(reason) + 1 if reason else 0))
     if not np.all(np.isfinite(cmd)):
-        raise FloatingPointError(f"actor: the operator returned a non-finite command at episode {ep.number}, "
-                                 f"decision {ep.t}; nothing of it was executed")
+        raise FloatingPointError(
+            f"actor: the operator returned a non-finite command at episode {ep.number}, "
+            f"decision {ep.t}; nothing of it was executed"
+        )
     ep.steps["a_prop"].append(a_prop)
     ep.steps["intervened"].append(float(intervened))
     epoch, step = version  # recorded per decision: a swap may land mid-episode
@@ -335,13 +382,16 @@ def _rows(mask, a, b):
 def _batched_chunk(step, executed_steps: int):
     """(stacked State [N], commands [N, H_e, D], live [N]) -> (State, rewards [N, H_e], done [N, H_e]):
     every robot's H_e control periods in one program; a robot that is done, or idle, holds still."""
+
     def run(states, cmds, live):
         def one(s, a):
             s2 = jax.vmap(step)(s, a)
             s = _rows((s.done <= 0) & live, s2, s)
             return s, (s.reward, s.done)
+
         states, (r, d) = jax.lax.scan(one, states, jnp.swapaxes(cmds, 0, 1)[:executed_steps])
         return states, r.T, d.T
+
     return jax.jit(run)
 
 
@@ -359,4 +409,4 @@ def _run_batched(live: list[_Episode], cmds, envs_, batched, n: int, ac: ActorCo
         n_exec = int(ended[0]) + 1 if ended.size else ac.executed_steps
         r = np.zeros(ac.executed_steps, np.float32)
         r[:n_exec] = rewards[j, :n_exec]
-        _ran(ep, envs_[ep.robot], jax.tree.map(lambda x: x[j], out), cmd, label, intervened, r, n_exec)
+        _ran(ep, envs_[ep.robot], jax.tree.map(lambda x, j=j: x[j], out), cmd, label, intervened, r, n_exec)

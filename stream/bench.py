@@ -24,10 +24,10 @@ import numpy as np
 
 from acob import policy
 from acob.bench import random_obs, variant_configs
-from acob.profiling import profile_calls
 from acob.config import ACoBConfig, get_preset
 from acob.learner import make_learner
 from acob.lora import from_pure, to_pure
+from acob.profiling import profile_calls
 from acob.state import init_acob, init_il, rebuild
 from acob.tokenizer import ByteTokenizer
 from acob.types import Observation
@@ -52,12 +52,16 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
     total = 0
     try:
         for _ in range(episodes):
-            obs = Observation(tokens=np.repeat(ids[None], n, 0), token_mask=np.repeat(mask[None], n, 0),
-                              state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32))
+            obs = Observation(
+                tokens=np.repeat(ids[None], n, 0),
+                token_mask=np.repeat(mask[None], n, 0),
+                state=rng.uniform(-1, 1, (n, cfg.state_dim)).astype(np.float32),
+            )
             if spec["use_images"]:
                 shape = (n, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)
-                obs = obs.replace(images=rng.uniform(-1, 1, shape).astype(np.float32),
-                                  image_mask=np.ones((n, cfg.num_cameras), bool))
+                obs = obs.replace(
+                    images=rng.uniform(-1, 1, shape).astype(np.float32), image_mask=np.ones((n, cfg.num_cameras), bool)
+                )
             else:
                 obs = obs.replace(privileged=rng.normal(size=(n, cfg.privileged_dim)).astype(np.float32))
             ctx, feat = encode(il.params["prefix"], jax.tree.map(jnp.asarray, obs))
@@ -65,40 +69,78 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
             corrected = rng.uniform(size=steps) < correction_rate
             a_exec = a_prop + corrected[:, None, None] * rng.normal(0, 0.3, a_prop.shape).astype(np.float32)
             commit_episode(
-                log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
-                steps=EpisodeSteps(a_exec=a_exec, a_prop=a_prop, intervened=corrected.astype(np.float32),
-                                   rewards=np.zeros((steps, 3), np.float32),
-                                   done=(np.arange(steps) == steps - 1).astype(np.float32)),
-                observations={"feat": np.asarray(feat), "state": obs.state}, success=bool(rng.uniform() < 0.5),
-                critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(), eps=acob.correction_eps, extra_obs=obs)
+                log,
+                store,
+                codec,
+                contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
+                steps=EpisodeSteps(
+                    a_exec=a_exec,
+                    a_prop=a_prop,
+                    intervened=corrected.astype(np.float32),
+                    rewards=np.zeros((steps, 3), np.float32),
+                    done=(np.arange(steps) == steps - 1).astype(np.float32),
+                ),
+                observations={"feat": np.asarray(feat), "state": obs.state},
+                success=bool(rng.uniform() < 0.5),
+                critic_dims=cfg.critic_dims(),
+                critic_steps=cfg.critic_steps(),
+                eps=acob.correction_eps,
+                extra_obs=obs,
+            )
             total += steps
     finally:
         store.close()
     return total
 
 
-def bench_modes(preset: str, modes, *, minutes: float, batch: int = 32, episodes: int = 32, steps: int = 32,
-                use_images: bool = False, run_dir: str | None = None, log=print, seed: int = 0) -> list[dict]:
+def bench_modes(
+    preset: str,
+    modes,
+    *,
+    minutes: float,
+    batch: int = 32,
+    episodes: int = 32,
+    steps: int = 32,
+    use_images: bool = False,
+    run_dir: str | None = None,
+    log=print,
+    seed: int = 0,
+) -> list[dict]:
     own = run_dir is None
     run_dir = run_dir or tempfile.mkdtemp(prefix="bench_stream_")
     try:
-        init_run(run_dir, preset=preset, env_factory="none", use_images=use_images, seed=seed,
-                 stream=StreamConfig(batch=batch, warmup_steps=1, n_pub=10, checkpoint_every=10**9))
+        init_run(
+            run_dir,
+            preset=preset,
+            env_factory="none",
+            use_images=use_images,
+            seed=seed,
+            stream=StreamConfig(batch=batch, warmup_steps=1, n_pub=10, checkpoint_every=10**9),
+        )
         if not ExperienceLog(run_dir).indices():
             n = fill_synthetic(run_dir, episodes=episodes, steps=steps, seed=seed)
             log(f"bench: filled {n} transitions")
         r = load_run(run_dir)
-        spec, cfg, acob, sc, graphs, il, codec = r.spec, r.cfg, r.acob, r.stream, r.graphs, r.il, r.codec
+        acob, sc, graphs, il, codec = r.acob, r.stream, r.graphs, r.il, r.codec
         learner = make_learner(graphs, acob)  # one compile cache shared by every mode
         results = []
         for mode in modes:
             for sub in ("checkpoints", "policy"):  # every mode starts from the same fresh learner state
                 shutil.rmtree(os.path.join(run_dir, sub), ignore_errors=True)
             msc = dataclasses.replace(sc, mode=mode)
-            out = run_learner(run_dir, graphs, acob, msc, codec,
-                              lambda: init_acob(graphs, il, acob, jax.random.key(seed + 1),
-                                                keep_prefix=mode == "no_kv_cache"),
-                              max_seconds=minutes * 60.0, log=log, learner=learner)
+            out = run_learner(
+                run_dir,
+                graphs,
+                acob,
+                msc,
+                codec,
+                lambda mode=mode: init_acob(
+                    graphs, il, acob, jax.random.key(seed + 1), keep_prefix=mode == "no_kv_cache"
+                ),
+                max_seconds=minutes * 60.0,
+                log=log,
+                learner=learner,
+            )
             out.pop("state", None)
             out["device"] = str(jax.devices()[0].device_kind)
             out["bytes_read_per_cycle"] = out["bytes_read"] / max(out["cta_cycles"], 1)
@@ -118,8 +160,9 @@ def _percentiles(xs):
     return {"p50_ms": float(np.percentile(xs, 50) * 1e3), "p99_ms": float(np.percentile(xs, 99) * 1e3)}
 
 
-def bench_actor(preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0, variants=("default",),
-                profile: bool = False) -> dict:
+def bench_actor(
+    preset: str, *, cameras=(2, 3), iters: int = 50, seed: int = 0, variants=("default",), profile: bool = False
+) -> dict:
     """Latency of prefix encoding and of N-step sampling for one observation (per decode build in
     ``variants``, see ``acob.bench.variant_configs``), and of a policy refresh."""
     out = {"preset": preset, "device": jax.devices()[0].device_kind}
@@ -159,8 +202,13 @@ def _time_inference(graphs0, il, cfg0, variant, key, iters, profile) -> dict:
         t_enc.append(t1 - t0)
         t_smp.append(t2 - t1)
         t_all.append(t2 - t0)
-    row = {"variant": variant, "prefix_tokens": cfg.prefix_len(True), "encode": _percentiles(t_enc),
-           f"sample_{cfg.num_sample_steps}_steps": _percentiles(t_smp), "encode_plus_sample": _percentiles(t_all)}
+    row = {
+        "variant": variant,
+        "prefix_tokens": cfg.prefix_len(True),
+        "encode": _percentiles(t_enc),
+        f"sample_{cfg.num_sample_steps}_steps": _percentiles(t_smp),
+        "encode_plus_sample": _percentiles(t_all),
+    }
     if profile:
         row["profile"] = profile_calls(lambda: sample_expert(expert, lora, encode(prefix, obs), noise), iters=5)
     return row
@@ -172,16 +220,18 @@ def bench_refresh(il, cfg, versions: int = 6) -> dict:
     float32 placed leaf by leaf (the build before issue 15), and the whole model (the baseline)."""
     lora = il.lora["expert"]
     out = {}
-    cases = (("lora", to_pure(lora), cfg.dtype, make_placer(lora)),
-             ("lora_f32_per_leaf", to_pure(lora), None,
-              lambda pure: jax.device_put(from_pure(lora, pure))),
-             ("full_model", to_pure(il.params), None, lambda pure: jax.device_put(from_pure(il.params, pure))))
+    cases = (
+        ("lora", to_pure(lora), cfg.dtype, make_placer(lora)),
+        ("lora_f32_per_leaf", to_pure(lora), None, lambda pure: jax.device_put(from_pure(lora, pure))),
+        ("full_model", to_pure(il.params), None, lambda pure: jax.device_put(from_pure(il.params, pure))),
+    )
     with tempfile.TemporaryDirectory(dir="/dev/shm" if _has_shm() else None) as d:
         for name, tree, dtype, place in cases:
             transport = FileTransport(f"{d}/{name}")
             pub = PolicyPublisher(transport, dtype=dtype)
-            sub = PolicySubscriber(transport, lambda pure, place=place: jax.block_until_ready(place(pure)),
-                                   poll_s=0.001)
+            sub = PolicySubscriber(
+                transport, lambda pure, place=place: jax.block_until_ready(place(pure)), poll_s=0.001
+            )
             lat = []
             for v in range(1, versions + 1):
                 t0 = time.perf_counter()

@@ -26,7 +26,16 @@ from acob.types import Observation
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 
-__all__ = ["TAKEOVER_REASONS", "PROVENANCE_KEYS", "EpisodeSteps", "commit_episode", "ExperienceLog", "open_writer", "chunk_returns", "ReplayBuffer"]
+__all__ = [
+    "TAKEOVER_REASONS",
+    "PROVENANCE_KEYS",
+    "EpisodeSteps",
+    "commit_episode",
+    "ExperienceLog",
+    "open_writer",
+    "chunk_returns",
+    "ReplayBuffer",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +68,11 @@ class EpisodeSteps:
     policy_step: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
-                if getattr(self, f.name) is not None}
+        return {
+            f.name: np.asarray(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if getattr(self, f.name) is not None
+        }
 
 
 # Per-observation arrays (leading dim T + 1: every step's observation and the final successor).
@@ -146,9 +158,21 @@ def open_writer(store_path: str, log: ExperienceLog, say=lambda s: None) -> Cont
     return store
 
 
-def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec, *, contexts, steps: EpisodeSteps,
-                   observations: dict, success: bool, critic_dims, eps: float, extra_obs: Observation | None = None,
-                   critic_steps: int | None = None, robot: int | None = None) -> int:
+def commit_episode(
+    log: ExperienceLog,
+    store: ContextStore,
+    codec: ContextCodec,
+    *,
+    contexts,
+    steps: EpisodeSteps,
+    observations: dict,
+    success: bool,
+    critic_dims,
+    eps: float,
+    extra_obs: Observation | None = None,
+    critic_steps: int | None = None,
+    robot: int | None = None,
+) -> int:
     """Commits one episode (Algorithm 1: attach y_suc, append to R, C and K). Returns its index.
 
     contexts: (k, v [L, T+1, Tp, Hkv, Dh], mask [T+1, Tp]) for every observation and the final successor.
@@ -176,13 +200,20 @@ def commit_episode(log: ExperienceLog, store: ContextStore, codec: ContextCodec,
             raise ValueError(f"steps.{key} contains NaN or inf; the episode is not committed")
     records, cmask = codec.encode(k, v, mask)
     ids = store.put(records)  # durable before the episode that references it
-    c = correction_flags_of(cols["a_exec"], cols["a_prop"], cols["intervened"], dims=critic_dims,
-                            steps=critic_steps, eps=eps)
+    c = correction_flags_of(
+        cols["a_exec"], cols["a_prop"], cols["intervened"], dims=critic_dims, steps=critic_steps, eps=eps
+    )
     arrays = {
-        "ctx_id": ids[:-1], "next_ctx_id": ids[1:], "ctx_mask": cmask[:-1], "next_ctx_mask": cmask[1:],
-        "feat": observations["feat"][:-1], "feat_next": observations["feat"][1:],
-        "state": observations["state"][:-1], "state_next": observations["state"][1:],
-        "c": c, "success": np.full((t,), float(success), np.float32),
+        "ctx_id": ids[:-1],
+        "next_ctx_id": ids[1:],
+        "ctx_mask": cmask[:-1],
+        "next_ctx_mask": cmask[1:],
+        "feat": observations["feat"][:-1],
+        "feat_next": observations["feat"][1:],
+        "state": observations["state"][:-1],
+        "state_next": observations["state"][1:],
+        "c": c,
+        "success": np.full((t,), float(success), np.float32),
         **cols,
     }
     if robot is not None:
@@ -256,7 +287,7 @@ class ReplayBuffer:
                 if col is not None:
                     new[: self.size] = col[: self.size]
                 self._cols[key] = col = new
-            col[self.size: self.size + t] = val
+            col[self.size : self.size + t] = val
         self._corr.append(self.size + np.flatnonzero(ep["c"] > 0))
         self._corr_cat = np.concatenate(self._corr)
         self.size += t
@@ -283,5 +314,4 @@ class ReplayBuffer:
         if not names:
             raise KeyError("this run keeps no raw observations (ActorConfig.keep_observations)")
         cols = self.take(idx, keys={_RAW[n] for n in names} | {_RAW_NEXT[n] for n in names})
-        return (Observation(**{n: cols[_RAW[n]] for n in names}),
-                Observation(**{n: cols[_RAW_NEXT[n]] for n in names}))
+        return (Observation(**{n: cols[_RAW[n]] for n in names}), Observation(**{n: cols[_RAW_NEXT[n]] for n in names}))

@@ -19,8 +19,9 @@ from acob.config import ModelConfig
 __all__ = ["ContextCodec", "schema_mask"]
 
 
-def schema_mask(cfg: ModelConfig, *, use_images: bool, active_cameras=None, text_tokens: int | None = None
-                ) -> np.ndarray:
+def schema_mask(
+    cfg: ModelConfig, *, use_images: bool, active_cameras=None, text_tokens: int | None = None
+) -> np.ndarray:
     """bool[T]: prefix positions this run's observations can make valid."""
     if use_images:
         cams = np.zeros(cfg.num_cameras, bool)

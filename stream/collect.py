@@ -51,20 +51,37 @@ def _demo_batch_fns(env, policy, num_envs: int):
     if num_envs == 1:
         one = lambda s: jax.tree.map(lambda x: x[None], s)  # noqa: E731
         first = lambda s: jax.tree.map(lambda x: x[0], s)  # noqa: E731
-        return (lambda keys: one(env.jit_reset(keys[0])),
-                lambda s, keys: np.asarray(envs.call_policy(policy, first(s), keys[0]))[None],
-                lambda s, a: one(env.jit_step(first(s), jnp.asarray(a[0]))))
+        return (
+            lambda keys: one(env.jit_reset(keys[0])),
+            lambda s, keys: np.asarray(envs.call_policy(policy, first(s), keys[0]))[None],
+            lambda s, a: one(env.jit_step(first(s), jnp.asarray(a[0]))),
+        )
     reset = core_jit(lambda keys: batch_map(env.reset, keys))
     act = core_jit(lambda p, s, keys: batch_map(lambda s_, k: p(s_, k), s, keys))
-    step = core_jit(lambda s, a: batch_map(lambda s_, a_: tree_where(s_.done > 0, s_, env.step(s_, a_)), s,
-                                           jnp.asarray(a, jnp.float32)))
+    step = core_jit(
+        lambda s, a: batch_map(
+            lambda s_, a_: tree_where(s_.done > 0, s_, env.step(s_, a_)), s, jnp.asarray(a, jnp.float32)
+        )
+    )
     return reset, lambda s, keys: np.asarray(act(policy, s, keys)), step
 
 
-def record_demos(task: str, out: str, episodes: int, *, seed: int = 0, lateral_error_m: float = 0.0,
-                 max_attempts: int | None = None, env_overrides: dict | None = None, render: bool = False,
-                 image_size: int = 224, noise: float = DEFAULT_DART_NOISE, num_envs: int = 1,
-                 on_progress: Callable[[int, int], None] | None = None, log=print) -> dict:
+def record_demos(
+    task: str,
+    out: str,
+    episodes: int,
+    *,
+    seed: int = 0,
+    lateral_error_m: float = 0.0,
+    max_attempts: int | None = None,
+    env_overrides: dict | None = None,
+    render: bool = False,
+    image_size: int = 224,
+    noise: float = DEFAULT_DART_NOISE,
+    num_envs: int = 1,
+    on_progress: Callable[[int, int], None] | None = None,
+    log=print,
+) -> dict:
     """Records scripted-expert demonstrations until ``out`` holds ``episodes`` successful ones.
 
     Failed attempts are discarded,
@@ -94,18 +111,22 @@ def record_demos(task: str, out: str, episodes: int, *, seed: int = 0, lateral_e
     first = attempt = writer.next_index
     while have < episodes and attempt < max_attempts + first:
         keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(jax.random.key(seed), i)))(
-            jnp.arange(attempt, attempt + num_envs))
+            jnp.arange(attempt, attempt + num_envs)
+        )
         k_reset, k_pol = keys[:, 0], keys[:, 1]
         np_rngs = [np.random.default_rng([seed, attempt + i]) for i in range(num_envs)]
         s = reset(k_reset)
-        obs = lambda s: {"state": np.asarray(s.obs["state"]), "privileged": np.asarray(s.obs["privileged"]),  # noqa
-                         **({"images": np.asarray(s.obs["images"])} if render else {})}
+
+        def obs(s):
+            out = {"state": np.asarray(s.obs["state"]), "privileged": np.asarray(s.obs["privileged"])}
+            return {**out, "images": np.asarray(s.obs["images"])} if render else out
+
         rec = {k: [v] for k, v in obs(s).items()}
         rec["actions"], rec["executed"] = [], []
         alive = np.ones(num_envs, bool)
         length = np.zeros(num_envs, int)  # actions each episode took before it ended
         for t in range(env.max_decisions):
-            chunk = act(s, jax.vmap(lambda k: jax.random.fold_in(k, t))(k_pol))[:, :he]
+            chunk = act(s, jax.vmap(jax.random.fold_in, in_axes=(0, None))(k_pol, t))[:, :he]
             noisy = np.stack([dart_noise(c, env, noise, r) for c, r in zip(chunk, np_rngs)])
             for h in range(he):
                 s = step(s, noisy[:, h])
@@ -126,11 +147,15 @@ def record_demos(task: str, out: str, episodes: int, *, seed: int = 0, lateral_e
             if not success[i] or have >= episodes:
                 continue
             n = int(length[i])
-            images = ({c: cols["images"][i, :n + 1, j] for j, c in enumerate(env.scene.cameras)}
-                      if render else None)
-            writer.add_episode(state=cols["state"][i, :n + 1], privileged=cols["privileged"][i, :n + 1],
-                               actions=cols["actions"][i, :n], executed=cols["executed"][i, :n], success=True,
-                               images=images)
+            images = {c: cols["images"][i, : n + 1, j] for j, c in enumerate(env.scene.cameras)} if render else None
+            writer.add_episode(
+                state=cols["state"][i, : n + 1],
+                privileged=cols["privileged"][i, : n + 1],
+                actions=cols["actions"][i, :n],
+                executed=cols["executed"][i, :n],
+                success=True,
+                images=images,
+            )
             have += 1
         if on_progress is not None:
             on_progress(have, attempt - first)

@@ -104,8 +104,16 @@ class ContextStore:
 
     # ---- lifecycle ------------------------------------------------------------
     @classmethod
-    def create(cls, path: str, record_shape, dtype, *, capacity: int = 1 << 16, kvstore: dict | None = None,
-               exist_ok: bool = False) -> "ContextStore":
+    def create(
+        cls,
+        path: str,
+        record_shape,
+        dtype,
+        *,
+        capacity: int = 1 << 16,
+        kvstore: dict | None = None,
+        exist_ok: bool = False,
+    ) -> ContextStore:
         """Creates an empty store at directory ``path`` (its index and metadata live there).
 
         ``kvstore`` (a tensorstore kvstore spec) places the records elsewhere, e.g. an object store;
@@ -124,10 +132,16 @@ class ContextStore:
             raise FileExistsError(f"a context store already exists at {path}")
         os.makedirs(path, exist_ok=True)
         kv = kvstore or {"driver": "file", "path": os.path.join(os.path.abspath(path), _RECORDS)}
-        spec = {"driver": "zarr3", "kvstore": kv, "metadata": {
-            "shape": [capacity, *record_shape], "data_type": dtype_name,
-            "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [1, *record_shape]}},
-            "codecs": [{"name": "bytes", "configuration": {"endian": "little"}}]}}
+        spec = {
+            "driver": "zarr3",
+            "kvstore": kv,
+            "metadata": {
+                "shape": [capacity, *record_shape],
+                "data_type": dtype_name,
+                "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [1, *record_shape]}},
+                "codecs": [{"name": "bytes", "configuration": {"endian": "little"}}],
+            },
+        }
         ts.open(spec, create=True, delete_existing=True).result()
         meta = {"record_shape": list(record_shape), "dtype": dtype_name, "capacity": capacity, "format": 1}
         if kvstore is None:
@@ -139,15 +153,18 @@ class ContextStore:
         return cls.open(path)
 
     @classmethod
-    def open(cls, path: str, *, writable: bool = True) -> "ContextStore":
+    def open(cls, path: str, *, writable: bool = True) -> ContextStore:
         meta_path = os.path.join(path, _META)
         if not os.path.exists(meta_path):
             raise FileNotFoundError(f"no context store at {path} (missing {_META})")
         try:
             with open(meta_path) as f:
                 meta = json.load(f)
-            kv = (meta["kvstore"] if "records" not in meta else
-                  {"driver": "file", "path": os.path.join(os.path.abspath(path), meta["records"])})
+            kv = (
+                meta["kvstore"]
+                if "records" not in meta
+                else {"driver": "file", "path": os.path.join(os.path.abspath(path), meta["records"])}
+            )
             for key in ("record_shape", "dtype", "capacity"):
                 meta[key]
         except (ValueError, KeyError, TypeError) as e:
@@ -170,8 +187,10 @@ class ContextStore:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
             os.close(fd)
             if e.errno in (errno.EAGAIN, errno.EACCES):
-                raise ContextStoreError(f"context store at {path} already has a writer (pid {holder}); open it "
-                                        f"with writable=False to read, or stop the other writer") from None
+                raise ContextStoreError(
+                    f"context store at {path} already has a writer (pid {holder}); open it "
+                    f"with writable=False to read, or stop the other writer"
+                ) from None
             raise
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
@@ -221,12 +240,16 @@ class ContextStore:
         for i in range(n):
             rid, digest, crc = _ENTRY.unpack_from(data, i * _ENTRY.size)
             at = self._log_offset
-            if zlib.crc32(data[i * _ENTRY.size: i * _ENTRY.size + 24]) != crc:
-                raise ContextStoreError(f"{self._log_path}: index entry {at // _ENTRY.size} (byte {at}) is corrupt "
-                                        f"(CRC mismatch); the store cannot be trusted past it")
+            if zlib.crc32(data[i * _ENTRY.size : i * _ENTRY.size + 24]) != crc:
+                raise ContextStoreError(
+                    f"{self._log_path}: index entry {at // _ENTRY.size} (byte {at}) is corrupt "
+                    f"(CRC mismatch); the store cannot be trusted past it"
+                )
             if rid != self._count or rid >= self.capacity:
-                raise ContextStoreError(f"{self._log_path}: index entry {at // _ENTRY.size} names id {rid}, "
-                                        f"expected {self._count} (capacity {self.capacity})")
+                raise ContextStoreError(
+                    f"{self._log_path}: index entry {at // _ENTRY.size} names id {rid}, "
+                    f"expected {self._count} (capacity {self.capacity})"
+                )
             self._digest[rid] = np.frombuffer(digest, np.uint8)  # before valid: get() reads both unlocked
             self._valid[rid] = True
             self._hash_to_id.setdefault(digest, rid)
@@ -284,8 +307,9 @@ class ContextStore:
             if new_ids:
                 # Data first, durably; only then the index entries that make the ids valid.
                 self._array[new_ids].write(records[new_rows]).result()
-                buf = b"".join(_ENTRY.pack(r, d, zlib.crc32(struct.pack("<Q16s", r, d)))
-                               for r, d in zip(new_ids, new_digests))
+                buf = b"".join(
+                    _ENTRY.pack(r, d, zlib.crc32(struct.pack("<Q16s", r, d))) for r, d in zip(new_ids, new_digests)
+                )
                 self._log.write(buf)
                 self._log.flush()
                 os.fsync(self._log.fileno())
@@ -332,6 +356,8 @@ class ContextStore:
             data[bad] = self._array[ids[bad].tolist()].read().result()
             still = [i for i in bad if not self._matches(int(ids[i]), data[i])]
             if still:
-                raise ContextStoreError(f"context id {int(ids[still[0]])} in {self.path} is corrupt: its record "
-                                        f"does not match the hash in {_LOG} (a deleted or altered chunk)")
+                raise ContextStoreError(
+                    f"context id {int(ids[still[0]])} in {self.path} is corrupt: its record "
+                    f"does not match the hash in {_LOG} (a deleted or altered chunk)"
+                )
         self._verified[ids[todo]] = True

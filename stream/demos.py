@@ -42,8 +42,13 @@ class DemoWriter:
     def __init__(self, directory: str, *, task: str, instruction: str, action_size: int, control_hz: float = 15.0):
         self.dir = directory
         os.makedirs(directory, exist_ok=True)
-        self.meta = {"format": FORMAT, "task": task, "instruction": instruction, "action_size": int(action_size),
-                     "control_hz": float(control_hz)}
+        self.meta = {
+            "format": FORMAT,
+            "task": task,
+            "instruction": instruction,
+            "action_size": int(action_size),
+            "control_hz": float(control_hz),
+        }
         existing = sorted(int(m.group(1)) for f in os.listdir(directory) if (m := _EP.match(f)))
         self._next = existing[-1] + 1 if existing else 0
 
@@ -52,8 +57,18 @@ class DemoWriter:
         """The index the next episode gets (after the highest already in the directory)."""
         return self._next
 
-    def add_episode(self, *, state, privileged, actions, success, intervened=None, proposal=None,
-                    images: dict | None = None, executed=None) -> int:
+    def add_episode(
+        self,
+        *,
+        state,
+        privileged,
+        actions,
+        success,
+        intervened=None,
+        proposal=None,
+        images: dict | None = None,
+        executed=None,
+    ) -> int:
         actions = np.asarray(actions, np.float32)
         n = len(actions)
         if actions.ndim != 2 or actions.shape[1] != self.meta["action_size"]:
@@ -64,10 +79,14 @@ class DemoWriter:
                 raise ValueError(f"{name} must have N + 1 = {n + 1} rows, got {len(x)}")
         if not (np.all(np.isfinite(actions)) and np.all(np.isfinite(state))):
             raise ValueError("episode contains NaN or inf; not saved")
-        arrays = {"state": state, "privileged": privileged, "actions": actions,
-                  "intervened": np.zeros(n, np.float32) if intervened is None else np.asarray(intervened, np.float32),
-                  "proposal": actions if proposal is None else np.asarray(proposal, np.float32),
-                  "success": np.asarray(float(success), np.float32)}
+        arrays = {
+            "state": state,
+            "privileged": privileged,
+            "actions": actions,
+            "intervened": np.zeros(n, np.float32) if intervened is None else np.asarray(intervened, np.float32),
+            "proposal": actions if proposal is None else np.asarray(proposal, np.float32),
+            "success": np.asarray(float(success), np.float32),
+        }
         if executed is not None:
             executed = np.asarray(executed, np.float32)
             if executed.shape != actions.shape or not np.all(np.isfinite(executed)):
@@ -86,9 +105,11 @@ class DemoWriter:
         eps = load_demos(self.dir, check_meta=False)
         if not eps:
             raise ValueError(f"no episodes in {self.dir}")
-        stats = {"actions": compute_stats(np.concatenate([e["actions"] for e in eps])),
-                 "state": compute_stats(np.concatenate([e["state"] for e in eps])),
-                 "privileged": compute_stats(np.concatenate([e["privileged"] for e in eps]))}
+        stats = {
+            "actions": compute_stats(np.concatenate([e["actions"] for e in eps])),
+            "state": compute_stats(np.concatenate([e["state"] for e in eps])),
+            "privileged": compute_stats(np.concatenate([e["privileged"] for e in eps])),
+        }
         save_stats(os.path.join(self.dir, "norm_stats.json"), stats)
         meta = dict(self.meta, episodes=len(eps), successes=int(sum(float(e["success"]) for e in eps)))
         atomic_write(os.path.join(self.dir, "meta.json"), json.dumps(meta, indent=1))  # last: marks it finalised

@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acob.config import ACoBConfig
 from acob.learner import make_learner
 from acob.state import init_acob
 from stream.access import Sampler, retrieve
@@ -102,8 +101,9 @@ def _stage2_dir(run: str) -> str:
     return inner if os.path.exists(os.path.join(inner, "run.json")) else run
 
 
-def drift_table(run: str, *, cycles: int = 600, states: int = 256, variants: list[str] | None = None,
-                seed: int = 0, log=print) -> dict:
+def drift_table(
+    run: str, *, cycles: int = 600, states: int = 256, variants: list[str] | None = None, seed: int = 0, log=print
+) -> dict:
     """{variant: {drift_demo, drift_online, gripper_demo, gripper_online, seconds}} plus
     ``noise_floor`` (the same figures for two noise draws of Stage I) and ``setup``."""
     names = list(variants or VARIANTS)
@@ -116,15 +116,21 @@ def drift_table(run: str, *, cycles: int = 600, states: int = 256, variants: lis
     store = ContextStore.open(run_paths(sdir)["contexts"], writable=False)
     demos, everything = _buffers(sdir, r)
     if demos.size == 0 or everything.size == demos.size:
-        raise ValueError(f"{sdir}: drift needs preloaded demonstrations and online episodes; it has {demos.size} "
-                         f"demonstration and {everything.size - demos.size} online transitions")
+        raise ValueError(
+            f"{sdir}: drift needs preloaded demonstrations and online episodes; it has {demos.size} "
+            f"demonstration and {everything.size - demos.size} online transitions"
+        )
     rng = np.random.default_rng(seed)
-    probe = {"demo": rng.choice(demos.size, min(states, demos.size), replace=False),
-             "online": demos.size + rng.choice(everything.size - demos.size,
-                                              min(states, everything.size - demos.size), replace=False)}
+    probe = {
+        "demo": rng.choice(demos.size, min(states, demos.size), replace=False),
+        "online": demos.size
+        + rng.choice(everything.size - demos.size, min(states, everything.size - demos.size), replace=False),
+    }
     dtype = jnp.dtype(cfg.dtype)
-    probes = {k: to_device_batch(retrieve(everything, idx, store, r.codec, need_current=True), dtype)
-              for k, idx in probe.items()}
+    probes = {
+        k: to_device_batch(retrieve(everything, idx, store, r.codec, need_current=True), dtype)
+        for k, idx in probe.items()
+    }
     steps = cfg.critic_steps()
     active = np.asarray(cfg.critic_dims())
     body = np.asarray(cfg.body_dims_mask())
@@ -147,20 +153,32 @@ def drift_table(run: str, *, cycles: int = 600, states: int = 256, variants: lis
     base = init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1))
     key = jax.random.key(seed + 1)
     learner0 = make_learner(r.graphs, r.acob, donate=False)
-    table = {"noise_floor": measure(learner0.sample, None, base.lora_ref, base.expert, key),
-             "setup": {"run": run, "cycles": cycles, "warmup": sc.warmup_steps, "batch": sc.batch,
-                       "states": states, "demo_transitions": demos.size,
-                       "online_transitions": everything.size - demos.size,
-                       "corrections": int(len(everything.corrections) - len(demos.corrections)),
-                       "acob": {k: getattr(r.acob, k) for k in ("actor_weights", "rel_margin", "rel_kappa",
-                                                               "rel_scale", "rel_ramp_cycles")}}}
+    table = {
+        "noise_floor": measure(learner0.sample, None, base.lora_ref, base.expert, key),
+        "setup": {
+            "run": run,
+            "cycles": cycles,
+            "warmup": sc.warmup_steps,
+            "batch": sc.batch,
+            "states": states,
+            "demo_transitions": demos.size,
+            "online_transitions": everything.size - demos.size,
+            "corrections": int(len(everything.corrections) - len(demos.corrections)),
+            "acob": {
+                k: getattr(r.acob, k)
+                for k in ("actor_weights", "rel_margin", "rel_kappa", "rel_scale", "rel_ramp_cycles")
+            },
+        },
+    }
     for name, state, m, seconds in _replay(r, demos, everything, store, base, names, cycles, seed):
         row = measure(learner0.sample, state.lora, state.lora_ref, state.expert, key)
         row["seconds"] = seconds
         row.update({f"last_{x}": float(m[x]) for x in ("bc_loss", "rel_loss", "ref_loss", "td_loss") if x in m})
         table[name] = row
-        log(f"drift {name:>16}: demo {row['drift_demo']:.4f} online {row['drift_online']:.4f} "
-            f"gripper {row['gripper_demo']} / {row['gripper_online']} ({row['seconds']:.0f} s)")
+        log(
+            f"drift {name:>16}: demo {row['drift_demo']:.4f} online {row['drift_online']:.4f} "
+            f"gripper {row['gripper_demo']} / {row['gripper_online']} ({row['seconds']:.0f} s)"
+        )
     return table
 
 
@@ -173,14 +191,16 @@ def _replay(r, demos, everything, store, base, names, cycles: int, seed: int, ac
         v = VARIANTS[name]
         acob = r.acob.replace(**v.overrides, **({} if actor_lr is None else {"actor_lr": float(actor_lr)}))
         buf = demos if v.data == "demos" else everything
-        sampler = (_Uniform if v.sampling == "uniform" else Sampler)(buf, sc.batch, None, np.random.default_rng(seed + 7))
+        sampler = (_Uniform if v.sampling == "uniform" else Sampler)(
+            buf, sc.batch, None, np.random.default_rng(seed + 7)
+        )
         learner = make_learner(r.graphs, acob)
         state = jax.tree.map(jnp.array, base)
         t0 = time.perf_counter()
 
-        def batch(need):
+        def batch(need, buf=buf, sampler=sampler, bc_on=v.bc_on):
             host = retrieve(buf, sampler.sample(), store, r.codec, need_current=need, from_c=sampler.from_c())
-            return to_device_batch(_bc_only_on(host, v.bc_on), dtype)
+            return to_device_batch(_bc_only_on(host, bc_on), dtype)
 
         k = jax.random.key(seed + 2)
         for i in range(sc.warmup_steps):
@@ -191,8 +211,9 @@ def _replay(r, demos, everything, store, base, names, cycles: int, seed: int, ac
         yield name, state, m, time.perf_counter() - t0
 
 
-def replayed_policies(run: str, *, cycles: int = 600, variants: list[str], seed: int = 0,
-                      actor_lr: float | None = None):
+def replayed_policies(
+    run: str, *, cycles: int = 600, variants: list[str], seed: int = 0, actor_lr: float | None = None
+):
     """Yields (name, LoRA, last metrics) of each variant's policy after replaying the run's stored
     experience (as ``drift_table`` does, from the same start), for evaluation in the run's env;
     ``actor_lr``: every variant's LoRA rate (default: the run's)."""

@@ -37,8 +37,18 @@ from stream.context_store import ContextStore
 from stream.learner_loop import LockstepGate, StreamConfig, run_learner, run_paths
 from stream.policy import FileTransport, PolicySubscriber, make_placer
 
-__all__ = ["ENV_FACTORIES", "Run", "init_run", "load_run", "wait_for_first_policy", "actor_main", "learner_main",
-           "spawn", "supervise", "main"]
+__all__ = [
+    "ENV_FACTORIES",
+    "Run",
+    "init_run",
+    "load_run",
+    "wait_for_first_policy",
+    "actor_main",
+    "learner_main",
+    "spawn",
+    "supervise",
+    "main",
+]
 
 # How long a role waits for the other one's first output (the actor for a policy; the learner,
 # from the CLI, for a full first batch) before it gives up, in seconds.
@@ -67,12 +77,12 @@ class Run:
     """A run directory's models and configs, rebuilt identically in both roles."""
 
     spec: dict
-    cfg: object            # acob.config.ModelConfig
+    cfg: object  # acob.config.ModelConfig
     acob: ACoBConfig
     stream: StreamConfig
     actor: ActorConfig
     acob_offline: ACoBConfig | None  # the offline stage's learner config (StreamConfig.offline_cycles)
-    graphs: object         # acob.state.Graphs
+    graphs: object  # acob.state.Graphs
     il: ILState
     codec: ContextCodec
 
@@ -81,11 +91,24 @@ def _tuplify(d):
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
-def init_run(run_dir: str, *, preset: str, env_factory: str, model_overrides: dict | None = None,
-             acob: ACoBConfig = ACoBConfig(), stream: StreamConfig = StreamConfig(),
-             actor: ActorConfig = ActorConfig(), il_state: ILState | None = None, use_images: bool = False,
-             active_cameras=None, text_tokens: int | None = None, seed: int = 0, capacity: int = 1 << 16,
-             extra: dict | None = None, acob_offline: ACoBConfig | None = None) -> dict:
+def init_run(
+    run_dir: str,
+    *,
+    preset: str,
+    env_factory: str,
+    model_overrides: dict | None = None,
+    acob: ACoBConfig = ACoBConfig(),
+    stream: StreamConfig = StreamConfig(),
+    actor: ActorConfig = ActorConfig(),
+    il_state: ILState | None = None,
+    use_images: bool = False,
+    active_cameras=None,
+    text_tokens: int | None = None,
+    seed: int = 0,
+    capacity: int = 1 << 16,
+    extra: dict | None = None,
+    acob_offline: ACoBConfig | None = None,
+) -> dict:
     """Creates the run directory once (idempotent: an existing run is left as it is).
 
     ``env_factory`` is a name in ``ENV_FACTORIES``; that factory gets (model config, run spec)
@@ -107,11 +130,20 @@ def init_run(run_dir: str, *, preset: str, env_factory: str, model_overrides: di
     store_dtype = "bfloat16" if cfg.dtype == "bfloat16" else "float32"
     codec = ContextCodec(cfg, schema, np.float32)
     ContextStore.create(run_paths(run_dir)["contexts"], codec.record_shape, store_dtype, capacity=capacity).close()
-    spec = {"preset": preset, "model_overrides": model_overrides or {}, "env_factory": env_factory,
-            "acob": dataclasses.asdict(acob), "stream": dataclasses.asdict(stream),
-            "acob_offline": None if acob_offline is None else dataclasses.asdict(acob_offline),
-            "actor": dataclasses.asdict(actor), "use_images": use_images, "schema": schema.tolist(),
-            "store_dtype": store_dtype, "seed": seed, "extra": extra or {}}
+    spec = {
+        "preset": preset,
+        "model_overrides": model_overrides or {},
+        "env_factory": env_factory,
+        "acob": dataclasses.asdict(acob),
+        "stream": dataclasses.asdict(stream),
+        "acob_offline": None if acob_offline is None else dataclasses.asdict(acob_offline),
+        "actor": dataclasses.asdict(actor),
+        "use_images": use_images,
+        "schema": schema.tolist(),
+        "store_dtype": store_dtype,
+        "seed": seed,
+        "extra": extra or {},
+    }
     atomic_write(cfg_path, json.dumps(spec, indent=1))  # last: a run.json means a complete run directory
     return spec
 
@@ -123,8 +155,10 @@ def load_run(run_dir: str) -> Run:
         with open(path) as f:
             spec = json.load(f)
         if spec.get("env_factory") not in ENV_FACTORIES:
-            raise ValueError(f"env_factory {spec.get('env_factory')!r} is not registered; known: "
-                             f"{sorted(ENV_FACTORIES)} (a run file names a factory, it never imports code)")
+            raise ValueError(
+                f"env_factory {spec.get('env_factory')!r} is not registered; known: "
+                f"{sorted(ENV_FACTORIES)} (a run file names a factory, it never imports code)"
+            )
         cfg = get_preset(spec["preset"], **_tuplify(spec["model_overrides"]))
         # A run file written before ACoBConfig.bc_rows existed imitated every row of its batches.
         acob = ACoBConfig(**{"bc_rows": "batch", **_tuplify(spec["acob"])})
@@ -138,8 +172,9 @@ def load_run(run_dir: str) -> Run:
     graphs, il = init_il(cfg, acob, jax.random.key(spec["seed"]), use_images=spec["use_images"])
     with ocp.StandardCheckpointer() as ckpt:
         target = {"params": il.params, "lora": il.lora}
-        restored = restore(ckpt, os.path.abspath(os.path.join(run_dir, "stage1")), target,
-                           os.path.join(run_dir, "stage1"))
+        restored = restore(
+            ckpt, os.path.abspath(os.path.join(run_dir, "stage1")), target, os.path.join(run_dir, "stage1")
+        )
     il = il.replace(params=restored["params"], lora=restored["lora"])
     store_dtype = np.dtype("float32") if spec["store_dtype"] == "float32" else None
     if store_dtype is None:
@@ -147,27 +182,61 @@ def load_run(run_dir: str) -> Run:
 
         store_dtype = np.dtype(ml_dtypes.bfloat16)
     codec = ContextCodec(cfg, np.asarray(spec["schema"], bool), store_dtype)
-    return Run(spec=spec, cfg=cfg, acob=acob, stream=stream, actor=actor, acob_offline=acob_offline, graphs=graphs,
-               il=il, codec=codec)
+    return Run(
+        spec=spec,
+        cfg=cfg,
+        acob=acob,
+        stream=stream,
+        actor=actor,
+        acob_offline=acob_offline,
+        graphs=graphs,
+        il=il,
+        codec=codec,
+    )
 
 
-def learner_main(run_dir: str, *, max_cycles=None, max_seconds=None, stop=None, log=print, on_metrics=None,
-                 wait_s: float | None = None) -> dict:
+def learner_main(
+    run_dir: str,
+    *,
+    max_cycles=None,
+    max_seconds=None,
+    stop=None,
+    log=print,
+    on_metrics=None,
+    wait_s: float | None = None,
+) -> dict:
     """The learner role: CTA cycles until ``max_cycles``, ``max_seconds`` or ``stop``; waits at
     most ``wait_s`` for its first full batch of experience (None: as long as it takes)."""
     r = load_run(run_dir)
     keep_prefix = r.stream.mode == "no_kv_cache"
-    summary = run_learner(run_dir, r.graphs, r.acob, r.stream, r.codec,
-                          lambda: init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1),
-                                            keep_prefix=keep_prefix),
-                          max_cycles=max_cycles, max_seconds=max_seconds, stop=stop, log=log,
-                          on_metrics=on_metrics, data_wait_s=wait_s, acob_offline=r.acob_offline)
+    summary = run_learner(
+        run_dir,
+        r.graphs,
+        r.acob,
+        r.stream,
+        r.codec,
+        lambda: init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1), keep_prefix=keep_prefix),
+        max_cycles=max_cycles,
+        max_seconds=max_seconds,
+        stop=stop,
+        log=log,
+        on_metrics=on_metrics,
+        data_wait_s=wait_s,
+        acob_offline=r.acob_offline,
+    )
     summary.pop("state", None)
     return summary
 
 
-def wait_for_first_policy(subscriber: PolicySubscriber, stop: threading.Event, *, wait_s: float | None,
-                          where: str, log=print, say_every_s: float = 30.0) -> None:
+def wait_for_first_policy(
+    subscriber: PolicySubscriber,
+    stop: threading.Event,
+    *,
+    wait_s: float | None,
+    where: str,
+    log=print,
+    say_every_s: float = 30.0,
+) -> None:
     """Blocks until a policy version is active; says so every ``say_every_s`` while it waits
     and raises TimeoutError after ``wait_s`` (None: waits as long as it takes)."""
     t0 = last = time.monotonic()
@@ -177,13 +246,23 @@ def wait_for_first_policy(subscriber: PolicySubscriber, stop: threading.Event, *
             log(f"actor: waiting for the learner's first policy in {where} ({now - t0:.0f} s)")
             last = now
         if wait_s is not None and now - t0 > wait_s:
-            raise TimeoutError(f"actor: no policy was published in {where} within {wait_s:g} s; "
-                               f"is the learner running? (python -m stream.launch --role=learner)")
+            raise TimeoutError(
+                f"actor: no policy was published in {where} within {wait_s:g} s; "
+                f"is the learner running? (python -m stream.launch --role=learner)"
+            )
         stop.wait(0.05)
 
 
-def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=None,
-               wait_s: float | None = DEFAULT_WAIT_S, num_robots: int | None = None) -> list:
+def actor_main(
+    run_dir: str,
+    *,
+    episodes=None,
+    stop=None,
+    log=print,
+    on_episode=None,
+    wait_s: float | None = DEFAULT_WAIT_S,
+    num_robots: int | None = None,
+) -> list:
     """The actor role: acts until ``episodes`` are committed or ``stop``; waits at most
     ``wait_s`` for the learner's first policy. ``num_robots``: simulated robots side by side
     (default: the run's ActorConfig)."""
@@ -204,10 +283,21 @@ def actor_main(run_dir: str, *, episodes=None, stop=None, log=print, on_episode=
     core = ActorCore(r.graphs, r.il.params["prefix"], r.il.params["expert"], subscriber)
     gate = LockstepGate(run_dir, r.stream, subscriber, stop, log) if r.stream.lockstep else None
     try:
-        return run_actor(run_dir, ae, core, r.codec, actor, critic_dims=r.cfg.critic_dims(),
-                         critic_steps=r.cfg.critic_steps(), correction_eps=r.acob.correction_eps,
-                         before_episode=gate and gate.wait, episodes=episodes, stop=stop, log=log,
-                         on_episode=on_episode)
+        return run_actor(
+            run_dir,
+            ae,
+            core,
+            r.codec,
+            actor,
+            critic_dims=r.cfg.critic_dims(),
+            critic_steps=r.cfg.critic_steps(),
+            correction_eps=r.acob.correction_eps,
+            before_episode=gate and gate.wait,
+            episodes=episodes,
+            stop=stop,
+            log=log,
+            on_episode=on_episode,
+        )
     finally:
         subscriber.close()
 
@@ -235,8 +325,10 @@ def supervise(procs: dict[str, subprocess.Popen], *, log=print, poll_s: float = 
                 del live[name]
                 if code != 0 or name == "learner":
                     if code != 0:
-                        log(f"stream.launch: the {name} exited with code {code}; stopping the "
-                            f"{' and '.join(live) or 'rest'}")
+                        log(
+                            f"stream.launch: the {name} exited with code {code}; stopping the "
+                            f"{' and '.join(live) or 'rest'}"
+                        )
                     return code
             time.sleep(poll_s)
     finally:
@@ -253,6 +345,7 @@ def main(argv=None) -> int:
 
     def checked(name, kind, what, ok, bound):
         """An argparse type: ``kind(text)`` satisfying ``ok``, else one line naming the flag."""
+
         def parse(text):
             try:
                 v = kind(text)
@@ -261,6 +354,7 @@ def main(argv=None) -> int:
             if not ok(v):
                 raise argparse.ArgumentTypeError(f"--{name} must be {bound}, got {v}")
             return v
+
         return parse
 
     count = lambda name: checked(name, int, "an integer", lambda v: v >= 0, ">= 0")  # noqa: E731
@@ -270,15 +364,25 @@ def main(argv=None) -> int:
     p.add_argument("--run_dir", required=True, help="run directory made by stream.launch.init_run")
     p.add_argument("--role", choices=("actor", "learner", "both"), default="both")
     p.add_argument("--episodes", type=count("episodes"), default=None, help="actor: stop after this many episodes")
-    p.add_argument("--num_robots", type=checked("num_robots", int, "an integer", lambda v: v >= 1, ">= 1"),
-                   default=None, help="actor: simulated robots side by side (default: the run's)")
-    p.add_argument("--max_cycles", type=count("max_cycles"), default=None,
-                   help="learner: stop after this many CTA cycles")
-    p.add_argument("--max_seconds", type=seconds("max_seconds"), default=None,
-                   help="learner: stop after this many seconds")
-    p.add_argument("--wait_s", type=seconds("wait_s"), default=DEFAULT_WAIT_S,
-                   help="give up when the other role has not produced anything for this long: the actor "
-                        "waiting for a first policy, the learner for a first full batch")
+    p.add_argument(
+        "--num_robots",
+        type=checked("num_robots", int, "an integer", lambda v: v >= 1, ">= 1"),
+        default=None,
+        help="actor: simulated robots side by side (default: the run's)",
+    )
+    p.add_argument(
+        "--max_cycles", type=count("max_cycles"), default=None, help="learner: stop after this many CTA cycles"
+    )
+    p.add_argument(
+        "--max_seconds", type=seconds("max_seconds"), default=None, help="learner: stop after this many seconds"
+    )
+    p.add_argument(
+        "--wait_s",
+        type=seconds("wait_s"),
+        default=DEFAULT_WAIT_S,
+        help="give up when the other role has not produced anything for this long: the actor "
+        "waiting for a first policy, the learner for a first full batch",
+    )
     a = p.parse_args(argv)
     if not os.path.exists(os.path.join(a.run_dir, "run.json")):
         p.error(f"--run_dir={a.run_dir}: no run.json (make the run with stream.launch.init_run)")
@@ -288,17 +392,29 @@ def main(argv=None) -> int:
             actor_main(a.run_dir, episodes=a.episodes, log=say, wait_s=a.wait_s, num_robots=a.num_robots)
             return 0
         if a.role == "learner":
-            print(json.dumps(learner_main(a.run_dir, max_cycles=a.max_cycles, max_seconds=a.max_seconds, log=say,
-                                          wait_s=a.wait_s)), flush=True)
+            print(
+                json.dumps(
+                    learner_main(
+                        a.run_dir, max_cycles=a.max_cycles, max_seconds=a.max_seconds, log=say, wait_s=a.wait_s
+                    )
+                ),
+                flush=True,
+            )
             return 0
     except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError) as e:
         print(f"stream.launch --role={a.role}: {e}", file=sys.stderr, flush=True)
         return 1
     opt = lambda k, v: [f"--{k}={v}"] if v is not None else []  # noqa: E731
-    learner = spawn(a.run_dir, "learner", *opt("max_seconds", a.max_seconds), *opt("max_cycles", a.max_cycles),
-                    *opt("wait_s", a.wait_s))
-    actor = spawn(a.run_dir, "actor", *opt("episodes", a.episodes), *opt("wait_s", a.wait_s),
-                  *opt("num_robots", a.num_robots))
+    learner = spawn(
+        a.run_dir,
+        "learner",
+        *opt("max_seconds", a.max_seconds),
+        *opt("max_cycles", a.max_cycles),
+        *opt("wait_s", a.wait_s),
+    )
+    actor = spawn(
+        a.run_dir, "actor", *opt("episodes", a.episodes), *opt("wait_s", a.wait_s), *opt("num_robots", a.num_robots)
+    )
     return supervise({"learner": learner, "actor": actor}, log=lambda s: print(s, file=sys.stderr, flush=True))
 
 

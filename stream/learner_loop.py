@@ -22,21 +22,38 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from acob.checkpoint import restore
+from acob.config import ACoBConfig
 from acob.learner import make_learner
 from acob.lora import to_pure
 from acob.state import ACoBState, Graphs
-from acob.config import ACoBConfig
 from acob.types import Transition
-from stream.access import (AccessStats, Prefetcher, Sampler, default_budget_bytes, learner_can_start,
-                           observation_batch, retrieve, window_transitions)
+from stream.access import (
+    AccessStats,
+    Prefetcher,
+    Sampler,
+    default_budget_bytes,
+    learner_can_start,
+    observation_batch,
+    retrieve,
+    window_transitions,
+)
 from stream.buffers import ExperienceLog, ReplayBuffer
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 from stream.modes import RamContextCache, get_mode
 from stream.policy import FileTransport, PolicyPublisher
 
-__all__ = ["StreamConfig", "to_device_batch", "BatchSource", "run_learner", "run_paths", "paced_updates",
-           "robot_steps_of", "READY_MARKER", "LockstepGate"]
+__all__ = [
+    "StreamConfig",
+    "to_device_batch",
+    "BatchSource",
+    "run_learner",
+    "run_paths",
+    "paced_updates",
+    "robot_steps_of",
+    "READY_MARKER",
+    "LockstepGate",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,8 +94,10 @@ class StreamConfig:
         if self.lockstep and self.updates_per_robot_s is None:
             raise ValueError("lockstep pacing needs updates_per_robot_s")
         if self.offline_cycles < 0 or (self.offline_cycles and not self.unpaced_episodes):
-            raise ValueError(f"offline_cycles must be >= 0 and needs preloaded episodes (unpaced_episodes > 0), "
-                             f"got {self.offline_cycles} and {self.unpaced_episodes}")
+            raise ValueError(
+                f"offline_cycles must be >= 0 and needs preloaded episodes (unpaced_episodes > 0), "
+                f"got {self.offline_cycles} and {self.unpaced_episodes}"
+            )
         if self.batch < 2 or self.batch % 2:
             raise ValueError(f"batch must be even and >= 2 (B/2 from R and from C), got {self.batch}")
 
@@ -148,8 +167,9 @@ def to_device_batch(host: Transition, dtype, sharding=None) -> Transition:
 class BatchSource:
     """Samples, retrieves and places batches according to the mode; counts what it costs."""
 
-    def __init__(self, sc: StreamConfig, replay: ReplayBuffer, store: ContextStore, codec: ContextCodec, dtype,
-                 *, sharding=None):
+    def __init__(
+        self, sc: StreamConfig, replay: ReplayBuffer, store: ContextStore, codec: ContextCodec, dtype, *, sharding=None
+    ):
         self.sc, self.spec = sc, get_mode(sc.mode)
         self.replay, self.codec, self.dtype, self.sharding = replay, codec, dtype, sharding
         self.stats = AccessStats()
@@ -174,8 +194,16 @@ class BatchSource:
         if self.spec.recompute_prefix:  # M1 reads observations, never contexts
             return observation_batch(self.replay, idx, self.stats, from_c=from_c)
         need_current = self._need_current or not self.spec.objective_aligned
-        return retrieve(self.replay, idx, self.reader, self.codec, need_current=need_current,
-                        dedup=self.spec.objective_aligned, stats=self.stats, from_c=from_c)
+        return retrieve(
+            self.replay,
+            idx,
+            self.reader,
+            self.codec,
+            need_current=need_current,
+            dedup=self.spec.objective_aligned,
+            stats=self.stats,
+            from_c=from_c,
+        )
 
     def place(self, host: Transition) -> Transition:
         return to_device_batch(host, self.dtype, self.sharding)
@@ -185,8 +213,9 @@ class BatchSource:
         self.close()
         self._need_current = need_current
         if self.spec.prefetch:
-            self._prefetch = Prefetcher(self.host_batch, self.place, depth=self.sc.prefetch_depth,
-                                        workers=self.sc.workers)
+            self._prefetch = Prefetcher(
+                self.host_batch, self.place, depth=self.sc.prefetch_depth, workers=self.sc.workers
+            )
 
     def get(self):
         if self._prefetch is not None:
@@ -214,25 +243,42 @@ class BatchSource:
 
 
 def _checkpointer(path: str) -> ocp.CheckpointManager:
-    return ocp.CheckpointManager(os.path.abspath(path), options=ocp.CheckpointManagerOptions(
-        max_to_keep=2, enable_async_checkpointing=True))
+    return ocp.CheckpointManager(
+        os.path.abspath(path), options=ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=True)
+    )
 
 
-def _offline_stage(run_dir: str, graphs: Graphs, acob_offline: ACoBConfig, sc: StreamConfig, codec: ContextCodec,
-                   store: ContextStore, state: ACoBState, mgr, rng, stop: threading.Event, log, on_metrics,
-                   sharding=None) -> ACoBState:
+def _offline_stage(
+    run_dir: str,
+    graphs: Graphs,
+    acob_offline: ACoBConfig,
+    sc: StreamConfig,
+    codec: ContextCodec,
+    store: ContextStore,
+    state: ACoBState,
+    mgr,
+    rng,
+    stop: threading.Event,
+    log,
+    on_metrics,
+    sharding=None,
+) -> ACoBState:
     """CTA cycles up to update ``sc.offline_cycles`` on the preloaded episodes alone (resumable
     from the run's checkpoints); the last one is checkpointed."""
     log_r, replay = ExperienceLog(run_dir), ReplayBuffer(acob_offline.gamma)
-    for i in log_r.indices()[:sc.unpaced_episodes]:
+    for i in log_r.indices()[: sc.unpaced_episodes]:
         replay.add(log_r.read(i))
     if replay.episodes < sc.unpaced_episodes:
-        raise RuntimeError(f"offline stage: {run_dir} holds {replay.episodes} of its {sc.unpaced_episodes} "
-                           f"preloaded episodes (preload them before the learner starts)")
+        raise RuntimeError(
+            f"offline stage: {run_dir} holds {replay.episodes} of its {sc.unpaced_episodes} "
+            f"preloaded episodes (preload them before the learner starts)"
+        )
     source = BatchSource(sc, replay, store, codec, jnp.dtype(graphs.model.dtype), sharding=sharding)
     if not source.sampler.ready():
-        raise RuntimeError(f"offline stage: the preloaded episodes give |R| = {replay.size}, |C| = "
-                           f"{len(replay.corrections)}, fewer than B = {sc.batch} (preload them as corrections)")
+        raise RuntimeError(
+            f"offline stage: the preloaded episodes give |R| = {replay.size}, |C| = "
+            f"{len(replay.corrections)}, fewer than B = {sc.batch} (preload them as corrections)"
+        )
     learner = make_learner(graphs, acob_offline)
     source.phase(need_current=True)
     step, m = int(state.step), {}
@@ -251,17 +297,32 @@ def _offline_stage(run_dir: str, graphs: Graphs, acob_offline: ACoBConfig, sc: S
         mgr.save(step, args=ocp.args.StandardSave(state), force=True)
     mgr.wait_until_finished()
     if m:
-        log(f"learner: offline stage at update {step}: td {float(m['td_loss']):.4f}, "
-            f"cql {float(m.get('cql_penalty', float('nan'))):.4f}, bc {float(m['bc_loss']):.4f}")
+        log(
+            f"learner: offline stage at update {step}: td {float(m['td_loss']):.4f}, "
+            f"cql {float(m.get('cql_penalty', float('nan'))):.4f}, bc {float(m['bc_loss']):.4f}"
+        )
     return state
 
 
-def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig, codec: ContextCodec,
-                init_state: Callable[[], ACoBState], *, max_cycles: int | None = None,
-                max_seconds: float | None = None, stop: threading.Event | None = None, sharding=None,
-                learner=None, log: Callable[[str], None] = lambda s: None,
-                on_metrics: Callable[[int, dict], None] | None = None, data_wait_s: float | None = None,
-                say_every_s: float = 60.0, acob_offline: ACoBConfig | None = None) -> dict:
+def run_learner(
+    run_dir: str,
+    graphs: Graphs,
+    acob: ACoBConfig,
+    sc: StreamConfig,
+    codec: ContextCodec,
+    init_state: Callable[[], ACoBState],
+    *,
+    max_cycles: int | None = None,
+    max_seconds: float | None = None,
+    stop: threading.Event | None = None,
+    sharding=None,
+    learner=None,
+    log: Callable[[str], None] = lambda s: None,
+    on_metrics: Callable[[int, dict], None] | None = None,
+    data_wait_s: float | None = None,
+    say_every_s: float = 60.0,
+    acob_offline: ACoBConfig | None = None,
+) -> dict:
     """Runs the learner until ``max_cycles`` CTA cycles, ``max_seconds`` or ``stop``; returns a summary.
 
     With ``sc.offline_cycles`` it first runs the offline stage (``acob_offline``) on the
@@ -269,8 +330,9 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
     it waits for |R| >= B and |C| >= B, saying how far it is every ``say_every_s``, and raises
     TimeoutError after ``data_wait_s`` (None: as long as it takes)."""
     if sc.offline_cycles and acob_offline is None:
-        raise ValueError(f"StreamConfig.offline_cycles = {sc.offline_cycles} needs acob_offline (the offline "
-                         f"stage's learner config)")
+        raise ValueError(
+            f"StreamConfig.offline_cycles = {sc.offline_cycles} needs acob_offline (the offline stage's learner config)"
+        )
     offline = sc.offline_cycles
     paths = run_paths(run_dir)
     stop = stop or threading.Event()
@@ -297,8 +359,7 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
         return step - offline >= paced_updates(sc, robot_steps[0])
 
     ingest()
-    log(f"learner: rebuilt R ({replay.size} transitions, {replay.episodes} episodes) and C "
-        f"({len(replay.corrections)})")
+    log(f"learner: rebuilt R ({replay.size} transitions, {replay.episodes} episodes) and C ({len(replay.corrections)})")
     mgr = _checkpointer(paths["checkpoints"])
     state = init_state()
     latest = mgr.latest_step()
@@ -307,8 +368,9 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
         log(f"learner: resumed from checkpoint at update {latest}")
     rng = jax.random.key(sc.seed)
     if int(state.step) < offline:
-        state = _offline_stage(run_dir, graphs, acob_offline, sc, codec, store, state, mgr, rng, stop, log,
-                               on_metrics, sharding)
+        state = _offline_stage(
+            run_dir, graphs, acob_offline, sc, codec, store, state, mgr, rng, stop, log, on_metrics, sharding
+        )
         if int(state.step) < offline:  # stopped during the offline stage: nothing is published
             mgr.close()
             return {"cta_cycles": 0, "ready": False, "step": int(state.step)}
@@ -328,8 +390,10 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
         have = f"|R| = {replay.size}, |C| = {len(replay.corrections)}, B = {sc.batch}"
         if data_wait_s is not None and now - waited0 > data_wait_s:
             publisher.close()
-            raise TimeoutError(f"learner: not enough experience in {run_dir} after {data_wait_s:g} s ({have}); "
-                               f"is the actor running? (python -m stream.launch --role=actor)")
+            raise TimeoutError(
+                f"learner: not enough experience in {run_dir} after {data_wait_s:g} s ({have}); "
+                f"is the actor running? (python -m stream.launch --role=actor)"
+            )
         if now - said >= say_every_s:
             log(f"learner: waiting for experience ({have}; {now - waited0:.0f} s)")
             said = now
@@ -389,12 +453,19 @@ def run_learner(run_dir: str, graphs: Graphs, acob: ACoBConfig, sc: StreamConfig
         mgr.wait_until_finished()
     mgr.close()
     return {
-        "mode": sc.mode, "cta_cycles": cycles, "cta_per_s": max(cycles - 1, 0) / max(elapsed, 1e-9),
+        "mode": sc.mode,
+        "cta_cycles": cycles,
+        "cta_per_s": max(cycles - 1, 0) / max(elapsed, 1e-9),
         "first_cycle_s": first_cycle_s,
         "latency_mean_s": statistics.fmean(latencies) if latencies else float("nan"),
         "latency_median_s": statistics.median(latencies) if latencies else float("nan"),
         "learner_wait_fraction": (source.wait_s - wait0) / max(elapsed, 1e-9),
-        "bytes_read": source.bytes_read - bytes0, "batch_assembly_s": source.stats.assemble_s,
-        "replay_size": replay.size, "corrections": int(len(replay.corrections)), "step": int(state.step),
-        "ready": True, "state": state, "cycle_end_s": cycle_end,
+        "bytes_read": source.bytes_read - bytes0,
+        "batch_assembly_s": source.stats.assemble_s,
+        "replay_size": replay.size,
+        "corrections": int(len(replay.corrections)),
+        "step": int(state.step),
+        "ready": True,
+        "state": state,
+        "cycle_end_s": cycle_end,
     }

@@ -33,8 +33,18 @@ import numpy as np
 
 from acob.atomic import atomic_open, atomic_write
 
-__all__ = ["PolicyVersion", "PolicyTransport", "FileTransport", "CorruptPolicy", "flatten", "unflatten", "checksum",
-           "PolicyPublisher", "PolicySubscriber", "make_placer"]
+__all__ = [
+    "PolicyVersion",
+    "PolicyTransport",
+    "FileTransport",
+    "CorruptPolicy",
+    "flatten",
+    "unflatten",
+    "checksum",
+    "PolicyPublisher",
+    "PolicySubscriber",
+    "make_placer",
+]
 
 
 class PolicyVersion(NamedTuple):
@@ -200,12 +210,15 @@ class PolicyPublisher:
         nothing) if any parameter is NaN or inf."""
         if self.dtype is not None:
             pure_lora = jax.tree.map(
-                lambda x: x.astype(self.dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x, pure_lora)
+                lambda x: x.astype(self.dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x, pure_lora
+            )
         flat = flatten(jax.device_get(pure_lora))  # host copy now; the learner may donate its buffers next
         bad = nonfinite_leaves(flat)
         if bad:
-            raise FloatingPointError(f"refusing to publish the policy of update {step}: non-finite LoRA "
-                                     f"parameters in {bad[:3]}{' ...' if len(bad) > 3 else ''}")
+            raise FloatingPointError(
+                f"refusing to publish the policy of update {step}: non-finite LoRA "
+                f"parameters in {bad[:3]}{' ...' if len(bad) > 3 else ''}"
+            )
         version = PolicyVersion(self.epoch, int(step))
         if self._thread is not None:
             self._thread.join()
@@ -228,8 +241,15 @@ class PolicySubscriber:
     """Actor side: a background thread receives new versions, places them on device and swaps
     the active (version, params) under a lock, so inference never sees a mix of two versions."""
 
-    def __init__(self, transport: PolicyTransport, place: Callable[[dict], object], *, poll_s: float = 0.05,
-                 initial: tuple[PolicyVersion, object] | None = None, log: Callable[[str], None] = print):
+    def __init__(
+        self,
+        transport: PolicyTransport,
+        place: Callable[[dict], object],
+        *,
+        poll_s: float = 0.05,
+        initial: tuple[PolicyVersion, object] | None = None,
+        log: Callable[[str], None] = print,
+    ):
         self.transport, self._place, self._poll, self._log = transport, place, poll_s, log
         self._lock = threading.Lock()
         self._active = initial
@@ -308,8 +328,10 @@ def make_placer(like) -> Callable[[dict], object]:
         if len(leaves) != len(leaves_like) or any(np.shape(a) != s for a, s in zip(leaves, shapes)):
             raise CorruptPolicy("received policy does not match the actor's LoRA shapes")
         groups = tuple(np.asarray(a).dtype.name for a in leaves)
-        bufs = {g: np.concatenate([np.asarray(a).reshape(-1) for a, gg in zip(leaves, groups) if gg == g])
-                for g in dict.fromkeys(groups)}
+        bufs = {
+            g: np.concatenate([np.asarray(a).reshape(-1) for a, gg in zip(leaves, groups) if gg == g])
+            for g in dict.fromkeys(groups)
+        }
         placed = jax.tree.unflatten(tree, unpack(jax.device_put(bufs), groups))
         return from_pure(like, placed) if isinstance(like, nnx.State) else placed
 

@@ -49,8 +49,14 @@ class ReachEnv:
         ok = jnp.max(jnp.abs(x - s.goal)) < TOL
         t = s.t + 1
         done = jnp.logical_or(ok, t >= MAX_STEPS)
-        return s.replace(x=x, t=t, obs=self._obs(x, s.goal), reward=ok.astype(jnp.float32),
-                         done=done.astype(jnp.float32), success=ok.astype(jnp.float32))
+        return s.replace(
+            x=x,
+            t=t,
+            obs=self._obs(x, s.goal),
+            reward=ok.astype(jnp.float32),
+            done=done.astype(jnp.float32),
+            success=ok.astype(jnp.float32),
+        )
 
 
 def reach_env(cfg, spec=None) -> ActorEnv:
@@ -60,8 +66,9 @@ def reach_env(cfg, spec=None) -> ActorEnv:
     def obs_fn(s):
         priv = jnp.zeros((cfg.privileged_dim,)).at[: 2 * cfg.action_dim].set(jnp.concatenate([s.x, s.goal]))
         state = jnp.zeros((cfg.state_dim,)).at[: cfg.action_dim].set(s.x)
-        return Observation(tokens=jnp.asarray(ids)[None], token_mask=jnp.asarray(mask)[None], state=state[None],
-                           privileged=priv[None])
+        return Observation(
+            tokens=jnp.asarray(ids)[None], token_mask=jnp.asarray(mask)[None], state=state[None], privileged=priv[None]
+        )
 
     def operator(s, proposal, rng):
         # Take over when the first executed step moves away from the goal; then step straight to it.
@@ -72,5 +79,11 @@ def reach_env(cfg, spec=None) -> ActorEnv:
         return True, cmd + 0.01 * rng.normal(size=cmd.shape)
 
     # The step limit ends an episode without deciding it: a truncation, not a termination.
-    return ActorEnv(env=env, obs_fn=obs_fn, operator=operator, to_env=lambda a: a, to_model=lambda a: a,
-                    truncated=lambda s: int(s.t) >= MAX_STEPS and not float(s.success) > 0)
+    return ActorEnv(
+        env=env,
+        obs_fn=obs_fn,
+        operator=operator,
+        to_env=lambda a: a,
+        to_model=lambda a: a,
+        truncated=lambda s: int(s.t) >= MAX_STEPS and not float(s.success) > 0,
+    )

@@ -37,9 +37,22 @@ from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_wri
 from stream.demos import action_chunks, load_demos
 from stream.learner_loop import run_paths
 
-__all__ = ["ACTION_FRAMES", "CORRECTION_LABELS", "TaskIO", "chunk_frame_stats", "instruction_tokens", "model_overrides", "autonomous",
-           "OperatorAdapter",
-           "task_env", "preload_demos", "preloaded_episodes", "ACTION_MARGIN", "MIN_SPAN", "PRIV_MIN_STD"]
+__all__ = [
+    "ACTION_FRAMES",
+    "CORRECTION_LABELS",
+    "TaskIO",
+    "chunk_frame_stats",
+    "instruction_tokens",
+    "model_overrides",
+    "autonomous",
+    "OperatorAdapter",
+    "task_env",
+    "preload_demos",
+    "preloaded_episodes",
+    "ACTION_MARGIN",
+    "MIN_SPAN",
+    "PRIV_MIN_STD",
+]
 
 
 def instruction_tokens(env) -> int:
@@ -58,9 +71,14 @@ def model_overrides(env, cfg: ModelConfig | None = None, use_images: bool = Fals
     three on a two-slot preset).
     """
     body = tuple(i for sl in env.action_slices() for i in range(sl.start, sl.start + 6))
-    out = {"state_dim": int(env.state_size), "privileged_dim": int(env.privileged_size),
-           "action_dim": int(env.action_size), "critic_action_dims": None, "body_action_dims": body,
-           "critic_action_steps": int(env.executed_steps)}
+    out = {
+        "state_dim": int(env.state_size),
+        "privileged_dim": int(env.privileged_size),
+        "action_dim": int(env.action_size),
+        "critic_action_dims": None,
+        "body_action_dims": body,
+        "critic_action_steps": int(env.executed_steps),
+    }
     if cfg is not None and cfg.max_text_tokens < instruction_tokens(env):
         out["max_text_tokens"] = instruction_tokens(env)
     if cfg is not None and use_images and cfg.num_cameras < len(env.scene.cameras):
@@ -94,7 +112,7 @@ def _range_map(lo, hi):
 
 
 def _action_map(stats: NormStats):
-    if stats.min is None or stats.max is None:      # statistics written before min/max existed
+    if stats.min is None or stats.max is None:  # statistics written before min/max existed
         return _quantile_map(stats)
     return _range_map(stats.min, stats.max)
 
@@ -146,16 +164,28 @@ class TaskIO:
     map spreads them over a tenth of the model's range and compresses the coarse moves instead.
     """
 
-    def __init__(self, env, cfg: ModelConfig, stats: dict[str, NormStats], use_images: bool = False,
-                 action_frame: str = "step", chunk_stats: dict | None = None, action_power: float = 1.0):
+    def __init__(
+        self,
+        env,
+        cfg: ModelConfig,
+        stats: dict[str, NormStats],
+        use_images: bool = False,
+        action_frame: str = "step",
+        chunk_stats: dict | None = None,
+        action_power: float = 1.0,
+    ):
         want = model_overrides(env)
         got = {k: getattr(cfg, k) for k in want}
         if cfg.max_text_tokens < instruction_tokens(env):
-            raise ValueError(f"max_text_tokens={cfg.max_text_tokens} cannot hold the {instruction_tokens(env)}-token "
-                             f"instruction of {env.name!r}; build the config with model_overrides(env, preset)")
+            raise ValueError(
+                f"max_text_tokens={cfg.max_text_tokens} cannot hold the {instruction_tokens(env)}-token "
+                f"instruction of {env.name!r}; build the config with model_overrides(env, preset)"
+            )
         if got != want:
-            raise ValueError(f"model config {got} does not match task {env.name!r} {want}; "
-                             f"build it with stream.task_io.model_overrides(env)")
+            raise ValueError(
+                f"model config {got} does not match task {env.name!r} {want}; "
+                f"build it with stream.task_io.model_overrides(env)"
+            )
         for key in ("actions", "state", "privileged"):
             if key not in stats:
                 raise KeyError(f"norm stats lack {key!r}; have {sorted(stats)}")
@@ -163,12 +193,16 @@ class TaskIO:
         if self.use_images:
             cams = len(env.scene.cameras)
             if not env.render_images or env.image_size != cfg.image_size:
-                raise ValueError(f"image observations need the env built with render=True, "
-                                 f"image_size={cfg.image_size} (got render={env.render_images}, "
-                                 f"image_size={env.image_size})")
+                raise ValueError(
+                    f"image observations need the env built with render=True, "
+                    f"image_size={cfg.image_size} (got render={env.render_images}, "
+                    f"image_size={env.image_size})"
+                )
             if cams > cfg.num_cameras:
-                raise ValueError(f"{env.name!r} has {cams} cameras but the model {cfg.num_cameras} slots; "
-                                 f"build the config with model_overrides(env, preset, use_images=True)")
+                raise ValueError(
+                    f"{env.name!r} has {cams} cameras but the model {cfg.num_cameras} slots; "
+                    f"build the config with model_overrides(env, preset, use_images=True)"
+                )
             self.cameras = cams
             self.image_mask = np.arange(cfg.num_cameras) < cams
         self.env, self.cfg = env, cfg
@@ -192,8 +226,9 @@ class TaskIO:
         if chunk_stats is not None:
             self.c_lo, self.c_span = _range_map(chunk_stats["min"], chunk_stats["max"])
             if self.c_lo.shape != (cfg.horizon, cfg.action_dim):
-                raise ValueError(f"chunk_stats are {self.c_lo.shape}, the model's chunk is "
-                                 f"{(cfg.horizon, cfg.action_dim)}")
+                raise ValueError(
+                    f"chunk_stats are {self.c_lo.shape}, the model's chunk is {(cfg.horizon, cfg.action_dim)}"
+                )
         self.s_lo, self.s_span = _quantile_map(stats["state"])
         self.p_mean = jnp.asarray(stats["privileged"].mean, jnp.float32)
         std = jnp.asarray(stats["privileged"].std, jnp.float32)
@@ -223,8 +258,10 @@ class TaskIO:
         cams = self.env.scene.cameras
         missing = [c for c in cams if f"images/{c}" not in ep]
         if missing:
-            raise KeyError(f"the demonstrations have no images for cameras {missing}; record them with "
-                           f"rendering on (collect_demos(..., render=True))")
+            raise KeyError(
+                f"the demonstrations have no images for cameras {missing}; record them with "
+                f"rendering on (collect_demos(..., render=True))"
+            )
         return np.stack([ep[f"images/{c}"][idx] for c in cams], axis=1)
 
     def obs(self, state) -> Observation:
@@ -236,15 +273,21 @@ class TaskIO:
         rendered cameras [..., C, H, W, 3] uint8 (any batch shape -> [B, ...])."""
         q = jnp.asarray(q, jnp.float32).reshape(-1, self.cfg.state_dim)
         b = q.shape[0]
-        out = Observation(tokens=jnp.repeat(self.tokens, b, 0), token_mask=jnp.repeat(self.token_mask, b, 0),
-                          state=self.state_to_model(q))
+        out = Observation(
+            tokens=jnp.repeat(self.tokens, b, 0),
+            token_mask=jnp.repeat(self.token_mask, b, 0),
+            state=self.state_to_model(q),
+        )
         if self.use_images:
             if images is None:
-                raise KeyError("this TaskIO takes image observations, and none were given (an env built "
-                               "without render=True?)")
+                raise KeyError(
+                    "this TaskIO takes image observations, and none were given (an env built without render=True?)"
+                )
             images = jnp.asarray(images)
-            return out.replace(images=self.images_to_model(images.reshape((b,) + images.shape[-4:])),
-                               image_mask=jnp.broadcast_to(self.image_mask, (b, self.cfg.num_cameras)))
+            return out.replace(
+                images=self.images_to_model(images.reshape((b,) + images.shape[-4:])),
+                image_mask=jnp.broadcast_to(self.image_mask, (b, self.cfg.num_cameras)),
+            )
         p = jnp.asarray(privileged, jnp.float32).reshape(-1, self.cfg.privileged_dim)
         return out.replace(privileged=self.privileged_to_model(p))
 
@@ -336,19 +379,28 @@ def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     if use_images:
         kw.update(render=True, image_size=cfg.image_size)
     env = envs.make(x["task"], **kw)
-    io = TaskIO(env, cfg, load_stats(x["norm_stats"]), use_images=use_images,
-                action_power=float(x.get("action_power", 1.0)))
+    io = TaskIO(
+        env, cfg, load_stats(x["norm_stats"]), use_images=use_images, action_power=float(x.get("action_power", 1.0))
+    )
     executed = spec["actor"]["executed_steps"]
     # The operator's commands stay in the demonstrations' per-step range, as the policy's do.
     limits = (np.asarray(io.a_lo, np.float64), np.asarray(io.a_lo + io.a_span, np.float64))
     label = x.get("correction_label", "executed")  # a run made before the field imitated the executed
     takeover = x.get("operator_takeover", "deviation")  # a run made before the field: the eager rule
-    operator = (OperatorAdapter(env, executed, label=label, limits=limits, takeover=takeover)
-                if x.get("operator", True) else autonomous)
+    operator = (
+        OperatorAdapter(env, executed, label=label, limits=limits, takeover=takeover)
+        if x.get("operator", True)
+        else autonomous
+    )
     to_env, to_model = jax.jit(io.to_env), jax.jit(io.to_model)
-    return ActorEnv(env=env, obs_fn=jax.jit(io.obs), operator=operator,
-                    to_env=lambda a: np.asarray(to_env(a)), to_model=lambda a: np.asarray(to_model(a)),
-                    stop_reason=envs.stop_reason)
+    return ActorEnv(
+        env=env,
+        obs_fn=jax.jit(io.obs),
+        operator=operator,
+        to_env=lambda a: np.asarray(to_env(a)),
+        to_model=lambda a: np.asarray(to_model(a)),
+        stop_reason=envs.stop_reason,
+    )
 
 
 def preloaded_episodes(stream_dir: str) -> int:
@@ -360,8 +412,9 @@ def preloaded_episodes(stream_dir: str) -> int:
         return int(json.load(f)["episodes"])
 
 
-def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, codec, executed_steps: int,
-                   as_corrections: bool = False):
+def preload_demos(
+    stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, codec, executed_steps: int, as_corrections: bool = False
+):
     """The Stage-I demonstrations enter the learner's data, their contexts encoded once by the
     frozen prefix and stored like any other episode.
 
@@ -369,8 +422,9 @@ def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, co
     human corrections"): each demonstration is a successful episode whose proposal equals its
     executed action, so it is always BC-eligible (y_suc = 1) and trains the critic's TD term,
     but is no correction and never enters the ranking loss. The critic reads what was executed
-    (a DART demonstration's noisy commands: ``executed`` in the demo file), BC the clean labels. ``as_corrections`` (conrft): every step is
-    a correction against a zero proposal, so the demos fill C, as ConRFT's demo buffer.
+    (a DART demonstration's noisy commands: ``executed`` in the demo file), BC the clean labels.
+    ``as_corrections`` (conrft): every step is a correction against a zero proposal, so the demos
+    fill C, as ConRFT's demo buffer.
 
     They are committed as the run's first episodes, in order, at the demos' decision steps;
     ``preloaded.json`` (written last) says how many, so training metrics skip them and a
@@ -383,7 +437,7 @@ def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, co
     store = open_writer(run_paths(stream_dir)["contexts"], exp_log)
     encode, _, _ = policy.jit_policy(graphs)
     try:
-        for e in demos[len(exp_log.indices()):]:
+        for e in demos[len(exp_log.indices()) :]:
             n = len(e["actions"])
             t_obs = np.arange(0, n, executed_steps)
             obs_idx = np.append(t_obs, n)
@@ -401,13 +455,27 @@ def preload_demos(stream_dir: str, demos_dir: str, cfg, acob, il, graphs, io, co
             rewards[-1, int(n_exec[-1]) - 1] = float(e["success"])
             done = np.zeros(len(t_obs), np.float32)
             done[-1] = 1.0
-            steps = EpisodeSteps(a_exec=chunks, a_prop=np.zeros_like(chunks) if as_corrections else chunks,
-                                 intervened=np.full(len(t_obs), float(as_corrections), np.float32),
-                                 rewards=rewards, done=done, n_exec=n_exec, a_bc=labels)
-            commit_episode(exp_log, store, codec, contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
-                           steps=steps, observations={"feat": np.asarray(feat), "state": np.asarray(obs.state)},
-                           success=bool(e["success"]), critic_dims=cfg.critic_dims(), critic_steps=cfg.critic_steps(),
-                           eps=acob.correction_eps)
+            steps = EpisodeSteps(
+                a_exec=chunks,
+                a_prop=np.zeros_like(chunks) if as_corrections else chunks,
+                intervened=np.full(len(t_obs), float(as_corrections), np.float32),
+                rewards=rewards,
+                done=done,
+                n_exec=n_exec,
+                a_bc=labels,
+            )
+            commit_episode(
+                exp_log,
+                store,
+                codec,
+                contexts=(np.asarray(ctx.k), np.asarray(ctx.v), np.asarray(ctx.mask)),
+                steps=steps,
+                observations={"feat": np.asarray(feat), "state": np.asarray(obs.state)},
+                success=bool(e["success"]),
+                critic_dims=cfg.critic_dims(),
+                critic_steps=cfg.critic_steps(),
+                eps=acob.correction_eps,
+            )
     finally:
         store.close()
     atomic_write(os.path.join(stream_dir, "preloaded.json"), json.dumps({"episodes": len(demos)}))

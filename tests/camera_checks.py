@@ -11,8 +11,8 @@ import numpy as np
 from envs.cameras import CRITICAL_BEFORE_END, camera_report
 
 SIZE = 64
-SHARE = 0.02     # the bar: object and target each >= 2% of a wrist frame
-GRIPPER = 0.25   # the gripper's own geoms cover at most this much of any wrist frame
+SHARE = 0.02  # the bar: object and target each >= 2% of a wrist frame
+GRIPPER = 0.25  # the gripper's own geoms cover at most this much of any wrist frame
 # Held tools seen end-on through the jaws: the dropper's glass tube and the pipette's nozzle are
 # 3-5 mm across and cover 0.8-0.9% (about 35 pixels) of the 64 px wrist frame while they enter
 # the neck or the tip; the targets around them cover 9-15%.
@@ -35,11 +35,11 @@ def assert_cameras_at_reset(env, episode) -> None:
     assert wrist and "external" in rep
     for c in wrist:
         sh = rep[c]["shares"]
-        assert sh["gripper"] <= GRIPPER, (c, sh)                  # was 55-60% (the housing)
+        assert sh["gripper"] <= GRIPPER, (c, sh)  # was 55-60% (the housing)
         assert rep[c]["bodies"].get("world", 0.0) > 0.3, (c, sh)  # the table and what is ahead
     ext = rep["external"]["shares"]
     assert ext["object"] > 0 and ext["target"] > 0 and ext["gripper"] > 0.01, ext
-    assert np.asarray(rep["external"]["rgb"], float).mean() > 60   # lit, no black frame
+    assert np.asarray(rep["external"]["rgb"], float).mean() > 60  # lit, no black frame
 
 
 def assert_wrist_sees_the_task(env, episode, before_end: int = CRITICAL_BEFORE_END) -> dict:

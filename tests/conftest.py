@@ -31,15 +31,19 @@ from acob.state import init_acob, init_il, merge_vla
 from acob.types import Observation, Transition
 
 # Set in the environment too, so that child processes (stream.launch roles) use the same cache.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                      os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache", "jax"))
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR",
+    os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache", "jax"),
+)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
-jax.config.update("jax_persistent_cache_min_entry_size_bytes",
-                  int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
+)
+jax.config.update(
+    "jax_persistent_cache_min_entry_size_bytes", int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"])
+)
 
 
 @pytest.fixture(scope="session")
@@ -51,13 +55,14 @@ def make_obs(cfg, batch, seed=0, images=False):
     rng = np.random.default_rng(seed)
     obs = dict(
         tokens=rng.integers(4, 260, (batch, cfg.max_text_tokens)).astype(np.int32),
-        token_mask=np.arange(cfg.max_text_tokens)[None].repeat(batch, 0) < rng.integers(2, cfg.max_text_tokens,
-                                                                                        (batch, 1)),
+        token_mask=np.arange(cfg.max_text_tokens)[None].repeat(batch, 0)
+        < rng.integers(2, cfg.max_text_tokens, (batch, 1)),
         state=rng.uniform(-1, 1, (batch, cfg.state_dim)).astype(np.float32),
     )
     if images:
         obs["images"] = rng.uniform(-1, 1, (batch, cfg.num_cameras, cfg.image_size, cfg.image_size, 3)).astype(
-            np.float32)
+            np.float32
+        )
         obs["image_mask"] = rng.uniform(size=(batch, cfg.num_cameras)) < 0.7
         obs["image_mask"][:, 0] = True
     else:
@@ -100,23 +105,53 @@ def make_batch(cfg, vla, batch=8, seed=0, corrections=True):
     a_exec = (a_prop + shift).astype(np.float32)
     intervened = (np.abs(a_exec - a_prop).sum((1, 2)) > 0).astype(np.float32)
     return Transition(
-        ctx=ctx, ctx_next=ctx_next, feat=feat, state=obs.state, feat_next=feat_next, state_next=obs_next.state,
-        a_exec=jnp.asarray(a_exec), a_prop=jnp.asarray(a_prop), intervened=jnp.asarray(intervened),
-        c=jnp.asarray(correction_flags_of(a_exec, a_prop, intervened, dims=cfg.critic_dims(),
-                                          steps=cfg.critic_steps(), eps=ACoBConfig().correction_eps)),
+        ctx=ctx,
+        ctx_next=ctx_next,
+        feat=feat,
+        state=obs.state,
+        feat_next=feat_next,
+        state_next=obs_next.state,
+        a_exec=jnp.asarray(a_exec),
+        a_prop=jnp.asarray(a_prop),
+        intervened=jnp.asarray(intervened),
+        c=jnp.asarray(
+            correction_flags_of(
+                a_exec,
+                a_prop,
+                intervened,
+                dims=cfg.critic_dims(),
+                steps=cfg.critic_steps(),
+                eps=ACoBConfig().correction_eps,
+            )
+        ),
         rewards=jnp.asarray(rng.uniform(size=(batch, 3)).astype(np.float32)),
         done=jnp.asarray((rng.uniform(size=batch) < 0.2).astype(np.float32)),
         rl_mask=jnp.ones((batch,), jnp.float32),
-        success=jnp.asarray((rng.uniform(size=batch) < 0.5).astype(np.float32)))
+        success=jnp.asarray((rng.uniform(size=batch) < 0.5).astype(np.float32)),
+    )
 
 
 # The modules that take longest on two CPU cores (make test's --durations lists them), handed
 # out first: with `-n 2 --dist loadfile` a long module collected last (test_pipeline*.py sort
 # late) would otherwise run alone at the end while the other worker idles.
-LONG_FIRST = ("test_pipeline.py", "test_pipeline_images.py", "test_learner.py", "test_envs_tube.py",
-              "test_envs_render.py", "test_envs_vial.py", "test_envs_bulb.py", "test_envs_stopper.py",
-              "test_envs_lamp.py", "test_envs_pipette_tip.py", "test_envs_cuvette.py", "test_envs_tube_rack.py",
-              "test_vla.py", "test_sharding.py", "test_stream_processes.py", "test_stream_soak.py")
+LONG_FIRST = (
+    "test_pipeline.py",
+    "test_pipeline_images.py",
+    "test_learner.py",
+    "test_envs_tube.py",
+    "test_envs_render.py",
+    "test_envs_vial.py",
+    "test_envs_bulb.py",
+    "test_envs_stopper.py",
+    "test_envs_lamp.py",
+    "test_envs_pipette_tip.py",
+    "test_envs_cuvette.py",
+    "test_envs_tube_rack.py",
+    "test_vla.py",
+    "test_sharding.py",
+    "test_stream_processes.py",
+    "test_stream_soak.py",
+)
 
 
 def pytest_collection_modifyitems(session, config, items):

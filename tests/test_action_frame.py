@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import envs
 from acob.config import get_preset
@@ -23,14 +24,26 @@ def setup(tmp_path_factory):
     w = DemoWriter(out, task=NAME, instruction=env.instruction, action_size=d)
     for n in (30, 45):
         acts = rng.uniform(-0.01, 0.01, (n, d)).astype(np.float32)
-        acts[:, 6] = rng.uniform(0, 1, n)   # the gripper: an absolute command
-        w.add_episode(state=rng.normal(size=(n + 1, s)).astype(np.float32),
-                      privileged=rng.normal(size=(n + 1, p)).astype(np.float32), actions=acts, success=True)
+        acts[:, 6] = rng.uniform(0, 1, n)  # the gripper: an absolute command
+        w.add_episode(
+            state=rng.normal(size=(n + 1, s)).astype(np.float32),
+            privileged=rng.normal(size=(n + 1, p)).astype(np.float32),
+            actions=acts,
+            success=True,
+        )
     w.finalize()
-    stats = {"actions": NormStats(mean=np.zeros(d), std=np.ones(d), q01=-0.01 * np.ones(d), q99=0.01 * np.ones(d),
-                                  min=np.r_[-0.01 * np.ones(6), 0.0], max=np.r_[0.01 * np.ones(6), 1.0]),
-             "state": NormStats(mean=np.zeros(s), std=np.ones(s), q01=-np.ones(s), q99=np.ones(s)),
-             "privileged": NormStats(mean=np.zeros(p), std=np.ones(p), q01=-np.ones(p), q99=np.ones(p))}
+    stats = {
+        "actions": NormStats(
+            mean=np.zeros(d),
+            std=np.ones(d),
+            q01=-0.01 * np.ones(d),
+            q99=0.01 * np.ones(d),
+            min=np.r_[-0.01 * np.ones(6), 0.0],
+            max=np.r_[0.01 * np.ones(6), 1.0],
+        ),
+        "state": NormStats(mean=np.zeros(s), std=np.ones(s), q01=-np.ones(s), q99=np.ones(s)),
+        "privileged": NormStats(mean=np.zeros(p), std=np.ones(p), q01=-np.ones(p), q99=np.ones(p)),
+    }
     chunk = TaskIO(env, cfg, stats, action_frame="chunk", chunk_stats=chunk_frame_stats(out, cfg))
     return env, cfg, stats, chunk, out
 
@@ -63,7 +76,7 @@ def test_the_demonstrations_fit_the_chunk_frame_range(setup):
     for e in load_demos(out):
         c, _ = action_chunks(e["actions"], cfg.horizon)
         m = np.asarray(chunk.to_model(c))
-        assert np.all(np.abs(m) <= 1.0) and m[..., :6].std() > 0.1   # inside, and using the range
+        assert np.all(np.abs(m) <= 1.0) and m[..., :6].std() > 0.1  # inside, and using the range
         np.testing.assert_allclose(np.asarray(chunk.to_env(m)), c, atol=1e-6)  # and back to the same steps
     with pytest.raises(ValueError, match="chunk_stats"):
         TaskIO(env, cfg, setup[2], action_frame="chunk")

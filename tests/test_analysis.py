@@ -5,7 +5,6 @@ import json
 import os
 
 import numpy as np
-
 import pytest
 
 from acob.metrics import wilson_interval
@@ -15,12 +14,20 @@ from experiments import analysis
 def _run(root, name, method, successes, stage1, rolling, minutes=45.0, preset="small"):
     d = os.path.join(root, name)
     os.makedirs(d)
-    res = {"task": "rubber_stopper_insertion", "method": method, "ablation": "none", "preset": preset,
-           "obs": "privileged", "train_robot_minutes": minutes}
+    res = {
+        "task": "rubber_stopper_insertion",
+        "method": method,
+        "ablation": "none",
+        "preset": preset,
+        "obs": "privileged",
+        "train_robot_minutes": minutes,
+    }
     json.dump(res, open(os.path.join(d, "results.json"), "w"))
     for fname, ok in (("eval.json", successes), ("eval_stage1.json", stage1)):
-        json.dump({"successes": sum(ok), "trials": len(ok), "success": ok, "decision_steps": [30] * len(ok)},
-                  open(os.path.join(d, fname), "w"))
+        json.dump(
+            {"successes": sum(ok), "trials": len(ok), "success": ok, "decision_steps": [30] * len(ok)},
+            open(os.path.join(d, fname), "w"),
+        )
     with open(os.path.join(d, "episodes.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["robot_minutes", "autonomous_success_rolling"])
         w.writeheader()
@@ -32,15 +39,15 @@ def test_seeds_pool_into_one_row_with_gain_and_minutes_to_95(tmp_path):
     _run(tmp_path, "s0", "acob", [1] * 19 + [0], [1] * 10 + [0] * 10, [0.5, 0.9, 0.96, 0.99])
     _run(tmp_path, "s1", "acob", [1] * 18 + [0] * 2, [1] * 12 + [0] * 8, [0.4, 0.8, 0.9])
     _run(tmp_path, "bc", "bc_only", [1] * 14 + [0] * 6, [1] * 14 + [0] * 6, [], minutes=0.0)
-    _run(tmp_path, "other", "acob", [0] * 20, [0] * 20, [], preset="cpu")   # another preset: its own row
+    _run(tmp_path, "other", "acob", [0] * 20, [0] * 20, [], preset="cpu")  # another preset: its own row
     rows = {(r["method"], r["preset"]): r for r in analysis.table_one(analysis.load_runs(str(tmp_path)))}
     a = rows[("acob", "small")]
     assert (a["seeds"], a["successes"], a["trials"]) == (2, 37, 40)
     assert a["wilson"] == pytest.approx(wilson_interval(37, 40))
     assert a["gain"] == pytest.approx(37 / 40 - 22 / 40)
-    assert a["minutes_to_level"] == [1.5, None]          # the first episode at rolling >= 0.95; never
+    assert a["minutes_to_level"] == [1.5, None]  # the first episode at rolling >= 0.95; never
     assert a["mean_success_time_s"] == pytest.approx(30 * 3 / 15)
-    assert rows[("bc_only", "small")]["gain"] is None     # no Stage II: no gain to report
+    assert rows[("bc_only", "small")]["gain"] is None  # no Stage II: no gain to report
     assert rows[("acob", "cpu")]["seeds"] == 1
     md = analysis.markdown(list(rows.values()))
     assert "37/40 = 92 [80, 97]" in md and "1.5, never" in md and "+38" in md
@@ -60,13 +67,26 @@ def test_summary_names_the_command_that_reproduces_the_run(tmp_path):
 
     from experiments.pipeline import TrainConfig
 
-    tc = TrainConfig(task="vial_transfer", preset="small", method="conrft", robot_minutes=45.0, seed=2,
-                     offline_cycles=500, lockstep=False)
+    tc = TrainConfig(
+        task="vial_transfer",
+        preset="small",
+        method="conrft",
+        robot_minutes=45.0,
+        seed=2,
+        offline_cycles=500,
+        lockstep=False,
+    )
     cmd = analysis.train_command(dataclasses.asdict(tc))
     assert cmd.startswith("python -m experiments.train ")
     flags = dict(f[2:].split("=", 1) for f in cmd.split()[3:])
-    assert flags == {"task": "vial_transfer", "preset": "small", "method": "conrft", "seed": "2",
-                     "offline_cycles": "500", "lockstep": "false"}  # robot_minutes=45 is the default
+    assert flags == {
+        "task": "vial_transfer",
+        "preset": "small",
+        "method": "conrft",
+        "seed": "2",
+        "offline_cycles": "500",
+        "lockstep": "false",
+    }  # robot_minutes=45 is the default
     _run(tmp_path, "r", "acob", [1] * 19 + [0], [1] * 10 + [0] * 10, [0.5, 0.96])
     for name in ("eval.json", "eval_stage1.json"):  # evaluations as evaluate_policy writes them
         p = os.path.join(tmp_path, "r", name)

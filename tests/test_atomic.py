@@ -37,6 +37,7 @@ def test_failed_rename_removes_temp(tmp_path, monkeypatch):
 
     def fail(src, dst):
         raise OSError("rename failed")
+
     monkeypatch.setattr(os, "replace", fail)
     with pytest.raises(OSError):
         atomic_write(path, "3")

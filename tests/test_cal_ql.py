@@ -4,7 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from acob.losses import cal_ql_penalty
 
@@ -13,15 +14,18 @@ floats = st.floats(-5, 5, allow_nan=False, width=32)
 
 def _draw(seed, n=4, k=2, b=5):
     r = np.random.default_rng(seed)
-    return (jnp.asarray(r.normal(size=(k, b)), jnp.float32), jnp.asarray(r.normal(size=(n, k, b)), jnp.float32),
-            jnp.asarray(r.normal(size=(b,)), jnp.float32))
+    return (
+        jnp.asarray(r.normal(size=(k, b)), jnp.float32),
+        jnp.asarray(r.normal(size=(n, k, b)), jnp.float32),
+        jnp.asarray(r.normal(size=(b,)), jnp.float32),
+    )
 
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), tau=st.floats(0.05, 3.0))
 def test_at_the_floor_the_penalty_is_the_mc_return_minus_the_data_value(seed, tau):
     q_data, q_pi, mc = _draw(seed)
-    mc = jnp.abs(mc) + jnp.max(jnp.abs(q_pi)) + 0.1          # every policy value below its floor
+    mc = jnp.abs(mc) + jnp.max(jnp.abs(q_pi)) + 0.1  # every policy value below its floor
     got = cal_ql_penalty(q_data, q_pi, mc, jnp.ones(5), tau)
     np.testing.assert_allclose(got, jnp.mean(mc[None] - q_data), rtol=1e-5, atol=1e-5)
     # ...and no gradient pushes a policy action's value: the floor holds it
@@ -33,7 +37,7 @@ def test_at_the_floor_the_penalty_is_the_mc_return_minus_the_data_value(seed, ta
 @given(seed=st.integers(0, 2**31 - 1))
 def test_push_down_policy_values_push_up_data_values(seed):
     q_data, q_pi, mc = _draw(seed)
-    mc = mc - 10.0                                              # floor far below: plain CQL
+    mc = mc - 10.0  # floor far below: plain CQL
     mask = jnp.array([1.0, 1.0, 0.0, 1.0, 1.0])
     g_pi, g_data = jax.grad(lambda a, b: cal_ql_penalty(b, a, mc, mask), argnums=(0, 1))(q_pi, q_data)
     assert np.all(np.asarray(g_pi)[..., mask > 0] > 0) and np.all(np.asarray(g_pi)[..., 2] == 0)

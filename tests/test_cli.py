@@ -18,8 +18,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _script(*args):
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
-    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, env=env, cwd=ROOT,
-                          timeout=300)
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
 
 
 def test_a_script_error_is_one_line_naming_the_flag(tmp_path):
@@ -27,16 +26,20 @@ def test_a_script_error_is_one_line_naming_the_flag(tmp_path):
     assert r.returncode == 1 and "Traceback" not in r.stderr
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("train: error: task 'pipette_transfer_and_ejection' is not implemented in simulation")
-    assert not (tmp_path / "run").exists()                   # refused before anything was written
+    assert not (tmp_path / "run").exists()  # refused before anything was written
     r = _script("experiments.collect_demos", "--episodes=-5", f"--out={tmp_path / 'd'}")
     assert r.returncode == 1 and "Traceback" not in r.stderr and "--episodes=-5" in r.stderr
     assert not (tmp_path / "d").exists()
 
 
 def test_train_config_refuses_bad_values_before_writing():
-    for kw, msg in (({"num_demos": -5}, "num_demos must be >= 1"), ({"batch": 0}, "batch must be >= 1"),
-                    ({"eval_trials": -1}, "eval_trials must be >= 0"), ({"il_lr": 0.0}, "il_lr"),
-                    ({"task": "pipette_transfer_and_ejection"}, "not implemented in simulation")):
+    for kw, msg in (
+        ({"num_demos": -5}, "num_demos must be >= 1"),
+        ({"batch": 0}, "batch must be >= 1"),
+        ({"eval_trials": -1}, "eval_trials must be >= 0"),
+        ({"il_lr": 0.0}, "il_lr"),
+        ({"task": "pipette_transfer_and_ejection"}, "not implemented in simulation"),
+    ):
         with pytest.raises(ValueError, match=msg):
             TrainConfig(**kw)
 
@@ -59,8 +62,9 @@ def test_a_checkpoint_of_another_model_is_one_clear_error(tmp_path):
     mgr.save(3, args=ocp.args.StandardSave({"w": jnp.zeros(3), "b": {"c": jnp.ones((2, 2))}}))
     mgr.wait_until_finished()
     for like in ({"w": jnp.zeros(4), "b": {"c": jnp.ones((2, 2))}}, {"w": jnp.zeros(3), "x": jnp.ones(2)}):
-        with pytest.raises(ValueError, match="ckpt: the checkpoint at step 3 does not fit this model .* another "
-                                             "preset"):
+        with pytest.raises(
+            ValueError, match="ckpt: the checkpoint at step 3 does not fit this model .* another preset"
+        ):
             restore(mgr, 3, like, str(tmp_path / "ckpt"))
     got = restore(mgr, 3, {"w": jnp.ones(3), "b": {"c": jnp.zeros((2, 2))}}, "x")
     assert float(got["b"]["c"].sum()) == 4.0

@@ -5,7 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from acob import losses
 from acob.config import ACoBConfig
@@ -61,7 +62,8 @@ def _policy_q_gap(state, graphs, batch, key):
 
 
 def test_cal_ql_pushes_policy_action_values_below_the_data_and_needs_mc_returns(
-        tiny_cfg, tiny_models, tiny_vla, cql_learners):
+    tiny_cfg, tiny_models, tiny_vla, cql_learners
+):
     graphs, _ = tiny_models
     batch = make_batch(tiny_cfg, tiny_vla, batch=8, seed=3)
     with pytest.raises(KeyError, match="mc_return"):
@@ -121,8 +123,16 @@ def test_offline_stage_runs_on_the_demos_before_the_first_policy_and_resumes(tmp
     off = spec.offline.replace(cql_actions=2)
     sc = StreamConfig(batch=4, warmup_steps=2, n_pub=1, checkpoint_every=2, unpaced_episodes=3, offline_cycles=3)
     run_dir = str(tmp_path / "stream")
-    init_run(run_dir, preset="tiny", env_factory="none", model_overrides=overrides, acob=spec.acob,
-             acob_offline=off, stream=sc, il_state=il)
+    init_run(
+        run_dir,
+        preset="tiny",
+        env_factory="none",
+        model_overrides=overrides,
+        acob=spec.acob,
+        acob_offline=off,
+        stream=sc,
+        il_state=il,
+    )
     r = load_run(run_dir)
     assert r.acob_offline == off and r.acob.cql_alpha == 0 and r.acob_offline.cql_alpha > 0
     preload_demos(run_dir, demos, cfg, spec.acob, il, graphs, io, r.codec, executed_steps=3, as_corrections=True)
@@ -140,7 +150,8 @@ def test_offline_stage_runs_on_the_demos_before_the_first_policy_and_resumes(tmp
     assert transport.latest_version() is None  # killed mid-stage: the actor still has no policy
 
     seen.clear()
-    out = learner_main(run_dir, max_cycles=2, on_metrics=lambda step, m: seen.append((step, "cql_penalty" in m)),
-                       log=lambda s: None)
+    out = learner_main(
+        run_dir, max_cycles=2, on_metrics=lambda step, m: seen.append((step, "cql_penalty" in m)), log=lambda s: None
+    )
     assert seen == [(3, True), (4, False), (5, False)]  # resumed at update 2's checkpoint
     assert out["step"] == 5 and [v.step for v in transport.versions()][0] == 3

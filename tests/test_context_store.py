@@ -83,8 +83,9 @@ def test_put_survives_kill_9(tmp_path, seed):
     path = str(tmp_path / "k")
     ContextStore.create(path, (64, 32), np.float32, capacity=4096).close()
     env = dict(os.environ, PYTHONPATH=os.getcwd())
-    proc = subprocess.Popen([sys.executable, "-c", _WRITER, path, str(seed)], stdout=subprocess.PIPE, env=env,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _WRITER, path, str(seed)], stdout=subprocess.PIPE, env=env, text=True
+    )
     deadline = time.time() + 60
     lines = []
     rng = np.random.default_rng(seed)
@@ -122,7 +123,7 @@ def test_a_copied_or_moved_store_uses_its_own_records(tmp_path):
     assert copy.put(np.full((1, 8), -1.0, np.float32)).tolist() == [5]
     copy.close()
     original = ContextStore.open(str(tmp_path / "k"), writable=False)
-    assert len(original) == 5                                  # the copy wrote into its own records
+    assert len(original) == 5  # the copy wrote into its own records
     np.testing.assert_array_equal(original.get(ids), recs)
     original.close()
     shutil.move(str(tmp_path / "k"), str(tmp_path / "moved"))
@@ -139,7 +140,7 @@ def test_one_writer_at_a_time(tmp_path):
     reader = ContextStore.open(str(tmp_path / "k"), writable=False)  # readers need no lock
     np.testing.assert_array_equal(reader.get(ids), recs)
     store.close()
-    ContextStore.open(str(tmp_path / "k")).close()               # the lock goes with its writer
+    ContextStore.open(str(tmp_path / "k")).close()  # the lock goes with its writer
 
 
 def test_a_corrupt_index_entry_is_an_error_not_a_truncation(tmp_path):
@@ -149,12 +150,12 @@ def test_a_corrupt_index_entry_is_an_error_not_a_truncation(tmp_path):
     store.close()
     log = tmp_path / "k" / "index.log"
     data = bytearray(log.read_bytes())
-    data[5 * 28 + 3] ^= 0x40                                       # one flipped bit in entry 5
+    data[5 * 28 + 3] ^= 0x40  # one flipped bit in entry 5
     log.write_bytes(bytes(data))
     for writable in (True, False):
         with pytest.raises(ContextStoreError, match="index entry 5 .* is corrupt"):
             ContextStore.open(str(tmp_path / "k"), writable=writable)
-    assert log.stat().st_size == 10 * 28                           # nothing was cut
+    assert log.stat().st_size == 10 * 28  # nothing was cut
 
 
 def test_get_verifies_each_record_against_its_hash(tmp_path):
@@ -166,7 +167,7 @@ def test_get_verifies_each_record_against_its_hash(tmp_path):
     chunks = sorted(glob.glob(str(tmp_path / "k" / "records" / "c" / "**" / "*"), recursive=True))
     chunk_of_3 = [c for c in chunks if os.path.isfile(c) and c.endswith(os.sep + "3" + os.sep + "0")]
     assert len(chunk_of_3) == 1, chunks
-    os.remove(chunk_of_3[0])                                       # a deleted record chunk
+    os.remove(chunk_of_3[0])  # a deleted record chunk
     with pytest.raises(ContextStoreError, match="context id 3 .* is corrupt"):
         store.get([1, 3])
     np.testing.assert_array_equal(store.get([0, 1, 4]), recs[[0, 1, 4]])  # the others still read
@@ -178,8 +179,8 @@ def test_reclaim_drops_unreferenced_tail_ids_and_readers_follow(tmp_path):
     np.testing.assert_array_equal(reader.get([4]), recs[[4]])
     assert store.reclaim(3) == 2 and len(store) == 3
     new = np.full((2, 8), 7.0, np.float32) + np.arange(2, dtype=np.float32)[:, None]
-    assert store.put(new).tolist() == [3, 4]                         # the reclaimed capacity is used again
-    assert store.put(recs[4:5]).tolist() == [5]                      # forgotten content is new content
+    assert store.put(new).tolist() == [3, 4]  # the reclaimed capacity is used again
+    assert store.put(recs[4:5]).tolist() == [5]  # forgotten content is new content
     # The reader still holds the old entries of ids 3 and 4: the hash mismatch makes it reread the
     # (replaced) log, and it returns the new records rather than calling them corrupt.
     np.testing.assert_array_equal(reader.get([3, 4, 0]), np.concatenate([new, recs[:1]]))

@@ -27,9 +27,11 @@ def _random_lora(lora, seed):
     return from_pure(lora, jax.tree.unflatten(tree, leaves))
 
 
-@pytest.mark.parametrize("variant", [dict(fuse_projections=False), dict(attention_impl="xla"),
-                                     dict(decode_unroll=2, layer_unroll=3)], ids=["unfused", "xla_attention",
-                                                                                  "unrolled"])
+@pytest.mark.parametrize(
+    "variant",
+    [dict(fuse_projections=False), dict(attention_impl="xla"), dict(decode_unroll=2, layer_unroll=3)],
+    ids=["unfused", "xla_attention", "unrolled"],
+)
 def test_decode_builds_compute_the_same_function(tiny_cfg, tiny_models, variant):
     graphs, il = tiny_models
     other, _ = init_il(tiny_cfg.replace(**variant), ACoBConfig(), jax.random.key(0))
@@ -75,9 +77,11 @@ def test_the_cycle_decodes_once_per_distinct_decode(tiny_cfg, tiny_models, tiny_
     batch = make_batch(tiny_cfg, tiny_vla, batch=4, seed=2)
     state, rng = fresh_acob_state(tiny_models), jax.random.key(0)
     counts = {}
-    for name, acob in {"plain": ACoBConfig(share_bootstrap_decode=False),
-                       "shared": ACoBConfig(share_bootstrap_decode=True),
-                       "paired": ACoBConfig(share_bootstrap_decode=True, pair_reference_decode=True)}.items():
+    for name, acob in {
+        "plain": ACoBConfig(share_bootstrap_decode=False),
+        "shared": ACoBConfig(share_bootstrap_decode=True),
+        "paired": ACoBConfig(share_bootstrap_decode=True, pair_reference_decode=True),
+    }.items():
         counts[name] = _loops(make_learner(graphs, acob, jit=False).cta_cycle, state, batch, rng)
     # N_c = 2 bootstrap decodes become one; the reference decode joins theta's.
     assert counts["plain"] - counts["shared"] == 2, counts

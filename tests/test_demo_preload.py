@@ -19,8 +19,15 @@ from stream.demos import DemoWriter, demo_meta
 from stream.launch import init_run, load_run
 from stream.task_io import TaskIO, model_overrides, preload_demos, preloaded_episodes
 
-ENV = types.SimpleNamespace(name="stand_in", instruction="insert the stopper", state_size=19, privileged_size=22,
-                            action_size=7, executed_steps=3, action_slices=lambda: [slice(0, 7)])
+ENV = types.SimpleNamespace(
+    name="stand_in",
+    instruction="insert the stopper",
+    state_size=19,
+    privileged_size=22,
+    action_size=7,
+    executed_steps=3,
+    action_slices=lambda: [slice(0, 7)],
+)
 
 
 LENGTHS = (10, 7, 12)
@@ -33,8 +40,12 @@ def write_stand_in_demos(path):
     rng = np.random.default_rng(0)
     w = DemoWriter(demos, task="stand_in", instruction=ENV.instruction, action_size=7)
     for n in LENGTHS:
-        w.add_episode(state=rng.normal(size=(n + 1, 19)), privileged=rng.normal(size=(n + 1, 22)),
-                      actions=rng.uniform(-0.01, 0.01, (n, 7)), success=True)
+        w.add_episode(
+            state=rng.normal(size=(n + 1, 19)),
+            privileged=rng.normal(size=(n + 1, 22)),
+            actions=rng.uniform(-0.01, 0.01, (n, 7)),
+            success=True,
+        )
     w.finalize()
     overrides = model_overrides(ENV, get_preset("tiny"))
     cfg = get_preset("tiny", **overrides)
@@ -60,7 +71,7 @@ def test_demos_become_corrections_in_r_and_c(preloaded):
     log = ExperienceLog(stream_dir)
     assert log.indices() == [0, 1, 2] and preloaded_episodes(stream_dir) == 3
     replay = ReplayBuffer()
-    for (i, ep), n in zip(log.new_episodes(), lengths):
+    for (_, ep), n in zip(log.new_episodes(), lengths):
         decisions = -(-n // 3)
         assert len(ep["ctx_id"]) == decisions and ep["n_exec"].sum() == n
         assert np.all(ep["c"] == 1) and np.all(ep["intervened"] == 1)
@@ -85,8 +96,14 @@ def test_acob_demos_are_bc_eligible_successes_not_corrections(preloaded, tmp_pat
     _, lengths, (demos, cfg, _, il, graphs, io, codec) = preloaded
     spec = method_spec("acob")
     stream_dir = str(tmp_path / "acob")
-    init_run(stream_dir, preset="tiny", env_factory="none", model_overrides=model_overrides(ENV, get_preset("tiny")),
-             acob=spec.acob, il_state=il)
+    init_run(
+        stream_dir,
+        preset="tiny",
+        env_factory="none",
+        model_overrides=model_overrides(ENV, get_preset("tiny")),
+        acob=spec.acob,
+        il_state=il,
+    )
     preload_demos(stream_dir, demos, cfg, spec.acob, il, graphs, io, codec, executed_steps=3)
     replay = ReplayBuffer()
     for _, ep in ExperienceLog(stream_dir).new_episodes():
@@ -108,8 +125,13 @@ def test_a_dart_demonstration_stores_its_executed_commands_for_the_critic_and_it
     n = 11
     labels = rng.uniform(-0.01, 0.01, (n, 7)).astype(np.float32)
     noisy = labels + rng.normal(0, 0.003, (n, 7)).astype(np.float32)
-    w.add_episode(state=rng.normal(size=(n + 1, 19)), privileged=rng.normal(size=(n + 1, 22)), actions=labels,
-                  executed=noisy, success=True)
+    w.add_episode(
+        state=rng.normal(size=(n + 1, 19)),
+        privileged=rng.normal(size=(n + 1, 22)),
+        actions=labels,
+        executed=noisy,
+        success=True,
+    )
     w.finalize()
     overrides = model_overrides(ENV, get_preset("tiny"))
     cfg = get_preset("tiny", **overrides)

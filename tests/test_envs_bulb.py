@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import envs
-from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_cameras_see_the_task
 from envs import bulb_dropper_transfer as bdt
+from envs.cameras import ExpertEpisode, expert_episode
 from envs.operator import SimulatedOperator
+from tests.camera_checks import assert_cameras_see_the_task
 from tests.mj_settle import settle
 
 NAME = "bulb_dropper_transfer"
@@ -33,6 +33,7 @@ def run(env):
     def go(seed=0, n=N, **kw):
         out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
         return jax.tree.map(np.asarray, out)
+
     return go
 
 
@@ -74,7 +75,7 @@ def _data(env, thumb=bdt.HOLD[1], weld=True):
     pos, quat = env._dropper_in_palm()
     q = np.zeros(4)
     mujoco.mju_mulQuat(q, d.xquat[env.palm_b], quat)
-    d.qpos[env.dropper_q:env.dropper_q + 7] = [*(d.xpos[env.palm_b] + d.xmat[env.palm_b].reshape(3, 3) @ pos), *q]
+    d.qpos[env.dropper_q : env.dropper_q + 7] = [*(d.xpos[env.palm_b] + d.xmat[env.palm_b].reshape(3, 3) @ pos), *q]
     d.eq_active[env.weld] = weld
     mujoco.mj_forward(m, d)
     return d
@@ -87,6 +88,7 @@ def _settle(env, d, seconds, after=0.2):
 
     def hold(i, d):  # joint PD on top of the gravity compensation
         d.qfrc_applied[s.dadr] += 400 * (q0 - d.qpos[s.qadr]) - 20 * d.qvel[s.dadr]
+
     return settle(env, env.mj_model, d, seconds, hold, after)
 
 
@@ -94,22 +96,22 @@ def test_resting_penetration_well_below_tolerance(env):
     tol, z_table, q = env.tolerance_m, env.table_z, env.dropper_q
     # dropper lying on the bench
     d = _data(env, weld=False)
-    d.qpos[q:q + 7] = [0.1, 0.0, z_table + bdt.R_BARREL + 1e-4, np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]
+    d.qpos[q : q + 7] = [0.1, 0.0, z_table + bdt.R_BARREL + 1e-4, np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]
     pen = _settle(env, d, 0.6)
     assert d.ncon > 0 and pen < 0.02 * tol
-    assert abs(d.xpos[env.dropper_b][2] - (z_table + bdt.R_BARREL)) < 2e-4          # not sunk
+    assert abs(d.xpos[env.dropper_b][2] - (z_table + bdt.R_BARREL)) < 2e-4  # not sunk
     # dropper left standing in the flask, leaning on the neck
     d = _data(env, weld=False)
-    d.qpos[env.flask_q:env.flask_q + 2] = [0.1, 0.15]
-    d.qpos[q:q + 7] = [0.1, 0.15, z_table + 2e-4, np.cos(0.03), np.sin(0.03), 0, 0]
+    d.qpos[env.flask_q : env.flask_q + 2] = [0.1, 0.15]
+    d.qpos[q : q + 7] = [0.1, 0.15, z_table + 2e-4, np.cos(0.03), np.sin(0.03), 0, 0]
     pen = _settle(env, d, 0.8, after=0.5)
     assert d.ncon >= 2 and pen < 0.02 * tol
-    assert d.xmat[env.dropper_b][8] > 0.99                                            # resting against the bore
+    assert d.xmat[env.dropper_b][8] > 0.99  # resting against the bore
     # full squeeze: the thumb presses the bulb wall to the end of its stroke
     d = _data(env, thumb=bdt.SQUEEZE_FLEX)
     pen = _settle(env, d, 0.5)
     assert d.qpos[env.bulb_q] > 0.97 * bdt.STROKE and pen < 0.05 * tol
-    d = _data(env)                                                                   # released: no contact
+    d = _data(env)  # released: no contact
     _settle(env, d, 0.3)
     assert d.qpos[env.bulb_q] < 0.02 * bdt.STROKE
 
@@ -128,15 +130,15 @@ def test_expert_dispenses_within_half_tolerance(env):
 def test_twice_the_tolerance_hits_the_rim(env):
     bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)
     for k in jax.random.split(jax.random.key(0), N):
-        s, T, _ = envs.run_episode(env, bad, k, max_decisions=40)    # at the neck by about decision 30
+        s, T, _ = envs.run_episode(env, bad, k, max_decisions=40)  # at the neck by about decision 30
         m = jax.tree.map(float, s.metrics)
         assert float(s.success) == 0 and T == 40
-        assert m["v_drop"] >= bdt.V_OK and m["v_tgt"] == 0                       # loaded, never dispensed
-        assert m["depth"] < bdt.DEPTH_OK and m["lateral"] > env.tolerance_m        # on the lip
+        assert m["v_drop"] >= bdt.V_OK and m["v_tgt"] == 0  # loaded, never dispensed
+        assert m["depth"] < bdt.DEPTH_OK and m["lateral"] > env.tolerance_m  # on the lip
 
 
 def test_liquid_and_hold_failure_modes(env, run):
-    early = run(seed=1, n=1, dispense_depth=-0.01)     # squeezed 1 cm above the rim: spilled
+    early = run(seed=1, n=1, dispense_depth=-0.01)  # squeezed 1 cm above the rim: spilled
     m = early["metrics"]
     assert early["success"][0] == 0 and m["failed"][0] == 1 and m["v_spill"][0] > bdt.SPILL_MAX
     assert m["v_tgt"][0] == 0 and early["decision_steps"][0] < env.max_decisions
@@ -149,15 +151,15 @@ def test_liquid_and_hold_failure_modes(env, run):
 
 
 def test_master_operator_rescues_a_rim_hitting_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)    # hits the lip on its own (above)
+    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # hits the lip on its own (above)
     op = SimulatedOperator(env)
     assert op.interface == "master"
     s, T, rec = envs.run_episode(env, bad, jax.random.key(1), operator=op, np_rng=np.random.default_rng(0))
     assert float(s.success) == 1.0, s.metrics
     iv = np.array([r["intervened"] for r in rec])
     assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
-    assert int(np.argmax(iv)) > 10                      # nothing to correct at the beaker or while carrying
-    assert np.sum(iv[:-1] & ~iv[1:]) >= 1               # hands back once the tip is in the neck
+    assert int(np.argmax(iv)) > 10  # nothing to correct at the beaker or while carrying
+    assert np.sum(iv[:-1] & ~iv[1:]) >= 1  # hands back once the tip is in the neck
     assert op.intervention_steps == 3 * iv.sum()
     for r in rec:
         assert r["proposal"].shape == (10, env.action_size) and r["executed"].shape == (3, env.action_size)

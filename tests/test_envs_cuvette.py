@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 import envs
-from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_cameras_see_the_task
 from envs import cuvette_transfer as ct
 from envs import vial_transfer as vt
+from envs.cameras import ExpertEpisode, expert_episode
 from envs.operator import SimulatedOperator
+from tests.camera_checks import assert_cameras_see_the_task
 from tests.mj_settle import settle
 
 NAME = "cuvette_transfer"
@@ -37,11 +37,12 @@ def run(env):
     def go(seed=0, n=1, **kw):
         out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
         return jax.tree.map(np.asarray, out)
+
     return go
 
 
 def _heading(q):
-    return 2 * np.arctan2(q[3], q[0])       # yaw of a z-rotation quaternion
+    return 2 * np.arctan2(q[3], q[0])  # yaw of a z-rotation quaternion
 
 
 def test_api_shapes_and_reset_ranges(env):
@@ -52,19 +53,23 @@ def test_api_shapes_and_reset_ranges(env):
     keys = jax.random.split(jax.random.key(0), 3)
     st = jax.eval_shape(jax.vmap(env.reset), keys)
     assert st.obs["privileged"].shape == (3, env.privileged_size)
-    chunk = jax.eval_shape(jax.vmap(envs.call_policy, in_axes=(None, 0, 0)), envs.scripted_expert(NAME, env=env),
-                           st, jax.random.split(jax.random.key(1), 3))
+    chunk = jax.eval_shape(
+        jax.vmap(envs.call_policy, in_axes=(None, 0, 0)),
+        envs.scripted_expert(NAME, env=env),
+        st,
+        jax.random.split(jax.random.key(1), 3),
+    )
     assert chunk.shape == (3, 10, 7)
     c, half = np.asarray(vt.REGION_CENTER), np.asarray(env.variation_m) / 2
     for k in jax.random.split(jax.random.key(2), 3):
         s = env.jit_reset(k)
         q = np.asarray(s.data.qpos)
-        rack, src = q[env.rack_q:env.rack_q + 2], np.asarray(s.info["source"][:2])
+        rack, src = q[env.rack_q : env.rack_q + 2], np.asarray(s.info["source"][:2])
         assert np.all(np.abs(rack - c) <= half + 1e-6) and np.all(np.abs(src - c) <= half + 1e-6)
         assert np.linalg.norm(rack - src) > 0.09
-        for vq in env.vial_q:                  # upright on the table, square to the source rack within 2 deg
+        for vq in env.vial_q:  # upright on the table, square to the source rack within 2 deg
             assert abs(q[vq + 2] - env.table_z) < 1e-6
-            turn = (_heading(q[vq + 3:vq + 7]) - float(s.info["source"][2]) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+            turn = (_heading(q[vq + 3 : vq + 7]) - float(s.info["source"][2]) + np.pi / 4) % (np.pi / 2) - np.pi / 4
             assert abs(turn) <= np.deg2rad(2.0) + 1e-5
         assert float(s.success) == 0 and float(s.done) == 0
 
@@ -76,12 +81,13 @@ def _settle(env, xyz, yaw=0.0, seconds=0.5, push=0.0):
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    d.qpos[env.rack_q:env.rack_q + 7] = [0.1, 0.15, env.table_z, 1, 0, 0, 0]
-    d.qpos[env.vial_q[0]:env.vial_q[0] + 7] = [*xyz, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-    d.qpos[env.vial_q[1]:env.vial_q[1] + 7] = [-0.1, 0.1, env.table_z, 1, 0, 0, 0]
+    d.qpos[env.rack_q : env.rack_q + 7] = [0.1, 0.15, env.table_z, 1, 0, 0, 0]
+    d.qpos[env.vial_q[0] : env.vial_q[0] + 7] = [*xyz, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    d.qpos[env.vial_q[1] : env.vial_q[1] + 7] = [-0.1, 0.1, env.table_z, 1, 0, 0, 0]
 
     def press(i, d):
         d.xfrc_applied[env.vial_b[0], 2] = -push * min(1.0, i * m.opt.timestep / 0.1)
+
     return settle(env, m, d, seconds, press), d
 
 
@@ -90,10 +96,10 @@ def test_resting_penetration_well_below_tolerance(env):
     x, y = np.array([0.1, 0.15]) + vt.SLOTS[0]
     pen, d = _settle(env, (x, y, env.table_z + vt.PLATE_H + 2e-5))
     assert d.ncon > 0 and pen < 0.05 * tol
-    assert abs(d.qpos[env.rack_q + 2] - env.table_z) < 2e-5                   # the rack on the table, not sunk
+    assert abs(d.qpos[env.rack_q + 2] - env.table_z) < 2e-5  # the rack on the table, not sunk
     pen, _ = _settle(env, (x, y, env.table_z + vt.PLATE_H + 2e-5), push=10.0)
     assert pen < 0.2 * tol
-    pen, d = _settle(env, (-0.1, 0.2, env.table_z))                           # on the table
+    pen, d = _settle(env, (-0.1, 0.2, env.table_z))  # on the table
     assert pen < 0.05 * tol and d.xmat[env.vial_b[0]][8] > 0.9999
 
 
@@ -104,14 +110,14 @@ def _wall_contacts(env, dx=0.0, dy=0.0, yaw=0.0, dz=0.0):
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    d.qpos[env.rack_q:env.rack_q + 7] = [0.1, 0.15, env.table_z, 1, 0, 0, 0]
+    d.qpos[env.rack_q : env.rack_q + 7] = [0.1, 0.15, env.table_z, 1, 0, 0, 0]
     x, y = np.array([0.1, 0.15]) + vt.SLOTS[0]
     z = env.table_z + vt.PLATE_H + ct.SOCKET_H + dz
-    d.qpos[env.vial_q[0]:env.vial_q[0] + 7] = [x + dx, y + dy, z, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-    d.qpos[env.vial_q[1]:env.vial_q[1] + 7] = [-0.1, 0.1, env.table_z, 1, 0, 0, 0]
+    d.qpos[env.vial_q[0] : env.vial_q[0] + 7] = [x + dx, y + dy, z, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    d.qpos[env.vial_q[1] : env.vial_q[1] + 7] = [-0.1, 0.1, env.table_z, 1, 0, 0, 0]
     mujoco.mj_forward(m, d)
     role = env.geom_role
-    out = [(abs(c.frame[2]), -c.dist) for c in d.contact[:d.ncon] if sorted(role[c.geom]) == [1, 3]]
+    out = [(abs(c.frame[2]), -c.dist) for c in d.contact[: d.ncon] if sorted(role[c.geom]) == [1, 3]]
     return np.array(out).reshape(-1, 2)
 
 
@@ -120,10 +126,13 @@ def test_the_square_socket_takes_half_the_tolerance_and_stops_twice_it(env):
     down; at 2x on either axis its edge spheres stand on the wall tops (vertical normals: the
     jam rule's contacts) and would cut into the walls further down."""
     tol, tol_r = env.tolerance_m, env.tolerance_rad
-    half = [(0.5 * tol, 0.0, 0.5 * tol_r), (0.0, -0.5 * tol, -0.5 * tol_r),
-            (0.5 * tol / np.sqrt(2), 0.5 * tol / np.sqrt(2), 0.5 * tol_r)]
+    half = [
+        (0.5 * tol, 0.0, 0.5 * tol_r),
+        (0.0, -0.5 * tol, -0.5 * tol_r),
+        (0.5 * tol / np.sqrt(2), 0.5 * tol / np.sqrt(2), 0.5 * tol_r),
+    ]
     for dx, dy, yaw in half:
-        for dz in (-2e-5, -0.006):                                  # at the rim, and halfway down
+        for dz in (-2e-5, -0.006):  # at the rim, and halfway down
             assert len(_wall_contacts(env, dx, dy, yaw, dz)) == 0, (dx, dy, yaw, dz)
     for dx, dy, yaw in [(2 * tol, 0.0, 0.0), (0.0, 2 * tol, 0.0), (0.0, 0.0, 2 * tol_r), (0.0, 0.0, -2 * tol_r)]:
         rim = _wall_contacts(env, dx, dy, yaw, -2e-5)
@@ -136,7 +145,7 @@ def _placed(env, offsets=((0, 0, 0), (0, 0, 0)), yaws=(0.0, 0.0), tilt=0.0, rack
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    d.qpos[env.rack_q:env.rack_q + 7] = [0.05, 0.2, env.table_z, np.cos(rack_yaw / 2), 0, 0, np.sin(rack_yaw / 2)]
+    d.qpos[env.rack_q : env.rack_q + 7] = [0.05, 0.2, env.table_z, np.cos(rack_yaw / 2), 0, 0, np.sin(rack_yaw / 2)]
     mujoco.mj_kinematics(m, d)
     Rr = d.xmat[env.rack_b].reshape(3, 3)
     for i, vq in enumerate(env.vial_q):
@@ -145,21 +154,28 @@ def _placed(env, offsets=((0, 0, 0), (0, 0, 0)), yaws=(0.0, 0.0), tilt=0.0, rack
         q = np.array([np.cos(a / 2), 0, 0, np.sin(a / 2)])
         if i == 0 and tilt:
             mujoco.mju_mulQuat(q, q, np.array([np.cos(tilt / 2), np.sin(tilt / 2), 0, 0]))
-        d.qpos[vq:vq + 7] = [*p, *q]
+        d.qpos[vq : vq + 7] = [*p, *q]
     mujoco.mj_kinematics(m, d)
-    return SimpleNamespace(site_xpos=d.site_xpos.copy(), site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
-                           xmat=d.xmat.reshape(-1, 3, 3).copy(), ten_length=d.ten_length.copy())
+    return SimpleNamespace(
+        site_xpos=d.site_xpos.copy(),
+        site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
+        xmat=d.xmat.reshape(-1, 3, 3).copy(),
+        ten_length=d.ten_length.copy(),
+    )
 
 
 def test_success_is_geometric_in_position_and_yaw(env):
     info = {"broken": jnp.zeros((), bool), "jammed": jnp.zeros((), bool)}
-    ok = lambda d, **kw: bool(env.success(d, {**info, **kw}))
+
+    def ok(d, **kw):
+        return bool(env.success(d, {**info, **kw}))
+
     tol, tol_r = env.tolerance_m, env.tolerance_rad
     assert ok(_placed(env)) and ok(_placed(env, yaws=(0.8 * tol_r, -0.8 * tol_r)))
-    assert ok(_placed(env, yaws=(np.pi / 2 + 0.5 * tol_r, np.pi)))              # square: a quarter turn is the same
+    assert ok(_placed(env, yaws=(np.pi / 2 + 0.5 * tol_r, np.pi)))  # square: a quarter turn is the same
     assert ok(_placed(env, ((0.8 * tol, 0, 0), (0, -0.8 * tol, 0))))
-    assert not ok(_placed(env, yaws=(1.2 * tol_r, 0.0)))                          # cuvette A turned too far
-    assert not ok(_placed(env, yaws=(0.0, np.pi / 2 - 1.2 * tol_r)))             # B
+    assert not ok(_placed(env, yaws=(1.2 * tol_r, 0.0)))  # cuvette A turned too far
+    assert not ok(_placed(env, yaws=(0.0, np.pi / 2 - 1.2 * tol_r)))  # B
     assert not ok(_placed(env, ((1.2 * tol, 0, 0), (0, 0, 0))))
     assert not ok(_placed(env, ((0, 0, 0), (0, 0, ct.SOCKET_H - ct.DEPTH_OK + 1e-3))))
     assert not ok(_placed(env, tilt=0.6))
@@ -184,7 +200,7 @@ def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):
     out = run(seed=0, yaw_error_rad=2.0 * env.tolerance_rad)
     m = out["metrics"]
     assert out["success"][0] == 0.0 and m["jammed"][0] == 1 and m["failed"][0] == 1
-    assert abs(m["depth_a"][0]) < 1e-3 and m["placed"][0] == 0                 # standing on the rim
+    assert abs(m["depth_a"][0]) < 1e-3 and m["placed"][0] == 0  # standing on the rim
     assert abs(m["yaw_a"][0]) > 1.5 * env.tolerance_rad and m["lateral_a"][0] < env.tolerance_m
     assert out["decision_steps"][0] < env.max_decisions
 
@@ -196,7 +212,7 @@ def test_pressing_too_hard_breaks_the_cuvette(env, run):
 
 
 def test_keyboard_operator_rescues_a_policy_that_turns_too_far(env):
-    bad = envs.scripted_expert(NAME, env=env, yaw_error_rad=2.0 * env.tolerance_rad)   # jams on its own (above)
+    bad = envs.scripted_expert(NAME, env=env, yaw_error_rad=2.0 * env.tolerance_rad)  # jams on its own (above)
     op = SimulatedOperator(env)
     assert op.interface == "keyboard"
     s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
@@ -205,12 +221,15 @@ def test_keyboard_operator_rescues_a_policy_that_turns_too_far(env):
     assert max(abs(m["yaw_a"]), abs(m["yaw_b"])) <= env.tolerance_rad
     iv = np.array([r["intervened"] for r in rec])
     assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
-    assert np.argmax(iv) > 10                                   # nothing to correct while fetching cuvette A
-    assert np.sum(iv[:-1] & ~iv[1:]) >= 1                       # control handed back after cuvette A
+    assert np.argmax(iv) > 10  # nothing to correct while fetching cuvette A
+    assert np.sum(iv[:-1] & ~iv[1:]) >= 1  # control handed back after cuvette A
     kb = op.keyboard
     Rb = np.asarray(op._bases(s))[0]
     for r in rec:
-        if r["intervened"]:                                     # keyboard increments on task-frame axes
+        if r["intervened"]:  # keyboard increments on task-frame axes
             mag = np.abs(r["executed"][:, 3:6] @ Rb.T)
-            assert (np.isclose(mag, 0, atol=1e-6) | np.isclose(mag, kb.fine_rad, atol=1e-6)
-                    | np.isclose(mag, kb.coarse_rad, atol=1e-6)).all()
+            assert (
+                np.isclose(mag, 0, atol=1e-6)
+                | np.isclose(mag, kb.fine_rad, atol=1e-6)
+                | np.isclose(mag, kb.coarse_rad, atol=1e-6)
+            ).all()

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 import envs
-from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_cameras_see_the_task
 from envs import alcohol_lamp_extinguishing as ale
+from envs.cameras import ExpertEpisode, expert_episode
 from envs.operator import SimulatedOperator
+from tests.camera_checks import assert_cameras_see_the_task
 from tests.mj_settle import settle
 
 NAME = "alcohol_lamp_extinguishing"
@@ -36,6 +36,7 @@ def run(env):
     def go(seed=0, n=N, **kw):
         out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
         return jax.tree.map(np.asarray, out)
+
     return go
 
 
@@ -46,14 +47,18 @@ def test_api_shapes_and_reset_ranges(env):
     keys = jax.random.split(jax.random.key(0), 3)
     st = jax.eval_shape(jax.vmap(env.reset), keys)
     assert st.obs["state"].shape == (3, 19) and st.obs["privileged"].shape == (3, env.privileged_size)
-    chunk = jax.eval_shape(jax.vmap(envs.call_policy, in_axes=(None, 0, 0)), envs.scripted_expert(NAME, env=env),
-                           st, jax.random.split(jax.random.key(1), 3))
+    chunk = jax.eval_shape(
+        jax.vmap(envs.call_policy, in_axes=(None, 0, 0)),
+        envs.scripted_expert(NAME, env=env),
+        st,
+        jax.random.split(jax.random.key(1), 3),
+    )
     assert chunk.shape == (3, 10, 7)
     c, half = np.asarray(ale.REGION_CENTER), np.asarray(env.variation_m) / 2
     for k in jax.random.split(jax.random.key(2), 3):
         s = env.jit_reset(k)
         q = np.asarray(s.data.qpos)
-        lamp, cap = q[env.lamp_q:env.lamp_q + 3], q[env.cap_q:env.cap_q + 3]
+        lamp, cap = q[env.lamp_q : env.lamp_q + 3], q[env.cap_q : env.cap_q + 3]
         assert np.all(np.abs(lamp[:2] - c) <= half + 1e-6) and np.all(np.abs(cap[:2] - c) <= half + 1e-6)
         assert np.linalg.norm(lamp[:2] - cap[:2]) > 0.12
         assert abs(lamp[2] - env.table_z) < 1e-6 and abs(cap[2] - env.table_z) < 1e-6
@@ -67,11 +72,12 @@ def _settle(env, cap_xyz, seconds=0.5, push=0.0):
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    d.qpos[env.lamp_q:env.lamp_q + 7] = [0.1, 0.15, env.table_z, 1, 0, 0, 0]
-    d.qpos[env.cap_q:env.cap_q + 7] = [*cap_xyz, 1, 0, 0, 0]
+    d.qpos[env.lamp_q : env.lamp_q + 7] = [0.1, 0.15, env.table_z, 1, 0, 0, 0]
+    d.qpos[env.cap_q : env.cap_q + 7] = [*cap_xyz, 1, 0, 0, 0]
 
-    def press(i, d):                      # ramped in over 0.1 s: a push, not a drop
+    def press(i, d):  # ramped in over 0.1 s: a push, not a drop
         d.xfrc_applied[env.cap_b, 2] = -push * min(1.0, i * m.opt.timestep / 0.1)
+
     return settle(env, m, d, seconds, press), d
 
 
@@ -80,10 +86,10 @@ def test_resting_penetration_well_below_tolerance(env):
     seated = (0.1, 0.15, env.table_z + ale.COLLAR_Z - ale.ROOF_Z + 1e-5)
     pen, d = _settle(env, seated)
     assert d.ncon > 0 and pen < 0.05 * tol
-    pen, d = _settle(env, seated, push=10.0)                        # pressed on with 10 N
+    pen, d = _settle(env, seated, push=10.0)  # pressed on with 10 N
     assert pen < 0.2 * tol
-    assert abs(d.qpos[env.lamp_q + 2] - env.table_z) < 0.2 * tol    # the lamp's base not sunk into the table
-    pen, d = _settle(env, (-0.1, 0.15, env.table_z + 1e-5))        # standing on its feet on the table
+    assert abs(d.qpos[env.lamp_q + 2] - env.table_z) < 0.2 * tol  # the lamp's base not sunk into the table
+    pen, d = _settle(env, (-0.1, 0.15, env.table_z + 1e-5))  # standing on its feet on the table
     assert pen < 0.05 * tol and d.xmat[env.cap_b][8] > 0.9999
 
 
@@ -93,24 +99,32 @@ def _placed(env, offset=(0.0, 0.0, 0.0), tilt=0.0, lamp_tilt=0.0):
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    d.qpos[env.lamp_q:env.lamp_q + 7] = [0.05, 0.2, env.table_z, np.cos(lamp_tilt / 2), np.sin(lamp_tilt / 2), 0, 0]
+    d.qpos[env.lamp_q : env.lamp_q + 7] = [0.05, 0.2, env.table_z, np.cos(lamp_tilt / 2), np.sin(lamp_tilt / 2), 0, 0]
     mujoco.mj_kinematics(m, d)
     Rl = d.xmat[env.lamp_b].reshape(3, 3)
     p = d.xpos[env.lamp_b] + Rl @ (np.array([0.0, 0.0, ale.COLLAR_Z - ale.ROOF_Z]) + offset)
-    d.qpos[env.cap_q:env.cap_q + 7] = [*p, np.cos(tilt / 2), np.sin(tilt / 2), 0, 0]
+    d.qpos[env.cap_q : env.cap_q + 7] = [*p, np.cos(tilt / 2), np.sin(tilt / 2), 0, 0]
     mujoco.mj_kinematics(m, d)
-    return SimpleNamespace(site_xpos=d.site_xpos.copy(), site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
-                           xmat=d.xmat.reshape(-1, 3, 3).copy(), xpos=d.xpos.copy(), ten_length=d.ten_length.copy())
+    return SimpleNamespace(
+        site_xpos=d.site_xpos.copy(),
+        site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
+        xmat=d.xmat.reshape(-1, 3, 3).copy(),
+        xpos=d.xpos.copy(),
+        ten_length=d.ten_length.copy(),
+    )
 
 
 def test_success_is_geometric(env):
     info = {"jammed": jnp.zeros((), bool)}
-    ok = lambda d, **kw: bool(env.success(d, {**info, **kw}))
+
+    def ok(d, **kw):
+        return bool(env.success(d, {**info, **kw}))
+
     tol = env.tolerance_m
     assert ok(_placed(env)) and ok(_placed(env, (0.8 * tol, 0.0, 0.0)))
-    assert not ok(_placed(env, (0.0, 1.2 * tol, 0.0)))                              # off the lamp's axis
-    assert not ok(_placed(env, (0.0, 0.0, ale.ROOF_Z - ale.DEPTH_OK + 5e-4)))        # not seated
-    assert not ok(_placed(env, tilt=0.3))                                            # cocked on the collar
+    assert not ok(_placed(env, (0.0, 1.2 * tol, 0.0)))  # off the lamp's axis
+    assert not ok(_placed(env, (0.0, 0.0, ale.ROOF_Z - ale.DEPTH_OK + 5e-4)))  # not seated
+    assert not ok(_placed(env, tilt=0.3))  # cocked on the collar
     assert not ok(_placed(env), jammed=jnp.ones((), bool))
     tipped = _placed(env, lamp_tilt=0.6)
     assert not ok(tipped) and bool(env.failed(tipped, info)) and not bool(env.failed(_placed(env), info))
@@ -136,28 +150,27 @@ def test_twice_the_tolerance_jams_on_the_collar(env):
         s, T, _ = envs.run_episode(env, bad, jax.random.key(seed))
         m = jax.tree.map(float, s.metrics)
         assert float(s.success) == 0.0 and m["jammed"] == 1 and m["failed"] == 1, m
-        assert abs(m["depth"]) < 1e-3 and m["lateral"] > 1.5 * tol                  # on the collar's edge
-        assert T < env.max_decisions                                                 # the jam ends the episode
+        assert abs(m["depth"]) < 1e-3 and m["lateral"] > 1.5 * tol  # on the collar's edge
+        assert T < env.max_decisions  # the jam ends the episode
         c = s.data._impl.contact
         body = env.mj_model.geom_bodyid[np.asarray(c.geom)]
         dist = np.asarray(c.dist)[np.all(np.sort(body, axis=1) == sorted((env.lamp_b, env.cap_b)), axis=1)]
-        assert dist.size and -dist.min() < 0.2 * tol                                 # pressed, not sunk in
+        assert dist.size and -dist.min() < 0.2 * tol  # pressed, not sunk in
 
 
 def test_keyboard_operator_rescues_a_jamming_policy(env):
     """Two episodes: in one (seed 1) the operator hands back once the cap is over the collar and the
     policy seats it; in the other it is still in control when the cap seats."""
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)          # jams on its own (above)
+    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # jams on its own (above)
     handed_back = []
     for seed in range(2):
         op = SimulatedOperator(env)
-        s, T, rec = envs.run_episode(env, bad, jax.random.key(seed), operator=op,
-                                     np_rng=np.random.default_rng(seed))
+        s, T, rec = envs.run_episode(env, bad, jax.random.key(seed), operator=op, np_rng=np.random.default_rng(seed))
         assert float(s.success) == 1.0, jax.tree.map(float, s.metrics)
         assert float(s.metrics["jammed"]) == 0
         iv = np.array([r["intervened"] for r in rec])
         assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
-        assert np.argmax(iv) > 10                               # nothing to correct while fetching the cap
+        assert np.argmax(iv) > 10  # nothing to correct while fetching the cap
         assert op.intervention_steps == 3 * iv.sum()
         for r in rec:
             if not r["intervened"]:

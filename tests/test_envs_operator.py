@@ -15,11 +15,11 @@ NAME = "rubber_stopper_insertion"
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME, max_decisions=60)      # the same env (and compiled code) as test_envs_stopper
+    return envs.make(NAME, max_decisions=60)  # the same env (and compiled code) as test_envs_stopper
 
 
 def test_keyboard_operator_rescues_a_jamming_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)    # jams on its own (test_envs_stopper)
+    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # jams on its own (test_envs_stopper)
     op = SimulatedOperator(env)
     assert op.interface == "keyboard"
     s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
@@ -27,9 +27,9 @@ def test_keyboard_operator_rescues_a_jamming_policy(env):
     iv = np.array([r["intervened"] for r in rec])
     assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
     first = int(np.argmax(iv))
-    assert first > 10                                    # nothing to correct while carrying
+    assert first > 10  # nothing to correct while carrying
     hand_backs = np.sum(iv[:-1] & ~iv[1:])
-    assert hand_backs >= 1                               # it hands control back once recovered
+    assert hand_backs >= 1  # it hands control back once recovered
     assert op.intervention_steps == 3 * iv.sum()
     for r in rec:
         assert r["proposal"].shape == (10, env.action_size) and r["executed"].shape == (3, env.action_size)
@@ -39,10 +39,13 @@ def test_keyboard_operator_rescues_a_jamming_policy(env):
     for r in (r for r in rec if r["intervened"]):
         assert not np.allclose(r["executed"], r["proposal"][:3])
         Rb = np.asarray(op._bases(s))[0]
-        world = r["executed"][:, :3] @ Rb.T             # keyboard increments on fixed task-frame axes
+        world = r["executed"][:, :3] @ Rb.T  # keyboard increments on fixed task-frame axes
         mag = np.abs(world)
-        ok = np.isclose(mag, 0, atol=1e-6) | np.isclose(mag, kb.fine_m, atol=1e-6) | np.isclose(mag, kb.coarse_m,
-                                                                                                 atol=1e-6)
+        ok = (
+            np.isclose(mag, 0, atol=1e-6)
+            | np.isclose(mag, kb.fine_m, atol=1e-6)
+            | np.isclose(mag, kb.coarse_m, atol=1e-6)
+        )
         assert ok.all(), world
     # resettable per episode
     op.reset()
@@ -50,18 +53,17 @@ def test_keyboard_operator_rescues_a_jamming_policy(env):
 
 
 def test_master_arm_tremor_statistics(env):
-    op = SimulatedOperator(env, interface="master", master=MasterArm(tremor_m=3e-4, tremor_corr=0.8,
-                                                                     scale_error=0.0))
+    op = SimulatedOperator(env, interface="master", master=MasterArm(tremor_m=3e-4, tremor_corr=0.8, scale_error=0.0))
     intent = np.zeros((10, env.action_size))
     intent[:, 0] = 1e-3
     Rb = np.eye(3)[None]
     rng = np.random.default_rng(0)
-    cmds = np.stack([op._master(intent, Rb, rng) for _ in range(400)])       # (400, 10, A)
-    pos = np.cumsum(cmds[:, :, :3].reshape(-1, 3), 0)                         # master hand path
+    cmds = np.stack([op._master(intent, Rb, rng) for _ in range(400)])  # (400, 10, A)
+    pos = np.cumsum(cmds[:, :, :3].reshape(-1, 3), 0)  # master hand path
     ideal = np.cumsum(np.tile(intent[:, :3], (400, 1)), 0)
     err = pos - ideal
-    assert 2e-4 < err.std() < 4e-4                                            # tremor amplitude
-    assert abs(err.mean()) < 1e-4                                             # no drift
+    assert 2e-4 < err.std() < 4e-4  # tremor amplitude
+    assert abs(err.mean()) < 1e-4  # no drift
     with pytest.raises(ValueError):
         SimulatedOperator(env, interface="joystick")
 
@@ -91,8 +93,7 @@ def test_operator_completes_a_weak_policys_episodes(env):
     for i in range(20):
         stall = i % 4 == 3
         pol = stalling if stall else policy
-        s, T, steps = envs.run_episode(env, pol, jax.random.key(100 + i), operator=op,
-                                       np_rng=np.random.default_rng(i))
+        s, T, steps = envs.run_episode(env, pol, jax.random.key(100 + i), operator=op, np_rng=np.random.default_rng(i))
         phases = [float(r["state"].info["phase"]) for r in steps]
         done += float(s.success)
         rec = op.records
@@ -105,10 +106,10 @@ def test_operator_completes_a_weak_policys_episodes(env):
         assert [r["step"] for r in rec if r["takeover"]] == list(starts)
         assert all(r["reason"] in ("tolerance", "stall") for r in rec if r["intervened"])
         reasons |= {r["reason"] for r in rec if r["takeover"]}
-        if stall:   # the stall take-over holds until the grasp it took over for is done
+        if stall:  # the stall take-over holds until the grasp it took over for is done
             first = next(r for r in rec if r["takeover"])
             assert first["reason"] == "stall" and first["step"] >= 12
-            back = next(r["step"] for r in rec[first["step"]:] if not r["intervened"])
+            back = next(r["step"] for r in rec[first["step"] :] if not r["intervened"])
             assert float(phases[back]) >= 1, (first["step"], back)
     assert done >= 18, done
     assert reasons == {"tolerance", "stall"}
@@ -147,8 +148,13 @@ def _judge(rule, *, height, lateral, grip, intent_grip=0.0, phase=0.0, step_down
     intent = np.zeros((10, 7))
     intent[:, 6] = intent_grip
     op = SimulatedOperator(_View(), expert=lambda st, key: jnp.asarray(intent), takeover=rule)
-    info = {"critical": jnp.asarray(True), "error": jnp.asarray([lateral, 0.0, -height]),
-            "progress": jnp.asarray(0.0), "phase": jnp.asarray(phase), "tolerance": jnp.asarray(0.0005)}
+    info = {
+        "critical": jnp.asarray(True),
+        "error": jnp.asarray([lateral, 0.0, -height]),
+        "progress": jnp.asarray(0.0),
+        "phase": jnp.asarray(phase),
+        "tolerance": jnp.asarray(0.0005),
+    }
     proposal = np.zeros((10, 7))
     proposal[:, 2], proposal[:, 6] = -step_down, grip
     return op(_State(None, info), proposal, np.random.default_rng(0))[0], op
@@ -157,8 +163,8 @@ def _judge(rule, *, height, lateral, grip, intent_grip=0.0, phase=0.0, step_down
 def test_an_imminent_operator_leaves_the_policy_alone_until_failure_is_next():
     """takeover="imminent" intervenes only where the next executed steps would fail the trial;
     "deviation" also wherever the path strays from its intent's."""
-    far = dict(height=0.020, lateral=0.0012, grip=0.0)     # misaligned, descending, 2 cm above
-    near = dict(height=0.005, lateral=0.0012, grip=0.0)    # ... and at contact after three steps
+    far = dict(height=0.020, lateral=0.0012, grip=0.0)  # misaligned, descending, 2 cm above
+    near = dict(height=0.005, lateral=0.0012, grip=0.0)  # ... and at contact after three steps
     assert _judge("deviation", **far)[0] and not _judge("imminent", **far)[0]
     assert _judge("deviation", **near)[0] and _judge("imminent", **near)[0]
     aligned = dict(height=0.005, lateral=0.0001, grip=0.0)
@@ -181,11 +187,16 @@ def test_an_imminent_grasp_take_over_holds_until_the_grasp_is_made():
     intent = np.zeros((10, 7))
 
     def call(phase, grip):
-        info = {"critical": jnp.asarray(True), "error": jnp.zeros(3), "progress": jnp.asarray(0.0),
-                "phase": jnp.asarray(phase), "tolerance": jnp.asarray(0.003)}
+        info = {
+            "critical": jnp.asarray(True),
+            "error": jnp.zeros(3),
+            "progress": jnp.asarray(0.0),
+            "phase": jnp.asarray(phase),
+            "tolerance": jnp.asarray(0.003),
+        }
         prop = intent.copy()
         prop[:, 6] = grip
         return op(_State(None, info), prop, np.random.default_rng(0))[0]
 
-    assert all(call(0.0, 0.0) for _ in range(5))     # aligned and a fine proposal: still in control
-    assert not call(1.0, 0.0)                        # the phase is done (min_hold long past): hands back
+    assert all(call(0.0, 0.0) for _ in range(5))  # aligned and a fine proposal: still in control
+    assert not call(1.0, 0.0)  # the phase is done (min_hold long past): hands back

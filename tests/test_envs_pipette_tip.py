@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 import envs
-from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_cameras_see_the_task
 from envs import pipette_tip_attachment as pta
+from envs.cameras import ExpertEpisode, expert_episode
 from envs.operator import SimulatedOperator
+from tests.camera_checks import assert_cameras_see_the_task
 from tests.mj_settle import settle
 
 NAME = "pipette_tip_attachment"
@@ -35,6 +35,7 @@ def run(env):
     def go(seed=0, n=N, **kw):
         out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
         return jax.tree.map(np.asarray, out)
+
     return go
 
 
@@ -45,8 +46,12 @@ def test_api_shapes_and_reset_ranges(env):
     keys = jax.random.split(jax.random.key(0), 3)
     st = jax.eval_shape(jax.vmap(env.reset), keys)
     assert st.obs["state"].shape == (3, 19) and st.obs["privileged"].shape == (3, env.privileged_size)
-    chunk = jax.eval_shape(jax.vmap(envs.call_policy, in_axes=(None, 0, 0)), envs.scripted_expert(NAME, env=env),
-                           st, jax.random.split(jax.random.key(1), 3))
+    chunk = jax.eval_shape(
+        jax.vmap(envs.call_policy, in_axes=(None, 0, 0)),
+        envs.scripted_expert(NAME, env=env),
+        st,
+        jax.random.split(jax.random.key(1), 3),
+    )
     assert chunk.shape == (3, 10, 7)
     # resets: the box within its square and yaw range, the target tip in one of its 15 holes (the
     # hole varies), the pipette where the weld holds it (nozzle 70 mm below the TCP), jaws closed
@@ -61,8 +66,11 @@ def test_api_shapes_and_reset_ranges(env):
         R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
         hole = int(s.info["hole"])
         np.testing.assert_allclose(tip[:2], box[:2] + R @ pta.holes()[hole], atol=1e-6)
-        np.testing.assert_allclose(np.asarray(s.data.site_xpos[env.rim_site]),
-                                   [tip[0], tip[1], env.table_z + pta.PLATE_Z + pta.RIM_Z], atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(s.data.site_xpos[env.rim_site]),
+            [tip[0], tip[1], env.table_z + pta.PLATE_Z + pta.RIM_Z],
+            atol=1e-6,
+        )
         seen.add(hole)
         tcp = np.asarray(s.data.site_xpos[env.slots[0].tcp])
         np.testing.assert_allclose(np.asarray(s.data.site_xpos[env.nozzle_site]), tcp - [0, 0, pta.NOZ_Z], atol=5e-4)
@@ -84,16 +92,17 @@ def _settle(env, offset_xy, push, seconds=0.5):
     Rh = d.xmat[env.housing_b].reshape(3, 3)
     q = np.zeros(4)
     mujoco.mju_mulQuat(q, d.xquat[env.housing_b], quat)
-    d.qpos[env.pipette_q:env.pipette_q + 7] = [*(d.xpos[env.housing_b] + Rh @ pos), *q]
+    d.qpos[env.pipette_q : env.pipette_q + 7] = [*(d.xpos[env.housing_b] + Rh @ pos), *q]
     mujoco.mj_kinematics(m, d)
     nozzle = d.site_xpos[env.nozzle_site].copy()
-    floor = pta.FLOOR_Z if offset_xy is None else pta.RIM_Z        # seated on the floor, or on the rim
+    floor = pta.FLOOR_Z if offset_xy is None else pta.RIM_Z  # seated on the floor, or on the rim
     off = np.zeros(2) if offset_xy is None else np.asarray(offset_xy)
     d.mocap_pos[env.tip_mocap] = [nozzle[0] - off[0], nozzle[1] - off[1], nozzle[2] - floor + 1e-5]
     d.mocap_quat[env.tip_mocap] = [1, 0, 0, 0]
 
-    def press(i, d):                      # ramped in over 0.1 s: a push, not a drop
+    def press(i, d):  # ramped in over 0.1 s: a push, not a drop
         d.xfrc_applied[env.pipette_b, 2] = -push * min(1.0, i * m.opt.timestep / 0.1)
+
     pen = settle(env, m, d, seconds, press)
     mujoco.mj_kinematics(m, d)
     return pen, d, np.asarray(d.site_xpos[env.nozzle_site]) - d.mocap_pos[env.tip_mocap]
@@ -103,9 +112,9 @@ def test_resting_penetration_well_below_tolerance(env):
     tol = env.tolerance_m
     pen, d, rel = _settle(env, None, push=0.0)
     assert d.ncon > 0 and pen < 0.05 * tol
-    pen, d, rel = _settle(env, None, push=10.0)                    # pressed onto the bore floor with 10 N
+    pen, d, rel = _settle(env, None, push=10.0)  # pressed onto the bore floor with 10 N
     assert pen < 0.2 * tol and rel[2] > pta.FLOOR_Z - 0.2 * tol
-    pen, d, rel = _settle(env, (2 * tol, 0.0), push=10.0)          # 2x off: stands on the rim, pressed
+    pen, d, rel = _settle(env, (2 * tol, 0.0), push=10.0)  # 2x off: stands on the rim, pressed
     assert pen < 0.2 * tol and rel[2] > pta.RIM_Z - 0.2 * tol
 
 
@@ -119,20 +128,26 @@ def _placed(env, offset=(0.0, 0.0, 0.0), yaw=0.4):
     d.mocap_quat[env.tip_mocap] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
     R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
     p = d.mocap_pos[env.tip_mocap] + R @ (np.array([0, 0, pta.FLOOR_Z]) + offset)
-    d.qpos[env.pipette_q:env.pipette_q + 7] = [*p, 1, 0, 0, 0]
+    d.qpos[env.pipette_q : env.pipette_q + 7] = [*p, 1, 0, 0, 0]
     mujoco.mj_kinematics(m, d)
-    return SimpleNamespace(site_xpos=d.site_xpos.copy(), site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
-                           xmat=d.xmat.reshape(-1, 3, 3).copy())
+    return SimpleNamespace(
+        site_xpos=d.site_xpos.copy(),
+        site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
+        xmat=d.xmat.reshape(-1, 3, 3).copy(),
+    )
 
 
 def test_success_is_geometric(env):
     info = {"attached": jnp.ones((), bool), "crushed": jnp.zeros((), bool), "jammed": jnp.zeros((), bool)}
-    ok = lambda d, **kw: bool(env.success(d, {**info, **kw}))
+
+    def ok(d, **kw):
+        return bool(env.success(d, {**info, **kw}))
+
     tol = env.tolerance_m
     assert ok(_placed(env)) and ok(_placed(env, (0.0, -0.8 * tol, 0.0)))
-    assert not ok(_placed(env, (1.2 * tol, 0.0, 0.0)))                             # off the tip axis
-    assert not ok(_placed(env, (0.0, 0.0, pta.BORE_DEPTH - pta.DEPTH_OK + 5e-4)))   # not deep enough
-    assert not ok(_placed(env), attached=jnp.zeros((), bool))                       # not pressed on
+    assert not ok(_placed(env, (1.2 * tol, 0.0, 0.0)))  # off the tip axis
+    assert not ok(_placed(env, (0.0, 0.0, pta.BORE_DEPTH - pta.DEPTH_OK + 5e-4)))  # not deep enough
+    assert not ok(_placed(env), attached=jnp.zeros((), bool))  # not pressed on
     assert not ok(_placed(env), crushed=jnp.ones((), bool))
     assert not ok(_placed(env), jammed=jnp.ones((), bool))
     assert bool(env.failed(_placed(env), {**info, "crushed": jnp.ones((), bool)}))
@@ -156,8 +171,8 @@ def test_twice_the_tolerance_strikes_the_rim_and_jams(env, run):
     m = out["metrics"]
     assert out["success"].tolist() == [0.0] * N
     assert np.all(m["jammed"] == 1) and np.all(m["failed"] == 1) and np.all(m["attached"] == 0)
-    assert np.all(np.abs(m["depth"]) < 1e-3) and np.all(m["lateral"] > 1.5 * env.tolerance_m)   # on the rim
-    assert np.all(out["decision_steps"] < env.max_decisions)                      # the jam ends the episode
+    assert np.all(np.abs(m["depth"]) < 1e-3) and np.all(m["lateral"] > 1.5 * env.tolerance_m)  # on the rim
+    assert np.all(out["decision_steps"] < env.max_decisions)  # the jam ends the episode
 
 
 def test_pressing_too_hard_crushes_the_tip(env, run):
@@ -168,7 +183,7 @@ def test_pressing_too_hard_crushes_the_tip(env, run):
 
 
 def test_keyboard_operator_rescues_a_jamming_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)          # jams on its own (above)
+    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # jams on its own (above)
     op = SimulatedOperator(env)
     assert op.interface == "keyboard"
     s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
@@ -176,8 +191,8 @@ def test_keyboard_operator_rescues_a_jamming_policy(env):
     assert float(s.metrics["jammed"]) == 0
     iv = np.array([r["intervened"] for r in rec])
     assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
-    assert np.argmax(iv) > 3                                    # nothing to correct while moving over the box
-    assert not iv[-1]                  # handed back once the nozzle is in the bore: the policy presses the tip on
+    assert np.argmax(iv) > 3  # nothing to correct while moving over the box
+    assert not iv[-1]  # handed back once the nozzle is in the bore: the policy presses the tip on
     assert op.intervention_steps == 3 * iv.sum()
     for r in rec:
         if not r["intervened"]:

@@ -13,8 +13,8 @@ import sys
 from types import SimpleNamespace
 
 import jax
-import mujoco
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -41,8 +41,10 @@ def gl_backend():
     p = subprocess.run([sys.executable, "-c", PROBE], cwd=root, capture_output=True, text=True, timeout=120)
     if p.returncode != 0:
         tail = (p.stderr or p.stdout).strip().splitlines()[-1:] or ["no output"]
-        pytest.skip(f"no OpenGL backend could be created (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}): "
-                    f"{tail[0]}; install libosmesa6 for CPU rendering or set MUJOCO_GL=egl on a GPU")
+        pytest.skip(
+            f"no OpenGL backend could be created (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}): "
+            f"{tail[0]}; install libosmesa6 for CPU rendering or set MUJOCO_GL=egl on a GPU"
+        )
     return select_gl()
 
 
@@ -53,7 +55,7 @@ def _check_images(env, imgs, size=SIZE):
     for i, c in enumerate(cams):
         assert imgs[i].std() > 5.0, f"{c} looks blank"
         assert len(np.unique(imgs[i].reshape(-1, 3), axis=0)) > min(20, size * size // 8), f"{c} has too few colours"
-    assert np.abs(imgs[0].astype(int) - imgs[1]).mean() > 10.0          # the two cameras see different things
+    assert np.abs(imgs[0].astype(int) - imgs[1]).mean() > 10.0  # the two cameras see different things
 
 
 def _diff(a, b):
@@ -72,7 +74,7 @@ def test_images_through_jitted_reset_and_step(gl_backend):
     host = env.render(s.data)
     np.testing.assert_array_equal(imgs0, np.stack([host[c] for c in env.scene.cameras]))
     np.testing.assert_array_equal(imgs0, np.asarray(jax.jit(lambda d: camera_images(env.renderer, d))(s.data)))
-    plain = envs.make("rubber_stopper_insertion", max_decisions=60)   # the physics compiled once
+    plain = envs.make("rubber_stopper_insertion", max_decisions=60)  # the physics compiled once
     assert env.jit_step.physics is plain.jit_step and env.jit_reset.physics is plain.jit_reset
     # lift and turn the tool for a few control periods: the wrist camera's view changes
     a = jnp.zeros(env.action_size).at[2].set(0.01).at[5].set(0.05)
@@ -82,7 +84,7 @@ def test_images_through_jitted_reset_and_step(gl_backend):
     _check_images(env, imgs1, tiny)
     np.testing.assert_array_equal(imgs1, np.stack([env.render(s.data)[c] for c in env.scene.cameras]))
     assert _diff(imgs1[0], imgs0[0]) > 2.0
-    assert _diff(imgs1[0], imgs0[0]) > _diff(imgs1[1], imgs0[1])      # the wrist view moves most
+    assert _diff(imgs1[0], imgs0[0]) > _diff(imgs1[1], imgs0[1])  # the wrist view moves most
     # batched envs get one image stack each
     st = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.key(1), 2))
     assert st.obs["images"].shape == (2, 2, tiny, tiny, 3) and st.obs["images"].dtype == jnp.uint8
@@ -90,8 +92,9 @@ def test_images_through_jitted_reset_and_step(gl_backend):
 
 def _home(env):
     m = env.mj_model
-    return SimpleNamespace(qpos=env._home_q.copy(), mocap_pos=m.body_pos[m.body_mocapid >= 0],
-                           mocap_quat=m.body_quat[m.body_mocapid >= 0])
+    return SimpleNamespace(
+        qpos=env._home_q.copy(), mocap_pos=m.body_pos[m.body_mocapid >= 0], mocap_quat=m.body_quat[m.body_mocapid >= 0]
+    )
 
 
 @pytest.mark.parametrize("task", ["vial_transfer", "rubber_stopper_insertion"])
@@ -106,16 +109,17 @@ def test_cameras_host_side(gl_backend, task):
     sl = env.slots[0]
     moved = SimpleNamespace(**vars(home))
     moved.qpos = home.qpos.copy()
-    moved.qpos[sl.qadr[0]] += 0.15                 # shoulder pan and a wrist joint turned
+    moved.qpos[sl.qadr[0]] += 0.15  # shoulder pan and a wrist joint turned
     moved.qpos[sl.qadr[5]] += 0.3
     imgs1 = np.stack([v for v in env.render(moved).values()])
     assert _diff(imgs1[0], imgs0[0]) > 2.0
     seg = Renderer(env.mj_model, SIZE, env.scene.cameras)
     frames = [seg(st, segmentation=True)["external"] for st in (home, moved)]
     seg.close()
-    world = [np.isin(f[..., 0], np.flatnonzero(env.mj_model.geom_bodyid == 0)) & (f[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
-             for f in frames]
+    world = [
+        np.isin(f[..., 0], np.flatnonzero(env.mj_model.geom_bodyid == 0)) & (f[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+        for f in frames
+    ]
     still = world[0] & world[1]
     assert still.mean() > 0.3
-    assert np.abs(imgs1[1].astype(float) - imgs0[1].astype(float))[still].mean() < 1.0   # edge anti-aliasing only
-
+    assert np.abs(imgs1[1].astype(float) - imgs0[1].astype(float))[still].mean() < 1.0  # edge anti-aliasing only

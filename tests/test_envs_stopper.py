@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import envs
+from envs import rubber_stopper_insertion as rsi
 from envs.cameras import ExpertEpisode, expert_episode
 from tests.camera_checks import assert_cameras_see_the_task
-from envs import rubber_stopper_insertion as rsi
 from tests.mj_settle import settle
 
 NAME = "rubber_stopper_insertion"
@@ -30,6 +30,7 @@ def run(env):
     def go(seed=0, n=N, **kw):
         out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
         return jax.tree.map(np.asarray, out)
+
     return go
 
 
@@ -56,12 +57,12 @@ def test_api_shapes_and_vmap(env):
 
 
 def test_envs_built_alike_share_compiled_functions(env):
-    again = envs.make(NAME, max_decisions=60)         # a new env: cheap, nothing mutable shared
+    again = envs.make(NAME, max_decisions=60)  # a new env: cheap, nothing mutable shared
     assert again is not env and again == env and hash(again) == hash(env)
     assert again.jit_step is env.jit_step and again.jit_reset is env.jit_reset
     assert again.privileged_size == env.privileged_size
     with pytest.raises(AttributeError, match="max_decisions"):
-        again.max_decisions = 10                       # options are fixed at construction
+        again.max_decisions = 10  # options are fixed at construction
 
 
 def test_safety_layer_refuses_a_non_finite_command_before_it_moves(env):
@@ -71,7 +72,7 @@ def test_safety_layer_refuses_a_non_finite_command_before_it_moves(env):
     stopped = env.jit_step(s, jnp.zeros(7).at[1].set(jnp.nan))
     assert envs.stop_reason(stopped) == "non-finite command" and float(stopped.done) == 1.0
     assert stopped.metrics["fault"] == 1.0
-    np.testing.assert_array_equal(np.asarray(stopped.info[f"pt_{P}"]), p0)   # the target was the held pose
+    np.testing.assert_array_equal(np.asarray(stopped.info[f"pt_{P}"]), p0)  # the target was the held pose
     np.testing.assert_array_equal(np.asarray(stopped.info[f"g_{P}"]), np.asarray(s.info[f"g_{P}"]))
     assert np.isfinite(np.asarray(stopped.data.qpos)).all()
     moved = env.jit_step(s, jnp.zeros(7).at[0].set(0.005))
@@ -89,7 +90,7 @@ def test_a_wrist_force_over_the_limit_for_a_control_period_is_a_protective_stop(
     pushed = s.replace(info={**s.info, f"fmon_{P}": jnp.array([0.0, 0.0, 1.2 * env.limits.max_force])})
     stopped = env.jit_step(pushed, jnp.zeros(7).at[0].set(0.005))
     assert envs.stop_reason(stopped) == "force/torque stop" and float(stopped.done) == 1.0
-    np.testing.assert_array_equal(np.asarray(stopped.info[f"pt_{P}"]), p0)   # held, not moved
+    np.testing.assert_array_equal(np.asarray(stopped.info[f"pt_{P}"]), p0)  # held, not moved
     twisted = s.replace(info={**s.info, f"tmon_{P}": jnp.array([1.2 * env.limits.max_torque, 0.0, 0.0])})
     assert envs.stop_reason(env.jit_step(twisted, jnp.zeros(7))) == "force/torque stop"
 
@@ -99,11 +100,12 @@ def _settle(env, stopper_xyz, seconds, push=0.0):
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    d.qpos[env.bottle_q:env.bottle_q + 7] = [0.1, 0.15, 0.75, 1, 0, 0, 0]
-    d.qpos[env.stopper_q:env.stopper_q + 7] = [*stopper_xyz, 1, 0, 0, 0]
+    d.qpos[env.bottle_q : env.bottle_q + 7] = [0.1, 0.15, 0.75, 1, 0, 0, 0]
+    d.qpos[env.stopper_q : env.stopper_q + 7] = [*stopper_xyz, 1, 0, 0, 0]
 
     def press(i, d):
         d.xfrc_applied[env.stopper_b, 2] = -push
+
     return settle(env, m, d, seconds, press), d
 
 
@@ -111,11 +113,11 @@ def test_resting_penetration_well_below_tolerance(env):
     seated = (0.1, 0.15, 0.75 + rsi.RIM_Z - rsi.FLOOR_DEPTH + 5e-4)
     pen_rest, d = _settle(env, seated, 0.6)
     assert d.ncon > 0 and pen_rest < 0.05 * env.tolerance_m
-    pen_push, _ = _settle(env, seated, 0.4, push=10.0)            # pressed in with 10 N
+    pen_push, _ = _settle(env, seated, 0.4, push=10.0)  # pressed in with 10 N
     assert pen_push < 0.2 * env.tolerance_m
-    pen_table, d = _settle(env, (-0.1, 0.15, 0.7505), 0.6)        # standing on the table
+    pen_table, d = _settle(env, (-0.1, 0.15, 0.7505), 0.6)  # standing on the table
     assert pen_table < 0.05 * env.tolerance_m
-    assert abs(d.qpos[env.stopper_q + 2] - 0.75) < 1e-4           # upright, not sunk
+    assert abs(d.qpos[env.stopper_q + 2] - 0.75) < 1e-4  # upright, not sunk
 
 
 def test_expert_inserts_within_half_tolerance(env):
@@ -131,7 +133,7 @@ def test_expert_inserts_within_half_tolerance(env):
 def test_twice_the_tolerance_jams(env, run):
     out = run(seed=0, lateral_error_m=2.0 * env.tolerance_m)
     assert out["success"].tolist() == [0.0] * N
-    assert np.all(out["metrics"]["depth"] < rsi.DEPTH_OK)            # stuck on the rim
+    assert np.all(out["metrics"]["depth"] < rsi.DEPTH_OK)  # stuck on the rim
     assert np.all(out["decision_steps"] == env.max_decisions)
 
 
@@ -143,8 +145,8 @@ def test_grasp_height_failure_modes(env, run):
     # the boundary: the expert's firm push seats it at 8.0 mm.)
     low = run(seed=1, n=1, grasp_z=0.025)
     assert low["success"][0] == 0 and low["metrics"]["crushed"][0] == 0
-    assert low["metrics"]["phase"][0] >= 1                            # it was grasped and carried
-    assert low["metrics"]["depth"][0] < rsi.DEPTH_OK - 0.001          # jaws on the shoulder: too shallow
+    assert low["metrics"]["phase"][0] >= 1  # it was grasped and carried
+    assert low["metrics"]["depth"][0] < rsi.DEPTH_OK - 0.001  # jaws on the shoulder: too shallow
 
 
 def test_trials_side_by_side_are_the_trials_one_at_a_time(env, run):
@@ -153,7 +155,7 @@ def test_trials_side_by_side_are_the_trials_one_at_a_time(env, run):
     expert = envs.scripted_expert(NAME, env=env)
     alone = jax.tree.map(np.asarray, envs.rollout(env, expert, jax.random.key(3), num_envs=2, mode="host"))
     side = jax.tree.map(np.asarray, envs.rollout(env, expert, jax.random.key(3), num_envs=2, mode="host", batch=3))
-    assert alone["success"].sum() >= 1                            # the expert, as the other tests here see it
+    assert alone["success"].sum() >= 1  # the expert, as the other tests here see it
     np.testing.assert_array_equal(side["success"], alone["success"])
     np.testing.assert_array_equal(side["decision_steps"], alone["decision_steps"])
     for k in ("depth", "lateral"):

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import envs
-from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_cameras_see_the_task
 from envs import tube_brushing as tb
+from envs.cameras import ExpertEpisode, expert_episode
 from envs.operator import SimulatedOperator
+from tests.camera_checks import assert_cameras_see_the_task
 from tests.mj_settle import settle
 
 NAME = "tube_brushing"
@@ -32,15 +32,16 @@ def run(env):
     def go(seed=0, n=N, **kw):
         out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
         return jax.tree.map(np.asarray, out)
+
     return go
 
 
 def test_api_shapes_and_vmap(env):
     assert NAME in envs.TASKS and tb.ENV.default_config().max_decisions == 250 and env.max_decisions == 90
     assert env.tolerance_m == 3.25e-3 and env.platform == "dual_ur5e_pgi" and env.instruction
-    assert env.variation_m == ((0.10, 0.10), (0.15, 0.10))                # left (tube), right (brush)
+    assert env.variation_m == ((0.10, 0.10), (0.15, 0.10))  # left (tube), right (brush)
     assert len(env.slots) == 2 and env.state_size == 38 and env.action_size == 14
-    assert env.action_slices() == [slice(0, 7), slice(7, 14)]          # u_t of Eq. 21 per arm, left first
+    assert env.action_slices() == [slice(0, 7), slice(7, 14)]  # u_t of Eq. 21 per arm, left first
     keys = jax.random.split(jax.random.key(0), 3)
     st = jax.eval_shape(jax.vmap(env.reset), keys)
     assert st.obs["state"].shape == (3, 38) and st.obs["privileged"].shape == (3, env.privileged_size)
@@ -58,15 +59,16 @@ def _settle(env, seconds):
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
     z = env.table_z
-    d.qpos[env.tube_q:env.tube_q + 7] = [-0.3, 0.15, z + tb.R_OUT, 1, 0, 0, 0]
-    d.qpos[env.brush_q:env.brush_q + 7] = [0.1, 0.15, z + tb.HANDLE_R, 1, 0, 0, 0]
+    d.qpos[env.tube_q : env.tube_q + 7] = [-0.3, 0.15, z + tb.R_OUT, 1, 0, 0, 0]
+    d.qpos[env.brush_q : env.brush_q + 7] = [0.1, 0.15, z + tb.HANDLE_R, 1, 0, 0, 0]
     return _run(env, m, d, seconds)
 
 
 def _run(env, m, d, seconds, push=None):
     def ramp(i, d):
         if push is not None:
-            d.qfrc_applied[push[0]] = push[1] * min(1.0, i * m.opt.timestep / 0.1)     # ramped over 0.1 s
+            d.qfrc_applied[push[0]] = push[1] * min(1.0, i * m.opt.timestep / 0.1)  # ramped over 0.1 s
+
     return settle(env, m, d, seconds, ramp), d
 
 
@@ -76,10 +78,16 @@ def _pressed(env, offset, axis, force, seconds=0.4):
     ``force`` N; no gravity. Returns (max penetration after 0.2 s, tip - mouth in world)."""
     mouth = np.array([-0.1, 0.15, env.table_z + 0.2])
     xml = env.scene.xml.replace('<freejoint name="tube"/>', "").replace(
-        '<freejoint name="brush"/>', f'<joint name="brush" type="slide" axis="{" ".join(map(str, axis))}" armature="2"/>')
-    xml = xml.replace('<body name="tube" pos="-0.3 0.15 0.758">', f'<body name="tube" pos="{" ".join(map(str, mouth))}">')
-    xml = xml.replace('<body name="brush" pos="0.1 0.15 0.758">',
-                      f'<body name="brush" pos="{" ".join(map(str, mouth + np.asarray(offset)))}">')
+        '<freejoint name="brush"/>',
+        f'<joint name="brush" type="slide" axis="{" ".join(map(str, axis))}" armature="2"/>',
+    )
+    xml = xml.replace(
+        '<body name="tube" pos="-0.3 0.15 0.758">', f'<body name="tube" pos="{" ".join(map(str, mouth))}">'
+    )
+    xml = xml.replace(
+        '<body name="brush" pos="0.1 0.15 0.758">',
+        f'<body name="brush" pos="{" ".join(map(str, mouth + np.asarray(offset)))}">',
+    )
     m = mujoco.MjModel.from_xml_string(xml)
     m.opt.gravity[:] = 0
     env._configure_collisions(m)
@@ -95,7 +103,7 @@ def _pressed(env, offset, axis, force, seconds=0.4):
 
 def test_resting_penetration_well_below_tolerance(env):
     tol = env.tolerance_m
-    pen, d = _settle(env, 0.6)                                      # both lying on the table
+    pen, d = _settle(env, 0.6)  # both lying on the table
     assert d.ncon > 0 and pen < 0.02 * tol
     assert abs(d.qpos[env.tube_q + 2] - env.table_z - tb.R_OUT) < 1e-4
     # the tip on the rim face, 2x the tolerance off the axis, pressed on with 10 N: held there
@@ -127,19 +135,19 @@ def test_twice_the_tolerance_hits_the_rim(env):
         s, T, _ = envs.run_episode(env, pol, jax.random.key(seed), max_decisions=45)
         m = {k: float(v) for k, v in s.metrics.items()}
         assert float(s.success) == 0.0 and m["strokes"] == 0 and m["rim_hit"] == 1, m
-        assert m["max_depth"] < 0.1 * env.tolerance_m                       # never past the rim face
+        assert m["max_depth"] < 0.1 * env.tolerance_m  # never past the rim face
 
 
 def test_master_operator_rescues_a_rim_hitting_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)     # hits the rim on its own
+    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # hits the rim on its own
     op = SimulatedOperator(env)
     assert op.interface == "master"
     s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
     assert float(s.success) == 1.0, {k: float(v) for k, v in s.metrics.items()}
-    assert float(s.metrics["rim_hit"]) == 0.0           # taken over before the tip reached the rim
+    assert float(s.metrics["rim_hit"]) == 0.0  # taken over before the tip reached the rim
     iv = np.array([r["intervened"] for r in rec])
     assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
-    assert int(np.argmax(iv)) > 15                       # nothing to correct while picking and carrying
+    assert int(np.argmax(iv)) > 15  # nothing to correct while picking and carrying
     assert op.intervention_steps == 3 * iv.sum()
     for r in rec:
         assert r["proposal"].shape == (10, 14) and r["executed"].shape == (3, 14)

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 import envs
-from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_cameras_see_the_task
 from envs import tube_rack_loading as trl
+from envs.cameras import ExpertEpisode, expert_episode
 from envs.operator import SimulatedOperator
+from tests.camera_checks import assert_cameras_see_the_task
 from tests.mj_settle import settle
 
 NAME = "tube_rack_loading"
@@ -35,6 +35,7 @@ def run(env):
     def go(seed=0, n=1, **kw):
         out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
         return jax.tree.map(np.asarray, out)
+
     return go
 
 
@@ -44,18 +45,24 @@ def _yaw(q):
 
 def test_api_shapes_and_reset_ranges(env):
     assert NAME in envs.TASKS and env.platform == "fr3_pgi" and env.instruction
-    assert env.max_decisions == 150 and env.tolerance_m == 2.5e-4 and env.tolerance_rad == pytest.approx(np.deg2rad(0.3))
+    assert (
+        env.max_decisions == 150 and env.tolerance_m == 2.5e-4 and env.tolerance_rad == pytest.approx(np.deg2rad(0.3))
+    )
     assert env.variation_m == (0.4, 0.4) and env.state_size == 19 and env.action_size == 7
     keys = jax.random.split(jax.random.key(0), 3)
     st = jax.eval_shape(jax.vmap(env.reset), keys)
     assert st.obs["privileged"].shape == (3, env.privileged_size)
-    chunk = jax.eval_shape(jax.vmap(envs.call_policy, in_axes=(None, 0, 0)), envs.scripted_expert(NAME, env=env),
-                           st, jax.random.split(jax.random.key(1), 3))
+    chunk = jax.eval_shape(
+        jax.vmap(envs.call_policy, in_axes=(None, 0, 0)),
+        envs.scripted_expert(NAME, env=env),
+        st,
+        jax.random.split(jax.random.key(1), 3),
+    )
     assert chunk.shape == (3, 10, 7)
     c, half = np.asarray(trl.REGION_CENTER), np.asarray(env.variation_m) / 2
     for k in jax.random.split(jax.random.key(2), 3):
         s = env.jit_reset(k)
-        q = np.asarray(s.data.qpos)[env.rack_q:env.rack_q + 7]
+        q = np.asarray(s.data.qpos)[env.rack_q : env.rack_q + 7]
         lp = np.asarray(s.data.mocap_pos)[env.loader_mocap]
         lq = np.asarray(s.data.mocap_quat)[env.loader_mocap]
         assert np.all(np.abs(q[:2] - c) <= half + 1e-6) and np.all(np.abs(lp[:2] - c) <= half + 1e-6)
@@ -74,18 +81,23 @@ def _model_at(env, rack_xyz, yaw=0.0):
     d.qpos[:] = env._home_q
     d.mocap_pos[env.loader_mocap] = [0.1, 0.3, env.table_z]
     d.mocap_quat[env.loader_mocap] = [1, 0, 0, 0]
-    d.qpos[env.rack_q:env.rack_q + 7] = [*rack_xyz, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    d.qpos[env.rack_q : env.rack_q + 7] = [*rack_xyz, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
     return m, d
 
 
 def test_resting_penetration_well_below_tolerance(env):
     tol = env.tolerance_m
     floor = env.table_z + trl.BASE_H
-    for xyz, push in (((0.1, 0.3, floor + 2e-5), 0.0), ((0.1, 0.3, floor + 2e-5), 10.0), ((-0.1, 0.15, env.table_z), 0.0)):
+    for xyz, push in (
+        ((0.1, 0.3, floor + 2e-5), 0.0),
+        ((0.1, 0.3, floor + 2e-5), 10.0),
+        ((-0.1, 0.15, env.table_z), 0.0),
+    ):
         m, d = _model_at(env, xyz)
 
-        def press(i, d):
-            d.xfrc_applied[env.rack_b, 2] = -push * min(1.0, i * m.opt.timestep / 0.1)
+        def press(i, d, push=push, dt=m.opt.timestep):
+            d.xfrc_applied[env.rack_b, 2] = -push * min(1.0, i * dt / 0.1)
+
         pen = settle(env, m, d, 0.5, press)
         assert d.ncon > 0 and pen < (0.2 if push else 0.05) * tol
         assert d.xmat[env.rack_b][8] > 0.9999
@@ -96,7 +108,7 @@ def _wall_contacts(env, dx=0.0, dy=0.0, yaw=0.0, dz=0.0):
     shifted by (dx, dy) and turned by ``yaw`` from the slot's axis, its bottom ``dz`` above the rim."""
     m, d = _model_at(env, (0.1 + dx, 0.3 + dy, env.table_z + trl.BASE_H + trl.WALL_H + dz), yaw)
     mujoco.mj_forward(m, d)
-    out = [(abs(c.frame[2]), -c.dist) for c in d.contact[:d.ncon] if sorted(env.geom_role[c.geom]) == [1, 2]]
+    out = [(abs(c.frame[2]), -c.dist) for c in d.contact[: d.ncon] if sorted(env.geom_role[c.geom]) == [1, 2]]
     return np.array(out).reshape(-1, 2)
 
 
@@ -107,7 +119,7 @@ def test_the_slot_takes_half_the_tolerance_and_stops_twice_it(env):
             assert len(_wall_contacts(env, dx, dy, yaw, dz)) == 0, (dx, dy, yaw, dz)
     for dx, dy, yaw in [(2 * tol, 0.0, 0.0), (0.0, 2 * tol, 0.0), (0.0, 0.0, 2 * tol_r), (0.0, 0.0, -2 * tol_r)]:
         rim = _wall_contacts(env, dx, dy, yaw, -2e-5)
-        assert len(rim) and np.any(rim[:, 0] > 0.99), (dx, dy, yaw)              # the corners stand on the rim
+        assert len(rim) and np.any(rim[:, 0] > 0.99), (dx, dy, yaw)  # the corners stand on the rim
         assert _wall_contacts(env, dx, dy, yaw, -0.006)[:, 1].max() > 0.5 * trl.RHO
 
 
@@ -125,21 +137,28 @@ def _placed(env, offset=(0.0, 0.0, 0.0), yaw=0.0, tilt=0.0):
     q = np.array([np.cos((ly + yaw) / 2), 0, 0, np.sin((ly + yaw) / 2)])
     if tilt:
         mujoco.mju_mulQuat(q, q, np.array([np.cos(tilt / 2), np.sin(tilt / 2), 0, 0]))
-    d.qpos[env.rack_q:env.rack_q + 7] = [*p, *q]
+    d.qpos[env.rack_q : env.rack_q + 7] = [*p, *q]
     mujoco.mj_kinematics(m, d)
-    return SimpleNamespace(site_xpos=d.site_xpos.copy(), site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
-                           xmat=d.xmat.reshape(-1, 3, 3).copy(), ten_length=d.ten_length.copy())
+    return SimpleNamespace(
+        site_xpos=d.site_xpos.copy(),
+        site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
+        xmat=d.xmat.reshape(-1, 3, 3).copy(),
+        ten_length=d.ten_length.copy(),
+    )
 
 
 def test_success_is_geometric_in_position_and_yaw(env):
     info = {"jammed": jnp.zeros((), bool), "damaged": jnp.zeros((), bool)}
-    ok = lambda d, **kw: bool(env.success(d, {**info, **kw}))
+
+    def ok(d, **kw):
+        return bool(env.success(d, {**info, **kw}))
+
     tol, tol_r = env.tolerance_m, env.tolerance_rad
     assert ok(_placed(env)) and ok(_placed(env, yaw=0.8 * tol_r)) and ok(_placed(env, yaw=np.pi - 0.8 * tol_r))
     assert ok(_placed(env, (0.8 * tol, 0.0, 0.0))) and ok(_placed(env, (0.0, -0.8 * tol, 0.0)))
     assert not ok(_placed(env, yaw=1.2 * tol_r)) and not ok(_placed(env, yaw=-1.2 * tol_r))
     assert not ok(_placed(env, (0.0, 1.2 * tol, 0.0)))
-    assert not ok(_placed(env, (0.0, 0.0, trl.WALL_H - trl.DEPTH_OK + 1e-3)))      # not seated
+    assert not ok(_placed(env, (0.0, 0.0, trl.WALL_H - trl.DEPTH_OK + 1e-3)))  # not seated
     assert not ok(_placed(env, tilt=np.deg2rad(2.0)))
     assert not ok(_placed(env), jammed=jnp.ones((), bool)) and not ok(_placed(env), damaged=jnp.ones((), bool))
     assert bool(env.failed(_placed(env, tilt=np.deg2rad(15.0)), info)) and not bool(env.failed(_placed(env), info))
@@ -166,12 +185,12 @@ def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):
 
 
 def test_keyboard_operator_rescues_a_policy_that_turns_too_far(env):
-    bad = envs.scripted_expert(NAME, env=env, yaw_error_rad=2.0 * env.tolerance_rad)   # jams on its own (above)
+    bad = envs.scripted_expert(NAME, env=env, yaw_error_rad=2.0 * env.tolerance_rad)  # jams on its own (above)
     op = SimulatedOperator(env)
     s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
     m = jax.tree.map(float, s.metrics)
     assert float(s.success) == 1.0 and m["jammed"] == 0 and abs(m["yaw"]) <= env.tolerance_rad, m
     iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and np.argmax(iv) > 5             # nothing to correct while fetching the rack
-    assert np.sum(iv[:-1] & ~iv[1:]) >= 1                       # control handed back once the rack is in
+    assert 0 < iv.sum() < T and np.argmax(iv) > 5  # nothing to correct while fetching the rack
+    assert np.sum(iv[:-1] & ~iv[1:]) >= 1  # control handed back once the rack is in
     assert len(rec) == T == len(op.records) and op.intervention_steps == 3 * iv.sum()

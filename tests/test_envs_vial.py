@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 import envs
-from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_cameras_see_the_task
 from envs import vial_transfer as vt
+from envs.cameras import ExpertEpisode, expert_episode
 from envs.operator import SimulatedOperator
+from tests.camera_checks import assert_cameras_see_the_task
 from tests.mj_settle import settle
 
 NAME = "vial_transfer"
@@ -35,6 +35,7 @@ def run(env):
     def go(seed=0, n=1, **kw):
         out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
         return jax.tree.map(np.asarray, out)
+
     return go
 
 
@@ -62,12 +63,12 @@ def test_api_shapes_and_reset_ranges(env):
     for k in jax.random.split(jax.random.key(2), 3):
         s = env.jit_reset(k)
         q = np.asarray(s.data.qpos)
-        rack, src = q[env.rack_q:env.rack_q + 2], np.asarray(s.info["source"][:2])
+        rack, src = q[env.rack_q : env.rack_q + 2], np.asarray(s.info["source"][:2])
         assert np.all(np.abs(rack - c) <= half + 1e-6) and np.all(np.abs(src - c) <= half + 1e-6)
         assert np.linalg.norm(rack - src) > 0.12
-        for i, vq in enumerate(env.vial_q):
+        for vq in env.vial_q:
             assert abs(q[vq + 2] - env.table_z) < 1e-6
-            assert np.linalg.norm(q[vq:vq + 2] - src) == pytest.approx(vt.PITCH / np.sqrt(2), abs=1e-6)
+            assert np.linalg.norm(q[vq : vq + 2] - src) == pytest.approx(vt.PITCH / np.sqrt(2), abs=1e-6)
         assert np.all(np.abs(np.asarray(s.data.site_xpos[env.slots[0].tcp]) - start) < 0.03 + 2e-3)
         assert float(s.success) == 0 and float(s.done) == 0
 
@@ -78,12 +79,13 @@ def _settle(env, vial_xyz, seconds, push=0.0):
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    d.qpos[env.rack_q:env.rack_q + 7] = [0.1, 0.15, env.table_z, 1, 0, 0, 0]
-    d.qpos[env.vial_q[0]:env.vial_q[0] + 7] = [*vial_xyz, 1, 0, 0, 0]
-    d.qpos[env.vial_q[1]:env.vial_q[1] + 7] = [-0.1, 0.1, env.table_z, 1, 0, 0, 0]
+    d.qpos[env.rack_q : env.rack_q + 7] = [0.1, 0.15, env.table_z, 1, 0, 0, 0]
+    d.qpos[env.vial_q[0] : env.vial_q[0] + 7] = [*vial_xyz, 1, 0, 0, 0]
+    d.qpos[env.vial_q[1] : env.vial_q[1] + 7] = [-0.1, 0.1, env.table_z, 1, 0, 0, 0]
 
     def press(i, d):
         d.xfrc_applied[env.vial_b[0], 2] = -push
+
     return settle(env, m, d, seconds, press), d
 
 
@@ -92,10 +94,10 @@ def test_resting_penetration_well_below_tolerance(env):
     seated = (x, y, env.table_z + vt.PLATE_H + 2e-5)
     pen_rest, d = _settle(env, seated, 0.6)
     assert d.ncon > 0 and pen_rest < 0.05 * env.tolerance_m
-    assert abs(d.qpos[env.rack_q + 2] - env.table_z) < 2e-5                   # rack on the table, not sunk
-    pen_push, _ = _settle(env, seated, 0.4, push=10.0)                          # pressed onto the floor with 10 N
+    assert abs(d.qpos[env.rack_q + 2] - env.table_z) < 2e-5  # rack on the table, not sunk
+    pen_push, _ = _settle(env, seated, 0.4, push=10.0)  # pressed onto the floor with 10 N
     assert pen_push < 0.2 * env.tolerance_m
-    pen_table, d = _settle(env, (-0.1, 0.2, env.table_z), 0.6)                  # standing on the table
+    pen_table, d = _settle(env, (-0.1, 0.2, env.table_z), 0.6)  # standing on the table
     assert pen_table < 0.05 * env.tolerance_m
     assert abs(d.qpos[env.vial_q[0] + 2] - env.table_z) < 2e-5 and d.xmat[env.vial_b[0]][8] > 0.9999
 
@@ -106,28 +108,35 @@ def _placed(env, offsets=((0, 0, 0), (0, 0, 0)), tilt=0.0):
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = env._home_q
-    d.qpos[env.rack_q:env.rack_q + 7] = [0.05, 0.2, env.table_z, np.cos(0.3), 0, 0, np.sin(0.3)]
+    d.qpos[env.rack_q : env.rack_q + 7] = [0.05, 0.2, env.table_z, np.cos(0.3), 0, 0, np.sin(0.3)]
     mujoco.mj_kinematics(m, d)
     Rr = d.xmat[env.rack_b].reshape(3, 3)
     for i, vq in enumerate(env.vial_q):
         p = d.xpos[env.rack_b] + Rr @ (np.array([*vt.SLOTS[i], vt.PLATE_H]) + offsets[i])
         q = [np.cos(tilt / 2), np.sin(tilt / 2), 0, 0] if i == 0 else [1, 0, 0, 0]
-        d.qpos[vq:vq + 7] = [*p, *q]
+        d.qpos[vq : vq + 7] = [*p, *q]
     mujoco.mj_kinematics(m, d)
-    return SimpleNamespace(site_xpos=d.site_xpos.copy(), site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
-                           xmat=d.xmat.reshape(-1, 3, 3).copy(), ten_length=d.ten_length.copy())
+    return SimpleNamespace(
+        site_xpos=d.site_xpos.copy(),
+        site_xmat=d.site_xmat.reshape(-1, 3, 3).copy(),
+        xmat=d.xmat.reshape(-1, 3, 3).copy(),
+        ten_length=d.ten_length.copy(),
+    )
 
 
 def test_success_is_geometric_for_both_vials(env):
     info = {"broken": jnp.zeros((), bool), "jammed": jnp.zeros((), bool)}
-    ok = lambda d, **kw: bool(env.success(d, {**info, **kw}))
+
+    def ok(d, **kw):
+        return bool(env.success(d, {**info, **kw}))
+
     tol = env.tolerance_m
     assert ok(_placed(env))
     assert ok(_placed(env, ((0.8 * tol, 0, 0), (0, -0.8 * tol, 0))))
-    assert not ok(_placed(env, ((1.2 * tol, 0, 0), (0, 0, 0))))                  # vial A off its socket axis
-    assert not ok(_placed(env, ((0, 0, 0), (0, 1.2 * tol, 0))))                  # vial B
+    assert not ok(_placed(env, ((1.2 * tol, 0, 0), (0, 0, 0))))  # vial A off its socket axis
+    assert not ok(_placed(env, ((0, 0, 0), (0, 1.2 * tol, 0))))  # vial B
     assert not ok(_placed(env, ((0, 0, 0), (0, 0, vt.SOCKET_H - vt.DEPTH_OK + 1e-3))))  # B not deep enough
-    assert not ok(_placed(env, tilt=0.6))                                        # A tipped in its socket
+    assert not ok(_placed(env, tilt=0.6))  # A tipped in its socket
     assert not ok(_placed(env), broken=jnp.ones((), bool))
     assert not ok(_placed(env), jammed=jnp.ones((), bool))
     assert bool(env.failed(_placed(env, tilt=0.6), {**info})) and not bool(env.failed(_placed(env), info))
@@ -150,9 +159,9 @@ def test_twice_the_tolerance_jams_on_the_rim(env, run):
     out = run(seed=0, lateral_error_m=2.0 * env.tolerance_m)
     m = out["metrics"]
     assert out["success"][0] == 0.0 and m["jammed"][0] == 1 and m["failed"][0] == 1
-    assert abs(m["depth_a"][0]) < 1e-3 and m["placed"][0] == 0                 # standing on the rim
+    assert abs(m["depth_a"][0]) < 1e-3 and m["placed"][0] == 0  # standing on the rim
     assert m["lateral_a"][0] > 1.5 * env.tolerance_m
-    assert out["decision_steps"][0] < env.max_decisions                          # the jam ends the episode
+    assert out["decision_steps"][0] < env.max_decisions  # the jam ends the episode
 
 
 def test_pressing_too_hard_breaks_the_vial(env, run):
@@ -163,7 +172,7 @@ def test_pressing_too_hard_breaks_the_vial(env, run):
 
 
 def test_keyboard_operator_rescues_a_jamming_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)          # jams on its own (above)
+    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # jams on its own (above)
     op = SimulatedOperator(env)
     assert op.interface == "keyboard"
     s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
@@ -171,8 +180,8 @@ def test_keyboard_operator_rescues_a_jamming_policy(env):
     assert float(s.metrics["jammed"]) == 0
     iv = np.array([r["intervened"] for r in rec])
     assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
-    assert np.argmax(iv) > 10                                   # nothing to correct while fetching vial A
-    assert np.sum(iv[:-1] & ~iv[1:]) >= 1                       # control handed back after vial A
+    assert np.argmax(iv) > 10  # nothing to correct while fetching vial A
+    assert np.sum(iv[:-1] & ~iv[1:]) >= 1  # control handed back after vial A
     assert op.intervention_steps == 3 * iv.sum()
     kb = op.keyboard
     Rb = np.asarray(op._bases(s))[0]
@@ -181,6 +190,9 @@ def test_keyboard_operator_rescues_a_jamming_policy(env):
         if not r["intervened"]:
             np.testing.assert_array_equal(r["executed"], r["proposal"][:3])
             continue
-        mag = np.abs(r["executed"][:, :3] @ Rb.T)              # keyboard increments on task-frame axes
-        assert (np.isclose(mag, 0, atol=1e-6) | np.isclose(mag, kb.fine_m, atol=1e-6)
-                | np.isclose(mag, kb.coarse_m, atol=1e-6)).all()
+        mag = np.abs(r["executed"][:, :3] @ Rb.T)  # keyboard increments on task-frame axes
+        assert (
+            np.isclose(mag, 0, atol=1e-6)
+            | np.isclose(mag, kb.fine_m, atol=1e-6)
+            | np.isclose(mag, kb.coarse_m, atol=1e-6)
+        ).all()

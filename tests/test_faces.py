@@ -20,15 +20,17 @@ def test_every_exported_name_resolves(package):
 
 
 def test_face_names_are_the_submodules_objects():
-    from acob import Learner, atomic_write
-    from stream import ContextStore
-
     import acob.atomic
     import acob.learner
     import stream.context_store
+    from acob import Learner, atomic_write
+    from stream import ContextStore
 
-    assert (Learner, atomic_write, ContextStore) == (acob.learner.Learner, acob.atomic.atomic_write,
-                                                     stream.context_store.ContextStore)
+    assert (Learner, atomic_write, ContextStore) == (
+        acob.learner.Learner,
+        acob.atomic.atomic_write,
+        stream.context_store.ContextStore,
+    )
     with pytest.raises(AttributeError):
         acob.no_such_name  # noqa: B018
 
@@ -51,9 +53,15 @@ def _imported_packages(package):
                         yield path, node.module.split(".")[0]
 
 
-@pytest.mark.parametrize("package,forbidden", [("acob", {"stream", "envs", "robots", "experiments"}),
-                                               ("stream", {"experiments"}), ("envs", {"experiments"}),
-                                               ("robots", {"experiments"})])
+@pytest.mark.parametrize(
+    "package,forbidden",
+    [
+        ("acob", {"stream", "envs", "robots", "experiments"}),
+        ("stream", {"experiments"}),
+        ("envs", {"acob", "stream", "experiments"}),
+        ("robots", {"acob", "envs", "stream", "experiments"}),
+    ],
+)
 def test_layers_import_only_downwards(package, forbidden):
     bad = [(os.path.relpath(p, ROOT), m) for p, m in _imported_packages(package) if m in forbidden]
     assert not bad
@@ -65,7 +73,13 @@ def test_importing_the_packages_prints_nothing():
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     code = "import envs, stream.task_io, experiments.pipeline"
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=300,
-                       env=dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu"))
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=root,
+        timeout=300,
+        env=dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu"),
+    )
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "warp" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr     # mujoco-mjx's Warp probe is quiet
+    assert "warp" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr  # mujoco-mjx's Warp probe is quiet

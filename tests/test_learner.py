@@ -7,7 +7,6 @@ import pytest
 
 from acob.config import ACoBConfig
 from acob.learner import make_learner
-from acob.lora import to_pure
 from acob.state import init_acob, merge_vla
 from acob.types import ILBatch, Transition
 from tests.conftest import fresh_acob_state, make_batch, make_obs
@@ -50,8 +49,19 @@ def test_updates_touch_only_their_parameters(tiny_cfg, tiny_models, tiny_vla, ti
     n_lora = len(jax.tree.leaves(keep.lora))
     assert len(jax.tree.leaves(s1.actor_opt)) == 2 * n_lora + 1  # adam mu, nu + count
     assert int(s1.step) == 1
-    expected = {"critic_loss", "td_loss", "rank_loss", "actor_loss", "bc_loss", "rel_loss", "ref_loss",
-                "critic_grad_norm", "actor_grad_norm", "correction_fraction", "delta_adv_mean"}
+    expected = {
+        "critic_loss",
+        "td_loss",
+        "rank_loss",
+        "actor_loss",
+        "bc_loss",
+        "rel_loss",
+        "ref_loss",
+        "critic_grad_norm",
+        "actor_grad_norm",
+        "correction_fraction",
+        "delta_adv_mean",
+    }
     assert expected <= set(m)
     assert all(bool(jnp.isfinite(v)) for v in m.values())
     c_expected = float(np.mean(np.asarray(batch.intervened)))
@@ -96,6 +106,7 @@ def test_bad_batch_is_rejected(tiny_cfg, tiny_vla, tiny_learner, tiny_models):
 
 # --- behaviour: corrections beat proposals, and the policy moves toward them --------------------
 
+
 def _synthetic(tiny_cfg, tiny_vla, direction_sign, n=48, seed=0):
     """Failed episodes where an operator always shifts the proposal along +d (or -d)."""
     rng = np.random.default_rng(seed)
@@ -107,10 +118,21 @@ def _synthetic(tiny_cfg, tiny_vla, direction_sign, n=48, seed=0):
     d[0] = 1.0
     a_exec = a_prop + direction_sign * 0.5 * d
     return Transition(
-        ctx=ctx, ctx_next=ctx, feat=feat, state=obs.state, feat_next=feat, state_next=obs.state,
-        a_exec=jnp.asarray(a_exec, jnp.float32), a_prop=jnp.asarray(a_prop, jnp.float32), intervened=jnp.ones(n),
+        ctx=ctx,
+        ctx_next=ctx,
+        feat=feat,
+        state=obs.state,
+        feat_next=feat,
+        state_next=obs.state,
+        a_exec=jnp.asarray(a_exec, jnp.float32),
+        a_prop=jnp.asarray(a_prop, jnp.float32),
+        intervened=jnp.ones(n),
         c=jnp.ones(n),  # every shift (0.5) is far above eps_a: all effective corrections
-        rewards=jnp.zeros((n, 3)), done=jnp.ones(n), rl_mask=jnp.ones(n), success=jnp.zeros(n)), d
+        rewards=jnp.zeros((n, 3)),
+        done=jnp.ones(n),
+        rl_mask=jnp.ones(n),
+        success=jnp.zeros(n),
+    ), d
 
 
 @pytest.fixture(scope="module")
@@ -153,8 +175,9 @@ def test_no_kv_cache_mode_matches_cached_contexts(tiny_cfg, tiny_models, tiny_vl
     graphs, il = tiny_models
     batch = make_batch(tiny_cfg, tiny_vla, batch=6, seed=8)
     obs, obs_next = make_obs(tiny_cfg, 6, 8), make_obs(tiny_cfg, 6, 1008)  # what make_batch encoded
-    cached = tiny_learner.critic_update(init_acob(graphs, il, ACoBConfig(), jax.random.key(3)), batch,
-                                        jax.random.key(4))
+    cached = tiny_learner.critic_update(
+        init_acob(graphs, il, ACoBConfig(), jax.random.key(3)), batch, jax.random.key(4)
+    )
     raw = batch.replace(ctx=None, ctx_next=None, obs=obs, obs_next=obs_next)
     state = init_acob(graphs, il, ACoBConfig(), jax.random.key(3), keep_prefix=True)
     recomputed = tiny_learner.critic_update(state, raw, jax.random.key(4))
@@ -171,7 +194,7 @@ def test_bc_reads_the_replay_half_and_leaves_the_correction_half_to_the_critic(t
     batch = make_batch(tiny_cfg, tiny_vla, batch=8, seed=4)
     batch = batch.replace(success=jnp.ones((8,), jnp.float32))
     from_c = jnp.asarray((np.arange(8) >= 4).astype(np.float32))
-    wild = batch.a_exec.at[4:].set(0.9)                       # C-half labels far from anything in R
+    wild = batch.a_exec.at[4:].set(0.9)  # C-half labels far from anything in R
     one = make_learner(graphs, ACoBConfig(actor_weights=(1.0, 0.0, 0.0)), jit=False)
     both = make_learner(graphs, ACoBConfig(actor_weights=(1.0, 0.0, 0.0), bc_rows="batch"), jit=False)
     rng = jax.random.key(3)
@@ -180,7 +203,7 @@ def test_bc_reads_the_replay_half_and_leaves_the_correction_half_to_the_critic(t
     np.testing.assert_allclose(m_a["bc_loss"], m_b["bc_loss"], rtol=1e-6)
     assert float(m_b["behavior_fraction"]) == pytest.approx(0.5)
     _, m_c = both.actor_update(fresh_acob_state(tiny_models), batch.replace(from_c=from_c, a_bc=wild), rng)
-    assert abs(float(m_c["bc_loss"]) - float(m_a["bc_loss"])) > 0.1   # the C half counts here
+    assert abs(float(m_c["bc_loss"]) - float(m_a["bc_loss"])) > 0.1  # the C half counts here
     # without provenance (synthetic batches, older callers) every row counts as R's
     _, m_d = one.actor_update(fresh_acob_state(tiny_models), batch.replace(a_bc=wild), rng)
     np.testing.assert_allclose(m_d["bc_loss"], m_c["bc_loss"], rtol=1e-6)

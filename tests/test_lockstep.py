@@ -43,8 +43,8 @@ def test_gate_waits_for_the_learner_version_of_committed_time(tmp_path):
     run = str(tmp_path)
     sc = StreamConfig(updates_per_robot_s=3.0, lockstep=True, unpaced_episodes=1)
     log = ExperienceLog(run)
-    _episode(log, [3.0] * 10)   # a preloaded demonstration: no robot time
-    _episode(log, [3.0] * 10)   # 30 control periods = 2 robot s -> 6 updates
+    _episode(log, [3.0] * 10)  # a preloaded demonstration: no robot time
+    _episode(log, [3.0] * 10)  # 30 control periods = 2 robot s -> 6 updates
     sub, stop = _Subscriber(version=0), threading.Event()
     gate = LockstepGate(run, sc, sub, stop)
     gate.wait()  # the learner is not updating yet (no ready marker): the actor goes on
@@ -58,7 +58,7 @@ def test_gate_waits_for_the_learner_version_of_committed_time(tmp_path):
     sub.version = 6
     th.join(30)
     assert done.is_set()
-    _episode(log, [3.0] * 5)   # +15 periods -> 9 updates in all
+    _episode(log, [3.0] * 5)  # +15 periods -> 9 updates in all
     sub.version = 8
     th = threading.Thread(target=lambda: gate.wait(), daemon=True)
     th.start()

@@ -21,8 +21,9 @@ def test_scalars_round_trip_and_corruption_is_detected(tmp_path):
         w.scalar("train/success", float(step % 2), step)
     w.close()
     events = read_events(w.path)
-    assert [e for e in events if e[1] == "train/loss"] == [(s, "train/loss", pytest.approx(1.0 / (s + 1)))
-                                                          for s in range(5)]
+    assert [e for e in events if e[1] == "train/loss"] == [
+        (s, "train/loss", pytest.approx(1.0 / (s + 1))) for s in range(5)
+    ]
     assert sum(e[1] == "train/success" for e in events) == 5
     data = bytearray(open(w.path, "rb").read())
     data[-6] ^= 0xFF  # flip a byte in the last record's payload

@@ -48,8 +48,10 @@ def f32(lo: float, hi: float):
 
 def masks(b: int, min_on: int = 0):
     """A {0,1} float32 mask of length b with at least ``min_on`` ones."""
-    return st.lists(st.booleans(), min_size=b, max_size=b).filter(lambda m: sum(m) >= min_on).map(
-        lambda m: np.asarray(m, dtype=np.float32)
+    return (
+        st.lists(st.booleans(), min_size=b, max_size=b)
+        .filter(lambda m: sum(m) >= min_on)
+        .map(lambda m: np.asarray(m, dtype=np.float32))
     )
 
 
@@ -68,6 +70,7 @@ def exactly_zero(x):
 
 
 # --------------------------------------------------------------------------- numpy references
+
 
 def ref_masked_mean(x, m):
     x, m = np.asarray(x, np.float64), np.asarray(m, np.float64)
@@ -138,16 +141,22 @@ def ref_reference_loss(a_theta, a_ref, body):
 # Jitted once per shape: compiling one program per new shape is much faster on
 # CPU than dispatching every primitive of an eager gradient for a new shape.
 _STATIC = {"relative_loss": ("kappa",)}
-J = SimpleNamespace(**{n: jax.jit(getattr(L, n), static_argnames=_STATIC.get(n, ())) for n in L.__all__
-                       if n not in ("critic_loss", "actor_loss")})
+J = SimpleNamespace(
+    **{
+        n: jax.jit(getattr(L, n), static_argnames=_STATIC.get(n, ()))
+        for n in L.__all__
+        if n not in ("critic_loss", "actor_loss")
+    }
+)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def jgrad(name: str, argnums=0):
     return jax.jit(jax.grad(getattr(L, name), argnums=argnums), static_argnames=_STATIC.get(name, ()))
 
 
 # --------------------------------------------------------------------------- masked_mean
+
 
 @SETTINGS
 @given(st.data(), bs)
@@ -179,6 +188,7 @@ def test_masked_mean_ignores_nonfinite_masked_rows(data, b, bad):
 
 
 # --------------------------------------------------------------------------- td_target / td_loss
+
 
 @SETTINGS
 @given(seeds, ks, bs, hs, f32(0.0, 1.0), st.data())
@@ -243,6 +253,7 @@ def test_td_loss_masked_rows_with_nonfinite_values(seed, k, b, data, bad):
 
 # --------------------------------------------------------------------------- empty masks
 
+
 @SETTINGS
 @given(seeds, ks, bs, hs, ds)
 def test_empty_masks_give_exact_zero_and_zero_gradients(seed, k, b, h, d):
@@ -275,6 +286,7 @@ def test_empty_masks_give_exact_zero_and_zero_gradients(seed, k, b, h, d):
 
 # --------------------------------------------------------------------------- correction_flags
 
+
 @SETTINGS
 @given(seeds, bs, st.integers(1, 6), f32(0.0, 1.5), st.data())
 def test_correction_flags_matches_reference(seed, b, dc, eps, data):
@@ -304,6 +316,7 @@ def test_correction_flags_threshold_is_strict():
 
 
 # --------------------------------------------------------------------------- rank_loss / critic_loss
+
 
 @SETTINGS
 @given(seeds, ks, bs, f32(0.0, 2.0), st.data())
@@ -377,6 +390,7 @@ def test_critic_loss_matches_reference(td, rank, lam):
 
 # --------------------------------------------------------------------------- relative advantage / loss
 
+
 @SETTINGS
 @given(seeds, ks, bs, st.data())
 def test_relative_advantage_matches_eq11_and_baseline(seed, k, b, data):
@@ -391,8 +405,10 @@ def test_relative_advantage_matches_eq11_and_baseline(seed, k, b, data):
     ap2 = normal(rng, k, b, scale=100.0)
     delta2 = np.asarray(J.relative_advantage(th, ar, ap2, c))
     np.testing.assert_array_equal(delta2[c == 0], delta[c == 0])
-    close(np.asarray(J.relative_advantage(th, ar, ap, np.zeros(b, np.float32))),
-          np.min(th.astype(np.float64) - ar, axis=0))
+    close(
+        np.asarray(J.relative_advantage(th, ar, ap, np.zeros(b, np.float32))),
+        np.min(th.astype(np.float64) - ar, axis=0),
+    )
 
 
 @SETTINGS
@@ -494,6 +510,7 @@ def test_relative_loss_rejects_nonpositive_kappa(kappa):
 
 # --------------------------------------------------------------------------- behaviour cloning / reference
 
+
 @SETTINGS
 @given(st.data(), bs)
 def test_behavior_mask_is_max_of_success_and_correction(data, b):
@@ -567,17 +584,31 @@ def test_actor_loss_rejects_bad_weights(weights):
 
 # --------------------------------------------------------------------------- batch permutation
 
+
 @SETTINGS
 @given(seeds, ks, bs, hs, ds, st.integers(1, 4), st.data())
 def test_batch_permutation_invariance(seed, k, b, h, d, dc, data):
     rng = np.random.default_rng(seed)
     rl, intervened, success, done = (data.draw(masks(b)) for _ in range(4))
     batch = dict(
-        rewards=normal(rng, b, h), done=done, q_next=normal(rng, k, b), q=normal(rng, k, b, scale=3.0),
-        rl=rl, a_exec=normal(rng, b, dc), a_prop=normal(rng, b, dc), intervened=intervened,
-        adv_exec=normal(rng, k, b), adv_prop=normal(rng, k, b), adv_theta=normal(rng, k, b),
-        adv_ref=normal(rng, k, b), success=success, v=normal(rng, b, h, d), noise=normal(rng, b, h, d),
-        actions=normal(rng, b, h, d), a_theta=normal(rng, b, h, d), a_ref=normal(rng, b, h, d),
+        rewards=normal(rng, b, h),
+        done=done,
+        q_next=normal(rng, k, b),
+        q=normal(rng, k, b, scale=3.0),
+        rl=rl,
+        a_exec=normal(rng, b, dc),
+        a_prop=normal(rng, b, dc),
+        intervened=intervened,
+        adv_exec=normal(rng, k, b),
+        adv_prop=normal(rng, k, b),
+        adv_theta=normal(rng, k, b),
+        adv_ref=normal(rng, k, b),
+        success=success,
+        v=normal(rng, b, h, d),
+        noise=normal(rng, b, h, d),
+        actions=normal(rng, b, h, d),
+        a_theta=normal(rng, b, h, d),
+        a_ref=normal(rng, b, h, d),
     )
     # Batch axis: 1 for [K, B] arrays, 0 otherwise.
     kb = {"q_next", "q", "adv_exec", "adv_prop", "adv_theta", "adv_ref"}
@@ -594,8 +625,16 @@ def test_batch_permutation_invariance(seed, k, b, h, d, dc, data):
         bc = J.flow_matching_bc_loss(x["v"], x["noise"], x["actions"], chi)
         ref = J.reference_loss(x["a_theta"], x["a_ref"], body)
         per_sample = dict(y=y, c=c, delta=delta, chi=chi)
-        scalars = dict(td=td, rank=rank, critic=L.critic_loss(td, rank), rel=rel, bc=bc, ref=ref,
-                       actor=L.actor_loss(bc, rel, ref), mm=J.masked_mean(y, x["rl"]))
+        scalars = dict(
+            td=td,
+            rank=rank,
+            critic=L.critic_loss(td, rank),
+            rel=rel,
+            bc=bc,
+            ref=ref,
+            actor=L.actor_loss(bc, rel, ref),
+            mm=J.masked_mean(y, x["rl"]),
+        )
         return {k_: np.asarray(v_) for k_, v_ in per_sample.items()}, {k_: float(v_) for k_, v_ in scalars.items()}
 
     perm = rng.permutation(b)

@@ -14,8 +14,9 @@ def test_four_robots_on_the_reach_env_with_a_learner_in_lockstep(tmp_path):
     sc = StreamConfig(batch=8, warmup_steps=2, n_pub=2, updates_per_robot_s=2.0, lockstep=True, poll_s=0.05)
     init_run(run_dir, preset="tiny", env_factory="reach", stream=sc, actor=ActorConfig(max_decisions=12))
     stop, box = threading.Event(), {}
-    th = threading.Thread(target=lambda: box.update(s=learner_main(run_dir, stop=stop, log=lambda s: None)),
-                          daemon=True)
+    th = threading.Thread(
+        target=lambda: box.update(s=learner_main(run_dir, stop=stop, log=lambda s: None)), daemon=True
+    )
     th.start()
     try:
         summaries = actor_main(run_dir, episodes=12, num_robots=4, log=lambda s: None, wait_s=600)
@@ -65,13 +66,20 @@ def test_robots_stepped_as_one_batched_program_run_the_same_episodes(tmp_path):
     got = {}
     for mode in ("host", "vmap"):
         run_dir = str(tmp_path / mode)
-        init_run(run_dir, preset="tiny", env_factory="reach", stream=StreamConfig(batch=8),
-                 actor=ActorConfig(max_decisions=12, num_robots=3, robots_step=mode))
+        init_run(
+            run_dir,
+            preset="tiny",
+            env_factory="reach",
+            stream=StreamConfig(batch=8),
+            actor=ActorConfig(max_decisions=12, num_robots=3, robots_step=mode),
+        )
         _publish_stage1(run_dir)
         summaries = actor_main(run_dir, episodes=7, log=lambda s: None, wait_s=60)
         log = ExperienceLog(run_dir)
-        got[mode] = ([(s["episode"], s["robot"], s["success"]) for s in summaries],
-                     [log.read(i) for i in log.indices()])
+        got[mode] = (
+            [(s["episode"], s["robot"], s["success"]) for s in summaries],
+            [log.read(i) for i in log.indices()],
+        )
     assert got["host"][0] == got["vmap"][0] and len(got["host"][1]) == 7
     assert len({r for _, r, _ in got["host"][0]}) == 3
     for a, b in zip(got["host"][1], got["vmap"][1]):

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from acob.metrics import episode_metrics, rolling_mean, training_curves, wilson_interval
 from acob.normalize import compute_stats, load_stats, save_stats

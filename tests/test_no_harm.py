@@ -36,9 +36,15 @@ def stage1():
     target = np.repeat(np.tanh(x @ w)[:, None, :] * 0.5, cfg.horizon, axis=1).astype(np.float32)
     target[..., GRIP] = np.where(x[:, :1] > 0, 1.0, -1.0)
     ids, mask = ByteTokenizer(cfg.max_text_tokens).encode("insert")
-    obs = jax.tree.map(jnp.asarray, Observation(
-        tokens=np.repeat(ids[None], N, 0), token_mask=np.repeat(mask[None], N, 0),
-        state=rng.uniform(-1, 1, (N, cfg.state_dim)).astype(np.float32), privileged=x))
+    obs = jax.tree.map(
+        jnp.asarray,
+        Observation(
+            tokens=np.repeat(ids[None], N, 0),
+            token_mask=np.repeat(mask[None], N, 0),
+            state=rng.uniform(-1, 1, (N, cfg.state_dim)).astype(np.float32),
+            privileged=x,
+        ),
+    )
     base = ACoBConfig(il_lr=3e-3)
     key = jax.random.key(0)
     graphs, il = init_il(cfg, base, key)
@@ -63,10 +69,22 @@ def _drift(stage1, acob: ACoBConfig) -> tuple[float, float, float]:
         # Half the batch its own successful executions, half the demonstrations' chunks.
         demo = rng.random(32) < 0.5
         a = jnp.asarray(np.where(demo[:, None, None], target[s], own[s]))
-        return Transition(ctx=sub, ctx_next=sub, feat=feat[s], state=obs.state[s], feat_next=feat[s],
-                          state_next=obs.state[s], a_prop=a, a_exec=a, intervened=jnp.zeros(32), c=jnp.zeros(32),
-                          rewards=jnp.zeros((32, 3)).at[:, -1].set(1.0), done=jnp.ones(32), rl_mask=jnp.ones(32),
-                          success=jnp.ones(32))
+        return Transition(
+            ctx=sub,
+            ctx_next=sub,
+            feat=feat[s],
+            state=obs.state[s],
+            feat_next=feat[s],
+            state_next=obs.state[s],
+            a_prop=a,
+            a_exec=a,
+            intervened=jnp.zeros(32),
+            c=jnp.zeros(32),
+            rewards=jnp.zeros((32, 3)).at[:, -1].set(1.0),
+            done=jnp.ones(32),
+            rl_mask=jnp.ones(32),
+            success=jnp.ones(32),
+        )
 
     key = jax.random.key(2)
     for i in range(50):
@@ -77,8 +95,9 @@ def _drift(stage1, acob: ACoBConfig) -> tuple[float, float, float]:
     eps = jax.random.normal(jax.random.key(3), target.shape)
     a = np.asarray(learner.sample(state.lora, state.expert, ctx, eps))[:, :EXEC]
     ref = np.asarray(learner.sample(state.lora_ref, state.expert, ctx, eps))[:, :EXEC]
-    ref2 = np.asarray(learner.sample(state.lora_ref, state.expert, ctx, jax.random.normal(jax.random.key(4),
-                                                                                         target.shape)))[:, :EXEC]
+    ref2 = np.asarray(
+        learner.sample(state.lora_ref, state.expert, ctx, jax.random.normal(jax.random.key(4), target.shape))
+    )[:, :EXEC]
     d = np.abs(a - ref)
     return float(d[..., ARM].mean()), float(d[..., GRIP].mean()), float(np.abs(ref2 - ref)[..., ARM].mean())
 

@@ -36,8 +36,9 @@ def vla(models):
 def test_parameters_are_pi0s_not_pi05s(vla):
     names = {".".join(map(str, k)) for k, _ in nnx.to_flat_state(nnx.state(vla))}
     assert {"expert.state_proj", "expert.action_time_mlp_in", "expert.action_time_mlp_out"} <= names
-    assert not any(n.startswith(("prefix.state_embed", "expert.time_mlp", "expert.final_mod", "expert.blocks.mod_"))
-                   for n in names), names
+    assert not any(
+        n.startswith(("prefix.state_embed", "expert.time_mlp", "expert.final_mod", "expert.blocks.mod_")) for n in names
+    ), names
     assert CFG.prefix_len(False) == get_preset("tiny").prefix_len(False) - CFG.state_dim
 
 
@@ -56,10 +57,10 @@ def test_the_state_enters_through_the_suffix_only(vla):
     obs = make_obs(CFG, 3, seed=5)
     moved = obs.replace(state=-obs.state)
     ctx, ctx_moved = vla.encode_prefix(obs)[0], vla.encode_prefix(moved)[0]
-    np.testing.assert_array_equal(ctx.k, ctx_moved.k)   # the prefix cache does not see the state
+    np.testing.assert_array_equal(ctx.k, ctx_moved.k)  # the prefix cache does not see the state
     noise = jax.random.normal(jax.random.key(1), (3, CFG.horizon, CFG.action_dim))
     a, b = sample_actions(vla.expert, ctx, noise, 4), sample_actions(vla.expert, ctx_moved, noise, 4)
-    assert float(jnp.max(jnp.abs(a - b))) > 1e-3         # the expert does
+    assert float(jnp.max(jnp.abs(a - b))) > 1e-3  # the expert does
     with pytest.raises(ValueError, match="needs the state"):
         vla.expert(ctx.replace(state=None), noise, jnp.full((3,), 0.5))
 
@@ -87,7 +88,7 @@ def test_stage1_fits_a_batch_and_stage2_says_it_takes_pi05(models):
     graphs, il = init_il(CFG, ACoBConfig(il_lr=3e-3, il_warmup_steps=1), jax.random.key(1))
     learner = make_learner(graphs, ACoBConfig(il_lr=3e-3, il_warmup_steps=1))
     obs = make_obs(CFG, 8, seed=7)
-    acts = jnp.tanh(obs.state[:, None, :CFG.action_dim].repeat(CFG.horizon, 1))  # the state decides the chunk
+    acts = jnp.tanh(obs.state[:, None, : CFG.action_dim].repeat(CFG.horizon, 1))  # the state decides the chunk
     batch = ILBatch(obs=obs, actions=acts)
     first = None
     for i in range(60):

@@ -18,22 +18,32 @@ import numpy as np
 import pytest
 
 import envs
-from acob.config import get_preset
-from experiments.logs import read_events
-from acob.config import ACoBConfig
+from acob.config import ACoBConfig, get_preset
 from acob.state import init_il
+from experiments.logs import read_events
 from experiments.pipeline import RESULT_KEYS, TrainConfig, evaluate_run, stage2_episodes, train
 from experiments.stage1 import action_fit, demo_dataset, train_stage1
 from experiments.tasks import TABLE_II, budget
-from stream.task_io import TaskIO, model_overrides
 from stream.demos import demo_meta, load_demos
+from stream.task_io import TaskIO, model_overrides
 
 NAME = "rubber_stopper_insertion"
-TC = TrainConfig(task=NAME, preset="tiny", robot_minutes=0.15, num_demos=2, il_steps=40, il_batch=16, batch=2,
-                 warmup_steps=2, updates_per_robot_s=1.0, eval_trials=1, max_decisions=60,
-                 # Lockstep: the learner's updates keep pace with robot time whatever the machine's
-                 # load, so the trained policy is a learner's (policy_version > 0) by construction.
-                 lockstep=True)
+TC = TrainConfig(
+    task=NAME,
+    preset="tiny",
+    robot_minutes=0.15,
+    num_demos=2,
+    il_steps=40,
+    il_batch=16,
+    batch=2,
+    warmup_steps=2,
+    updates_per_robot_s=1.0,
+    eval_trials=1,
+    max_decisions=60,
+    # Lockstep: the learner's updates keep pace with robot time whatever the machine's
+    # load, so the trained policy is a learner's (policy_version > 0) by construction.
+    lockstep=True,
+)
 
 
 @pytest.fixture(scope="module")
@@ -81,17 +91,20 @@ def test_power_map_resolves_small_steps_and_inverts(run):
     arm = np.asarray(cfg.body_dims_mask())
     a = jnp.linspace(-1, 1, 9 * 7).reshape(9, 7)
     lo, hi = np.asarray(pw.a_lo), np.asarray(pw.a_lo + pw.a_span)
-    e = lo + np.linspace(0.0, 1.0, 9)[:, None] * (hi - lo)                       # every step in the range
+    e = lo + np.linspace(0.0, 1.0, 9)[:, None] * (hi - lo)  # every step in the range
     np.testing.assert_allclose(pw.to_env(pw.to_model(e)), e, atol=1e-6)
     z = np.asarray(pw.to_model(jnp.zeros((1, 7))))[0]
     np.testing.assert_allclose(z[arm], 0.0, atol=1e-7)
     env_a = np.asarray(pw.to_env(a))
-    assert np.all(np.diff(env_a, axis=0) >= -1e-9)                                 # monotone per dim
+    assert np.all(np.diff(env_a, axis=0) >= -1e-9)  # monotone per dim
     np.testing.assert_allclose(env_a[:, ~arm], np.asarray(lin.to_env(a))[:, ~arm], atol=1e-6)
-    step = 0.01 * np.asarray(pw.a_scale)                                            # a hundredth of the range
-    m_pw, m_lin = np.asarray(pw.to_model(step[None])), np.asarray(lin.to_model(step[None]) - lin.to_model(0 * step[None]))
+    step = 0.01 * np.asarray(pw.a_scale)  # a hundredth of the range
+    m_pw, m_lin = (
+        np.asarray(pw.to_model(step[None])),
+        np.asarray(lin.to_model(step[None]) - lin.to_model(0 * step[None])),
+    )
     np.testing.assert_allclose(m_pw[0, arm], 0.1, rtol=1e-4)
-    assert np.all(m_lin[0, arm] < 0.02)                                             # linearly: 1-2% of the range
+    assert np.all(m_lin[0, arm] < 0.02)  # linearly: 1-2% of the range
     big = np.asarray(pw.to_env(a * 100))
     assert np.all(big >= lo - 1e-7) and np.all(big <= hi + 1e-7)
     with pytest.raises(ValueError, match="action_power"):
@@ -114,7 +127,7 @@ def test_results_json_and_training_metrics(run):
     out, res = run
     on_disk = json.load(open(os.path.join(out, "results.json")))
     for name in ("results.json", "eval.json", "eval_stage1.json"):  # strict JSON: no NaN, whatever failed
-        json.load(open(os.path.join(out, name)), parse_constant=lambda c: pytest.fail(f"{name} holds {c}"))
+        json.load(open(os.path.join(out, name)), parse_constant=lambda c, name=name: pytest.fail(f"{name} holds {c}"))
     assert set(RESULT_KEYS) <= set(on_disk) and on_disk == res
     assert (res["task"], res["method"], res["ablation"], res["trials"]) == (NAME, "acob", "none", 1)
     assert res["train_robot_minutes"] >= TC.robot_minutes
@@ -135,11 +148,14 @@ def test_results_json_and_training_metrics(run):
     # the run's operator takes over by the configured rule (the actor's env reads it from run.json)
     from stream.launch import load_run
     from stream.task_io import task_env
+
     r = load_run(os.path.join(out, "stream"))
     assert r.spec["extra"]["operator_takeover"] == TC.operator_takeover == "deviation"
     assert task_env(r.cfg, r.spec).operator.op.takeover == "deviation"
-    assert task_env(r.cfg, {**r.spec, "extra": {**r.spec["extra"], "operator_takeover": "imminent"}}
-                    ).operator.op.takeover == "imminent"
+    assert (
+        task_env(r.cfg, {**r.spec, "extra": {**r.spec["extra"], "operator_takeover": "imminent"}}).operator.op.takeover
+        == "imminent"
+    )
 
 
 def test_bc_imitates_the_operators_intent_where_it_corrected(run):
@@ -157,8 +173,8 @@ def test_bc_imitates_the_operators_intent_where_it_corrected(run):
     a_exec = np.concatenate([e["a_exec"] for e in eps])
     a_bc = np.concatenate([e["a_bc"] for e in eps])
     assert iv.any() and (~iv).any()
-    np.testing.assert_array_equal(a_bc[~iv, 0], a_exec[~iv, 0])   # a decision's own first step
-    assert np.mean(np.abs(a_bc[iv, 0] - a_exec[iv, 0]).max(axis=1) > 1e-3) > 0.5   # intent, not the keys
+    np.testing.assert_array_equal(a_bc[~iv, 0], a_exec[~iv, 0])  # a decision's own first step
+    assert np.mean(np.abs(a_bc[iv, 0] - a_exec[iv, 0]).max(axis=1) > 1e-3) > 0.5  # intent, not the keys
     assert np.abs(a_bc).max() <= 1.0
 
 
@@ -189,8 +205,9 @@ def test_zero_robot_minutes_evaluates_the_stage1_policy(run, tmp_path):
     out, _ = run
     out2 = str(tmp_path / "zero")
     # A control arm's way: the same Stage I, copied from the run (--stage1_from), not retrained.
-    tc = dataclasses.replace(TC, method="stage1_only", robot_minutes=0.0, demos=os.path.join(out, "demos"),
-                             stage1_from=out)
+    tc = dataclasses.replace(
+        TC, method="stage1_only", robot_minutes=0.0, demos=os.path.join(out, "demos"), stage1_from=out
+    )
     with pytest.raises(ValueError, match="il_steps"):
         train(str(tmp_path / "other"), dataclasses.replace(tc, il_steps=TC.il_steps + 1), log=lambda s: None)
     res = train(out2, tc, log=lambda s: None)
@@ -207,8 +224,9 @@ def test_a_control_arm_that_never_changed_its_policy_reuses_the_stage1_evaluatio
     """stage1_only through Stage II publishes Stage I's LoRA bit for bit, so its final evaluation on
     the same resets is the Stage-I one, reused and marked so; an arm whose policy moved evaluates."""
     out, res_acob = run
-    tc = dataclasses.replace(TC, method="stage1_only", robot_minutes=0.05, demos=os.path.join(out, "demos"),
-                             stage1_from=out)
+    tc = dataclasses.replace(
+        TC, method="stage1_only", robot_minutes=0.05, demos=os.path.join(out, "demos"), stage1_from=out
+    )
     res = train(str(tmp_path / "control"), tc, log=lambda s: None)
     ev = json.load(open(os.path.join(tmp_path, "control", "eval.json")))
     s1 = json.load(open(os.path.join(out, "eval_stage1.json")))
@@ -231,7 +249,7 @@ def test_four_robots_on_the_stopper_commit_their_own_episodes_with_each_decision
     assert res["num_robots"] == 4 and {int(r["robot"]) for r in rows} == {0, 1, 2, 3}
     assert res["train_robot_minutes"] == pytest.approx(sum(int(r["low_level_steps"]) for r in rows) / 15 / 60)
     log = ExperienceLog(os.path.join(four, "stream"))
-    online = log.indices()[preloaded_episodes(os.path.join(four, "stream")):]
+    online = log.indices()[preloaded_episodes(os.path.join(four, "stream")) :]
     assert len(online) == len(rows) >= 4
     eps = [log.read(i) for i in online]
     assert sorted(int(e["robot"][0]) for e in eps) == sorted(int(r["robot"]) for r in rows)
@@ -254,7 +272,9 @@ def test_replayed_variants_are_evaluated_on_the_paired_resets_without_touching_t
 
     out, _ = run
     before = sorted(os.listdir(os.path.join(out, "stream", "episodes")))
-    got = dict((name, (lora, m)) for name, lora, m in replayed_policies(out, cycles=2, variants=["bc_own", "full_replay"]))
+    got = dict(
+        (name, (lora, m)) for name, lora, m in replayed_policies(out, cycles=2, variants=["bc_own", "full_replay"])
+    )
     assert set(got) == {"bc_own", "full_replay"}
     for lora, m in got.values():
         assert not lora_is_zero(lora) and np.isfinite(m["bc_loss"])
@@ -264,8 +284,11 @@ def test_replayed_variants_are_evaluated_on_the_paired_resets_without_touching_t
     assert sorted(os.listdir(os.path.join(out, "stream", "episodes"))) == before
     # --actor_lr replays every variant at another LoRA rate: ten times the rate, about ten times the move.
     _, fast, _ = next(replayed_policies(out, cycles=2, variants=["bc_own"], actor_lr=10 * ACoBConfig().actor_lr))
-    b_norm = lambda lora: float(sum(np.abs(np.asarray(x)).sum() for p, x in jax.tree_util.tree_leaves_with_path(lora)  # noqa: E731
-                                    if "_lora_b" in jax.tree_util.keystr(p)))
+
+    def b_norm(lora):
+        leaves = jax.tree_util.tree_leaves_with_path(lora)
+        return float(sum(np.abs(np.asarray(x)).sum() for p, x in leaves if "_lora_b" in jax.tree_util.keystr(p)))
+
     assert b_norm(fast) > 5 * b_norm(got["bc_own"][0]) > 0
     with pytest.raises(ValueError, match="unknown replay variants"):
         next(replayed_policies(out, variants=["bogus"]))
@@ -292,8 +315,7 @@ def test_stage1_imitates_the_expert_on_every_action_dim(run, tmp_path):
     acob = ACoBConfig(il_lr=1e-2, il_warmup_steps=50, il_decay_steps=400)
     graphs, il = init_il(cfg, acob, jax.random.key(0))
     before = action_fit(graphs, il, io, data)
-    il = train_stage1(graphs, il, acob, data, io, steps=400, batch=32, ckpt_dir=str(tmp_path / "s1"),
-                      save_every=10_000)
+    il = train_stage1(graphs, il, acob, data, io, steps=400, batch=32, ckpt_dir=str(tmp_path / "s1"), save_every=10_000)
     fit = action_fit(graphs, il, io, data)
     mse, base = np.asarray(fit["mse"]), np.asarray(fit["mse_predict_mean"])
     assert np.all(base > 1e-3), f"a dim without variation in the demos: {base}"
@@ -328,11 +350,14 @@ def test_actor_lr_sets_stage_twos_rate_and_nothing_else():
 
 
 def test_a_config_written_before_the_power_map_reads_as_linear(tmp_path):
-    old = {k: v for k, v in dataclasses.asdict(TrainConfig()).items()
-           if k not in ("action_power", "correction_label", "operator_takeover")}
+    old = {
+        k: v
+        for k, v in dataclasses.asdict(TrainConfig()).items()
+        if k not in ("action_power", "correction_label", "operator_takeover")
+    }
     (tmp_path / "config.json").write_text(json.dumps(old))
     loaded = TrainConfig.load(str(tmp_path / "config.json"))
-    assert loaded.action_power == 1.0 and loaded.correction_label == "executed"   # as such runs ran
+    assert loaded.action_power == 1.0 and loaded.correction_label == "executed"  # as such runs ran
     assert loaded.operator_takeover == "deviation"
     assert TrainConfig().action_power == 0.5 and TrainConfig().correction_label == "intent"
     assert TrainConfig().operator_takeover == "deviation"

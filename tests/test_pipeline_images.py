@@ -3,7 +3,8 @@
 One short run: one demonstration recorded with rendering, a few Stage-I steps on the images,
 Stage II through the actor-learner system with the actor rendering every step (evaluation
 trials are left out to keep the suite's time; the policy that evaluation runs is called on a
-rendered state below, and the trial loop itself is the privileged pipeline's). Rendering is OSMesa on this CPU machine (the Makefile installs it).
+rendered state below, and the trial loop itself is the privileged pipeline's). Rendering is
+OSMesa on this CPU machine (the Makefile installs it).
 """
 
 import json
@@ -20,13 +21,25 @@ from acob.config import ACoBConfig, get_preset
 from acob.state import init_il
 from experiments.pipeline import TrainConfig, train
 from experiments.stage1 import demo_dataset, make_policy
-from stream.task_io import TaskIO, model_overrides
 from stream.demos import demo_meta, load_demos
+from stream.task_io import TaskIO, model_overrides
 
 NAME = "rubber_stopper_insertion"
-TC = TrainConfig(task=NAME, preset="tiny", robot_minutes=0.01, num_demos=1, il_steps=8, il_batch=8,
-                 warmup_steps=1, updates_per_robot_s=1.0, eval_trials=0, max_decisions=60, obs="images",
-                 lockstep=False, batch=2)
+TC = TrainConfig(
+    task=NAME,
+    preset="tiny",
+    robot_minutes=0.01,
+    num_demos=1,
+    il_steps=8,
+    il_batch=8,
+    warmup_steps=1,
+    updates_per_robot_s=1.0,
+    eval_trials=0,
+    max_decisions=60,
+    obs="images",
+    lockstep=False,
+    batch=2,
+)
 SIZE = get_preset("tiny").image_size
 
 
@@ -64,7 +77,7 @@ def test_run_trains_and_evaluates_from_images(run):
     assert spec["use_images"] is True
     cfg = get_preset("tiny")
     schema = np.asarray(spec["schema"], bool)
-    assert schema[:cfg.num_cameras * cfg.tokens_per_image].all()  # both camera slots carry tokens
+    assert schema[: cfg.num_cameras * cfg.tokens_per_image].all()  # both camera slots carry tokens
     ep = np.load(os.path.join(out, "stream", "episodes", "ep_00000000.npz"))
     assert ep["feat"].shape[-1] == 2 * get_preset("tiny").vision_width  # the critic's pooled camera features
 

@@ -34,9 +34,13 @@ def test_a_bf16_forward_computes_the_same_with_bf16_rounded_lora():
     """Why publishing in the activation dtype loses nothing: dense casts the factors to it."""
     ks = jax.random.split(jax.random.key(0), 4)
     x = jax.random.normal(ks[0], (2, 5, 16)).astype(jnp.bfloat16)
-    p = {"w": jax.random.normal(ks[1], (16, 8)).astype(jnp.bfloat16),
-         "w_lora_a": jax.random.normal(ks[2], (16, 4)), "w_lora_b": jax.random.normal(ks[3], (4, 8))}
+    p = {
+        "w": jax.random.normal(ks[1], (16, 8)).astype(jnp.bfloat16),
+        "w_lora_a": jax.random.normal(ks[2], (16, 4)),
+        "w_lora_b": jax.random.normal(ks[3], (4, 8)),
+    }
     rounded = {k: v.astype(jnp.bfloat16).astype(jnp.float32) if k != "w" else v for k, v in p.items()}
     assert not np.array_equal(np.asarray(p["w_lora_a"]), np.asarray(rounded["w_lora_a"]))
-    np.testing.assert_array_equal(np.asarray(dense(p, "w", x, 0.5), np.float32),
-                                  np.asarray(dense(rounded, "w", x, 0.5), np.float32))
+    np.testing.assert_array_equal(
+        np.asarray(dense(p, "w", x, 0.5), np.float32), np.asarray(dense(rounded, "w", x, 0.5), np.float32)
+    )

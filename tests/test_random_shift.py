@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from experiments.stage1 import random_shift
 
@@ -18,8 +19,12 @@ def test_each_image_is_its_own_translate_of_the_original(pad, seed, h):
     for b in range(3):
         for c in range(2):
             # exactly one offset in [0, 2 pad]^2 reproduces this crop of the edge-padded image
-            hits = [(dy, dx) for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)
-                    if np.array_equal(out[b, c], padded[b, c, dy:dy + h, dx:dx + h + 1])]
+            hits = [
+                (dy, dx)
+                for dy in range(2 * pad + 1)
+                for dx in range(2 * pad + 1)
+                if np.array_equal(out[b, c], padded[b, c, dy : dy + h, dx : dx + h + 1])
+            ]
             assert hits, (b, c)
 
 

@@ -18,6 +18,7 @@ def _random_rotvecs(n, rng, max_angle=np.pi):
 
 # --- SO(3) ---------------------------------------------------------------
 
+
 def test_hat_vee():
     rng = np.random.default_rng(1)
     w, x = rng.normal(size=3), rng.normal(size=3)
@@ -50,7 +51,7 @@ def test_log_at_exactly_pi_gives_a_valid_half_turn():
     for axis in np.eye(3).tolist() + _random_rotvecs(20, rng, 1.0).tolist():
         w = np.asarray(axis) / np.linalg.norm(axis) * np.pi
         r = so3.log(so3.exp(w))
-        assert min(np.linalg.norm(r - w), np.linalg.norm(r + w)) < 1e-12   # +-pi a are the same rotation
+        assert min(np.linalg.norm(r - w), np.linalg.norm(r + w)) < 1e-12  # +-pi a are the same rotation
 
 
 def test_log_exp_jax_jit_and_finite_gradients():
@@ -58,7 +59,7 @@ def test_log_exp_jax_jit_and_finite_gradients():
     w = _random_rotvecs(500, rng).astype(np.float32)
     out = jax.jit(lambda w: so3.log(so3.exp(w)))(jnp.asarray(w))
     assert isinstance(out, jax.Array)
-    np.testing.assert_allclose(np.asarray(out), w, atol=2e-4)   # float32
+    np.testing.assert_allclose(np.asarray(out), w, atol=2e-4)  # float32
     for w0 in (np.zeros(3), np.array([0, 0, 1e-4]), np.array([0.3, -0.2, 2.9])):
         Jac = jax.jacobian(lambda w: so3.log(so3.exp(w)))(jnp.asarray(w0, jnp.float32))
         np.testing.assert_allclose(np.asarray(Jac), np.eye(3), atol=1e-3)
@@ -76,10 +77,10 @@ def test_sat():
 
 def test_ur_wrench_matches_hand_computation():
     R = so3.exp(np.array([0.2, -0.1, 0.4]))
-    R_des = so3.exp(np.array([0.0, 0.0, 0.1])) @ R            # so e_R = (0, 0, 0.1)
+    R_des = so3.exp(np.array([0.0, 0.0, 0.1])) @ R  # so e_R = (0, 0, 0.1)
     p = np.array([0.4, 0.1, 0.3])
-    p_des = p + np.array([0.03, -0.001, 0.0])                 # x saturates at sat_p = 0.01
-    v, omega = np.array([0.5, 0.0, -0.1]), np.array([0.1, 0.0, 0.0])   # v_x saturates at 0.2
+    p_des = p + np.array([0.03, -0.001, 0.0])  # x saturates at sat_p = 0.01
+    v, omega = np.array([0.5, 0.0, -0.1]), np.array([0.1, 0.0, 0.0])  # v_x saturates at 0.2
     w = control.ur_force_mode_wrench(p_des, R_des, p, R, v, omega, **UR_GAINS)
     f = 100 * np.array([0.01, -0.001, 0.0]) - 10 * np.array([0.2, 0.0, -0.1])
     mu = (50 * np.array([0.0, 0.0, 0.1]) - 5 * np.array([0.1, 0.0, 0.0])) / 500
@@ -104,8 +105,9 @@ def test_ur_wrench_jax_matches_numpy_and_batches():
     w_np = control.ur_force_mode_wrench(p_des, R_des, p, R, v, om, **UR_GAINS)
     assert w_np.shape == (n, 6)
     for i in range(n):
-        np.testing.assert_allclose(control.ur_force_mode_wrench(p_des[i], R_des[i], p[i], R[i], v[i], om[i],
-                                                                **UR_GAINS), w_np[i])
+        np.testing.assert_allclose(
+            control.ur_force_mode_wrench(p_des[i], R_des[i], p[i], R[i], v[i], om[i], **UR_GAINS), w_np[i]
+        )
     f = jax.jit(lambda *a: control.ur_force_mode_wrench(*a, **UR_GAINS))
     w_j = f(*(jnp.asarray(x, jnp.float32) for x in (p_des, R_des, p, R, v, om)))
     np.testing.assert_allclose(np.asarray(w_j), w_np, rtol=1e-4, atol=1e-5)
@@ -113,21 +115,27 @@ def test_ur_wrench_jax_matches_numpy_and_batches():
 
 # --- Eq. 20 ---------------------------------------------------------------
 
+
 def test_nullspace_projector_properties():
     rng = np.random.default_rng(7)
     J = rng.normal(size=(6, 7))
     N = control.nullspace_projector(J)
     np.testing.assert_allclose(N, N.T, atol=1e-12)
     np.testing.assert_allclose(N @ N, N, atol=1e-12)
-    np.testing.assert_allclose(N @ J.T, 0, atol=1e-12)             # task torques J^T F pass through untouched
+    np.testing.assert_allclose(N @ J.T, 0, atol=1e-12)  # task torques J^T F pass through untouched
     tau0 = rng.normal(size=7)
-    np.testing.assert_allclose(J @ N @ tau0, 0, atol=1e-12)         # N tau lies in the null space of J
-    np.testing.assert_allclose(np.linalg.pinv(J.T) @ N @ tau0, 0, atol=1e-12)   # ... and implies no wrench
-    np.testing.assert_allclose(np.trace(N), 1.0)                   # rank 7 - 6: one redundant dof
+    np.testing.assert_allclose(J @ N @ tau0, 0, atol=1e-12)  # N tau lies in the null space of J
+    np.testing.assert_allclose(np.linalg.pinv(J.T) @ N @ tau0, 0, atol=1e-12)  # ... and implies no wrench
+    np.testing.assert_allclose(np.trace(N), 1.0)  # rank 7 - 6: one redundant dof
 
 
-FR_GAINS = dict(kp=np.array([600.0, 600, 600, 30, 30, 30]), kd=np.array([50.0, 50, 50, 2, 2, 2]),
-                kn=10.0, dn=1.0, sat=np.array([0.02, 0.02, 0.02, 0.2, 0.2, 0.2]))
+FR_GAINS = dict(
+    kp=np.array([600.0, 600, 600, 30, 30, 30]),
+    kd=np.array([50.0, 50, 50, 2, 2, 2]),
+    kn=10.0,
+    dn=1.0,
+    sat=np.array([0.02, 0.02, 0.02, 0.2, 0.2, 0.2]),
+)
 
 
 def _franka_args(rng):
@@ -135,8 +143,19 @@ def _franka_args(rng):
     R = so3.exp(rng.normal(size=3) * 0.3)
     R_des = so3.exp(rng.normal(size=3) * 0.3) @ R
     p = rng.normal(size=3) * 0.3
-    return (J, p + rng.normal(size=3) * 0.03, R_des, p, R, rng.normal(size=3) * 0.1, rng.normal(size=3) * 0.1,
-            rng.normal(size=7), rng.normal(size=7) * 0.1, rng.normal(size=7), rng.normal(size=7))
+    return (
+        J,
+        p + rng.normal(size=3) * 0.03,
+        R_des,
+        p,
+        R,
+        rng.normal(size=3) * 0.1,
+        rng.normal(size=3) * 0.1,
+        rng.normal(size=7),
+        rng.normal(size=7) * 0.1,
+        rng.normal(size=7),
+        rng.normal(size=7),
+    )
 
 
 def test_franka_torque_matches_hand_computation():
@@ -167,8 +186,8 @@ def test_franka_torque_jax_jit_matches_numpy():
 
 # --- closed loop in MuJoCo (controller at the 2 ms physics rate) -------------
 
-STEP = np.array([0.02, 0.0, 0.0])         # the commanded 2 cm pose step ...
-ROT_STEP = np.array([0.0, 0.0, 0.05])     # ... with a 0.05 rad twist about the base z axis
+STEP = np.array([0.02, 0.0, 0.0])  # the commanded 2 cm pose step ...
+ROT_STEP = np.array([0.0, 0.0, 0.05])  # ... with a 0.05 rad twist about the base z axis
 
 
 def _rollout(arm, law, seconds, ee=None, step=STEP, rot_step=ROT_STEP, q0_offset=None):
@@ -196,16 +215,33 @@ def _rollout(arm, law, seconds, ee=None, step=STEP, rot_step=ROT_STEP, q0_offset
 
 def ur_law(J, p_des, R_des, p, R, v, om, q, dq, q0, bias):
     """UR force mode: Eq. 19 wrench through J^T plus the controller's own gravity/Coriolis compensation."""
-    w = control.ur_force_mode_wrench(p_des, R_des, p, R, v, om, kp=2000.0, kv=300.0, kr=100.0 * 500,
-                                     kw=10.0 * 500, sat_p=0.05, sat_v=0.5, f_c=500.0)
+    w = control.ur_force_mode_wrench(
+        p_des, R_des, p, R, v, om, kp=2000.0, kv=300.0, kr=100.0 * 500, kw=10.0 * 500, sat_p=0.05, sat_v=0.5, f_c=500.0
+    )
     return control.joint_torques_from_wrench(J, w, bias)
 
 
 def fr3_law(J, p_des, R_des, p, R, v, om, q, dq, q0, bias, kn=5.0, dn=2.0):
     kp = np.array([1000.0, 1000, 1000, 50, 50, 50])
-    kd = 1.5 * 2 * np.sqrt(kp * np.array([4.0, 4, 4, 0.1, 0.1, 0.1]))   # over-damped for ~4 kg, 0.1 kg m^2 at the TCP
-    return control.franka_impedance_torque(J, p_des, R_des, p, R, v, om, q, dq, q0, bias, kp=kp, kd=kd,
-                                           kn=kn, dn=dn, sat=np.array([0.05, 0.05, 0.05, 0.3, 0.3, 0.3]))
+    kd = 1.5 * 2 * np.sqrt(kp * np.array([4.0, 4, 4, 0.1, 0.1, 0.1]))  # over-damped for ~4 kg, 0.1 kg m^2 at the TCP
+    return control.franka_impedance_torque(
+        J,
+        p_des,
+        R_des,
+        p,
+        R,
+        v,
+        om,
+        q,
+        dq,
+        q0,
+        bias,
+        kp=kp,
+        kd=kd,
+        kn=kn,
+        dn=dn,
+        sat=np.array([0.05, 0.05, 0.05, 0.3, 0.3, 0.3]),
+    )
 
 
 @pytest.mark.parametrize("arm,law", [("ur5e", ur_law), ("fr3", fr3_law)])
@@ -215,13 +251,13 @@ def test_pose_step_converges_without_overshoot(arm, law, ee):
     L = np.linalg.norm(STEP)
     err = np.linalg.norm(pos - STEP, axis=1)
     along = pos @ STEP / L
-    assert err[-1] < 5e-4, err[-1]                                   # within 0.5 mm after 1.5 s
+    assert err[-1] < 5e-4, err[-1]  # within 0.5 mm after 1.5 s
     assert np.linalg.norm(rot[-1]) < 2e-3
-    assert along.max() - L < 0.05 * L, along.max() - L               # overshoot below 5 % (1 mm)
-    settled = np.nonzero(err > 0.05 * L)[0].max() + 1                # last step outside the 5 % band
+    assert along.max() - L < 0.05 * L, along.max() - L  # overshoot below 5 % (1 mm)
+    settled = np.nonzero(err > 0.05 * L)[0].max() + 1  # last step outside the 5 % band
     assert settled * 0.002 < 1.0
     off_axis = np.linalg.norm(pos - np.outer(along, STEP / L), axis=1)
-    assert off_axis.max() < 2e-3                                     # a near-straight approach
+    assert off_axis.max() < 2e-3  # a near-straight approach
 
 
 def _self_motion(spec):
@@ -230,14 +266,14 @@ def _self_motion(spec):
     d.qpos[:] = spec.home
     mujoco.mj_forward(m, d)
     J = site_state(m, d, spec.flange_site)[4]
-    return np.linalg.svd(J)[2][-1]                                   # unit null vector of J at home
+    return np.linalg.svd(J)[2][-1]  # unit null vector of J at home
 
 
 def test_nullspace_posture_term_leaves_the_pose_unchanged():
     """A posture target along the self-motion: the joints reconfigure, the flange pose stays put."""
     n = _self_motion(robots.get("fr3"))
     pos, rot, qs = _rollout("fr3", fr3_law, 3.0, step=np.zeros(3), rot_step=np.zeros(3), q0_offset=0.3 * n)
-    assert (qs[-1] - qs[0]) @ n > 0.25                               # moved most of the 0.3 rad asked
+    assert (qs[-1] - qs[0]) @ n > 0.25  # moved most of the 0.3 rad asked
     assert np.abs(pos).max() < 1e-3 and np.linalg.norm(rot, axis=1).max() < 1e-2
 
 
@@ -288,15 +324,18 @@ def test_guarded_target_refuses_holds_and_clips():
     assert int(why) == FAULT_NONE
     np.testing.assert_allclose(p1, want[0], atol=1e-7)
     np.testing.assert_allclose(R1, want[1], atol=1e-7)
-    for bad in (jnp.nan, jnp.inf, -jnp.inf):                     # refused: the arm holds its pose
+    for bad in (jnp.nan, jnp.inf, -jnp.inf):  # refused: the arm holds its pose
         p2, R2, why = guarded_target(p, R, u.at[4].set(bad), *calm, lim)
         assert int(why) == FAULT_NONFINITE and np.array_equal(p2, p) and np.array_equal(R2, R)
-    for f, t in ((jnp.array([0.0, 0.0, 41.0]), calm[1]), (calm[0], jnp.array([0.0, 4.5, 0.0])),
-                 (jnp.array([jnp.nan, 0.0, 0.0]), calm[1])):      # protective stop (a broken sensor too)
+    for f, t in (
+        (jnp.array([0.0, 0.0, 41.0]), calm[1]),
+        (calm[0], jnp.array([0.0, 4.5, 0.0])),
+        (jnp.array([jnp.nan, 0.0, 0.0]), calm[1]),
+    ):  # protective stop (a broken sensor too)
         p2, R2, why = guarded_target(p, R, u, f, t, lim)
         assert int(why) == FAULT_FORCE and np.array_equal(p2, p) and np.array_equal(R2, R)
-    edge = jnp.array([0.795, 0.0, 0.004])                          # the workspace box clips the target
+    edge = jnp.array([0.795, 0.0, 0.004])  # the workspace box clips the target
     p3, _, why = guarded_target(edge, R, jnp.array([0.008, 0.0, -0.006, 0.0, 0.0, 0.0, 0.0]), *calm, lim)
     assert int(why) == FAULT_NONE and np.allclose(p3, [0.8, 0.0, 0.0])
-    big = guarded_target(p, R, u.at[0].set(1.0), *calm, lim)[0]      # and the per-step limit
+    big = guarded_target(p, R, u.at[0].set(1.0), *calm, lim)[0]  # and the per-step limit
     assert float(jnp.linalg.norm(big - p)) <= lim.max_translation * (1 + 1e-6)

@@ -32,7 +32,7 @@ def test_pgi_stroke_and_command_convention():
         d.ctrl[0] = g.width_ctrl(closure)
         _settle(m, d, 1.0)
         np.testing.assert_allclose(d.ten_length[0], 0.08 * (1 - closure), atol=2e-4)
-        np.testing.assert_allclose(d.qpos[0], d.qpos[1], atol=1e-5)        # jaws stay symmetric
+        np.testing.assert_allclose(d.qpos[0], d.qpos[1], atol=1e-5)  # jaws stay symmetric
         np.testing.assert_allclose(g.closure(d.ten_length[0]), closure, atol=3e-3)
 
 
@@ -53,13 +53,13 @@ def test_pgi_closing_time_is_finite_and_not_instant():
 @pytest.mark.parametrize("force", [40.0, 140.0])
 def test_pgi_grip_force_is_the_configured_per_jaw_force(force):
     g = robots.get_end_effector("pgi_140_80", force=force)
-    z = 0.5 - g.tcp.xyz[2]          # the standalone mount hangs the gripper jaws-down from z = 0.5
+    z = 0.5 - g.tcp.xyz[2]  # the standalone mount hangs the gripper jaws-down from z = 0.5
     part = f'    <geom name="part" type="box" size="0.01 0.02 0.01" pos="0 0 {z}" {WORLD_CONTACT}/>\n'
     m = mujoco.MjModel.from_xml_string(g.mjcf(extra_world=part))
     d = mujoco.MjData(m)
     d.ctrl[0] = 0.0
     _settle(m, d, 1.0)
-    np.testing.assert_allclose(d.ten_length[0], 0.04, atol=2e-3)       # stopped by the 40 mm part
+    np.testing.assert_allclose(d.ten_length[0], 0.04, atol=2e-3)  # stopped by the 40 mm part
     pad, part_id = _id(m, mujoco.mjtObj.mjOBJ_GEOM, "pgi_left_pad"), _id(m, mujoco.mjtObj.mjOBJ_GEOM, "part")
     normal = 0.0
     for i in range(d.ncon):
@@ -81,7 +81,7 @@ def test_l20_servos_couplings_and_pinch():
     m = mujoco.MjModel.from_xml_string(h.mjcf())
     d = mujoco.MjData(m)
     assert m.nu == len(h.cmd_names) == 6
-    cmd = np.array([1.0, 0.6, 1.0, 0.3, 0.3, 0.3])    # thumb opposed and flexed, index flexed: a pinch
+    cmd = np.array([1.0, 0.6, 1.0, 0.3, 0.3, 0.3])  # thumb opposed and flexed, index flexed: a pinch
     d.ctrl[:] = h.joint_ctrl(cmd)
     _settle(m, d, 1.0)
 
@@ -109,10 +109,10 @@ def test_mount_on_flange_and_fit_mjx(arm, ee):
     m = mujoco.MjModel.from_xml_string(spec.mjcf(ee=hand))
     d = mujoco.MjData(m)
     assert m.nu == spec.dof + len(hand.cmd_names)
-    d.qpos[:spec.dof] = spec.home
+    d.qpos[: spec.dof] = spec.home
     mujoco.mj_kinematics(m, d)
     flange, tcp = _id(m, mujoco.mjtObj.mjOBJ_SITE, spec.flange_site), _id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
     _id(m, mujoco.mjtObj.mjOBJ_SITE, "ft")
     R = d.site_xmat[flange].reshape(3, 3)
     np.testing.assert_allclose(R.T @ (d.site_xpos[tcp] - d.site_xpos[flange]), hand.tcp.xyz, atol=1e-9)
-    mjx.put_model(m)       # raises on collision pairs or features the JAX backend lacks
+    mjx.put_model(m)  # raises on collision pairs or features the JAX backend lacks

@@ -7,8 +7,17 @@ import pytest
 
 import robots
 from robots import control, scene, so3
-from robots.interface import (ForceStop, Representation, SafeCommander, SafetyLimits, UnsafeCommand, apply_delta,
-                              decode_targets, pose_delta, state_vector)
+from robots.interface import (
+    ForceStop,
+    Representation,
+    SafeCommander,
+    SafetyLimits,
+    UnsafeCommand,
+    apply_delta,
+    decode_targets,
+    pose_delta,
+    state_vector,
+)
 from robots.sim import ArmReader
 
 
@@ -33,7 +42,7 @@ def test_pose_delta_inverts_apply_delta(frame):
         (p0, R0), z = _pose(rng), np.concatenate([rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.3])
         p, R = apply_delta(p0, R0, z, frame)
         np.testing.assert_allclose(pose_delta(p0, R0, p, R, frame), z, atol=1e-12)
-        pj, Rj = apply_delta(jnp.asarray(p0), jnp.asarray(R0), jnp.asarray(z), frame)   # same code on jnp
+        pj, Rj = apply_delta(jnp.asarray(p0), jnp.asarray(R0), jnp.asarray(z), frame)  # same code on jnp
         np.testing.assert_allclose(np.asarray(pj), p, atol=1e-5)
     # tool-frame deltas move along the tool's own axes
     R0 = so3.exp(np.array([0.0, 0.0, np.pi / 2]))
@@ -48,14 +57,13 @@ def test_state_vector_layout():
     v, om, f, mu = (rng.normal(size=3) for _ in range(4))
     q = state_vector(p0, R0, p, R, v, om, f, mu, 0.25)
     assert q.shape == (19,)
-    np.testing.assert_allclose(q, np.concatenate([[0.01, -0.02, 0.03, 0, 0.1, 0], v, om, f, mu, [0.25]]),
-                               atol=1e-12)
+    np.testing.assert_allclose(q, np.concatenate([[0.01, -0.02, 0.03, 0, 0.1, 0], v, om, f, mu, [0.25]]), atol=1e-12)
     qt = state_vector(p0, R0, p, R, v, om, f, mu, 0.25, frame="tool")
     np.testing.assert_allclose(qt[6:9], R.T @ v, atol=1e-12)
     np.testing.assert_allclose(qt[12:15], R.T @ f, atol=1e-12)
     hand = state_vector(p0, R0, p, R, v, om, f, mu, np.linspace(0, 1, 6))
     assert hand.shape == (24,)
-    bimanual = np.concatenate([q, q])       # dual-arm platforms concatenate the arms
+    bimanual = np.concatenate([q, q])  # dual-arm platforms concatenate the arms
     assert bimanual.shape == (38,)
 
 
@@ -70,14 +78,20 @@ def test_step_and_chunk_deltas_decode_to_the_same_targets(frame):
     pc, Rc = decode_targets(p_ref, R_ref, chunk, frame, "chunk")
     np.testing.assert_allclose(pc, ps, atol=1e-12)
     np.testing.assert_allclose(Rc, Rs, atol=1e-12)
-    if frame == "base":                     # base-frame translations simply add up
+    if frame == "base":  # base-frame translations simply add up
         np.testing.assert_allclose(ps[-1] - p_ref, steps[:, :3].sum(0), atol=1e-12)
 
 
 # --- safety -----------------------------------------------------------------
 
-LIMITS = SafetyLimits(max_translation=0.01, max_rotation=0.05, workspace_lo=(-0.5, -0.5, 0.05),
-                      workspace_hi=(0.5, 0.5, 0.6), max_force=20.0, max_torque=2.0)
+LIMITS = SafetyLimits(
+    max_translation=0.01,
+    max_rotation=0.05,
+    workspace_lo=(-0.5, -0.5, 0.05),
+    workspace_hi=(0.5, 0.5, 0.6),
+    max_force=20.0,
+    max_torque=2.0,
+)
 P_REF, R_REF = np.array([0.0, 0.3, 0.3]), so3.exp(np.array([np.pi, 0.0, 0.0]))
 
 
@@ -85,19 +99,22 @@ def _u(dp=(0, 0, 0), dr=(0, 0, 0), g=0.0):
     return np.array([*dp, *dr, g], float)
 
 
-@pytest.mark.parametrize("bad,match", [
-    (_u(dp=(np.nan, 0, 0)), "non-finite"),
-    (_u(dr=(0, np.inf, 0)), "non-finite"),
-    (np.zeros(6), "shape"),
-    (_u(dp=(0.008, 0.008, 0)), "translates"),
-    (_u(dr=(0.0, 0.04, 0.04)), "rotates"),
-    (_u(g=1.5), "gripper"),
-    (_u(g=-0.1), "gripper"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (_u(dp=(np.nan, 0, 0)), "non-finite"),
+        (_u(dr=(0, np.inf, 0)), "non-finite"),
+        (np.zeros(6), "shape"),
+        (_u(dp=(0.008, 0.008, 0)), "translates"),
+        (_u(dr=(0.0, 0.04, 0.04)), "rotates"),
+        (_u(g=1.5), "gripper"),
+        (_u(g=-0.1), "gripper"),
+    ],
+)
 def test_bad_commands_are_rejected_with_a_clear_error(bad, match):
     cmd = SafeCommander(Representation(), LIMITS)
     with pytest.raises(UnsafeCommand, match=match):
-        cmd.targets([_u(), bad, _u()], P_REF, R_REF)      # the whole chunk is refused, including action[0]
+        cmd.targets([_u(), bad, _u()], P_REF, R_REF)  # the whole chunk is refused, including action[0]
     assert issubclass(UnsafeCommand, ValueError)
 
 
@@ -113,7 +130,7 @@ def test_workspace_box():
 
 def test_chunk_mode_limits_the_per_step_motion():
     cmd = SafeCommander(Representation(mode="chunk"), LIMITS)
-    ok = [_u(dp=(0.008, 0, 0)), _u(dp=(0.016, 0, 0)), _u(dp=(0.024, 0, 0))]    # 8 mm per step
+    ok = [_u(dp=(0.008, 0, 0)), _u(dp=(0.016, 0, 0)), _u(dp=(0.024, 0, 0))]  # 8 mm per step
     ps, _, _ = cmd.targets(ok, P_REF, R_REF)
     np.testing.assert_allclose(ps[-1], P_REF + [0.024, 0, 0], atol=1e-12)
     with pytest.raises(UnsafeCommand, match=r"action\[2\] translates"):
@@ -127,7 +144,7 @@ def test_force_limit_and_clip():
     assert "torque" in cmd.force_exceeded([0, 0, 0], [0, 3.0, 0])
     assert "non-finite" in cmd.force_exceeded([np.nan, 0, 0], [0, 0, 0])
     assert not cmd.monitor([5.0, 0, 0], [0, 0, 0])
-    assert cmd.monitor([0, 0, 25.0], [0, 0, 0]) and cmd.monitor([0, 0, 0], [0, 0, 0])     # latched
+    assert cmd.monitor([0, 0, 25.0], [0, 0, 0]) and cmd.monitor([0, 0, 0], [0, 0, 0])  # latched
     with pytest.raises(ForceStop, match="25"):
         cmd.targets([_u()], P_REF, R_REF)
     cmd.reset()
@@ -138,6 +155,7 @@ def test_force_limit_and_clip():
 
 
 # --- closed loop: actions at 15 Hz, force mode at the 2 ms physics rate --------
+
 
 def _setup():
     s = scene.platform("ur5e_pgi")
@@ -155,10 +173,11 @@ def _track(m, d, r, cmd, p_t, R_t, g, n_sub, stop):
     for _ in range(n_sub):
         p, R, v, om, J = r.tcp_state(d)
         if stop and cmd.monitor(*r.wrench(d)):
-            hold = hold or (p, R)                       # force limit: stop where we are
+            hold = hold or (p, R)  # force limit: stop where we are
             p_t, R_t = hold
-        w = control.ur_force_mode_wrench(p_t, R_t, p, R, v, om, kp=2000.0, kv=300.0, kr=5e4, kw=5e3,
-                                         sat_p=0.05, sat_v=0.5, f_c=500.0)
+        w = control.ur_force_mode_wrench(
+            p_t, R_t, p, R, v, om, kp=2000.0, kv=300.0, kr=5e4, kw=5e3, sat_p=0.05, sat_v=0.5, f_c=500.0
+        )
         r.set_torque(d, control.joint_torques_from_wrench(J, w, r.bias(d)))
         r.set_ee(d, g)
         mujoco.mj_step(m, d)
@@ -168,7 +187,7 @@ def _track(m, d, r, cmd, p_t, R_t, g, n_sub, stop):
 def _execute(m, d, r, cmd, actions):
     """One decision step: check and decode H_e actions from the measured TCP pose, track each for 1/15 s."""
     p_ref, R_ref, *_ = r.tcp_state(d)
-    ps, Rs, gs = cmd.targets(actions, p_ref, R_ref)     # raises before anything is written
+    ps, Rs, gs = cmd.targets(actions, p_ref, R_ref)  # raises before anything is written
     n_sub = round(1 / (cmd.rep.control_hz * m.opt.timestep))
     stopped = False
     for p_t, R_t, g in zip(ps, Rs, gs):
@@ -183,14 +202,14 @@ def test_actions_move_the_tcp_and_fill_the_state():
     cmd = SafeCommander(Representation(), SafetyLimits(workspace_lo=(-1, -1, 0.0), workspace_hi=(1, 1, 1)))
     p0, R0, *_ = r.tcp_state(d)
     u = _u(dp=(0.006, 0, -0.004), dr=(0, 0, 0.02), g=0.5)
-    for _ in range(2):                                     # two decision steps of H_e = 3 actions
+    for _ in range(2):  # two decision steps of H_e = 3 actions
         _, (p_last, R_last, g) = _execute(m, d, r, cmd, [u] * 3)
     p, R, v, om, _ = r.tcp_state(d)
     q = state_vector(p0, R0, p, R, v, om, *r.wrench(d), r.gripper(d))
     assert q.shape == (19,)
     # Deltas are taken from the measured pose, which lags its target: between 3 and 6 actions' worth.
     assert 3 * 0.006 < q[0] < 6 * 0.006 and 3 * 0.02 < q[5] < 6 * 0.02
-    assert np.linalg.norm(q[12:15]) < 20                  # free motion: a small wrench
+    assert np.linalg.norm(q[12:15]) < 20  # free motion: a small wrench
     _track(m, d, r, cmd, p_last, R_last, g, 300, stop=False)
     p, R, *_ = r.tcp_state(d)
     assert np.linalg.norm(p - p_last) < 5e-4 and np.linalg.norm(control.rotation_error(R_last, R)) < 2e-3
@@ -213,16 +232,16 @@ def test_force_limit_stops_motion_into_the_table():
     cmd = SafeCommander(Representation(), limits)
     down = _u(dp=(0, 0, -0.01), g=1.0)
     stopped, steps = False, 0
-    while not stopped and steps < 20:                      # up to 60 cm commanded; the table is ~32 cm below
+    while not stopped and steps < 20:  # up to 60 cm commanded; the table is ~32 cm below
         stopped, _ = _execute(m, d, r, cmd, [down] * 3)
         steps += 1
     assert stopped, "the commanded push never tripped the force limit"
     p_stop, R_stop, *_ = r.tcp_state(d)
-    for _ in range(3):                                    # keep commanding down: refused, the arm holds
+    for _ in range(3):  # keep commanding down: refused, the arm holds
         with pytest.raises(ForceStop):
             _execute(m, d, r, cmd, [down] * 3)
         _track(m, d, r, cmd, p_stop, R_stop, 1.0, 33, stop=True)
     assert np.linalg.norm(r.tcp_state(d)[0] - p_stop) < 2e-3
-    cmd.reset()                                           # after a reset, moving away is accepted
+    cmd.reset()  # after a reset, moving away is accepted
     _execute(m, d, r, cmd, [_u(dp=(0, 0, 0.01), g=1.0)] * 3)
     assert r.tcp_state(d)[0][2] > p_stop[2] + 0.01

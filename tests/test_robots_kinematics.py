@@ -28,7 +28,7 @@ def _random_q(spec, rng, n):
 def _mj_flange(m, d, spec, q):
     d.qpos[:] = q
     mujoco.mj_kinematics(m, d)
-    mujoco.mj_comPos(m, d)          # mj_jacSite needs the com-based quantities
+    mujoco.mj_comPos(m, d)  # mj_jacSite needs the com-based quantities
     sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, spec.flange_site)
     jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     mujoco.mj_jacSite(m, d, jp, jr, sid)
@@ -97,6 +97,7 @@ def test_mujoco_and_pinocchio_dynamics_agree(name):
 
 # --- manufacturers' formulas, restated from the published tables (not from robots/) ---
 
+
 def _rz(t):
     c, s = math.cos(t), math.sin(t)
     return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
@@ -145,7 +146,7 @@ def test_flange_matches_manufacturer_dh(name):
         T_mj, _ = _mj_flange(m, d, spec, q)
         T_dh = DH[name](q)
         np.testing.assert_allclose(T_mj[:3, 3], T_dh[:3, 3], atol=1e-6)
-        np.testing.assert_allclose(T_mj[:3, :3], T_dh[:3, :3], atol=1e-6)   # the flange frame is DH frame n
+        np.testing.assert_allclose(T_mj[:3, :3], T_dh[:3, :3], atol=1e-6)  # the flange frame is DH frame n
         np.testing.assert_allclose(spec.flange_pose(q), T_dh, atol=1e-9)
 
 

@@ -13,8 +13,11 @@ CFG = SACConfig(hidden=64, batch=64, lr=1e-3)  # HIL-SERL's 3e-4 needs more cycl
 
 
 def _obs(rng, b, images=False):
-    kw = dict(tokens=np.zeros((b, 2), np.int32), token_mask=np.ones((b, 2), bool),
-              state=rng.uniform(-1, 1, (b, S)).astype(np.float32))
+    kw = dict(
+        tokens=np.zeros((b, 2), np.int32),
+        token_mask=np.ones((b, 2), bool),
+        state=rng.uniform(-1, 1, (b, S)).astype(np.float32),
+    )
     if images:
         kw.update(images=rng.uniform(-1, 1, (b, 2, 16, 16, 3)).astype(np.float32), image_mask=np.ones((b, 2), bool))
     else:
@@ -47,8 +50,9 @@ def test_sac_learns_the_best_action_of_a_contextual_bandit(agent):
     test_obs = _obs(np.random.default_rng(2), 256)
 
     def error(s):
-        return float(jnp.mean(jnp.abs(learner.act(s, test_obs, jax.random.key(0), deterministic=True)
-                                      - _target(test_obs))))
+        return float(
+            jnp.mean(jnp.abs(learner.act(s, test_obs, jax.random.key(0), deterministic=True) - _target(test_obs)))
+        )
 
     before = error(state)
     state = jax.tree.map(jnp.copy, state)  # cta_cycle donates its state
@@ -62,9 +66,11 @@ def test_sac_learns_the_best_action_of_a_contextual_bandit(agent):
 def test_temperature_rises_below_the_target_entropy_and_falls_above(agent, target, rises):
     graphs, state, _ = agent
     import dataclasses
+
     g = dataclasses.replace(graphs, cfg=dataclasses.replace(CFG, target_entropy=target))
-    out, m = make_sac_learner(g).cta_cycle(jax.tree.map(jnp.copy, state),
-                                           _bandit_batch(np.random.default_rng(6), 16), jax.random.key(0))
+    out, m = make_sac_learner(g).cta_cycle(
+        jax.tree.map(jnp.copy, state), _bandit_batch(np.random.default_rng(6), 16), jax.random.key(0)
+    )
     assert (float(out.log_alpha) > float(state.log_alpha)) == rises
 
 

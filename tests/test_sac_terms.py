@@ -3,7 +3,8 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from acob.losses import sac_actor_loss, sac_temperature_loss, tanh_gaussian_log_prob, td_target
 
@@ -33,9 +34,9 @@ def test_actor_loss_climbs_the_min_critic_and_pays_for_log_prob():
     q = jnp.array([[1.0, 2.0], [0.5, 3.0]])
     lp = jnp.array([0.1, -0.2])
     g_q, g_lp, g_a = jax.grad(lambda q, lp, a: sac_actor_loss(q, lp, a, jnp.ones(2)), argnums=(0, 1, 2))(q, lp, 0.3)
-    np.testing.assert_allclose(g_q, [[0.0, -0.5], [-0.5, 0.0]])   # only the smaller critic of each row
+    np.testing.assert_allclose(g_q, [[0.0, -0.5], [-0.5, 0.0]])  # only the smaller critic of each row
     np.testing.assert_allclose(g_lp, [0.15, 0.15])
-    assert float(g_a) == 0.0                                       # the temperature is not the actor's
+    assert float(g_a) == 0.0  # the temperature is not the actor's
 
 
 @settings(max_examples=25, deadline=None)
@@ -44,7 +45,7 @@ def test_temperature_rises_below_the_entropy_target_and_falls_above(log_alpha, e
     lp = jnp.full((4,), -entropy)
     g = float(jax.grad(sac_temperature_loss)(jnp.asarray(log_alpha), lp, target, jnp.ones(4)))
     if entropy < target - 1e-3:
-        assert g < 0          # gradient descent raises log alpha
+        assert g < 0  # gradient descent raises log alpha
     elif entropy > target + 1e-3:
         assert g > 0
 

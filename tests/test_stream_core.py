@@ -15,8 +15,16 @@ from stream.access import AccessStats, Prefetcher, Sampler, observation_batch, r
 from stream.buffers import EpisodeSteps, ExperienceLog, ReplayBuffer, commit_episode, open_writer
 from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
-from stream.policy import (CorruptPolicy, FileTransport, PolicyPublisher, PolicySubscriber, PolicyVersion, checksum,
-                           flatten, unflatten)
+from stream.policy import (
+    CorruptPolicy,
+    FileTransport,
+    PolicyPublisher,
+    PolicySubscriber,
+    PolicyVersion,
+    checksum,
+    flatten,
+    unflatten,
+)
 
 CFG = get_preset("tiny")
 
@@ -57,11 +65,17 @@ def _episode(t, seed, corrected=()):
     for i in corrected:
         a_exec[i] += 0.5
         intervened[i] = 1
-    steps = EpisodeSteps(a_exec=a_exec, a_prop=a_prop, intervened=intervened,
-                         rewards=rng.uniform(size=(t, 3)).astype(np.float32),
-                         done=(np.arange(t) == t - 1).astype(np.float32))
-    obs = {"feat": rng.normal(size=(t + 1, 32)).astype(np.float32),
-           "state": rng.normal(size=(t + 1, CFG.state_dim)).astype(np.float32)}
+    steps = EpisodeSteps(
+        a_exec=a_exec,
+        a_prop=a_prop,
+        intervened=intervened,
+        rewards=rng.uniform(size=(t, 3)).astype(np.float32),
+        done=(np.arange(t) == t - 1).astype(np.float32),
+    )
+    obs = {
+        "feat": rng.normal(size=(t + 1, 32)).astype(np.float32),
+        "state": rng.normal(size=(t + 1, CFG.state_dim)).astype(np.float32),
+    }
     return steps, obs
 
 
@@ -77,8 +91,17 @@ def _commit(run, t, seed, corrected=(), success=True):
     _, codec, store, log = run
     steps, obs = _episode(t, seed, corrected)
     ctx = _contexts(t + 1, seed)
-    idx = commit_episode(log, store, codec, contexts=ctx, steps=steps, observations=obs, success=success,
-                         critic_dims=range(CFG.action_dim), eps=1e-3)
+    idx = commit_episode(
+        log,
+        store,
+        codec,
+        contexts=ctx,
+        steps=steps,
+        observations=obs,
+        success=success,
+        critic_dims=range(CFG.action_dim),
+        eps=1e-3,
+    )
     return idx, steps, obs, ctx
 
 
@@ -101,8 +124,17 @@ def test_commit_links_contexts_and_rebuilds_r_and_c(run):
     np.testing.assert_array_equal(batch.ctx.k[:, 0][:, codec.schema], ctx[0][:, 2][:, codec.schema])
     with pytest.raises(ValueError, match="NaN"):
         steps_bad = dataclasses.replace(steps, a_exec=np.full_like(steps.a_exec, np.nan))
-        commit_episode(log, store, codec, contexts=ctx, steps=steps_bad, observations=obs, success=True,
-                       critic_dims=range(CFG.action_dim), eps=1e-3)
+        commit_episode(
+            log,
+            store,
+            codec,
+            contexts=ctx,
+            steps=steps_bad,
+            observations=obs,
+            success=True,
+            critic_dims=range(CFG.action_dim),
+            eps=1e-3,
+        )
     assert len(log.indices()) == 2  # the rejected episode left nothing behind
 
 
@@ -110,13 +142,26 @@ def test_raw_observations_round_trip_for_the_no_kv_cache_mode(run):
     tmp_path, codec, store, log = run
     steps, obs = _episode(5, 3)
     rng = np.random.default_rng(3)
-    raw = Observation(tokens=rng.integers(0, 9, (6, CFG.max_text_tokens)).astype(np.int32),
-                      token_mask=rng.uniform(size=(6, CFG.max_text_tokens)) < 0.5,
-                      state=obs["state"], privileged=rng.normal(size=(6, CFG.privileged_dim)).astype(np.float32))
+    raw = Observation(
+        tokens=rng.integers(0, 9, (6, CFG.max_text_tokens)).astype(np.int32),
+        token_mask=rng.uniform(size=(6, CFG.max_text_tokens)) < 0.5,
+        state=obs["state"],
+        privileged=rng.normal(size=(6, CFG.privileged_dim)).astype(np.float32),
+    )
 
     def commit(o):
-        return commit_episode(log, store, codec, contexts=_contexts(6, 3), steps=steps, observations=obs,
-                              success=True, critic_dims=range(CFG.action_dim), eps=1e-3, extra_obs=o)
+        return commit_episode(
+            log,
+            store,
+            codec,
+            contexts=_contexts(6, 3),
+            steps=steps,
+            observations=obs,
+            success=True,
+            critic_dims=range(CFG.action_dim),
+            eps=1e-3,
+            extra_obs=o,
+        )
 
     with pytest.raises(TypeError, match="Observation"):
         commit(raw.arrays())
@@ -165,8 +210,14 @@ def test_sampler_window_and_correction_halves():
         t = 10
         c = np.zeros(t, np.float32)
         c[e % t] = 1
-        replay.add({"ctx_id": np.arange(t) + 10 * e, "c": c, "rewards": np.zeros((t, 3), np.float32),
-                    "done": np.zeros(t, np.float32)})
+        replay.add(
+            {
+                "ctx_id": np.arange(t) + 10 * e,
+                "c": c,
+                "rewards": np.zeros((t, 3), np.float32),
+                "done": np.zeros(t, np.float32),
+            }
+        )
     s = Sampler(replay, batch=16, window=50, rng=np.random.default_rng(0))
     assert s.ready()
     draws = np.concatenate([s.sample() for _ in range(200)]).reshape(200, 16)
@@ -216,9 +267,13 @@ def test_no_inference_ever_sees_a_mix_of_two_versions(tmp_path):
     shapes = {"a": (64, 64), "b": {"c": (128,), "d": (8, 8, 8)}}
 
     def params(version):
-        return {"a": np.full(shapes["a"], version, np.float32),
-                "b": {"c": np.full(shapes["b"]["c"], version, np.float32),
-                      "d": np.full(shapes["b"]["d"], version, np.float32)}}
+        return {
+            "a": np.full(shapes["a"], version, np.float32),
+            "b": {
+                "c": np.full(shapes["b"]["c"], version, np.float32),
+                "d": np.full(shapes["b"]["d"], version, np.float32),
+            },
+        }
 
     pub.publish(0, params(0), block=True)
     sub = PolicySubscriber(transport, place=lambda p: p, poll_s=0.0)
@@ -229,8 +284,11 @@ def test_no_inference_ever_sees_a_mix_of_two_versions(tmp_path):
     def infer():
         while not stop.is_set():
             version, p = sub.active()
-            vals = {float(np.unique(x)[0]) for x in flatten(p).values()} | {
-                float(x.min()) for x in flatten(p).values()} | {float(x.max()) for x in flatten(p).values()}
+            vals = (
+                {float(np.unique(x)[0]) for x in flatten(p).values()}
+                | {float(x.min()) for x in flatten(p).values()}
+                | {float(x.max()) for x in flatten(p).values()}
+            )
             if vals != {float(version.step)}:
                 bad.append((version, vals))
             seen.add(version)
@@ -282,7 +340,7 @@ def test_a_resumed_learner_supersedes_what_it_published_before(tmp_path):
     assert again.epoch == 1
     v = again.publish(10, _lora(-10), block=True)
     assert v == PolicyVersion(1, 10) and transport.latest_version() == v
-    assert PolicyVersion(1, 10) in transport.versions()        # pruning kept the newest, not the highest step
+    assert PolicyVersion(1, 10) in transport.versions()  # pruning kept the newest, not the highest step
     assert sub.poll_once() and sub.active()[0] == v and sub.active()[1]["blocks"]["q_lora_b"][0, 0] == -10
     again.publish(20, _lora(-20), block=True)
     assert sub.poll_once() and sub.active()[0] == PolicyVersion(1, 20)
@@ -314,12 +372,12 @@ def test_corrupt_or_non_finite_publications_are_skipped_and_a_later_one_arrives(
     # Non-finite parameters: the publisher refuses them; written past it, the subscriber does.
     with pytest.raises(FloatingPointError, match="update 3"):
         pub.publish(3, _lora(np.nan), block=True)
-    assert transport.latest_version() == PolicyVersion(0, 2)    # nothing was published
+    assert transport.latest_version() == PolicyVersion(0, 2)  # nothing was published
     transport.publish(PolicyVersion(0, 3), flatten(_lora(np.inf)))
     assert sub.poll_once() is False and "non-finite" in said[-1]
     assert [str(v) for v, _ in sub.rejected] == ["0:1", "0:2", "0:3"]
-    assert sub.poll_once() is False and len(said) == 3          # each bad version is reported once
-    pub.publish(4, _lora(4.0), block=True)                      # a later good publication is taken
+    assert sub.poll_once() is False and len(said) == 3  # each bad version is reported once
+    pub.publish(4, _lora(4.0), block=True)  # a later good publication is taken
     assert sub.poll_once() and sub.active()[0] == PolicyVersion(0, 4)
     sub.close()
 
@@ -342,7 +400,7 @@ def test_open_writer_reclaims_what_a_killed_commit_left(run):
     assert said == ["stream: reclaimed 5 orphan contexts and 1 temporary files of an interrupted commit"]
     idx, _, _, ctx = _commit((tmp_path, codec, store, log), 2, 3)
     ep = log.read(idx)
-    assert ep["ctx_id"].min() == top + 1                           # the orphans' ids, now referenced
+    assert ep["ctx_id"].min() == top + 1  # the orphans' ids, now referenced
     replay = ReplayBuffer()
     for _, e in ExperienceLog(str(tmp_path)).new_episodes():
         replay.add(e)
@@ -374,14 +432,29 @@ def test_the_actor_refuses_a_non_finite_proposal_before_anything_moves(run):
             return *self.encode(obs), a, PolicyVersion(0, 7)
 
     obs = SimpleNamespace(state=np.zeros((1, CFG.state_dim), np.float32))
-    ae = ActorEnv(env=env, obs_fn=lambda s: obs, operator=lambda s, prop, rng: (False, prop),
-                  to_env=lambda a: a, to_model=lambda a: a)
-    with pytest.raises(FloatingPointError, match="policy version 0:7 proposed a non-finite chunk at episode 0, "
-                                                  "decision 0"):
-        run_actor(str(tmp_path), ae, Core(), codec, ActorConfig(max_decisions=3), critic_dims=range(3),
-                  critic_steps=None, correction_eps=1e-3, episodes=1)
+    ae = ActorEnv(
+        env=env,
+        obs_fn=lambda s: obs,
+        operator=lambda s, prop, rng: (False, prop),
+        to_env=lambda a: a,
+        to_model=lambda a: a,
+    )
+    with pytest.raises(
+        FloatingPointError, match="policy version 0:7 proposed a non-finite chunk at episode 0, decision 0"
+    ):
+        run_actor(
+            str(tmp_path),
+            ae,
+            Core(),
+            codec,
+            ActorConfig(max_decisions=3),
+            critic_dims=range(3),
+            critic_steps=None,
+            correction_eps=1e-3,
+            episodes=1,
+        )
     assert stepped == [] and ExperienceLog(str(tmp_path)).indices() == []
-    ContextStore.open(str(tmp_path / "contexts")).close()     # the actor released the store on the way out
+    ContextStore.open(str(tmp_path / "contexts")).close()  # the actor released the store on the way out
 
 
 def test_stored_chunks_are_the_executed_commands_and_a_time_limit_is_a_truncation(run):
@@ -400,8 +473,9 @@ def test_stored_chunks_are_the_executed_commands_and_a_time_limit_is_a_truncatio
     limit = 2 * he + 1  # control steps: decisions of 3, 3, then 1 before the time limit
 
     def state(n):
-        return SimpleNamespace(reward=0.0, done=float(n >= limit), success=0.0, n=n,
-                               metrics={"truncated": float(n >= limit)})
+        return SimpleNamespace(
+            reward=0.0, done=float(n >= limit), success=0.0, n=n, metrics={"truncated": float(n >= limit)}
+        )
 
     env = SimpleNamespace(jit_reset=lambda k: state(0), jit_step=lambda s, u: state(s.n + 1))
     k, v, mask = _contexts(1, 0)
@@ -426,8 +500,17 @@ def test_stored_chunks_are_the_executed_commands_and_a_time_limit_is_a_truncatio
 
     obs = SimpleNamespace(state=np.zeros((1, CFG.state_dim), np.float32))
     ae = ActorEnv(env=env, obs_fn=lambda s: obs, operator=operator, to_env=lambda a: a, to_model=lambda a: a)
-    run_actor(str(tmp_path), ae, Core(), codec, ActorConfig(executed_steps=he, max_decisions=5),
-              critic_dims=range(d), critic_steps=he, correction_eps=1e-3, episodes=1)
+    run_actor(
+        str(tmp_path),
+        ae,
+        Core(),
+        codec,
+        ActorConfig(executed_steps=he, max_decisions=5),
+        critic_dims=range(d),
+        critic_steps=he,
+        correction_eps=1e-3,
+        episodes=1,
+    )
     ep = ExperienceLog(str(tmp_path)).read(0)
     executed = np.concatenate([np.full(he, -0.5), np.full(he, 0.2), np.full(1, 0.3)])
     want = executed[np.minimum(np.arange(3)[:, None] * he + np.arange(h), len(executed) - 1)]
@@ -484,24 +567,33 @@ def test_an_operators_label_is_what_bc_imitates_and_the_critic_still_scores_what
             self.last_label = None
             if s.n == he:
                 self.last_label = np.full_like(prop, 0.6)
-                self.last_label[0] = 3.0                 # beyond the policy's range: clipped
+                self.last_label[0] = 3.0  # beyond the policy's range: clipped
                 return True, np.full_like(prop, 0.02)
             return False, prop
 
     obs = SimpleNamespace(state=np.zeros((1, CFG.state_dim), np.float32))
     ae = ActorEnv(env=env, obs_fn=lambda s: obs, operator=Operator(), to_env=lambda a: a, to_model=lambda a: a)
-    run_actor(str(tmp_path), ae, Core(), codec, ActorConfig(executed_steps=he, max_decisions=5),
-              critic_dims=range(d), critic_steps=he, correction_eps=1e-3, episodes=1)
+    run_actor(
+        str(tmp_path),
+        ae,
+        Core(),
+        codec,
+        ActorConfig(executed_steps=he, max_decisions=5),
+        critic_dims=range(d),
+        critic_steps=he,
+        correction_eps=1e-3,
+        episodes=1,
+    )
     ep = ExperienceLog(str(tmp_path)).read(0)
-    np.testing.assert_allclose(ep["a_exec"][1, :he, 0], 0.02, atol=1e-6)      # the critic: what ran
+    np.testing.assert_allclose(ep["a_exec"][1, :he, 0], 0.02, atol=1e-6)  # the critic: what ran
     # Control steps 0-8: the policy's 0.1 at 0-2 and 6-8; the operator's label at 3-5 (3.0 clipped).
     per_step = np.full((3 * he, d), 0.1, np.float32)
-    per_step[he:2 * he] = 0.6
+    per_step[he : 2 * he] = 0.6
     per_step[he] = 1.0
-    for t in range(3):   # chunk t: steps 3t .. 3t + H - 1, past the end the last step repeated
+    for t in range(3):  # chunk t: steps 3t .. 3t + H - 1, past the end the last step repeated
         want = per_step[np.minimum(he * t + np.arange(h), 3 * he - 1)]
         np.testing.assert_allclose(ep["a_bc"][t], want, atol=1e-6)
-    np.testing.assert_allclose(ep["a_bc"][2], ep["a_exec"][2])   # nothing corrected from there on
+    np.testing.assert_allclose(ep["a_bc"][2], ep["a_exec"][2])  # nothing corrected from there on
     np.testing.assert_array_equal(ep["c"], [0, 1, 0])
 
 
@@ -531,6 +623,7 @@ def test_four_robots_share_each_inference_and_commit_their_own_episodes(run):
     def make_env(i):  # robot i's episodes last i + 1 decisions
         def state(n):
             return SimpleNamespace(reward=0.0, done=float(n >= he * (i + 1)), success=1.0, n=n, metrics={})
+
         return SimpleNamespace(jit_reset=lambda k: state(0), jit_step=lambda s, u: state(s.n + 1))
 
     class Operator:
@@ -546,10 +639,11 @@ def test_four_robots_share_each_inference_and_commit_their_own_episodes(run):
     calls = []
 
     class Core:
-        def encode(self, obs):   # every row's context and features carry its robot's id
+        def encode(self, obs):  # every row's context and features carry its robot's id
             rows = np.asarray(obs.state)[:, 0]
-            k = np.broadcast_to(rows[None, :, None, None, None],
-                                (CFG.depth, len(rows), mask1.shape[1], CFG.num_kv_heads, CFG.head_dim))
+            k = np.broadcast_to(
+                rows[None, :, None, None, None], (CFG.depth, len(rows), mask1.shape[1], CFG.num_kv_heads, CFG.head_dim)
+            )
             feat = np.broadcast_to(rows[:, None], (len(rows), 32)).astype(np.float32)
             return Context(k=k.astype(np.float32), v=k.astype(np.float32), mask=np.repeat(mask1, len(rows), 0)), feat
 
@@ -558,32 +652,48 @@ def test_four_robots_share_each_inference_and_commit_their_own_episodes(run):
             return *self.encode(obs), np.full((len(np.asarray(obs.state)), h, d), 0.1, np.float32), PolicyVersion(0, 1)
 
     ops = [Operator() for _ in range(n_rob)]
-    aes = [ActorEnv(env=make_env(i), obs_fn=lambda s, i=i: Obs(state=np.full((1, CFG.state_dim), float(i), np.float32)),
-                    operator=ops[i], to_env=lambda a: a, to_model=lambda a: a) for i in range(n_rob)]
+    aes = [
+        ActorEnv(
+            env=make_env(i),
+            obs_fn=lambda s, i=i: Obs(state=np.full((1, CFG.state_dim), float(i), np.float32)),
+            operator=ops[i],
+            to_env=lambda a: a,
+            to_model=lambda a: a,
+        )
+        for i in range(n_rob)
+    ]
     sc = StreamConfig(batch=10_000, updates_per_robot_s=1.0, lockstep=True)
     open(os.path.join(str(tmp_path), READY_MARKER), "w").close()
     sub = SimpleNamespace(active=lambda: (PolicyVersion(0, 10**9), None))
     gate = LockstepGate(str(tmp_path), sc, sub, threading.Event())
-    summaries = run_actor(str(tmp_path), aes, Core(), codec, ActorConfig(executed_steps=he, max_decisions=10,
-                                                                         num_robots=n_rob),
-                          critic_dims=range(d), critic_steps=he, correction_eps=1e-3, episodes=10,
-                          before_episode=gate.wait)
+    summaries = run_actor(
+        str(tmp_path),
+        aes,
+        Core(),
+        codec,
+        ActorConfig(executed_steps=he, max_decisions=10, num_robots=n_rob),
+        critic_dims=range(d),
+        critic_steps=he,
+        correction_eps=1e-3,
+        episodes=10,
+        before_episode=gate.wait,
+    )
     log = ExperienceLog(str(tmp_path))
     ctx_store = ContextStore.open(str(tmp_path / "contexts"), writable=False)
     assert len(summaries) == 10 and sorted(s["episode"] for s in summaries) == log.indices() == list(range(10))
-    assert set(calls) == {n_rob}                                      # one inference for all four, always
-    order = [s["robot"] for s in summaries]                           # commit order
+    assert set(calls) == {n_rob}  # one inference for all four, always
+    order = [s["robot"] for s in summaries]  # commit order
     assert set(order) == set(range(n_rob))
-    assert order.index(3) > [i for i, r in enumerate(order) if r == 0][1]   # robot 0 went on meanwhile
+    assert order.index(3) > [i for i, r in enumerate(order) if r == 0][1]  # robot 0 went on meanwhile
     for s in summaries:
         ep = log.read(s["episode"])
-        assert len(ep["ctx_id"]) == s["robot"] + 1                    # its own episode's length
+        assert len(ep["ctx_id"]) == s["robot"] + 1  # its own episode's length
         np.testing.assert_array_equal(ep["feat"], float(s["robot"]))  # its own rows of each inference
-        np.testing.assert_array_equal(ctx_store.get(np.concatenate([ep["ctx_id"], ep["next_ctx_id"][-1:]])),
-                                      float(s["robot"]))               # its own contexts, the final one too
+        np.testing.assert_array_equal(
+            ctx_store.get(np.concatenate([ep["ctx_id"], ep["next_ctx_id"][-1:]])), float(s["robot"])
+        )  # its own contexts, the final one too
     assert [o.resets for o in ops] == [order.count(i) for i in range(n_rob)]
     total = sum(float(np.sum(log.read(i)["n_exec"])) for i in log.indices())
     assert total == sum(he * (r + 1) for r in order)
     gate.wait()
-    assert gate.robot_steps == total                                  # summed over the robots
-
+    assert gate.robot_steps == total  # summed over the robots

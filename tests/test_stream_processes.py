@@ -4,12 +4,10 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
-import pytest
 
 from stream.actor_loop import ActorConfig
 from stream.buffers import ExperienceLog
@@ -64,9 +62,13 @@ class _Proc:
 
 def test_kill_9_and_restart_loses_no_committed_transition(tmp_path):
     run_dir = str(tmp_path / "run")
-    init_run(run_dir, preset="tiny", env_factory="reach",
-             stream=StreamConfig(batch=8, warmup_steps=2, n_pub=2, checkpoint_every=4, poll_s=0.1),
-             actor=ActorConfig(max_decisions=12))
+    init_run(
+        run_dir,
+        preset="tiny",
+        env_factory="reach",
+        stream=StreamConfig(batch=8, warmup_steps=2, n_pub=2, checkpoint_every=4, poll_s=0.1),
+        actor=ActorConfig(max_decisions=12),
+    )
     rng = np.random.default_rng(0)
     learner = _Proc(run_dir, "learner")
     actor1 = _Proc(run_dir, "actor", "--episodes=60")

@@ -27,9 +27,15 @@ KILLS = 30
 class _Launcher:
     def __init__(self, run_dir):
         env = dict(os.environ, PYTHONPATH=ROOT, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
-        self.p = subprocess.Popen([sys.executable, "-m", "tests.scripts.soak_roles", "serve", run_dir], cwd=ROOT,
-                                  env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True)
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "tests.scripts.soak_roles", "serve", run_dir],
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.lines: list[str] = []
         self.events = {r: threading.Semaphore(0) for r in ("actor", "learner")}
         self._started = {r: threading.Semaphore(0) for r in ("actor", "learner")}
@@ -103,22 +109,24 @@ def test_thirty_kills_in_a_row_lose_nothing(tmp_path):
     episodes = log.indices()
     committed = {int(x.split()[2]) for x in said if x.startswith("actor committed ")}
     assert committed <= set(episodes) and len(episodes) >= sure > 0
-    assert episodes == list(range(len(episodes)))                        # no index skipped or reused
-    store = open_writer(os.path.join(run_dir, "contexts"), log)          # reclaims the last kill's orphans
+    assert episodes == list(range(len(episodes)))  # no index skipped or reused
+    store = open_writer(os.path.join(run_dir, "contexts"), log)  # reclaims the last kill's orphans
     referenced = set()
     for e in episodes:
         ep = log.read(e)
         ids = np.append(ep["ctx_id"], ep["next_ctx_id"][-1])
-        got = store.get(ids)                                             # hash-verified reads
+        got = store.get(ids)  # hash-verified reads
         np.testing.assert_array_equal(got[:, 0, 0, 0, 0, 0], e * 1000 + np.arange(len(ids)))
         referenced |= set(ids.tolist())
-    assert referenced == set(range(len(store)))                          # no orphan
+    assert referenced == set(range(len(store)))  # no orphan
     assert not [f for f in os.listdir(log.dir) if f.startswith(".tmp_")]
     store.close()
     # The actor never saw a policy version go back, although the learner resumed from older steps.
     seen = [tuple(map(int, x.split())) for x in open(os.path.join(run_dir, "actor_versions.log"))]
     assert seen and seen == sorted(seen)
-    assert len({v[0] for v in seen}) > 1                                 # it lived through learner restarts
+    assert len({v[0] for v in seen}) > 1  # it lived through learner restarts
     kills = sum(1 for x in said if x.startswith("started "))
-    print(f"soak: {KILLS + 2} kills of {kills} role processes, {len(episodes)} episodes committed and readable, "
-          f"{len(store)} contexts, {elapsed:.0f} s")
+    print(
+        f"soak: {KILLS + 2} kills of {kills} role processes, {len(episodes)} episodes committed and readable, "
+        f"{len(store)} contexts, {elapsed:.0f} s"
+    )

@@ -22,7 +22,7 @@ def test_keyboard_corrections(tmp_path):
     n = len(ep["actions"])
     assert n == 15 and ep["state"].shape == (16, 19) and ep["privileged"].shape == (16, 3)
     iv = ep["intervened"].astype(bool)
-    np.testing.assert_array_equal(np.flatnonzero(iv), np.arange(4, 11))      # INSERT .. the step before DELETE
+    np.testing.assert_array_equal(np.flatnonzero(iv), np.arange(4, 11))  # INSERT .. the step before DELETE
     # away from the operator the policy's proposal is what ran; under it, the keys ran instead
     np.testing.assert_array_equal(ep["actions"][~iv], ep["proposal"][~iv])
     moving = iv & (np.abs(ep["actions"][:, :3]).max(1) > 0)
@@ -31,15 +31,15 @@ def test_keyboard_corrections(tmp_path):
     sim = teleop.PlainSim()
     up = sim.base_R.T @ np.array([1e-3, 0, 0])
     np.testing.assert_allclose(ep["actions"][5, :3], up, atol=1e-7)
-    np.testing.assert_allclose(ep["actions"][9, :3], up / 10, atol=1e-7)       # after the fine toggle
-    np.testing.assert_allclose(ep["actions"][4, :6], 0.0, atol=1e-7)           # the take-over step itself holds
+    np.testing.assert_allclose(ep["actions"][9, :3], up / 10, atol=1e-7)  # after the fine toggle
+    np.testing.assert_allclose(ep["actions"][4, :6], 0.0, atol=1e-7)  # the take-over step itself holds
     assert summary["episodes"][0]["intervened_steps"] == 7
 
 
 @pytest.mark.parametrize("interface", ["keyboard", "master_sim"])
 def test_demonstrations(tmp_path, interface):
     summary, (ep,) = record(tmp_path, interface=interface, mode="demo", episodes=1)
-    assert not ep["intervened"].any()                                 # a demonstration is no correction
+    assert not ep["intervened"].any()  # a demonstration is no correction
     np.testing.assert_array_equal(ep["proposal"], ep["actions"])
     meta, stats = demo_meta(str(tmp_path / "demos"))
     assert meta["action_size"] == 7 and meta["episodes"] == 1 and set(stats) == {"actions", "state", "privileged"}
@@ -47,7 +47,7 @@ def test_demonstrations(tmp_path, interface):
     cmd, moved = ep["actions"][:, :3].sum(0), ep["state"][-1, :3]
     assert np.linalg.norm(cmd) > 0.01
     assert np.linalg.norm(moved - cmd) < 0.3 * np.linalg.norm(cmd)
-    assert ep["actions"][:, 6].max() == 1.0                           # the gripper was closed on the way
+    assert ep["actions"][:, 6].max() == 1.0  # the gripper was closed on the way
 
 
 def test_master_corrections(tmp_path):
@@ -56,7 +56,7 @@ def test_master_corrections(tmp_path):
     first = np.flatnonzero(iv)[0]
     assert first == 6 and iv.sum() == 24 and not iv[-1]
     np.testing.assert_array_equal(ep["actions"][~iv], ep["proposal"][~iv])
-    assert np.abs(ep["actions"][first, :3]).max() < 5e-3                      # the aligned master takes over smoothly
+    assert np.abs(ep["actions"][first, :3]).max() < 5e-3  # the aligned master takes over smoothly
 
 
 def test_bad_config_and_cli(tmp_path):
@@ -66,10 +66,23 @@ def test_bad_config_and_cli(tmp_path):
         teleop.Config(interface="master_hw", headless=True).check()
     out = tmp_path / "cli"
     env = dict(os.environ)
-    env.pop("DISPLAY", None)                          # no display: headless by default
-    r = subprocess.run([sys.executable, "-m", "experiments.teleop", "--interface=keyboard", "--sim=mujoco",
-                        f"--out={out}", "--keys=UP*3,_"], capture_output=True, text=True, env=env, timeout=120,
-                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env.pop("DISPLAY", None)  # no display: headless by default
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.teleop",
+            "--interface=keyboard",
+            "--sim=mujoco",
+            f"--out={out}",
+            "--keys=UP*3,_",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert '"steps": 4' in r.stdout and (out / "meta.json").exists()
 
@@ -96,8 +109,9 @@ def test_live_keyboard_through_the_viewer_callback(tmp_path, monkeypatch):
     import mujoco.viewer
 
     from robots.teleop.keyboard import KEYCODES
+
     K = KEYCODES
-    presses = [[], [K["INSERT"]], [K["UP"], K["UP"]], [K["A"]], [K["HOME"]], [K["DELETE"]]]   # "A": the viewer's
+    presses = [[], [K["INSERT"]], [K["UP"], K["UP"]], [K["A"]], [K["HOME"]], [K["DELETE"]]]  # "A": the viewer's
     made = []
 
     def launch(m, d, key_callback=None):

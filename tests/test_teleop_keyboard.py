@@ -5,7 +5,7 @@ import pytest
 
 from robots import so3
 from robots.interface import Representation, SafetyLimits, apply_delta
-from robots.teleop import KinematicSlave, KeyboardTeleop, MjSlave, ScriptedKeys, StepSizes, parse_script
+from robots.teleop import KeyboardTeleop, KinematicSlave, MjSlave, ScriptedKeys, StepSizes, parse_script
 from robots.teleop.keyboard import KEYCODES, LAYOUTS
 
 
@@ -24,21 +24,21 @@ def test_increments_modes_and_gripper():
     kb = KeyboardTeleop()
     u = run(kb, "UP,INSERT,UP,LEFT+PAGE_DOWN,END,UP,KP_8,END,KP_7,HOME,DELETE,UP,HOME")
     assert u.shape == (13, 7)
-    np.testing.assert_allclose(u[0], 0.0)                      # not engaged: the press is ignored
+    np.testing.assert_allclose(u[0], 0.0)  # not engaged: the press is ignored
     np.testing.assert_allclose(u[2, :6], [1e-3, 0, 0, 0, 0, 0])
     np.testing.assert_allclose(u[3, :6], [0, 1e-3, -1e-3, 0, 0, 0])
-    np.testing.assert_allclose(u[5, :6], [1e-4, 0, 0, 0, 0, 0])          # fine step
+    np.testing.assert_allclose(u[5, :6], [1e-4, 0, 0, 0, 0, 0])  # fine step
     np.testing.assert_allclose(u[6, :6], [0, 0, 0, np.deg2rad(0.1), 0, 0], atol=1e-15)
     np.testing.assert_allclose(u[8, :6], [0, 0, 0, 0, 0, np.deg2rad(1.0)], atol=1e-15)
-    assert u[9, 6] == 1.0 and u[10, 6] == 1.0                 # gripper closed, held after hand-back
-    assert not kb.engaged and kb.ignored == 3                  # UP twice and HOME while not engaged
+    assert u[9, 6] == 1.0 and u[10, 6] == 1.0  # gripper closed, held after hand-back
+    assert not kb.engaged and kb.ignored == 3  # UP twice and HOME while not engaged
     assert kb.drain_events() == ["take_over", "hand_back"]
 
 
 def test_presses_accumulate_and_carry_over_the_step_limit():
     kb = KeyboardTeleop(always_engaged=True)
     u = run(kb, "UP+UP+UP+UP+UP+UP+UP+UP+UP+UP+UP+UP+UP+UP+UP,_,_")
-    np.testing.assert_allclose(u[:, 0], [0.010, 0.005, 0.0], atol=1e-15)   # 15 mm at 10 mm per step
+    np.testing.assert_allclose(u[:, 0], [0.010, 0.005, 0.0], atol=1e-15)  # 15 mm at 10 mm per step
     kb.press(*["KP_8"] * 4)
     kb.press(*["KP_4"] * 4)
     for _ in range(3):
@@ -48,7 +48,7 @@ def test_presses_accumulate_and_carry_over_the_step_limit():
 
 
 def test_task_frame_and_tool_frame():
-    Rz = so3.exp([0, 0, np.pi / 2])            # task x along base y
+    Rz = so3.exp([0, 0, np.pi / 2])  # task x along base y
     kb = KeyboardTeleop(task_R=Rz, always_engaged=True)
     np.testing.assert_allclose(run(kb, "UP")[0, :3], [0, 1e-3, 0], atol=1e-15)
     # a tool-frame action must move the TCP where the base-frame one does
@@ -67,7 +67,7 @@ def test_task_frame_and_tool_frame():
 
 def test_viewer_callback_and_letters_layout():
     kb = KeyboardTeleop(layout="letters")
-    for code in (KEYCODES["I"], KEYCODES["W"], 999, KEYCODES["UP"]):   # 999, UP: not ours, ignored
+    for code in (KEYCODES["I"], KEYCODES["W"], 999, KEYCODES["UP"]):  # 999, UP: not ours, ignored
         kb.key_callback(code)
     np.testing.assert_allclose(kb.action()[:3], [1e-3, 0, 0])
     assert kb.engaged
@@ -114,7 +114,7 @@ def test_actions_integrate_to_the_tcp_motion_exactly():
     for uk in u:
         Rexp = so3.exp(uk[3:6]) @ Rexp
     np.testing.assert_allclose(R, Rexp, atol=1e-9)
-    keyed = so3.exp([0, 0, 2 * np.deg2rad(1.0)]) @ so3.exp([0, -4 * np.deg2rad(0.1), 0])   # 4 fine -ry, 2 coarse +rz
+    keyed = so3.exp([0, 0, 2 * np.deg2rad(1.0)]) @ so3.exp([0, -4 * np.deg2rad(0.1), 0])  # 4 fine -ry, 2 coarse +rz
     np.testing.assert_allclose(R @ R0.T, keyed, atol=1e-9)
 
 
@@ -123,14 +123,14 @@ def test_actions_match_the_motion_of_the_force_controlled_arm():
     slave = MjSlave()
     p0, _ = slave.tcp()
     kb = KeyboardTeleop(always_engaged=True)
-    u = run(kb, "+".join(["UP"] * 4) + "*10,_*3", slave)          # 4 mm per step for 10 steps
+    u = run(kb, "+".join(["UP"] * 4) + "*10,_*3", slave)  # 4 mm per step for 10 steps
     d = slave.tcp()[0] - p0
     cmd = u[:, :3].sum(0)
     # the arm covers most of each step's delta within the period (envs/core: about 80%) ...
     assert 0.75 < d @ cmd / (cmd @ cmd) <= 1.0
     # ... along the commanded axis
     assert np.linalg.norm(d - (d @ cmd) / (cmd @ cmd) * cmd) < 0.05 * np.linalg.norm(cmd)
-    np.testing.assert_allclose(slave.state()[:3], d, atol=1e-12)      # Eq. 21 x_rel is that displacement
+    np.testing.assert_allclose(slave.state()[:3], d, atol=1e-12)  # Eq. 21 x_rel is that displacement
     # fine steps move a tenth as far
     p1 = slave.tcp()[0]
     run(kb, "END," + "+".join(["UP"] * 4) + "*10,_*3", slave)
@@ -141,18 +141,18 @@ def test_actions_match_the_motion_of_the_force_controlled_arm():
 def test_the_mujoco_slave_goes_through_the_safety_layer():
     from robots.interface import SafetyLimits, UnsafeCommand
 
-    slave = MjSlave(limits=SafetyLimits(max_force=-1.0))        # any reading is "over the limit"
+    slave = MjSlave(limits=SafetyLimits(max_force=-1.0))  # any reading is "over the limit"
     p0, _ = slave.tcp()
     with pytest.raises(UnsafeCommand, match="non-finite"):
-        slave.step(np.array([np.nan, 0, 0, 0, 0, 0, 0.0]))      # refused before anything moves
+        slave.step(np.array([np.nan, 0, 0, 0, 0, 0, 0.0]))  # refused before anything moves
     np.testing.assert_array_equal(slave.tcp()[0], p0)
     for _ in range(3):
         slave.step(np.array([0.01, 0, 0, 0, 0, 0, 1.0]))
     assert slave.stopped and "force" in slave.stopped
-    assert np.linalg.norm(slave.tcp()[0] - p0) < 1e-3 and slave.g.tolist() == [0.0]   # held, gripper as it was
+    assert np.linalg.norm(slave.tcp()[0] - p0) < 1e-3 and slave.g.tolist() == [0.0]  # held, gripper as it was
     slave.reset()
     assert slave.stopped is None
     box = MjSlave(limits=SafetyLimits(workspace_lo=tuple(p0 - 0.002), workspace_hi=tuple(p0 + 0.002)))
     for _ in range(5):
         box.step(np.array([0.01, 0, 0, 0, 0, 0, 0.0]))
-    assert box.stopped is None and box.tcp()[0][0] - p0[0] < 0.003     # the box clipped the targets
+    assert box.stopped is None and box.tcp()[0][0] - p0[0] < 0.003  # the box clipped the targets

@@ -12,7 +12,7 @@ from acob.inspect import param_counts
 from acob.lora import from_pure, split_trainable, to_pure, zero_lora_b
 from acob.tokenizer import ByteTokenizer
 from acob.types import Observation
-from acob.vla import ActionExpert, VLA, joint_velocity, sample_actions
+from acob.vla import ActionExpert, joint_velocity, sample_actions
 from tests.conftest import make_obs
 
 
@@ -53,8 +53,10 @@ def test_masked_inputs_do_not_leak(tiny_cfg, tiny_vla):
     obs = obs.replace(image_mask=jnp.array([[True, False], [True, False]]))
     noise = jax.random.normal(jax.random.key(2), (2, tiny_cfg.horizon, tiny_cfg.action_dim))
     base = tiny_vla.sample_actions(tiny_vla.encode_prefix(obs)[0], noise)
-    changed = obs.replace(images=obs.images.at[:, 1].set(7.0),                 # only the absent camera changes
-                          tokens=jnp.where(obs.token_mask, obs.tokens, 99))   # and the padding
+    changed = obs.replace(
+        images=obs.images.at[:, 1].set(7.0),  # only the absent camera changes
+        tokens=jnp.where(obs.token_mask, obs.tokens, 99),
+    )  # and the padding
     np.testing.assert_allclose(tiny_vla.sample_actions(tiny_vla.encode_prefix(changed)[0], noise), base, atol=1e-6)
     visible = obs.replace(images=obs.images.at[:, 0].set(7.0))
     assert float(jnp.max(jnp.abs(tiny_vla.sample_actions(tiny_vla.encode_prefix(visible)[0], noise) - base))) > 1e-4
@@ -84,8 +86,7 @@ def test_trainable_subspace_is_only_lora(tiny_vla):
     _, lora, base = split_trainable(tiny_vla.expert)
     names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(to_pure(lora))]
     assert names and all("_lora_" in n for n in names)
-    assert not any("_lora_" in jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(
-        to_pure(base)))
+    assert not any("_lora_" in jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(to_pure(base)))
     assert {n.split("'")[-2].rsplit("_lora_", 1)[0] for n in names} == {"q", "k", "v", "o", "gate", "up", "down"}
     # Plain-dict round trip (what policy publication moves) and a structural mismatch error.
     back = from_pure(lora, to_pure(lora))
@@ -104,8 +105,11 @@ def test_gradient_flows_through_the_sampler(tiny_cfg, tiny_vla):
         return jnp.sum(sample_actions(nnx.merge(g, lora, base), ctx, noise, tiny_cfg.num_sample_steps) ** 2)
 
     grads = to_pure(jax.grad(f)(lora))
-    b_norm = sum(float(jnp.sum(v**2)) for p, v in jax.tree_util.tree_leaves_with_path(grads)
-                 if "lora_b" in jax.tree_util.keystr(p))
+    b_norm = sum(
+        float(jnp.sum(v**2))
+        for p, v in jax.tree_util.tree_leaves_with_path(grads)
+        if "lora_b" in jax.tree_util.keystr(p)
+    )
     assert b_norm > 1e-8  # zero B still receives gradient, so Stage II can leave theta_0
 
 

@@ -21,6 +21,22 @@ from .master_arm import MasterTeleop, MisalignedMaster
 from .mjslave import KinematicSlave, MjSlave
 from .sim_master import OperatorScript, SimMaster, Tremor
 
-__all__ = ["DynamixelMaster", "KeyboardTeleop", "KinematicSlave", "LAYOUTS", "MasterTeleop", "MisalignedMaster",
-           "MjSlave", "OperatorScript", "ScriptedKeys", "Servo", "SimMaster", "SlaveKinematics", "StepSizes",
-           "Tremor", "graded_servos", "parse_script", "scaled_spec"]
+__all__ = [
+    "DynamixelMaster",
+    "KeyboardTeleop",
+    "KinematicSlave",
+    "LAYOUTS",
+    "MasterTeleop",
+    "MisalignedMaster",
+    "MjSlave",
+    "OperatorScript",
+    "ScriptedKeys",
+    "Servo",
+    "SimMaster",
+    "SlaveKinematics",
+    "StepSizes",
+    "Tremor",
+    "graded_servos",
+    "parse_script",
+    "scaled_spec",
+]

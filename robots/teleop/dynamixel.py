@@ -40,8 +40,8 @@ class Servo:
     joint: str
     model: str
     id: int
-    zero_tick: int = 2048             # tick at which the joint reads 0 rad (calibration)
-    sign: int = 1                     # +1 if the servo turns with the joint axis, -1 if mirrored
+    zero_tick: int = 2048  # tick at which the joint reads 0 rad (calibration)
+    sign: int = 1  # +1 if the servo turns with the joint axis, -1 if mirrored
     min_tick: int = 0
     max_tick: int = TICKS_PER_REV - 1
     ticks_per_rev: int = TICKS_PER_REV
@@ -52,8 +52,10 @@ class Servo:
         if self.sign not in (1, -1):
             raise ValueError(f"{self.joint}: sign must be +1 or -1, got {self.sign}")
         if not self.min_tick <= self.zero_tick <= self.max_tick:
-            raise ValueError(f"{self.joint}: need min_tick <= zero_tick <= max_tick, got "
-                             f"{self.min_tick}, {self.zero_tick}, {self.max_tick}")
+            raise ValueError(
+                f"{self.joint}: need min_tick <= zero_tick <= max_tick, got "
+                f"{self.min_tick}, {self.zero_tick}, {self.max_tick}"
+            )
 
     @property
     def rad_per_tick(self) -> float:
@@ -71,8 +73,14 @@ class Servo:
         return float(min(a, b)), float(max(a, b))
 
 
-_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
-           "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
+_JOINTS = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+)
 _MODELS = ("XM540", "XM540", "XC430-T240BB", "XC330-T288", "XC330-T288", "XC330-T288")
 # The elbow stops short of +-180 deg like the UR5e's (self-collision); the others use the full turn.
 _ELBOW = (2048 - 1820, 2048 + 1820)
@@ -82,8 +90,10 @@ def graded_servos(ids: Sequence[int] = (1, 2, 3, 4, 5, 6)) -> tuple[Servo, ...]:
     """The paper's servo grading, J1..J6, with default calibration (zero at mid-range)."""
     if len(ids) != 6:
         raise ValueError(f"need 6 servo ids, got {list(ids)}")
-    return tuple(Servo(j, m, i, **({"min_tick": _ELBOW[0], "max_tick": _ELBOW[1]} if k == 2 else {}))
-                 for k, (j, m, i) in enumerate(zip(_JOINTS, _MODELS, ids)))
+    return tuple(
+        Servo(j, m, i, **({"min_tick": _ELBOW[0], "max_tick": _ELBOW[1]} if k == 2 else {}))
+        for k, (j, m, i) in enumerate(zip(_JOINTS, _MODELS, ids))
+    )
 
 
 def check_reading(q, servos: Sequence[Servo]) -> np.ndarray:
@@ -108,8 +118,13 @@ class DynamixelMaster:
     from the slave is a slow move rather than a jump (0 would mean no cap).
     """
 
-    def __init__(self, port: str = "/dev/ttyUSB0", baudrate: int = 1_000_000,
-                 servos: Sequence[Servo] | None = None, profile_velocity: int = 50):
+    def __init__(
+        self,
+        port: str = "/dev/ttyUSB0",
+        baudrate: int = 1_000_000,
+        servos: Sequence[Servo] | None = None,
+        profile_velocity: int = 50,
+    ):
         self.servos = tuple(servos or graded_servos())
         self.port_name, self.baudrate, self.profile_velocity = port, baudrate, profile_velocity
         self.mode = None
@@ -124,15 +139,15 @@ class DynamixelMaster:
         self.port = sdk.PortHandler(self.port_name)
         self.packet = sdk.PacketHandler(PROTOCOL)
         if not self.port.openPort():
-            raise IOError(f"cannot open {self.port_name}")
+            raise OSError(f"cannot open {self.port_name}")
         if not self.port.setBaudRate(self.baudrate):
-            raise IOError(f"cannot set {self.baudrate} baud on {self.port_name}")
+            raise OSError(f"cannot set {self.baudrate} baud on {self.port_name}")
         self.reader = sdk.GroupSyncRead(self.port, self.packet, ADDR_PRESENT_POSITION, 4)
         self.writer = sdk.GroupSyncWrite(self.port, self.packet, ADDR_GOAL_POSITION, 4)
         for s in self.servos:
             if not self.reader.addParam(s.id):
-                raise IOError(f"cannot add servo {s.id} ({s.joint}) to the sync read")
-            self._write(s, ADDR_TORQUE_ENABLE, 0, 1)          # EEPROM below is writable only with torque off
+                raise OSError(f"cannot add servo {s.id} ({s.joint}) to the sync read")
+            self._write(s, ADDR_TORQUE_ENABLE, 0, 1)  # EEPROM below is writable only with torque off
             self._write(s, ADDR_OPERATING_MODE, POSITION_CONTROL_MODE, 1)
             self._write(s, ADDR_MIN_POSITION_LIMIT, s.min_tick, 4)
             self._write(s, ADDR_MAX_POSITION_LIMIT, s.max_tick, 4)
@@ -143,24 +158,24 @@ class DynamixelMaster:
         fn = {1: self.packet.write1ByteTxRx, 4: self.packet.write4ByteTxRx}[size]
         res, err = fn(self.port, s.id, addr, int(value))
         if res != self.sdk.COMM_SUCCESS or err != 0:
-            raise IOError(f"servo {s.id} ({s.joint}): write {value} at {addr} failed: "
-                          f"{self.packet.getTxRxResult(res) if res != self.sdk.COMM_SUCCESS else self.packet.getRxPacketError(err)}")
+            why = self.packet.getTxRxResult(res) if res != self.sdk.COMM_SUCCESS else self.packet.getRxPacketError(err)
+            raise OSError(f"servo {s.id} ({s.joint}): write {value} at {addr} failed: {why}")
 
     def read(self) -> np.ndarray:
         """Joint angles in rad (slave convention), checked."""
         res = self.reader.txRxPacket()
         if res != self.sdk.COMM_SUCCESS:
-            raise IOError(f"sync read failed: {self.packet.getTxRxResult(res)}")
+            raise OSError(f"sync read failed: {self.packet.getTxRxResult(res)}")
         ticks = []
         for s in self.servos:
             if not self.reader.isAvailable(s.id, ADDR_PRESENT_POSITION, 4):
-                raise IOError(f"no position from servo {s.id} ({s.joint})")
+                raise OSError(f"no position from servo {s.id} ({s.joint})")
             t = self.reader.getData(s.id, ADDR_PRESENT_POSITION, 4)
-            ticks.append(t - (1 << 32) if t >= 1 << 31 else t)      # the register is a signed 32-bit value
+            ticks.append(t - (1 << 32) if t >= 1 << 31 else t)  # the register is a signed 32-bit value
         return check_reading([s.to_rad(t) for s, t in zip(self.servos, ticks)], self.servos)
 
     def read_gripper(self):
-        return None                          # no trigger servo in the paper's master
+        return None  # no trigger servo in the paper's master
 
     def set_mode(self, mode: str) -> None:
         if mode not in ("follow", "free"):
@@ -185,10 +200,10 @@ class DynamixelMaster:
         for s, qi in zip(self.servos, q):
             t = int(np.clip(s.to_tick(qi), s.min_tick, s.max_tick)) & 0xFFFFFFFF
             if not self.writer.addParam(s.id, list(t.to_bytes(4, "little"))):
-                raise IOError(f"cannot queue goal for servo {s.id}")
+                raise OSError(f"cannot queue goal for servo {s.id}")
         res = self.writer.txPacket()
         if res != self.sdk.COMM_SUCCESS:
-            raise IOError(f"sync write failed: {self.packet.getTxRxResult(res)}")
+            raise OSError(f"sync write failed: {self.packet.getTxRxResult(res)}")
 
     def advance(self, dt: float) -> None:
         """Time passes by itself on hardware (the caller's loop keeps the rate)."""

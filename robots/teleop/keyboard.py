@@ -37,31 +37,84 @@ KEYCODES: dict[str, int] = {
     **{chr(c): c for c in range(ord("A"), ord("Z") + 1)},
     **{str(d): 48 + d for d in range(10)},
     **{f"KP_{d}": 320 + d for d in range(10)},
-    "SPACE": 32, "APOSTROPHE": 39, "COMMA": 44, "MINUS": 45, "PERIOD": 46, "SLASH": 47, "SEMICOLON": 59,
-    "EQUAL": 61, "LEFT_BRACKET": 91, "BACKSLASH": 92, "RIGHT_BRACKET": 93, "GRAVE": 96,
-    "ESCAPE": 256, "ENTER": 257, "TAB": 258, "BACKSPACE": 259, "INSERT": 260, "DELETE": 261,
-    "RIGHT": 262, "LEFT": 263, "DOWN": 264, "UP": 265, "PAGE_UP": 266, "PAGE_DOWN": 267,
-    "HOME": 268, "END": 269, "KP_DECIMAL": 330, "KP_DIVIDE": 331, "KP_MULTIPLY": 332,
-    "KP_SUBTRACT": 333, "KP_ADD": 334, "KP_ENTER": 335,
+    "SPACE": 32,
+    "APOSTROPHE": 39,
+    "COMMA": 44,
+    "MINUS": 45,
+    "PERIOD": 46,
+    "SLASH": 47,
+    "SEMICOLON": 59,
+    "EQUAL": 61,
+    "LEFT_BRACKET": 91,
+    "BACKSLASH": 92,
+    "RIGHT_BRACKET": 93,
+    "GRAVE": 96,
+    "ESCAPE": 256,
+    "ENTER": 257,
+    "TAB": 258,
+    "BACKSPACE": 259,
+    "INSERT": 260,
+    "DELETE": 261,
+    "RIGHT": 262,
+    "LEFT": 263,
+    "DOWN": 264,
+    "UP": 265,
+    "PAGE_UP": 266,
+    "PAGE_DOWN": 267,
+    "HOME": 268,
+    "END": 269,
+    "KP_DECIMAL": 330,
+    "KP_DIVIDE": 331,
+    "KP_MULTIPLY": 332,
+    "KP_SUBTRACT": 333,
+    "KP_ADD": 334,
+    "KP_ENTER": 335,
 }
 KEYNAMES = {v: k for k, v in KEYCODES.items()}
 
 # Motion commands: (axis index into [x y z rx ry rz], sign).
-MOTIONS = {f"{s}{a}": (i, 1.0 if s == "+" else -1.0)
-           for i, a in enumerate(("x", "y", "z", "rx", "ry", "rz")) for s in "+-"}
+MOTIONS = {
+    f"{s}{a}": (i, 1.0 if s == "+" else -1.0) for i, a in enumerate(("x", "y", "z", "rx", "ry", "rz")) for s in "+-"
+}
 MODE_COMMANDS = ("gripper", "take_over", "hand_back", "toggle_fine")
 COMMANDS = tuple(MOTIONS) + MODE_COMMANDS
 
 LAYOUTS: dict[str, dict[str, str]] = {
     "nav": {
-        "UP": "+x", "DOWN": "-x", "LEFT": "+y", "RIGHT": "-y", "PAGE_UP": "+z", "PAGE_DOWN": "-z",
-        "KP_8": "+rx", "KP_2": "-rx", "KP_4": "+ry", "KP_6": "-ry", "KP_7": "+rz", "KP_9": "-rz",
-        "HOME": "gripper", "INSERT": "take_over", "DELETE": "hand_back", "END": "toggle_fine",
+        "UP": "+x",
+        "DOWN": "-x",
+        "LEFT": "+y",
+        "RIGHT": "-y",
+        "PAGE_UP": "+z",
+        "PAGE_DOWN": "-z",
+        "KP_8": "+rx",
+        "KP_2": "-rx",
+        "KP_4": "+ry",
+        "KP_6": "-ry",
+        "KP_7": "+rz",
+        "KP_9": "-rz",
+        "HOME": "gripper",
+        "INSERT": "take_over",
+        "DELETE": "hand_back",
+        "END": "toggle_fine",
     },
     "letters": {
-        "W": "+x", "S": "-x", "A": "+y", "D": "-y", "R": "+z", "F": "-z",
-        "Z": "+rx", "X": "-rx", "T": "+ry", "G": "-ry", "C": "+rz", "V": "-rz",
-        "SPACE": "gripper", "I": "take_over", "O": "hand_back", "M": "toggle_fine",
+        "W": "+x",
+        "S": "-x",
+        "A": "+y",
+        "D": "-y",
+        "R": "+z",
+        "F": "-z",
+        "Z": "+rx",
+        "X": "-rx",
+        "T": "+ry",
+        "G": "-ry",
+        "C": "+rz",
+        "V": "-rz",
+        "SPACE": "gripper",
+        "I": "take_over",
+        "O": "hand_back",
+        "M": "toggle_fine",
     },
 }
 
@@ -84,8 +137,10 @@ class StepSizes:
             raise ValueError(f"fine steps must not exceed coarse steps, got {self}")
         # One press must be executable in one control step, else a single key would need clipping.
         if self.coarse_m > limits.max_translation or self.coarse_rad > limits.max_rotation:
-            raise ValueError(f"coarse steps {self.coarse_m} m / {self.coarse_rad} rad exceed the per-step limits "
-                             f"{limits.max_translation} m / {limits.max_rotation} rad")
+            raise ValueError(
+                f"coarse steps {self.coarse_m} m / {self.coarse_rad} rad exceed the per-step limits "
+                f"{limits.max_translation} m / {limits.max_rotation} rad"
+            )
 
 
 def check_layout(layout: Mapping[str, str]) -> dict[int, str]:
@@ -111,9 +166,16 @@ class KeyboardTeleop:
     ``always_engaged=True`` is for demonstrations with no policy at all.
     """
 
-    def __init__(self, rep: Representation = Representation(), *, steps: StepSizes = StepSizes(),
-                 limits: SafetyLimits = SafetyLimits(), layout: str | Mapping[str, str] = "nav",
-                 task_R=None, always_engaged: bool = False):
+    def __init__(
+        self,
+        rep: Representation = Representation(),
+        *,
+        steps: StepSizes = StepSizes(),
+        limits: SafetyLimits = SafetyLimits(),
+        layout: str | Mapping[str, str] = "nav",
+        task_R=None,
+        always_engaged: bool = False,
+    ):
         if isinstance(layout, str):
             if layout not in LAYOUTS:
                 raise ValueError(f"unknown layout {layout!r}; known: {sorted(LAYOUTS)}")
@@ -134,9 +196,9 @@ class KeyboardTeleop:
         self.ignored = 0
         self._queue: list[int] = []
         self._lock = threading.Lock()
-        self._dp = np.zeros(3)                 # pending translation, base axes
-        self._R = np.eye(3)                    # pending rotation, applied on the left (base axes)
-        self.events: list[str] = []            # take_over / hand_back since the last drain_events()
+        self._dp = np.zeros(3)  # pending translation, base axes
+        self._R = np.eye(3)  # pending rotation, applied on the left (base axes)
+        self.events: list[str] = []  # take_over / hand_back since the last drain_events()
 
     # -- input ----------------------------------------------------------------
     def key_callback(self, keycode: int) -> None:
@@ -183,7 +245,7 @@ class KeyboardTeleop:
         if self.engaged:
             self.events.append("hand_back")
         self.engaged = False
-        self._dp[:], self._R = 0.0, np.eye(3)   # a correction does not outlive its take-over
+        self._dp[:], self._R = 0.0, np.eye(3)  # a correction does not outlive its take-over
 
     def sync(self, u_executed) -> None:
         """While the policy drives, track its gripper command so a take-over starts from it."""

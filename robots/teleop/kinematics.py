@@ -20,7 +20,7 @@ from .. import get, get_end_effector, so3
 from .._xml import Pose
 from ..chain import ArmSpec
 
-SCALE_RANGE = (0.2, 2.0)     # a printed master from a fifth to twice the slave's size
+SCALE_RANGE = (0.2, 2.0)  # a printed master from a fifth to twice the slave's size
 
 
 def check_scale(scale: float) -> float:
@@ -45,11 +45,17 @@ def scaled_spec(spec: ArmSpec, scale: float, name: str = "master", density_ratio
     if not (np.isfinite(density_ratio) and density_ratio > 0):
         raise ValueError(f"density_ratio must be positive, got {density_ratio}")
     r = float(density_ratio)
-    links = tuple(dataclasses.replace(
-        l, origin=_scale_pose(l.origin, s), com=tuple(s * np.asarray(l.com)), mass=l.mass * r * s ** 3,
-        inertia=tuple(r * s ** 5 * np.asarray(l.inertia)),
-        capsules=tuple((tuple(s * np.asarray(a)), tuple(s * np.asarray(b)), s * r) for a, b, r in l.capsules))
-        for l in spec.links)
+    links = tuple(
+        dataclasses.replace(
+            l,
+            origin=_scale_pose(l.origin, s),
+            com=tuple(s * np.asarray(l.com)),
+            mass=l.mass * r * s**3,
+            inertia=tuple(r * s**5 * np.asarray(l.inertia)),
+            capsules=tuple((tuple(s * np.asarray(a)), tuple(s * np.asarray(b)), s * r) for a, b, r in l.capsules),
+        )
+        for l in spec.links
+    )
     base = tuple((tuple(s * np.asarray(a)), tuple(s * np.asarray(b)), s * r) for a, b, r in spec.base_capsules)
     return dataclasses.replace(spec, name=name, links=links, flange=_scale_pose(spec.flange, s), base_capsules=base)
 
@@ -69,8 +75,7 @@ class SlaveKinematics:
     def __init__(self, arm: str = "ur5e", ee: str | None = "pgi_140_80"):
         self.spec = get(arm)
         self.ee = ee
-        self.m = mujoco.MjModel.from_xml_string(
-            self.spec.mjcf(ee=None if ee is None else get_end_effector(ee)))
+        self.m = mujoco.MjModel.from_xml_string(self.spec.mjcf(ee=None if ee is None else get_end_effector(ee)))
         self.d = mujoco.MjData(self.m)
         site = "tcp" if ee else self.spec.flange_site
         self.site = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_SITE, site)
@@ -88,8 +93,10 @@ class SlaveKinematics:
         lo, hi = self.spec.lower, self.spec.upper
         bad = np.flatnonzero((q < lo) | (q > hi))
         if len(bad):
-            raise ValueError(f"{name} outside the {self.spec.name} limits at joints {bad.tolist()}: "
-                             f"{q[bad].tolist()} not in {lo[bad].tolist()}..{hi[bad].tolist()}")
+            raise ValueError(
+                f"{name} outside the {self.spec.name} limits at joints {bad.tolist()}: "
+                f"{q[bad].tolist()} not in {lo[bad].tolist()}..{hi[bad].tolist()}"
+            )
         return q
 
     def fk(self, q) -> tuple[np.ndarray, np.ndarray]:

@@ -40,9 +40,17 @@ class MasterTeleop:
     the master's angles (a fixed calibration beyond the servos' own).
     """
 
-    def __init__(self, device, kin: SlaveKinematics | None = None, rep: Representation = Representation(),
-                 limits: SafetyLimits = SafetyLimits(), *, joint_offset=None, align_tol_rad: float = 0.05,
-                 align_tol_m: float = 0.005):
+    def __init__(
+        self,
+        device,
+        kin: SlaveKinematics | None = None,
+        rep: Representation = Representation(),
+        limits: SafetyLimits = SafetyLimits(),
+        *,
+        joint_offset=None,
+        align_tol_rad: float = 0.05,
+        align_tol_m: float = 0.005,
+    ):
         if rep.n_gripper != 1:
             raise ValueError("the master arm drives a one-command gripper (Representation(n_gripper=1))")
         for name, v in (("align_tol_rad", align_tol_rad), ("align_tol_m", align_tol_m)):
@@ -56,8 +64,8 @@ class MasterTeleop:
         self.align_tol, self.align_tol_m = align_tol_rad, align_tol_m
         self.engaged = False
         self.gripper = np.zeros(1)
-        self.clipped = 0                       # steps whose increment hit the per-step limits
-        self.target = None                     # last slave TCP target (p, R), base frame
+        self.clipped = 0  # steps whose increment hit the per-step limits
+        self.target = None  # last slave TCP target (p, R), base frame
         device.set_mode("follow")
 
     def slave_angles(self, q_master=None) -> np.ndarray:
@@ -82,13 +90,17 @@ class MasterTeleop:
         err = np.abs(q_m - q_s)
         if err.max() > self.align_tol:
             j = int(err.argmax())
-            raise MisalignedMaster(f"master is {err[j]:.3f} rad off the slave at joint {j} "
-                                   f"(tolerance {self.align_tol} rad); let it follow longer before taking over")
+            raise MisalignedMaster(
+                f"master is {err[j]:.3f} rad off the slave at joint {j} "
+                f"(tolerance {self.align_tol} rad); let it follow longer before taking over"
+            )
         # the first command would move the TCP by this much: bound it in Cartesian terms too
         dp = np.linalg.norm(self.kin.fk(q_m)[0] - self.kin.fk(q_s)[0])
         if dp > self.align_tol_m:
-            raise MisalignedMaster(f"master TCP is {dp * 1e3:.1f} mm off the slave's (tolerance "
-                                   f"{self.align_tol_m * 1e3:.1f} mm); let it follow longer before taking over")
+            raise MisalignedMaster(
+                f"master TCP is {dp * 1e3:.1f} mm off the slave's (tolerance "
+                f"{self.align_tol_m * 1e3:.1f} mm); let it follow longer before taking over"
+            )
         g = np.atleast_1d(np.asarray(gripper, float))
         if g.shape != (1,) or not np.isfinite(g[0]):
             raise ValueError(f"gripper must be one finite value, got {gripper!r}")

@@ -30,9 +30,16 @@ def _clip(x, lim):
 class MjSlave:
     """One arm of a platform scene under Cartesian force-mode control at 15 Hz."""
 
-    def __init__(self, platform: str = "ur5e_pgi", objects: str = "", *, timestep: float = 0.002,
-                 substeps: int = 33, gains: Gains = Gains(),
-                 limits: SafetyLimits = SafetyLimits()):
+    def __init__(
+        self,
+        platform: str = "ur5e_pgi",
+        objects: str = "",
+        *,
+        timestep: float = 0.002,
+        substeps: int = 33,
+        gains: Gains = Gains(),
+        limits: SafetyLimits = SafetyLimits(),
+    ):
         self.scene = make_platform(platform, objects=objects, timestep=timestep)
         self.m = mujoco.MjModel.from_xml_string(self.scene.xml)
         self.d = mujoco.MjData(self.m)
@@ -56,7 +63,7 @@ class MjSlave:
         self.arm.set_ee(self.d, self.g)
         mujoco.mj_forward(self.m, self.d)
         self.p0, self.R0 = self.tcp()
-        self.commander.reset()          # a new episode clears a latched force stop
+        self.commander.reset()  # a new episode clears a latched force stop
 
     def tcp(self) -> tuple[np.ndarray, np.ndarray]:
         p, R, *_ = self.arm.tcp_state(self.d)
@@ -86,19 +93,20 @@ class MjSlave:
         u = self.commander.check_action(u)
         p, R = self.tcp()
         if self.commander.monitor(*self.arm.wrench(self.d)):
-            p_des, R_des = p, R                      # protective stop: hold, gripper as it was
+            p_des, R_des = p, R  # protective stop: hold, gripper as it was
         else:
-            p_des = np.clip(p + _clip(u[:3], self.limits.max_translation), self.limits.workspace_lo,
-                            self.limits.workspace_hi)
+            p_des = np.clip(
+                p + _clip(u[:3], self.limits.max_translation), self.limits.workspace_lo, self.limits.workspace_hi
+            )
             R_des = so3.exp(_clip(u[3:6], self.limits.max_rotation)) @ R
             self.g = np.clip(u[6:], 0.0, 1.0)
         self.arm.set_ee(self.d, self.g)
-        for _ in range(self.substeps):     # the env's controller law and gains (robots/control.py)
+        for _ in range(self.substeps):  # the env's controller law and gains (robots/control.py)
             pc, Rc, v, w, J = self.arm.tcp_state(self.d)
             tau = joint_torque("ur_force_mode", self.gains, J, self.arm.bias(self.d), p_des, R_des, pc, Rc, v, w)
             self.arm.set_torque(self.d, tau)
             mujoco.mj_step(self.m, self.d)
-        mujoco.mj_forward(self.m, self.d)     # so tcp()/state() read this step's end, not the last substep's start
+        mujoco.mj_forward(self.m, self.d)  # so tcp()/state() read this step's end, not the last substep's start
 
 
 class KinematicSlave:

@@ -58,13 +58,13 @@ class Tremor:
         rng = np.random.default_rng(self.seed)
         f = self.frequency_hz * rng.uniform(0.85, 1.15, (dof, self.components))
         ph = rng.uniform(0, 2 * np.pi, (dof, self.components))
-        a = self.amplitude_rad / self.components     # peak of the sum is at most amplitude_rad
+        a = self.amplitude_rad / self.components  # peak of the sum is at most amplitude_rad
         return lambda t: a * np.sin(2 * np.pi * f * t + ph).sum(-1)
 
 
 def min_jerk(s):
     s = np.clip(s, 0.0, 1.0)
-    return s ** 3 * (10 - 15 * s + 6 * s * s)
+    return s**3 * (10 - 15 * s + 6 * s * s)
 
 
 class OperatorScript:
@@ -74,8 +74,7 @@ class OperatorScript:
     its duration and ends at start + dq. Time is counted from ``grab``.
     """
 
-    def __init__(self, waypoints: Sequence[tuple[float, Sequence[float], float | None]],
-                 tremor: Tremor = Tremor()):
+    def __init__(self, waypoints: Sequence[tuple[float, Sequence[float], float | None]], tremor: Tremor = Tremor()):
         self.waypoints = []
         for k, (dur, dq, g) in enumerate(waypoints):
             dq = np.asarray(dq, float)
@@ -110,9 +109,18 @@ class OperatorScript:
         return self.q0 + q + self._tremor(t), g
 
 
-def master_mjcf(scale: float, arm: str = "ur5e", ee: str | None = "pgi_140_80", *, timestep: float = 0.001,
-                servo_kp: float = 1.0, servo_kv: float = 0.1, armature: float = 0.01, joint_damping: float = 0.005,
-                density_ratio: float = 0.1) -> str:
+def master_mjcf(
+    scale: float,
+    arm: str = "ur5e",
+    ee: str | None = "pgi_140_80",
+    *,
+    timestep: float = 0.001,
+    servo_kp: float = 1.0,
+    servo_kv: float = 0.1,
+    armature: float = 0.01,
+    joint_damping: float = 0.005,
+    density_ratio: float = 0.1,
+) -> str:
     """MJCF of the master: the scaled slave chain, a ``tcp`` site at the scaled slave TCP, position servos.
 
     Servo gains (N m/rad, N m s/rad; SimMaster sets its own) and the armature, which stands for the
@@ -123,29 +131,44 @@ def master_mjcf(scale: float, arm: str = "ur5e", ee: str | None = "pgi_140_80", 
     s = check_scale(scale)
     spec = scaled_spec(get(arm), s, density_ratio=density_ratio)
     # a printed joint on bearings has little of the slave's gearbox damping; the servo loop supplies it
-    spec = dataclasses.replace(spec, links=tuple(dataclasses.replace(l, armature=armature, damping=joint_damping)
-                                                 for l in spec.links))
+    spec = dataclasses.replace(
+        spec, links=tuple(dataclasses.replace(l, armature=armature, damping=joint_damping) for l in spec.links)
+    )
     frag = spec.mjcf_fragment()
     tcp = tcp_offset(ee)
-    tcp[:3, 3] *= s                                   # the master's TCP is the scaled slave TCP
+    tcp[:3, 3] *= s  # the master's TCP is the scaled slave TCP
     T = spec.flange.matrix() @ tcp
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, T[:3, :3].ravel())
     tag = f'<site name="{spec.flange_site}"'
     site = f'<site name="tcp" pos="{vec(T[:3, 3])}" quat="{vec(quat)}" size="{num(0.004 * s)}"/>'
     body = frag.body.replace(tag, site + tag, 1)
-    acts = [f'<general name="{j}_servo" joint="{j}" gainprm="{num(servo_kp)}" biastype="affine" '
-            f'biasprm="0 {num(-servo_kp)} {num(-servo_kv)}"/>' for j in spec.joint_names]
+    acts = [
+        f'<general name="{j}_servo" joint="{j}" gainprm="{num(servo_kp)}" biastype="affine" '
+        f'biasprm="0 {num(-servo_kp)} {num(-servo_kv)}"/>'
+        for j in spec.joint_names
+    ]
     return mjcf_document("master", "", Fragment(body, actuator=acts), timestep=timestep)
 
 
 class SimMaster:
     """The simulated master of link scale factor ``scale``; ``operator`` supplies the intent in free mode."""
 
-    def __init__(self, scale: float = 0.5, *, operator: OperatorScript | None = None,
-                 servos: Sequence[Servo] | None = None, ee: str | None = "pgi_140_80",
-                 servo_hz: float = 5.0, hand_hz: float = 6.0, damping_ratio: float = 1.0,
-                 timestep: float = 0.001, q0=None, quantize: bool = True, feedforward: bool = True):
+    def __init__(
+        self,
+        scale: float = 0.5,
+        *,
+        operator: OperatorScript | None = None,
+        servos: Sequence[Servo] | None = None,
+        ee: str | None = "pgi_140_80",
+        servo_hz: float = 5.0,
+        hand_hz: float = 6.0,
+        damping_ratio: float = 1.0,
+        timestep: float = 0.001,
+        q0=None,
+        quantize: bool = True,
+        feedforward: bool = True,
+    ):
         self.scale = check_scale(scale)
         self.feedforward = feedforward
         self.servos = tuple(servos or graded_servos())
@@ -207,7 +230,7 @@ class SimMaster:
             self.operator.grab(self.d.qpos[:6])
             self.t_free = 0.0
         else:
-            self._goal = self.d.qpos[:6].copy()        # torque on where it stands: no jump
+            self._goal = self.d.qpos[:6].copy()  # torque on where it stands: no jump
             self._goal_v[:] = 0.0
             self._goal_t = self.d.time
         self.mode = mode

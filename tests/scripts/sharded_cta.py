@@ -39,12 +39,15 @@ def main():
         single, m1 = learner.cta_cycle(single, batch, jax.random.key(10 + i))
         sharded, m4 = learner.cta_cycle(sharded, sbatch, jax.random.key(10 + i))
     # compared on the host: the single-device state is committed to device 0, the sharded one spans four
-    gap = lambda x, y: max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))  # noqa: E731
-                           for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
+
+    def gap(x, y):
+        return max(
+            float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y))
+        )
+
     diffs = [gap(single, sharded)]
     moved = gap(single.lora, start.lora)
-    print("max_param_diff", max(diffs), "lora_moved", moved,
-          "td", float(m1["td_loss"]), float(m4["td_loss"]))
+    print("max_param_diff", max(diffs), "lora_moved", moved, "td", float(m1["td_loss"]), float(m4["td_loss"]))
     assert moved > 1e-4
     assert max(diffs) < 1e-4, max(diffs)
     leaf = jax.tree.leaves(sharded.lora)[0]

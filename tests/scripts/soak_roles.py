@@ -22,12 +22,11 @@ import numpy as np
 
 from acob.atomic import atomic_write
 from stream.buffers import EpisodeSteps, ExperienceLog, ReplayBuffer, commit_episode, open_writer
-from stream.codec import ContextCodec
 from stream.context_store import ContextStore
 from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber
 
-SHAPE = (2, 1, 4, 1, 8)           # the codec's record: k/v, depth, positions, kv heads, head dim
-H, D, T = 2, 3, 4                  # chunk, action dims, decisions per episode
+SHAPE = (2, 1, 4, 1, 8)  # the codec's record: k/v, depth, positions, kv heads, head dim
+H, D, T = 2, 3, 4  # chunk, action dims, decisions per episode
 
 
 class _Codec:
@@ -36,7 +35,7 @@ class _Codec:
     record_shape = SHAPE
 
     def encode(self, k, v, mask):
-        return np.moveaxis(np.stack([k, v], 0), 2, 0).astype(np.float32), mask   # [T+1, 2, L, Tp, Hkv, Dh]
+        return np.moveaxis(np.stack([k, v], 0), 2, 0).astype(np.float32), mask  # [T+1, 2, L, Tp, Hkv, Dh]
 
 
 def _line(text):
@@ -51,8 +50,9 @@ def actor(run_dir):
     say = _say("actor")
     log = ExperienceLog(run_dir)
     store = open_writer(os.path.join(run_dir, "contexts"), log, say=say)
-    sub = PolicySubscriber(FileTransport(os.path.join(run_dir, "policy")), place=lambda p: p, poll_s=0.01,
-                           log=lambda s: None)
+    sub = PolicySubscriber(
+        FileTransport(os.path.join(run_dir, "policy")), place=lambda p: p, poll_s=0.01, log=lambda s: None
+    )
     versions = open(os.path.join(run_dir, "actor_versions.log"), "a")
     rng = np.random.default_rng(os.getpid())
     while True:
@@ -63,22 +63,34 @@ def actor(run_dir):
             versions.flush()
             os.fsync(versions.fileno())
         k = rng.normal(size=(SHAPE[1], T + 1) + SHAPE[2:]).astype(np.float32)
-        k[0, :, 0, 0, 0] = e * 1000 + np.arange(T + 1)         # (episode, step): whose record this is
+        k[0, :, 0, 0, 0] = e * 1000 + np.arange(T + 1)  # (episode, step): whose record this is
         a = rng.normal(size=(T, H, D)).astype(np.float32)
-        steps = EpisodeSteps(a_exec=a, a_prop=a, intervened=np.zeros(T, np.float32),
-                             rewards=np.zeros((T, 1), np.float32), done=(np.arange(T) == T - 1).astype(np.float32))
+        steps = EpisodeSteps(
+            a_exec=a,
+            a_prop=a,
+            intervened=np.zeros(T, np.float32),
+            rewards=np.zeros((T, 1), np.float32),
+            done=(np.arange(T) == T - 1).astype(np.float32),
+        )
         say(f"commit {e}")
-        idx = commit_episode(log, store, _Codec(), contexts=(k, k + 1, np.ones((T + 1, SHAPE[2]), bool)),
-                             steps=steps, observations={"feat": np.zeros((T + 1, 2), np.float32),
-                                                        "state": np.zeros((T + 1, 2), np.float32)},
-                             success=True, critic_dims=range(D), eps=1e-3)
+        idx = commit_episode(
+            log,
+            store,
+            _Codec(),
+            contexts=(k, k + 1, np.ones((T + 1, SHAPE[2]), bool)),
+            steps=steps,
+            observations={"feat": np.zeros((T + 1, 2), np.float32), "state": np.zeros((T + 1, 2), np.float32)},
+            success=True,
+            critic_dims=range(D),
+            eps=1e-3,
+        )
         say(f"committed {idx}")
 
 
 def learner(run_dir):
     say = _say("learner")
     ckpt = os.path.join(run_dir, "learner_step")
-    step = int(open(ckpt).read()) if os.path.exists(ckpt) else 0    # the last checkpoint: may lag publications
+    step = int(open(ckpt).read()) if os.path.exists(ckpt) else 0  # the last checkpoint: may lag publications
     pub = PolicyPublisher(FileTransport(os.path.join(run_dir, "policy"), keep=2))
     store = ContextStore.open(os.path.join(run_dir, "contexts"), writable=False)
     log, replay, rng = ExperienceLog(run_dir), ReplayBuffer(), np.random.default_rng(os.getpid())
@@ -86,7 +98,7 @@ def learner(run_dir):
         for _, ep in log.new_episodes():
             replay.add(ep)
         if replay.size:
-            store.get(replay.take(rng.integers(0, replay.size, 4))["ctx_id"])   # verified reads
+            store.get(replay.take(rng.integers(0, replay.size, 4))["ctx_id"])  # verified reads
         step += 1
         if step % 3 == 0:
             say(f"published {pub.publish(step, {'w': np.full(2, float(step), np.float32)}, block=True)}")

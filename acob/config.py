@@ -211,11 +211,14 @@ class ACoBConfig:
     # states of a run pulls the cpu preset's small LoRA away from the rest of the task.
     bc_rows: Literal["batch", "replay"] = "replay"
     # Calibrated conservative critic (Cal-QL; ConRFT's offline stage): weight of
-    # losses.cal_ql_penalty in the critic loss (0: off), the policy actions it samples at z_t,
-    # and its soft-maximum temperature.
+    # losses.cal_ql_penalty in the critic loss (0: off); the actions it samples of each of ConRFT's
+    # three kinds (uniform in the action box, theta's at z_t, theta's at z_{t+1}; ConRFT: 10 each);
+    # its soft-maximum temperature; and the (lo, hi) bounds of each state's difference (ConRFT's
+    # cql_clip_diff_min / _max; None: unbounded, ConRFT's default).
     cql_alpha: float = 0.0
     cql_actions: int = 4
     cql_temperature: float = 1.0
+    cql_clip_diff: tuple[float, float] | None = None
     # The control arm (method stage1_only): every update runs and is logged, but theta is never
     # changed, so the actor acts with the Stage-I policy through the whole Stage-II loop.
     freeze_policy: bool = False
@@ -250,6 +253,10 @@ class ACoBConfig:
             raise ValueError(f"bc_rows must be 'batch' or 'replay', got {self.bc_rows!r}")
         if self.bc_mask not in ("behavior", "corrections"):
             raise ValueError(f"bc_mask must be 'behavior' or 'corrections', got {self.bc_mask!r}")
+        if self.cql_clip_diff is not None and not (
+            len(self.cql_clip_diff) == 2 and float(self.cql_clip_diff[0]) < float(self.cql_clip_diff[1])
+        ):
+            raise ValueError(f"cql_clip_diff must be (lo, hi) with lo < hi, or None, got {self.cql_clip_diff}")
         if self.cql_alpha < 0 or self.cql_actions < 1 or not self.cql_temperature > 0:
             raise ValueError(
                 f"Cal-QL needs cql_alpha >= 0, cql_actions >= 1 and cql_temperature > 0, got "

@@ -138,16 +138,29 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         return loss, metrics
 
     def cal_ql_term(critic, omega, v, q, state: ACoBState, batch: Transition, rng, rl):
-        """Cal-QL's penalty (losses.cal_ql_penalty) over ``cql_actions`` actions that the current
-        theta samples at z_t, each with its own noise, floored by the batch's Monte Carlo return."""
+        """Cal-QL's penalty (losses.cal_ql_penalty) over ConRFT's three kinds of action, ``cql_actions``
+        of each, every one scored at z_t and floored by the batch's Monte Carlo return: uniform in
+        the model's action box [-1, 1], and the current theta's at z_t and at z_{t+1}, each decode
+        with its own noise."""
         if batch.mc_return is None:
             raise KeyError("ACoBConfig.cql_alpha > 0 needs batch.mc_return (stream.buffers.ReplayBuffer computes it)")
-        ctx: Context = contexts(state, batch, "ctx")
-        noise = jax.random.normal(rng, (acob.cql_actions,) + batch.a_exec.shape, jnp.float32)
-        sample = lambda n: policy.sample(graphs, state.expert, state.lora, ctx, n)  # noqa: E731
-        a_pi = jax.lax.stop_gradient(jax.lax.map(sample, noise))  # [N, B, H, D]
-        q_pi = jax.vmap(lambda a: v + critic.advantage_fn(omega, rep(a)))(a_pi)  # [N, K, B]
-        return losses.cal_ql_penalty(q, q_pi, batch.mc_return, rl, acob.cql_temperature)
+        n, shape = acob.cql_actions, batch.a_exec.shape
+        k_uni, k_now, k_next = jax.random.split(rng, 3)
+        uniform = jax.random.uniform(k_uni, (n, *shape), jnp.float32, -1.0, 1.0)
+
+        def decoded(which, key):
+            ctx: Context = contexts(state, batch, which)
+
+            def one(noise):
+                return policy.sample(graphs, state.expert, state.lora, ctx, noise)
+
+            return jax.lax.map(one, jax.random.normal(key, (n, *shape), jnp.float32))
+
+        a = jnp.concatenate([uniform, decoded("ctx", k_now), decoded("ctx_next", k_next)])  # [3N, B, H, D]
+        a = jax.lax.stop_gradient(a)
+        q_sampled = jax.vmap(lambda x: v + critic.advantage_fn(omega, rep(x)))(a)  # [3N, K, B]
+        clip = (-float("inf"), float("inf")) if acob.cql_clip_diff is None else acob.cql_clip_diff
+        return losses.cal_ql_penalty(q, q_sampled, batch.mc_return, rl, acob.cql_temperature, clip)
 
     def critic_update(state: ACoBState, batch: Transition, rng, a_next=None):
         grads, m = jax.grad(critic_terms, has_aux=True)(state.critic, state, batch, rng, a_next)

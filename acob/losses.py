@@ -266,34 +266,42 @@ def actor_loss(
 
 def cal_ql_penalty(
     q_data: Float[Array, "K B"],
-    q_policy: Float[Array, "N K B"],
+    q_sampled: Float[Array, "M K B"],
     mc_return: Float[Array, " B"],
     mask: Float[Array, " B"],
     temperature: float = 1.0,
+    clip_diff: tuple[float, float] = (-float("inf"), float("inf")),
 ) -> Float[Array, ""]:
-    """Calibrated conservative penalty (Cal-QL, Nakamoto et al. 2023; ConRFT's offline stage).
+    """Calibrated conservative penalty (Cal-QL, Nakamoto et al. 2023), as ConRFT's offline stage
+    computes it:
 
-        R = E_s[ tau log (1/N) sum_i exp( max(Q(s, a_i), V_mu(s)) / tau ) ] - E_{(s,a)~D}[ Q(s, a) ],
-        a_i ~ pi(.|s),
+        R = E_{(s,a)~D}[ clip( tau log (1/(M+1)) [ sum_i exp( max(Q(s, a_i), V_mu(s)) / tau )
+                                                   + exp( Q(s, a) / tau ) ] - Q(s, a), lo, hi ) ],
 
-    averaged over the K critics: CQL's soft maximum over N policy actions pushes their values
-    down and the data's up, and the calibration max(., V_mu) (V_mu the demonstrations' Monte
-    Carlo return) stops it from pushing a policy action's value below what the behaviour
-    policy reached from s. The log N keeps R = V_mu - Q(s, a) when every policy action sits
-    at the floor; tau -> 0 gives the hard maximum.
+    averaged over the K critics, over the M sampled actions a_i of ConRFT's code: uniform in the
+    action box, pi's at s and pi's at s', all scored at s. CQL's soft maximum pushes their values
+    down and the data's up; with the data action inside the soft maximum too, R >= -tau log(M + 1).
+    The calibration max(., V_mu) (V_mu the
+    Monte Carlo return of the behaviour policy) stops it from pushing a sampled action's value
+    below what the behaviour policy reached from s (ConRFT floors all M, the uniform ones too).
+    ``clip_diff`` (lo, hi) bounds each state's difference before the mean (ConRFT's
+    cql_clip_diff_min / _max; unbounded by default, as there). tau -> 0 gives the hard maximum.
     """
     _assert_rank("q_data", q_data, 2)
     k, b = q_data.shape
-    _assert_rank("q_policy", q_policy, 3)
-    if q_policy.shape[1:] != (k, b):
-        raise ValueError(f"q_policy must have shape (N, {k}, {b}), got {q_policy.shape}")
+    _assert_rank("q_sampled", q_sampled, 3)
+    if q_sampled.shape[1:] != (k, b):
+        raise ValueError(f"q_sampled must have shape (M, {k}, {b}), got {q_sampled.shape}")
     _assert_shape("mc_return", mc_return, (b,))
     if not temperature > 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
-    n = q_policy.shape[0]
-    cal = jnp.maximum(q_policy, jax.lax.stop_gradient(mc_return)[None, None])
-    soft = temperature * (jax.nn.logsumexp(cal / temperature, axis=0) - jnp.log(n))
-    return masked_mean(jnp.mean(soft - q_data, axis=0), mask)
+    lo, hi = float(clip_diff[0]), float(clip_diff[1])
+    if not lo < hi:
+        raise ValueError(f"clip_diff must be (lo, hi) with lo < hi, got {clip_diff}")
+    cal = jnp.maximum(q_sampled, jax.lax.stop_gradient(mc_return)[None, None])
+    every = jnp.concatenate([cal, q_data[None]], axis=0)  # [M + 1, K, B]
+    soft = temperature * (jax.nn.logsumexp(every / temperature, axis=0) - jnp.log(every.shape[0]))
+    return masked_mean(jnp.mean(jnp.clip(soft - q_data, lo, hi), axis=0), mask)
 
 
 def tanh_gaussian_log_prob(

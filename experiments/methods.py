@@ -26,8 +26,11 @@ pi0_bc against openpi's pi0 (matched / not matched):
 
 conrft against ConRFT (Chen et al. 2025, its paper and code; matched / not matched):
     matched      two stages. Offline ("Cal-ConRFT"): the critic trains with TD plus Cal-QL's
-                 penalty (alpha 0.1, soft maximum at temperature 1 over sampled actions, each
-                 floored by the demonstrations' Monte Carlo return), the policy with BC weight
+                 penalty as its released code computes it (alpha 0.1; a soft maximum at
+                 temperature 1 over 10 uniform actions, 10 policy actions at z_t and 10 at
+                 z_{t+1}, all scored at z_t and floored by the demonstrations' Monte Carlo
+                 return, with the data action's value inside it; the difference unclipped, its
+                 default; tests/test_cal_ql.py checks it against a direct computation), the policy with BC weight
                  beta = 1 and Q weight eta = 0.1, on the demonstrations alone, for 2,000 CTA
                  cycles (its launcher's default), before any robot time. Online ("HIL-ConRFT"):
                  TD only (no penalty), policy loss beta * BC - eta * Q(s, pi(s)) with beta = 0.5,
@@ -39,8 +42,8 @@ conrft against ConRFT (Chen et al. 2025, its paper and code; matched / not match
                  mask: BC imitates the demonstration buffer (demos and effective interventions).
     not matched  the policy is this codebase's flow-matching action expert (LoRA over Stage I's
                  SFT weights, the same start as ACoB), not Octo with a one-step consistency head;
-                 the Cal-QL actions are 10 policy samples at z_t only (ConRFT also scores 10
-                 uniform and 10 next-state policy actions); chunked actions (H_e of the task)
+                 the Cal-QL actions are chunks, uniform in the model's [-1, 1] box (ConRFT's
+                 are single steps in its normalised box); chunked actions (H_e of the task)
                  instead of single steps; gamma, batch size and learning rates are this
                  codebase's, shared by every method; ConRFT's released code applies BC to the
                  whole mixed batch and uses beta = 0.1 online, we follow the paper.

@@ -1,4 +1,7 @@
-"""Cal-QL's calibrated conservative penalty (acob.losses.cal_ql_penalty), the ConRFT baseline's."""
+"""Cal-QL's calibrated conservative penalty (acob.losses.cal_ql_penalty), the ConRFT baseline's,
+checked against a direct numpy computation of ConRFT's critic term."""
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -9,51 +12,90 @@ from hypothesis import strategies as st
 
 from acob.losses import cal_ql_penalty
 
-floats = st.floats(-5, 5, allow_nan=False, width=32)
 
-
-def _draw(seed, n=4, k=2, b=5):
+def _draw(seed, m=6, k=2, b=5, scale=1.0):
     r = np.random.default_rng(seed)
     return (
-        jnp.asarray(r.normal(size=(k, b)), jnp.float32),
-        jnp.asarray(r.normal(size=(n, k, b)), jnp.float32),
-        jnp.asarray(r.normal(size=(b,)), jnp.float32),
+        (scale * r.normal(size=(k, b))).astype(np.float32),
+        (scale * r.normal(size=(m, k, b))).astype(np.float32),
+        (scale * r.normal(size=(b,))).astype(np.float32),
     )
 
 
-@settings(max_examples=40, deadline=None)
+def _reference(q_data, q_sampled, mc, mask, tau, lo, hi):
+    """ConRFT's _get_cql_q_diff and the clipped mean, one state and one critic at a time."""
+    m, k, b = q_sampled.shape
+    per_state = np.zeros(b)
+    for j in range(b):
+        diffs = []
+        for i in range(k):
+            values = [max(float(q_sampled[a, i, j]), float(mc[j])) for a in range(m)] + [float(q_data[i, j])]
+            shifted = [v - math.log(m + 1) * tau for v in values]
+            top = max(shifted)
+            ood = tau * (top / tau + math.log(sum(math.exp((v - top) / tau) for v in shifted)))
+            diffs.append(min(max(ood - float(q_data[i, j]), lo), hi))
+        per_state[j] = sum(diffs) / k
+    return float((per_state * mask).sum() / max(mask.sum(), 1.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    tau=st.floats(0.05, 3.0),
+    scale=st.floats(0.01, 20.0),
+    bounds=st.sampled_from([(-np.inf, np.inf), (-0.5, 0.5), (0.0, 2.0), (-200.0, np.inf)]),
+    floor_shift=st.floats(-30.0, 30.0),
+)
+def test_penalty_is_conrfts_clipped_soft_maximum(seed, tau, scale, bounds, floor_shift):
+    q_data, q_sampled, mc = _draw(seed, scale=scale)
+    mc = mc + np.float32(floor_shift)  # from no sampled action floored to all of them
+    mask = np.array([1, 0, 1, 1, 1], np.float32)
+    got = cal_ql_penalty(jnp.asarray(q_data), jnp.asarray(q_sampled), jnp.asarray(mc), jnp.asarray(mask), tau, bounds)
+    want = _reference(q_data, q_sampled, mc, mask, tau, *bounds)
+    np.testing.assert_allclose(float(got), want, rtol=2e-4, atol=2e-4 * max(1.0, scale, tau))
+
+
+@settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), tau=st.floats(0.05, 3.0))
-def test_at_the_floor_the_penalty_is_the_mc_return_minus_the_data_value(seed, tau):
-    q_data, q_pi, mc = _draw(seed)
-    mc = jnp.abs(mc) + jnp.max(jnp.abs(q_pi)) + 0.1  # every policy value below its floor
-    got = cal_ql_penalty(q_data, q_pi, mc, jnp.ones(5), tau)
-    np.testing.assert_allclose(got, jnp.mean(mc[None] - q_data), rtol=1e-5, atol=1e-5)
-    # ...and no gradient pushes a policy action's value: the floor holds it
-    g = jax.grad(lambda q: cal_ql_penalty(q_data, q, mc, jnp.ones(5), tau))(q_pi)
-    np.testing.assert_array_equal(g, 0.0)
+def test_the_floor_holds_every_sampled_value_and_the_data_value_is_pushed_up(seed, tau):
+    q_data, q_sampled, mc = (jnp.asarray(x) for x in _draw(seed))
+    mc = jnp.abs(mc) + jnp.max(jnp.abs(q_sampled)) + 0.1  # every sampled value below its floor
+    g_s, g_d = jax.grad(lambda s, d: cal_ql_penalty(d, s, mc, jnp.ones(5), tau), argnums=(0, 1))(q_sampled, q_data)
+    np.testing.assert_array_equal(g_s, 0.0)  # the calibration stops every push on them
+    assert np.all(np.asarray(g_d) < 0)  # the data value is raised (it sits inside the soft max too)
+    # never below -tau log(M + 1): the data action is one of the soft maximum's terms
+    assert float(cal_ql_penalty(q_data, q_sampled, mc, jnp.ones(5), tau)) >= -tau * np.log(7) - 1e-5
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
-def test_push_down_policy_values_push_up_data_values(seed):
-    q_data, q_pi, mc = _draw(seed)
-    mc = mc - 10.0  # floor far below: plain CQL
+def test_sampled_values_are_pushed_down_and_clipped_states_push_nothing(seed):
+    q_data, q_sampled, mc = (jnp.asarray(x) for x in _draw(seed))
+    mc = mc - 100.0  # floor far below: plain CQL
     mask = jnp.array([1.0, 1.0, 0.0, 1.0, 1.0])
-    g_pi, g_data = jax.grad(lambda a, b: cal_ql_penalty(b, a, mc, mask), argnums=(0, 1))(q_pi, q_data)
-    assert np.all(np.asarray(g_pi)[..., mask > 0] > 0) and np.all(np.asarray(g_pi)[..., 2] == 0)
-    np.testing.assert_allclose(g_data, np.broadcast_to(-mask / (2 * 4.0), (2, 5)), rtol=1e-6)
-    # the soft maximum lies between the mean and the max of the policy values
-    r = cal_ql_penalty(q_data, q_pi, mc, jnp.ones(5)) + jnp.mean(q_data)
-    assert float(jnp.mean(jnp.mean(q_pi, 0))) - 1e-5 <= float(r) <= float(jnp.mean(jnp.max(q_pi, 0))) + 1e-5
-    hard = cal_ql_penalty(q_data, q_pi, mc, jnp.ones(5), temperature=1e-4) + jnp.mean(q_data)
-    np.testing.assert_allclose(hard, jnp.mean(jnp.max(q_pi, 0)), atol=2e-3)
+    g = jax.grad(lambda s: cal_ql_penalty(q_data, s, mc, mask))(q_sampled)
+    assert np.all(np.asarray(g)[..., mask > 0] > 0) and np.all(np.asarray(g)[..., 2] == 0)
+    # a bound below every state's difference clips them all: the term is the bound, with no gradient
+    hard = cal_ql_penalty(q_data, q_sampled, mc, mask, clip_diff=(-1e9, -1e8))
+    assert float(hard) == pytest.approx(-1e8)
+    g_clip = jax.grad(lambda s: cal_ql_penalty(q_data, s, mc, mask, clip_diff=(-1e9, -1e8)))(q_sampled)
+    np.testing.assert_array_equal(g_clip, 0.0)
+    # tau -> 0: the hard maximum over the sampled values and the data value
+    top = jnp.maximum(jnp.max(q_sampled, 0), q_data)
+    np.testing.assert_allclose(
+        cal_ql_penalty(q_data, q_sampled, mc, jnp.ones(5), temperature=1e-4),
+        jnp.mean(top - q_data),
+        atol=2e-3,
+    )
 
 
-def test_shapes_and_temperature_are_checked():
-    q_data, q_pi, mc = _draw(0)
-    with pytest.raises(ValueError, match="q_policy"):
-        cal_ql_penalty(q_data, q_pi[:, :1], mc, jnp.ones(5))
+def test_shapes_temperature_and_bounds_are_checked():
+    q_data, q_sampled, mc = (jnp.asarray(x) for x in _draw(0))
+    with pytest.raises(ValueError, match="q_sampled"):
+        cal_ql_penalty(q_data, q_sampled[:, :1], mc, jnp.ones(5))
     with pytest.raises(ValueError, match="mc_return"):
-        cal_ql_penalty(q_data, q_pi, mc[:3], jnp.ones(5))
+        cal_ql_penalty(q_data, q_sampled, mc[:3], jnp.ones(5))
     with pytest.raises(ValueError, match="temperature"):
-        cal_ql_penalty(q_data, q_pi, mc, jnp.ones(5), 0.0)
+        cal_ql_penalty(q_data, q_sampled, mc, jnp.ones(5), 0.0)
+    with pytest.raises(ValueError, match="clip_diff"):
+        cal_ql_penalty(q_data, q_sampled, mc, jnp.ones(5), 1.0, (1.0, -1.0))

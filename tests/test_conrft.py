@@ -81,13 +81,15 @@ def test_cal_ql_pushes_policy_action_values_below_the_data_and_needs_mc_returns(
 
 
 def test_cal_ql_floor_stops_the_push_at_the_monte_carlo_return(tiny_cfg, tiny_models, tiny_vla, cql_learners):
-    """With the floor above every Q the penalty is V_mu - Q(s, a_data): policy actions get no
-    gradient, so their value is not pushed below what the demonstrations reached."""
+    """With the floor above every Q, each of the M = 3 x cql_actions sampled values (uniform, theta's
+    at z_t and at z_{t+1}) sits at V_mu, so the penalty is log(M e^V_mu + e^Q(s,a)) - log(M + 1)
+    - Q(s, a) = V_mu + log(M / (M + 1)) - Q(s, a) (e^Q(s,a) is negligible beside e^50): nothing
+    pushes a sampled action's value below what the demonstrations reached."""
     batch = make_batch(tiny_cfg, tiny_vla, batch=8, seed=4).replace(mc_return=jnp.full((8,), 50.0))
     state = fresh_acob_state(tiny_models)
     _, m = cql_learners[1.0].critic_update(state, batch, jax.random.key(0))
-    q_data = float(m["q_mean"])
-    assert float(m["cql_penalty"]) == pytest.approx(50.0 - q_data, abs=1e-3)
+    q_data, n = float(m["q_mean"]), 3 * 3
+    assert float(m["cql_penalty"]) == pytest.approx(50.0 + np.log(n / (n + 1)) - q_data, abs=1e-3)
 
 
 def test_corrections_bc_mask_ignores_successful_autonomous_steps(tiny_cfg, tiny_models, tiny_vla):

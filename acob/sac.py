@@ -11,9 +11,11 @@ cameras a small CNN per camera (shared weights) with a 256-wide bottleneck, trai
 scratch (HIL-SERL uses a frozen ImageNet ResNet-10, which simulation renders do not match).
 
 Actions are single control steps in the model's [-1, 1] space (stream.task_io.TaskIO's
-step-wise map), which the tanh head covers exactly. Update functions are
-``state, batch, rng -> state, metrics`` over an ``acob.types.StepBatch``, jitted with the
-state donated, as acob.learner's are.
+step-wise map), which the tanh head covers exactly. The update function is
+``state, batches, rng -> state, metrics`` over an ``acob.types.StepBatch`` holding one batch per
+critic update (a leading axis of ``critic_updates``): SERL's learner draws a fresh batch for each
+update, the joint actor-critic update included. It is jitted with the state donated, as
+acob.learner's are.
 """
 
 from __future__ import annotations
@@ -236,14 +238,22 @@ def make_sac_learner(g: SACGraphs, *, jit: bool = True) -> SACLearner:
             step=state.step + 1,
         ), m
 
-    def cta_cycle(state: SACState, batch: StepBatch, rng):
-        """``critic_updates`` critic updates, the last with the actor and temperature updates
-        (each from the state before it, as HIL-SERL's joint step)."""
-        keys = jax.random.split(rng, cfg.critic_updates + 1)
-        for k in keys[: cfg.critic_updates - 1]:
-            state, _ = critic_update(state, batch, k)
-        with_actor, ma = actor_update(state, batch, keys[-1])
-        state, mc = critic_update(state, batch, keys[-2])
+    def cta_cycle(state: SACState, batches: StepBatch, rng):
+        """``critic_updates`` critic updates, update i on ``batches[i]``; the last is joint with the
+        actor and temperature updates on the same batch (each from the state before it, as
+        HIL-SERL's joint step)."""
+        n = cfg.critic_updates
+        if batches.action.ndim != 3 or batches.action.shape[0] != n:
+            raise ValueError(
+                f"cta_cycle needs one batch per critic update: a leading axis of critic_updates={n} "
+                f"([{n}, B, A] actions), got actions of shape {batches.action.shape}"
+            )
+        batch = [jax.tree.map(lambda x, i=i: x[i], batches) for i in range(n)]
+        keys = jax.random.split(rng, n + 1)
+        for i in range(n - 1):
+            state, _ = critic_update(state, batch[i], keys[i])
+        with_actor, ma = actor_update(state, batch[-1], keys[-1])
+        state, mc = critic_update(state, batch[-1], keys[-2])
         state = state.replace(
             actor=with_actor.actor,
             actor_opt=with_actor.actor_opt,

@@ -193,9 +193,9 @@ def run_hil_serl(
         """The CTA cycles the committed robot time allows (once replay holds a step)."""
         target = math.ceil(updates_per_robot_s * robot_steps / 15.0 - 1e-9)
         while len(replay) and updates < target:
-            state, _ = learner.cta_cycle(
-                state, _batch(io, demo, replay, np_rng, sac.batch), jax.random.fold_in(key, 10**9 + updates)
-            )
+            draws = [_batch(io, demo, replay, np_rng, sac.batch) for _ in range(sac.critic_updates)]
+            batches = jax.tree.map(lambda *x: jnp.stack(x), *draws)  # a fresh batch per update, as SERL's
+            state, _ = learner.cta_cycle(state, batches, jax.random.fold_in(key, 10**9 + updates))
             updates += 1
         return state, updates
 

@@ -54,7 +54,10 @@ def correction_flags_of(a_exec, a_prop, intervened, *, dims, steps: int | None, 
     ``steps`` steps, dims ``dims``: ModelConfig.critic_steps() / critic_dims()): the one place c_t
     is computed. The stream calls it once per committed episode and stores the flags; the
     learner reads the stored flags."""
-    rep = lambda a: critic_action_repr(jnp.asarray(a, jnp.float32), dims, steps)  # noqa: E731
+
+    def rep(a):
+        return critic_action_repr(jnp.asarray(a, jnp.float32), dims, steps)
+
     return np.asarray(correction_flags(rep(a_exec), rep(a_prop), jnp.asarray(intervened, jnp.float32), eps))
 
 

@@ -75,7 +75,9 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
     critic_opt = make_optimizer(acob.critic_lr, acob.max_grad_norm, acob.weight_decay)
     il_opt = il_optimizer(acob)
     csteps = cfg.critic_steps()
-    rep = lambda a: critic_action_repr(a, cdims, csteps)  # noqa: E731
+
+    def rep(a):
+        return critic_action_repr(a, cdims, csteps)
 
     def critic_of(params):
         from flax import nnx  # local: keeps module import light for stream workers

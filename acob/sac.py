@@ -156,7 +156,11 @@ def init_sac(cfg: SACConfig, example: Observation, action_dim: int, rng) -> tupl
     (ge, pe), (ga, pa), (gc, pc) = nnx.split(enc), nnx.split(actor), nnx.split(critics)
     opt = optax.adam(cfg.lr)
     log_alpha = jnp.asarray(math.log(cfg.temperature_init), jnp.float32)
-    copy = lambda t: jax.tree.map(jnp.copy, t)  # noqa: E731 - own buffers: the update donates the state
+
+    # own buffers: the update donates the state
+    def copy(t):
+        return jax.tree.map(jnp.copy, t)
+
     state = SACState(
         step=jnp.zeros((), jnp.int32),
         encoder=pe,
@@ -182,9 +186,15 @@ def make_sac_learner(g: SACGraphs, *, jit: bool = True) -> SACLearner:
     cfg = g.cfg
     opt = optax.adam(cfg.lr)
     target_entropy = -g.action_dim / 2.0 if cfg.target_entropy is None else cfg.target_entropy
-    enc = lambda p: nnx.merge(g.encoder, p)  # noqa: E731
-    actor = lambda p: nnx.merge(g.actor, p)  # noqa: E731
-    critics = lambda p: nnx.merge(g.critics, p)  # noqa: E731
+
+    def enc(p):
+        return nnx.merge(g.encoder, p)
+
+    def actor(p):
+        return nnx.merge(g.actor, p)
+
+    def critics(p):
+        return nnx.merge(g.critics, p)
 
     def sample(actor_params, feat, rng):
         mean, log_std = actor(actor_params)(feat)

@@ -161,8 +161,11 @@ def init_acob(graphs: Graphs, il: ILState, acob: ACoBConfig, rng: jax.Array, *, 
             f"Stage II trains the pi0.5 expert; variant {graphs.model.variant!r} is Stage I only (the pi0_bc baseline)"
         )
     k_lora, k_critic = jax.random.split(rng)
+
     # Own copies: the learner donates its state, which must not free the Stage-I buffers.
-    copy = lambda t: jax.tree.map(jnp.array, t)  # noqa: E731
+    def copy(t):
+        return jax.tree.map(jnp.array, t)
+
     expert_base = copy(il.params["expert"])
     prefix = copy(il.params["prefix"]) if keep_prefix else None
     # A fresh LoRA draw (A random, B = 0): theta = theta_0 reproduces the Stage-I expert exactly.

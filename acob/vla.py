@@ -78,8 +78,13 @@ class PrefixEncoder(nnx.Module):
         self.cfg = cfg
         pd = _dtype(cfg.param_dtype)
         pp = cfg.patch_size * cfg.patch_size * 3
-        std = lambda fan_in: 1.0 / fan_in**0.5  # noqa: E731
-        n = lambda shape, s: nnx.Param((s * jax.random.normal(rngs.params(), shape)).astype(pd))  # noqa: E731
+
+        def std(fan_in):
+            return 1.0 / fan_in**0.5
+
+        def n(shape, s):
+            return nnx.Param((s * jax.random.normal(rngs.params(), shape)).astype(pd))
+
         # Vision tower (SigLIP-shaped) + projector into the prefix width.
         self.patch_embed = n((pp, cfg.vision_width), std(pp))
         self.patch_bias = nnx.Param(jnp.zeros((cfg.vision_width,), pd))
@@ -187,7 +192,10 @@ class ActionExpert(nnx.Module):
         self.cfg = cfg
         pd = _dtype(cfg.param_dtype)
         we = cfg.expert_width
-        n = lambda shape, s: nnx.Param((s * jax.random.normal(rngs.params(), shape)).astype(pd))  # noqa: E731
+
+        def n(shape, s):
+            return nnx.Param((s * jax.random.normal(rngs.params(), shape)).astype(pd))
+
         self.action_in = n((cfg.action_dim, we), 1.0 / cfg.action_dim**0.5)
         self.action_in_bias = nnx.Param(jnp.zeros((we,), pd))
         pi0 = cfg.variant == "pi0"
@@ -394,7 +402,10 @@ def joint_velocity(prefix: PrefixEncoder, expert: ActionExpert, obs: Observation
         lpp, lpe = lps
         qp, kp, vp, gp = pb.pre_attention(lpp, xp, pos_p)
         qs, ks, vs, gs = eb.pre_attention(lpe, xs, pos_s, cond)
-        cat = lambda a, c: jnp.concatenate([a, c.astype(a.dtype)], axis=1)  # noqa: E731
+
+        def cat(a, c):
+            return jnp.concatenate([a, c.astype(a.dtype)], axis=1)
+
         out = attention(cat(qp, qs), cat(kp, ks), cat(vp, vs), mask)
         xp = pb.post_attention(lpp, xp, out[:, :t], gp)
         xs = eb.post_attention(lpe, xs, out[:, t:], gs, cond)

@@ -131,8 +131,13 @@ def table_one(runs: list[dict], level: float = 0.95) -> list[dict]:
 
 def markdown(rows: list[dict]) -> str:
     """``table_one`` rows as a Markdown table (rates in %, Wilson 95% in brackets)."""
-    pct = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
-    ci = lambda w: "" if w is None else f" [{pct(w[0])}, {pct(w[1])}]"  # noqa: E731
+
+    def pct(x):
+        return "-" if x is None else f"{100 * x:.0f}"
+
+    def ci(w):
+        return "" if w is None else f" [{pct(w[0])}, {pct(w[1])}]"
+
     out = [
         "| task | method | preset, obs | seeds | success % [95% CI] | Stage I % [95% CI] | gain (points) | "
         "mean time (s) | robot min to 95% |",

@@ -596,7 +596,10 @@ def _copy_stage1(src: str, out: str, tc: TrainConfig, log) -> None:
     except FileNotFoundError:
         raise FileNotFoundError(f"--stage1_from={src}: no run there (no config.json)") from None
     differ = [f for f in STAGE1_FIELDS if f != "demos" and getattr(other, f) != getattr(tc, f)]
-    demo_dir = lambda t, run: os.path.realpath(t.demos or os.path.join(run, "demos"))  # noqa: E731
+
+    def demo_dir(t, run):
+        return os.path.realpath(t.demos or os.path.join(run, "demos"))
+
     if demo_dir(other, src) != demo_dir(tc, out):
         differ.append("demos")
     if differ:

@@ -215,7 +215,10 @@ def action_fit(
     rel_exec = float(
         np.sqrt(((pred[:, :he] - target[:, :he]) ** 2).mean() / max(((target[:, :he] - mean) ** 2).mean(), 1e-12))
     )
-    r2 = lambda a, b: (1.0 - a / np.maximum(b, 1e-12)).tolist()  # noqa: E731
+
+    def r2(a, b):
+        return (1.0 - a / np.maximum(b, 1e-12)).tolist()
+
     return {
         "samples": int(n),
         "mse": mse.tolist(),

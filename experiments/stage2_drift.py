@@ -27,7 +27,9 @@ _SEED = flags.DEFINE_integer("seed", 0, "Seed of the batches, probe states and n
 
 
 def markdown(table: dict) -> str:
-    fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+    def fmt(v):
+        return "-" if v is None else f"{v:.4f}"
+
     rows = ["| variant | drift demo / online | arm demo / online | gripper demo / online |", "|---|---|---|---|"]
     for name, r in table.items():
         if name == "setup":

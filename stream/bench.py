@@ -187,7 +187,10 @@ def _time_inference(graphs0, il, cfg0, variant, key, iters, profile) -> dict:
     cfg, _ = variant_configs(variant, cfg0, ACoBConfig())
     graphs = rebuild(graphs0, cfg)
     encode_both, sample_expert, _ = policy.jit_policy(graphs)
-    encode = lambda p, o: encode_both(p, o)[0]  # noqa: E731
+
+    def encode(p, o):
+        return encode_both(p, o)[0]
+
     obs = random_obs(cfg, 1, key, True)
     noise = policy.noise(graphs, key, 1)
     ctx = jax.block_until_ready(encode(prefix, obs))

@@ -49,8 +49,13 @@ def _demo_batch_fns(env, policy, num_envs: int):
     every other user in the process); more step as one batched call (lax.map on CPU, vmap on an
     accelerator), an env that is done staying as it is."""
     if num_envs == 1:
-        one = lambda s: jax.tree.map(lambda x: x[None], s)  # noqa: E731
-        first = lambda s: jax.tree.map(lambda x: x[0], s)  # noqa: E731
+
+        def one(s):
+            return jax.tree.map(lambda x: x[None], s)
+
+        def first(s):
+            return jax.tree.map(lambda x: x[0], s)
+
         return (
             lambda keys: one(env.jit_reset(keys[0])),
             lambda s, keys: np.asarray(envs.call_policy(policy, first(s), keys[0]))[None],

@@ -357,8 +357,11 @@ def main(argv=None) -> int:
 
         return parse
 
-    count = lambda name: checked(name, int, "an integer", lambda v: v >= 0, ">= 0")  # noqa: E731
-    seconds = lambda name: checked(name, float, "a number of seconds", lambda v: v > 0, "> 0")  # noqa: E731
+    def count(name):
+        return checked(name, int, "an integer", lambda v: v >= 0, ">= 0")
+
+    def seconds(name):
+        return checked(name, float, "a number of seconds", lambda v: v > 0, "> 0")
 
     p = argparse.ArgumentParser(prog="python -m stream.launch", description=main.__doc__)
     p.add_argument("--run_dir", required=True, help="run directory made by stream.launch.init_run")
@@ -386,7 +389,10 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if not os.path.exists(os.path.join(a.run_dir, "run.json")):
         p.error(f"--run_dir={a.run_dir}: no run.json (make the run with stream.launch.init_run)")
-    say = lambda s: print(s, flush=True)  # noqa: E731
+
+    def say(s):
+        return print(s, flush=True)
+
     try:
         if a.role == "actor":
             actor_main(a.run_dir, episodes=a.episodes, log=say, wait_s=a.wait_s, num_robots=a.num_robots)
@@ -404,7 +410,10 @@ def main(argv=None) -> int:
     except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError) as e:
         print(f"stream.launch --role={a.role}: {e}", file=sys.stderr, flush=True)
         return 1
-    opt = lambda k, v: [f"--{k}={v}"] if v is not None else []  # noqa: E731
+
+    def opt(k, v):
+        return [f"--{k}={v}"] if v is not None else []
+
     learner = spawn(
         a.run_dir,
         "learner",

@@ -159,7 +159,10 @@ class LockstepGate:
 
 def to_device_batch(host: Transition, dtype, sharding=None) -> Transition:
     """Host batch -> learner batch: contexts in the learner's dtype, every leaf placed."""
-    cast = lambda c: None if c is None else c.replace(k=np.asarray(c.k, dtype), v=np.asarray(c.v, dtype))  # noqa
+
+    def cast(c):
+        return None if c is None else c.replace(k=np.asarray(c.k, dtype), v=np.asarray(c.v, dtype))
+
     batch = host.replace(ctx=cast(host.ctx), ctx_next=cast(host.ctx_next))
     return jax.device_put(batch, sharding) if sharding is not None else jax.device_put(batch)
 

@@ -54,7 +54,10 @@ def _policy_q_gap(state, graphs, batch, key):
 
     cfg = graphs.model
     critic = nnx.merge(graphs.critic, state.critic)
-    rep = lambda a: critic_action_repr(a, cfg.critic_dims(), cfg.critic_steps())  # noqa: E731
+
+    def rep(a):
+        return critic_action_repr(a, cfg.critic_dims(), cfg.critic_steps())
+
     a_pi = policy.sample(graphs, state.expert, state.lora, batch.ctx, jax.random.normal(key, batch.a_exec.shape))
     q_pi = critic(batch.feat, batch.state, rep(a_pi)).q
     q_d = critic(batch.feat, batch.state, rep(batch.a_exec)).q

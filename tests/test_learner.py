@@ -150,7 +150,10 @@ def test_policy_moves_the_way_the_corrections_point(tiny_cfg, tiny_models, tiny_
     state = init_acob(graphs, il, acob, jax.random.key(2))
     n, b = data.a_exec.shape[0], 16
     rng = np.random.default_rng(0)
-    take = lambda idx: jax.tree.map(lambda x: x[:, idx] if x.ndim == 5 else x[idx], data)  # noqa: E731
+
+    def take(idx):
+        return jax.tree.map(lambda x: x[:, idx] if x.ndim == 5 else x[idx], data)
+
     for i in range(100):  # critic warm-up: the ranking loss learns A(exec) > A(prop)
         state, m = learner.critic_warmup(state, take(rng.choice(n, b, replace=False)), jax.random.key(i))
     for i in range(200):

@@ -416,7 +416,10 @@ def test_relative_advantage_matches_eq11_and_baseline(seed, k, b, data):
 def test_relative_advantage_positive_iff_all_critics_agree(seed, k, b, data):
     # Values on a coarse dyadic grid: all float32 arithmetic is exact and ties occur.
     rng = np.random.default_rng(seed)
-    grid = lambda: (rng.integers(-8, 9, size=(k, b)) / 4).astype(np.float32)  # noqa: E731
+
+    def grid():
+        return (rng.integers(-8, 9, size=(k, b)) / 4).astype(np.float32)
+
     th, ar, ap = grid(), grid(), grid()
     c = data.draw(masks(b))
     # Force some columns where every critic favours the current action.
@@ -495,7 +498,10 @@ def test_relative_loss_in_units_of_the_spread_is_scale_free(seed, b, s, data):
     rng = np.random.default_rng(seed)
     delta = normal(rng, b, scale=0.2)
     m = data.draw(masks(b))
-    f = lambda d, sc: sc * L.relative_loss(d / sc, 0.05, 0.05, jnp.asarray(m))  # noqa: E731
+
+    def f(d, sc):
+        return sc * L.relative_loss(d / sc, 0.05, 0.05, jnp.asarray(m))
+
     close(f(jnp.asarray(delta * s), s), s * float(f(jnp.asarray(delta), 1.0)), rtol=1e-4, atol=1e-7)
     g1 = np.asarray(jax.grad(f)(jnp.asarray(delta), 1.0))
     gs = np.asarray(jax.grad(f)(jnp.asarray(delta * s), s))
@@ -649,7 +655,10 @@ def test_batch_permutation_invariance(seed, k, b, h, d, dc, data):
 
 # --------------------------------------------------------------------------- shape errors
 
-_z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
+
+def _z(*s):
+    return jnp.zeros(s, jnp.float32)
+
 
 SHAPE_ERRORS = [
     ("x", lambda: L.masked_mean(_z(3, 2), _z(3))),

@@ -43,7 +43,7 @@ import numpy as np
 from robots.sim import Names
 
 from .core import BIT_A, BIT_C, BIT_PAD, Env, box_ring, yaw_quat
-from .rubber_stopper_insertion import insert, pick
+from .experts import insert, pick
 
 TOLERANCE = 0.001
 # lamp, in its own frame: origin at the base's centre on the table, z up

@@ -63,7 +63,8 @@ from robots._xml import Fragment
 from robots.sim import Names
 
 from .core import BIT_A, BIT_PAD, Env
-from .rubber_stopper_insertion import lateral_offset
+from .experts import lateral_offset
+from .geometry import quat_mul
 
 TOLERANCE = 0.006
 # dropper, in its own frame: origin at the tip's lowest point, z up the barrel
@@ -259,7 +260,7 @@ class BulbDropperTransfer(Env):
         pos, quat = self._dropper_in_palm()
         Rp = dk.xmat[self.palm_b]
         tip = dk.xpos[self.palm_b] + Rp @ jnp.asarray(pos)
-        q = _quat_mul(dk.xquat[self.palm_b], jnp.asarray(quat))
+        q = quat_mul(dk.xquat[self.palm_b], jnp.asarray(quat))
         qpos = qpos.at[self.dropper_q : self.dropper_q + 7].set(jnp.concatenate([tip, q]))
         info[f"g0_{s.arm.prefix}"] = g0
         z = jnp.zeros(())
@@ -384,19 +385,6 @@ class BulbDropperTransfer(Env):
         )
         critical = loaded & (jnp.linalg.norm(err[:2]) < 0.02) & (g["depth"] < DEPTH_OK)
         return {"critical": critical, "error": err, "progress": progress}
-
-
-def _quat_mul(a, b):
-    w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
-    w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
-    return jnp.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
-    )
 
 
 def dip_z(g):

@@ -60,9 +60,9 @@ from robots import get_end_effector
 from robots._xml import Fragment
 from robots.sim import Names
 
-from .bulb_dropper_transfer import _quat_mul
 from .core import BIT_A, Env, box_ring, ramp, yaw_quat
-from .rubber_stopper_insertion import insert
+from .experts import insert
+from .geometry import quat_mul
 
 TOLERANCE = 0.00025
 # pipette, in its own frame: origin at the nozzle's bottom centre, z up the pipette
@@ -216,7 +216,7 @@ class PipetteTipAttachment(Env):
         Rh = dk.xmat[self.housing_b]
         p = dk.xpos[self.housing_b] + Rh @ jnp.asarray(pos)
         qpos = qpos.at[self.pipette_q : self.pipette_q + 7].set(
-            jnp.concatenate([p, _quat_mul(dk.xquat[self.housing_b], jnp.asarray(quat))])
+            jnp.concatenate([p, quat_mul(dk.xquat[self.housing_b], jnp.asarray(quat))])
         )
         info[f"g0_{s.arm.prefix}"] = jnp.ones(1)
         info.update(

@@ -49,9 +49,8 @@ from robots import so3
 from robots.sim import Names
 
 from .core import BIT_A, BIT_PAD, Env, heading, ramp, wrap, yaw_quat
+from .experts import insert, lateral_offset, pick, yaw_offset
 from .operator import Keyboard
-from .rubber_stopper_insertion import insert, lateral_offset, pick
-from .vial_transfer import yaw_offset
 
 HALF = (0.040, 0.012, 0.020)  # rack half sizes: length, width, height
 RHO = 0.00005

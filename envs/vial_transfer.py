@@ -66,7 +66,7 @@ from robots import so3
 from robots.sim import Names
 
 from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, box_ring, heading, wrap, yaw_quat
-from .rubber_stopper_insertion import lateral_offset
+from .experts import lateral_offset, yaw_offset
 
 VIAL_R = 0.0058
 VIAL_H = 0.032
@@ -430,13 +430,6 @@ class VialTransfer(Env):
 
 # -- scripted expert ------------------------------------------------------------
 DEFAULT_PARAMS = {"grasp_z": GRASP_Z, "insert_step_m": 0.0015}
-
-
-def yaw_offset(state, magnitude):
-    """A per-episode yaw error of the given size about z, its sign from the episode seed (a bit
-    that ``lateral_offset``'s direction hardly depends on)."""
-    sign = ((state.info["episode_seed"] >> 7) & 1).astype(jnp.float32) * 2.0 - 1.0
-    return sign * magnitude
 
 
 def expert(env: VialTransfer, params, state, rng, horizon: int = 10):

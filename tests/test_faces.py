@@ -67,6 +67,21 @@ def test_layers_import_only_downwards(package, forbidden):
     assert not bad
 
 
+def test_no_module_imports_another_modules_private_names():
+    """Shared helpers live where both users can import them by their public names (the tasks'
+    expert primitives in envs/experts.py, rigid-body helpers in envs/geometry.py)."""
+    bad = []
+    for package in ("acob", "stream", "envs", "robots", "experiments"):
+        for dirpath, _, files in os.walk(os.path.join(ROOT, package)):
+            for f in (f for f in files if f.endswith(".py")):
+                path = os.path.join(dirpath, f)
+                for node in ast.walk(ast.parse(open(path).read())):
+                    if isinstance(node, ast.ImportFrom):
+                        names = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+                        bad += [(os.path.relpath(path, ROOT), node.module, n) for n in names]
+    assert not bad
+
+
 def test_importing_the_packages_prints_nothing():
     import subprocess
     import sys

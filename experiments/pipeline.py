@@ -57,7 +57,8 @@ from stream.actor_loop import ActorConfig
 from stream.buffers import TAKEOVER_REASONS, ExperienceLog
 from stream.collect import record_demos
 from stream.launch import actor_main, init_run, learner_main, load_run
-from stream.learner_loop import StreamConfig, run_paths
+from stream.layout import RunLayout
+from stream.learner_loop import StreamConfig
 from stream.policy import FileTransport, unflatten
 from stream.task_io import (
     ACTION_FRAMES,
@@ -442,7 +443,7 @@ def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log) -> dic
 
 
 def _final_lora(stream_dir: str, like):
-    ft = FileTransport(run_paths(stream_dir)["policy"])
+    ft = FileTransport(RunLayout(stream_dir).policy)
     v = ft.latest_version()
     if v is None:
         raise FileNotFoundError(f"no published policy in {stream_dir}")
@@ -784,10 +785,10 @@ def evaluate_run(
         il = restore_stage1(os.path.join(run, "stage1"), il)
     stream_dir = os.path.join(run, "stream")
     lora, version = il.lora["expert"], None
-    if spec.online and os.path.exists(os.path.join(stream_dir, "run.json")):
+    if spec.online and os.path.exists(RunLayout(stream_dir).run_json):
         il_run = load_run(stream_dir).il
         il = il_run  # the Stage-I weights the actor used
-        if FileTransport(run_paths(stream_dir)["policy"]).latest_version() is not None:
+        if FileTransport(RunLayout(stream_dir).policy).latest_version() is not None:
             version, lora = _final_lora(stream_dir, il.lora["expert"])
         else:  # Stage II never ran (robot_minutes=0): the policy is Stage I's, zero LoRA
             lora = il.lora["expert"]

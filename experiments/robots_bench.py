@@ -25,7 +25,8 @@ from acob.atomic import atomic_write
 from acob.lora import to_pure
 from stream.buffers import ExperienceLog
 from stream.launch import actor_main, learner_main, load_run
-from stream.learner_loop import READY_MARKER, robot_steps_of, run_paths
+from stream.layout import RunLayout
+from stream.learner_loop import robot_steps_of
 from stream.policy import FileTransport, PolicyPublisher
 from stream.task_io import preloaded_episodes
 
@@ -47,13 +48,13 @@ def _copy(stream_dir: str, dst: str) -> str:
 def _actor_alone(run_dir: str, n: int, episodes: int) -> dict:
     # No learner here: lockstep off, or the actor would wait for a learner that never comes once
     # the committed episodes could start one.
-    path = os.path.join(run_dir, "run.json")
+    path = RunLayout(run_dir).run_json
     with open(path) as f:
         spec = json.load(f)
     spec["stream"]["lockstep"] = False
     atomic_write(path, json.dumps(spec, indent=1).encode())
     r = load_run(run_dir)
-    pub = PolicyPublisher(FileTransport(run_paths(run_dir)["policy"]), dtype=r.graphs.model.dtype)
+    pub = PolicyPublisher(FileTransport(RunLayout(run_dir).policy), dtype=r.graphs.model.dtype)
     pub.publish(0, to_pure(r.il.lora["expert"]), block=True)
     pub.close()
     actor_main(run_dir, episodes=n, num_robots=n, log=lambda s: None)  # compiles
@@ -87,7 +88,7 @@ def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20
     try:
         for _ in range(max_warmup_passes):  # compiles both roles; the learner needs |R|, |C| >= B first
             actor_main(run_dir, episodes=n, num_robots=n, log=lambda s: None)
-            if os.path.exists(os.path.join(run_dir, READY_MARKER)) and box.get("cycles", 0) > 1:
+            if os.path.exists(RunLayout(run_dir).learner_ready) and box.get("cycles", 0) > 1:
                 break
         else:
             raise RuntimeError(
@@ -120,7 +121,7 @@ def bench_robots(
 ) -> dict:
     """{N: {"actor": {...}, "loop": {...}}} for each N of ``robots`` (see the module docstring);
     ``stream_dir``: a prepared run's stream directory, copied per N and phase under ``work``."""
-    if not os.path.exists(os.path.join(stream_dir, "run.json")):
+    if not os.path.exists(RunLayout(stream_dir).run_json):
         raise FileNotFoundError(f"{stream_dir}: no run.json (prepare it with experiments.train --robot_minutes=0)")
     if preloaded_episodes(stream_dir) != len(ExperienceLog(stream_dir).indices()):
         raise ValueError(f"{stream_dir} holds Stage-II episodes already; prepare a fresh one")

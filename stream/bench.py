@@ -33,7 +33,8 @@ from acob.tokenizer import ByteTokenizer
 from acob.types import Observation
 from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.launch import init_run, load_run
-from stream.learner_loop import StreamConfig, run_learner, run_paths
+from stream.layout import RunLayout
+from stream.learner_loop import StreamConfig, run_learner
 from stream.policy import FileTransport, PolicyPublisher, PolicySubscriber, make_placer
 
 __all__ = ["fill_synthetic", "bench_modes", "bench_actor", "bench_refresh"]
@@ -45,7 +46,7 @@ def fill_synthetic(run_dir: str, *, episodes: int, steps: int, correction_rate: 
     spec, cfg, acob, graphs, il, codec = r.spec, r.cfg, r.acob, r.graphs, r.il, r.codec
     encode, _, _ = policy.jit_policy(graphs)
     log = ExperienceLog(run_dir)
-    store = open_writer(run_paths(run_dir)["contexts"], log)
+    store = open_writer(RunLayout(run_dir).contexts, log)
     rng = np.random.default_rng(seed)
     ids, mask = ByteTokenizer(cfg.max_text_tokens).encode("insert")
     n = steps + 1
@@ -125,8 +126,8 @@ def bench_modes(
         learner = make_learner(graphs, acob)  # one compile cache shared by every mode
         results = []
         for mode in modes:
-            for sub in ("checkpoints", "policy"):  # every mode starts from the same fresh learner state
-                shutil.rmtree(os.path.join(run_dir, sub), ignore_errors=True)
+            for sub in (RunLayout(run_dir).checkpoints, RunLayout(run_dir).policy):  # the same fresh start each
+                shutil.rmtree(sub, ignore_errors=True)
             msc = dataclasses.replace(sc, mode=mode)
             out = run_learner(
                 run_dir,

@@ -25,6 +25,7 @@ from acob.critic import correction_flags_of
 from acob.types import Observation
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
+from stream.layout import RunLayout
 
 __all__ = [
     "TAKEOVER_REASONS",
@@ -93,7 +94,7 @@ class ExperienceLog:
     """The durable history: ``run_dir/episodes/ep_XXXXXXXX.npz`` in commit order."""
 
     def __init__(self, run_dir: str):
-        self.dir = os.path.join(run_dir, "episodes")
+        self.dir = RunLayout(run_dir).episodes
         os.makedirs(self.dir, exist_ok=True)
         self._seen: set[int] = set()
         self._next: int | None = None  # the writer's next index, listed once then counted

@@ -31,7 +31,8 @@ from stream.access import Sampler, retrieve
 from stream.buffers import ExperienceLog, ReplayBuffer
 from stream.context_store import ContextStore
 from stream.launch import load_run
-from stream.learner_loop import run_paths, to_device_batch
+from stream.layout import RunLayout
+from stream.learner_loop import to_device_batch
 from stream.task_io import preloaded_episodes
 
 __all__ = ["VARIANTS", "Variant", "drift_table", "replayed_policies"]
@@ -98,7 +99,7 @@ def _bc_only_on(host, bc_on: str):
 def _stage2_dir(run: str) -> str:
     """The stream directory of an experiments.train run (or a stream run directory itself)."""
     inner = os.path.join(run, "stream")
-    return inner if os.path.exists(os.path.join(inner, "run.json")) else run
+    return inner if os.path.exists(RunLayout(inner).run_json) else run
 
 
 def drift_table(
@@ -113,7 +114,7 @@ def drift_table(
     sdir = _stage2_dir(run)
     r = load_run(sdir)
     cfg, sc = r.cfg, r.stream
-    store = ContextStore.open(run_paths(sdir)["contexts"], writable=False)
+    store = ContextStore.open(RunLayout(sdir).contexts, writable=False)
     demos, everything = _buffers(sdir, r)
     if demos.size == 0 or everything.size == demos.size:
         raise ValueError(
@@ -222,7 +223,7 @@ def replayed_policies(
         raise ValueError(f"unknown replay variants {unknown}; choose from {sorted(VARIANTS)}")
     sdir = _stage2_dir(run)
     r = load_run(sdir)
-    store = ContextStore.open(run_paths(sdir)["contexts"], writable=False)
+    store = ContextStore.open(RunLayout(sdir).contexts, writable=False)
     demos, everything = _buffers(sdir, r)
     base = init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1))
     for name, state, m, _ in _replay(r, demos, everything, store, base, variants, cycles, seed, actor_lr):

@@ -34,7 +34,8 @@ from acob.state import ILState, init_acob, init_il
 from stream.actor_loop import ActorConfig, ActorCore, run_actor
 from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
-from stream.learner_loop import LockstepGate, StreamConfig, run_learner, run_paths
+from stream.layout import RunLayout
+from stream.learner_loop import LockstepGate, StreamConfig, run_learner
 from stream.policy import FileTransport, PolicySubscriber, make_placer
 
 __all__ = [
@@ -116,7 +117,7 @@ def init_run(
     """
     if env_factory not in ENV_FACTORIES:
         raise ValueError(f"env_factory {env_factory!r} is not registered; known: {sorted(ENV_FACTORIES)}")
-    cfg_path = os.path.join(run_dir, "run.json")
+    cfg_path = RunLayout(run_dir).run_json
     if os.path.exists(cfg_path):
         with open(cfg_path) as f:
             return json.load(f)
@@ -125,11 +126,11 @@ def init_run(
     graphs, il0 = init_il(cfg, acob, jax.random.key(seed), use_images=use_images)
     il = il_state or il0
     with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(os.path.abspath(os.path.join(run_dir, "stage1")), {"params": il.params, "lora": il.lora})
+        ckpt.save(os.path.abspath(RunLayout(run_dir).stage1), {"params": il.params, "lora": il.lora})
     schema = schema_mask(cfg, use_images=use_images, active_cameras=active_cameras, text_tokens=text_tokens)
     store_dtype = "bfloat16" if cfg.dtype == "bfloat16" else "float32"
     codec = ContextCodec(cfg, schema, np.float32)
-    ContextStore.create(run_paths(run_dir)["contexts"], codec.record_shape, store_dtype, capacity=capacity).close()
+    ContextStore.create(RunLayout(run_dir).contexts, codec.record_shape, store_dtype, capacity=capacity).close()
     spec = {
         "preset": preset,
         "model_overrides": model_overrides or {},
@@ -150,7 +151,7 @@ def init_run(
 
 def load_run(run_dir: str) -> Run:
     """The run directory's models and configs, identical in both roles."""
-    path = os.path.join(run_dir, "run.json")
+    path = RunLayout(run_dir).run_json
     try:
         with open(path) as f:
             spec = json.load(f)
@@ -172,9 +173,7 @@ def load_run(run_dir: str) -> Run:
     graphs, il = init_il(cfg, acob, jax.random.key(spec["seed"]), use_images=spec["use_images"])
     with ocp.StandardCheckpointer() as ckpt:
         target = {"params": il.params, "lora": il.lora}
-        restored = restore(
-            ckpt, os.path.abspath(os.path.join(run_dir, "stage1")), target, os.path.join(run_dir, "stage1")
-        )
+        restored = restore(ckpt, os.path.abspath(RunLayout(run_dir).stage1), target, RunLayout(run_dir).stage1)
     il = il.replace(params=restored["params"], lora=restored["lora"])
     store_dtype = np.dtype("float32") if spec["store_dtype"] == "float32" else None
     if store_dtype is None:
@@ -273,10 +272,10 @@ def actor_main(
     actor = r.actor if num_robots is None else dataclasses.replace(r.actor, num_robots=int(num_robots))
     ae = [factory(r.cfg, r.spec) for _ in range(actor.num_robots)]  # each robot its own operator
     lora_like = r.il.lora["expert"]
-    subscriber = PolicySubscriber(FileTransport(run_paths(run_dir)["policy"]), make_placer(lora_like), log=log)
+    subscriber = PolicySubscriber(FileTransport(RunLayout(run_dir).policy), make_placer(lora_like), log=log)
     stop = stop or threading.Event()
     try:
-        wait_for_first_policy(subscriber, stop, wait_s=wait_s, where=run_paths(run_dir)["policy"], log=log)
+        wait_for_first_policy(subscriber, stop, wait_s=wait_s, where=RunLayout(run_dir).policy, log=log)
     except BaseException:
         subscriber.close()
         raise
@@ -387,7 +386,7 @@ def main(argv=None) -> int:
         "waiting for a first policy, the learner for a first full batch",
     )
     a = p.parse_args(argv)
-    if not os.path.exists(os.path.join(a.run_dir, "run.json")):
+    if not os.path.exists(RunLayout(a.run_dir).run_json):
         p.error(f"--run_dir={a.run_dir}: no run.json (make the run with stream.launch.init_run)")
 
     def say(s):

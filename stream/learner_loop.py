@@ -40,6 +40,7 @@ from stream.access import (
 from stream.buffers import ExperienceLog, ReplayBuffer
 from stream.codec import ContextCodec
 from stream.context_store import ContextStore
+from stream.layout import RunLayout
 from stream.modes import RamContextCache, get_mode
 from stream.policy import FileTransport, PolicyPublisher
 
@@ -48,10 +49,8 @@ __all__ = [
     "to_device_batch",
     "BatchSource",
     "run_learner",
-    "run_paths",
     "paced_updates",
     "robot_steps_of",
-    "READY_MARKER",
     "LockstepGate",
 ]
 
@@ -102,13 +101,6 @@ class StreamConfig:
             raise ValueError(f"batch must be even and >= 2 (B/2 from R and from C), got {self.batch}")
 
 
-def run_paths(run_dir: str) -> dict[str, str]:
-    return {k: os.path.join(run_dir, k) for k in ("contexts", "episodes", "policy", "checkpoints")}
-
-
-READY_MARKER = "learner_ready"  # in the run dir: the learner has its first full batch and is updating
-
-
 def robot_steps_of(index: int, ep: dict, sc: StreamConfig) -> float:
     """Control periods of robot time in committed episode ``index`` (0 for a preloaded demo)."""
     if index < sc.unpaced_episodes:
@@ -145,7 +137,7 @@ class LockstepGate:
         starts = learner_can_start(self.transitions, self.corrections, self.sc.batch)
         t0, said = time.perf_counter(), False
         while not self.stop.is_set():
-            if os.path.exists(os.path.join(self.run_dir, READY_MARKER)):
+            if os.path.exists(RunLayout(self.run_dir).learner_ready):
                 active = self.subscriber.active()
                 if active is not None and active[0].step >= need + self.sc.offline_cycles:
                     return
@@ -337,9 +329,9 @@ def run_learner(
             f"StreamConfig.offline_cycles = {sc.offline_cycles} needs acob_offline (the offline stage's learner config)"
         )
     offline = sc.offline_cycles
-    paths = run_paths(run_dir)
+    paths = RunLayout(run_dir)
     stop = stop or threading.Event()
-    store = ContextStore.open(paths["contexts"], writable=False)
+    store = ContextStore.open(paths.contexts, writable=False)
     log_r = ExperienceLog(run_dir)
     replay = ReplayBuffer(acob.gamma)
     source = BatchSource(sc, replay, store, codec, jnp.dtype(graphs.model.dtype), sharding=sharding)
@@ -363,11 +355,11 @@ def run_learner(
 
     ingest()
     log(f"learner: rebuilt R ({replay.size} transitions, {replay.episodes} episodes) and C ({len(replay.corrections)})")
-    mgr = _checkpointer(paths["checkpoints"])
+    mgr = _checkpointer(paths.checkpoints)
     state = init_state()
     latest = mgr.latest_step()
     if latest is not None:
-        state = restore(mgr, latest, state, paths["checkpoints"])
+        state = restore(mgr, latest, state, paths.checkpoints)
         log(f"learner: resumed from checkpoint at update {latest}")
     rng = jax.random.key(sc.seed)
     if int(state.step) < offline:
@@ -378,7 +370,7 @@ def run_learner(
             mgr.close()
             return {"cta_cycles": 0, "ready": False, "step": int(state.step)}
     learner = learner or make_learner(graphs, acob)
-    publisher = PolicyPublisher(FileTransport(paths["policy"]), dtype=graphs.model.dtype)
+    publisher = PolicyPublisher(FileTransport(paths.policy), dtype=graphs.model.dtype)
     publisher.publish(int(state.step), to_pure(state.lora), block=True)
     t_start = time.perf_counter()
 
@@ -408,7 +400,7 @@ def run_learner(
             state, m = learner.critic_warmup(state, source.get(), jax.random.fold_in(rng, 10**8 + w))
         log(f"learner: critic warm-up done ({sc.warmup_steps} steps), td {float(m['td_loss']):.4f}")
     source.phase(need_current=True)
-    with open(os.path.join(run_dir, READY_MARKER), "w"):
+    with open(RunLayout(run_dir).learner_ready, "w"):
         pass
     latencies, last_poll, first_cycle_s = [], time.perf_counter(), float("nan")
     cycle_end: list[float] = []  # learner time at the end of each cycle (throughput over time)

@@ -35,7 +35,7 @@ from acob.types import Observation
 from stream.actor_loop import ActorEnv
 from stream.buffers import EpisodeSteps, ExperienceLog, commit_episode, open_writer
 from stream.demos import action_chunks, load_demos
-from stream.learner_loop import run_paths
+from stream.layout import RunLayout
 
 __all__ = [
     "ACTION_FRAMES",
@@ -405,7 +405,7 @@ def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
 
 def preloaded_episodes(stream_dir: str) -> int:
     """How many of a run's first episodes are preloaded demonstrations (not robot time)."""
-    path = os.path.join(stream_dir, "preloaded.json")
+    path = RunLayout(stream_dir).preloaded
     if not os.path.exists(path):
         return 0
     with open(path) as f:
@@ -430,11 +430,11 @@ def preload_demos(
     ``preloaded.json`` (written last) says how many, so training metrics skip them and a
     restart resumes an interrupted preload.
     """
-    if os.path.exists(os.path.join(stream_dir, "preloaded.json")):
+    if os.path.exists(RunLayout(stream_dir).preloaded):
         return
     exp_log = ExperienceLog(stream_dir)
     demos = load_demos(demos_dir)
-    store = open_writer(run_paths(stream_dir)["contexts"], exp_log)
+    store = open_writer(RunLayout(stream_dir).contexts, exp_log)
     encode, _, _ = policy.jit_policy(graphs)
     try:
         for e in demos[len(exp_log.indices()) :]:
@@ -478,4 +478,4 @@ def preload_demos(
             )
     finally:
         store.close()
-    atomic_write(os.path.join(stream_dir, "preloaded.json"), json.dumps({"episodes": len(demos)}))
+    atomic_write(RunLayout(stream_dir).preloaded, json.dumps({"episodes": len(demos)}))

@@ -118,7 +118,8 @@ def test_offline_stage_runs_on_the_demos_before_the_first_policy_and_resumes(tmp
 
     from experiments.methods import method_spec
     from stream.launch import init_run, learner_main, load_run
-    from stream.learner_loop import StreamConfig, run_paths
+    from stream.layout import RunLayout
+    from stream.learner_loop import StreamConfig
     from stream.policy import FileTransport
     from stream.task_io import preload_demos
     from tests.test_demo_preload import write_stand_in_demos
@@ -141,7 +142,7 @@ def test_offline_stage_runs_on_the_demos_before_the_first_policy_and_resumes(tmp
     r = load_run(run_dir)
     assert r.acob_offline == off and r.acob.cql_alpha == 0 and r.acob_offline.cql_alpha > 0
     preload_demos(run_dir, demos, cfg, spec.acob, il, graphs, io, r.codec, executed_steps=3, as_corrections=True)
-    transport = FileTransport(run_paths(run_dir)["policy"])
+    transport = FileTransport(RunLayout(run_dir).policy)
 
     stop, seen = threading.Event(), []
 

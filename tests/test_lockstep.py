@@ -4,14 +4,14 @@ No wall-clock races: the actor-side gate is driven by events (a published versio
 learner's ready marker); the only timeout used bounds a wait that must *not* return.
 """
 
-import os
 import threading
 
 import numpy as np
 import pytest
 
 from stream.buffers import ExperienceLog
-from stream.learner_loop import READY_MARKER, LockstepGate, StreamConfig, paced_updates, robot_steps_of
+from stream.layout import RunLayout
+from stream.learner_loop import LockstepGate, StreamConfig, paced_updates, robot_steps_of
 from stream.policy import PolicyVersion
 
 
@@ -49,7 +49,7 @@ def test_gate_waits_for_the_learner_version_of_committed_time(tmp_path):
     gate = LockstepGate(run, sc, sub, stop)
     gate.wait()  # the learner is not updating yet (no ready marker): the actor goes on
     assert gate.robot_steps == 30.0
-    open(os.path.join(run, READY_MARKER), "w").close()
+    open(RunLayout(run).learner_ready, "w").close()
     done = threading.Event()
     th = threading.Thread(target=lambda: (gate.wait(), done.set()), daemon=True)
     th.start()
@@ -87,7 +87,7 @@ def test_gate_holds_the_actor_through_the_learners_warm_up_once_the_data_can_sta
     th.start()
     th.join(0.3)
     assert th.is_alive()  # 9 corrections: the learner can start, and has not said it is ready
-    open(os.path.join(run, READY_MARKER), "w").close()
+    open(RunLayout(run).learner_ready, "w").close()
     sub.version = paced_updates(sc, 42.0)  # the version for all 14 committed control periods x 3
     th.join(30)
     assert not th.is_alive() and gate.robot_steps == 42.0

@@ -49,11 +49,11 @@ def _publish_stage1(run_dir):
     """The Stage-I policy as version 0 (what the learner publishes at its start), no learner after it."""
     from acob.lora import to_pure
     from stream.launch import load_run
-    from stream.learner_loop import run_paths
+    from stream.layout import RunLayout
     from stream.policy import FileTransport, PolicyPublisher
 
     r = load_run(run_dir)
-    pub = PolicyPublisher(FileTransport(run_paths(run_dir)["policy"]), dtype=r.graphs.model.dtype)
+    pub = PolicyPublisher(FileTransport(RunLayout(run_dir).policy), dtype=r.graphs.model.dtype)
     pub.publish(0, to_pure(r.il.lora["expert"]), block=True)
     pub.close()
 

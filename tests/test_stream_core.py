@@ -609,7 +609,8 @@ def test_four_robots_share_each_inference_and_commit_their_own_episodes(run):
 
     from acob.types import Context
     from stream.actor_loop import ActorConfig, ActorEnv, run_actor
-    from stream.learner_loop import READY_MARKER, LockstepGate, StreamConfig
+    from stream.layout import RunLayout
+    from stream.learner_loop import LockstepGate, StreamConfig
 
     tmp_path, codec, store, _ = run
     store.close()
@@ -663,7 +664,7 @@ def test_four_robots_share_each_inference_and_commit_their_own_episodes(run):
         for i in range(n_rob)
     ]
     sc = StreamConfig(batch=10_000, updates_per_robot_s=1.0, lockstep=True)
-    open(os.path.join(str(tmp_path), READY_MARKER), "w").close()
+    open(RunLayout(str(tmp_path)).learner_ready, "w").close()
     sub = SimpleNamespace(active=lambda: (PolicyVersion(0, 10**9), None))
     gate = LockstepGate(str(tmp_path), sc, sub, threading.Event())
     summaries = run_actor(

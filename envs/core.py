@@ -515,7 +515,7 @@ class Env:
         return mjx_arm.tcp_world(d, s)
 
     def arm_state(self, d, s: ArmSlot):
-        """TCP (p, R, v, omega) and the 6 x n arm Jacobian, all in the arm's base frame."""
+        """The TCP's state (robots.interface.TcpState) and its 6 x n arm Jacobian, base frame."""
         return mjx_arm.tcp_state(self.mx, d, s)
 
     def wrench(self, d, s: ArmSlot):
@@ -580,7 +580,8 @@ class Env:
             self.mx, self.place_mocap(self._data0.replace(qpos=qpos, qvel=jnp.zeros(self.mx.nv), ctrl=ctrl), info)
         )
         for s, g in zip(self.slots, g0):
-            p, R, *_ = self.arm_state(d, s)
+            m = self.arm_state(d, s)
+            p, R = m.p, m.R
             info[f"p0_{s.arm.prefix}"], info[f"R0_{s.arm.prefix}"] = p, R
             info[f"pt_{s.arm.prefix}"], info[f"Rt_{s.arm.prefix}"] = p, R
             info[f"g_{s.arm.prefix}"] = g
@@ -596,7 +597,8 @@ class Env:
         # a fault on any arm holds every arm, ends the episode and stays in info["fault"].
         checked = []
         for s, sl in zip(self.slots, self.action_slices()):
-            p, R, *_ = self.arm_state(d, s)
+            m = self.arm_state(d, s)
+            p, R = m.p, m.R
             P = s.arm.prefix
             p_des, R_des, why = mjx_arm.guarded_target(
                 p, R, action[sl], info[f"fmon_{P}"], info[f"tmon_{P}"], self.limits
@@ -663,9 +665,8 @@ class Env:
         out = []
         for s in self.slots:
             P = s.arm.prefix
-            p, R, v, w, _ = self.arm_state(d, s)
             f, t = self.wrench(d, s)
-            out.append(state_vector(info[f"p0_{P}"], info[f"R0_{P}"], p, R, v, w, f, t, self.ee_state(d, s)))
+            out.append(state_vector(info[f"p0_{P}"], info[f"R0_{P}"], self.arm_state(d, s), f, t, self.ee_state(d, s)))
         return jnp.concatenate(out).astype(jnp.float32)
 
     def privileged_vector(self, d, info):

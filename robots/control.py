@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from . import so3
+from .interface import TcpState
 from .so3 import namespace
 
 
@@ -107,12 +108,12 @@ def joint_torques_from_wrench(J, w, bias):
     return (xp.swapaxes(xp.asarray(J), -1, -2) @ xp.asarray(w)[..., None])[..., 0] + bias
 
 
-def joint_torque(law: str, gains: Gains, J, bias, p_des, R_des, p, R, v, omega, q=None, dq=None, q_home=None):
+def joint_torque(law: str, gains: Gains, tcp: TcpState, bias, p_des, R_des, q=None, dq=None, q_home=None):
     """One arm's joint torques towards (p_des, R_des) under its controller, as in simulation:
     "ur_force_mode" is Eq. 19's wrench as J^T w plus ``bias`` (gravity/Coriolis, qfrc_bias);
     "franka_impedance" is Eq. 20 with its posture term pulling the joints q towards ``q_home``.
-    J, the pose and twist are in the controller's reference frame (the arm base)."""
-    g = gains
+    ``tcp`` (pose, twist and Jacobian J) is in the controller's reference frame (the arm base)."""
+    g, p, R, v, omega, J = gains, tcp.p, tcp.R, tcp.v, tcp.omega, tcp.J
     if law == "ur_force_mode":
         w = ur_force_mode_wrench(
             p_des, R_des, p, R, v, omega, kp=g.kp, kv=g.kv, kr=g.kr, kw=g.kw, sat_p=g.sat_p, sat_v=g.sat_v, f_c=1.0

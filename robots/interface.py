@@ -25,6 +25,7 @@ the stop latches, like a protective stop, so every later command raises
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -79,13 +80,27 @@ def decode_targets(p_ref, R_ref, deltas, frame: str = "base", mode: str = "step"
     return xp.stack(ps), xp.stack(Rs)
 
 
-def state_vector(p0, R0, p, R, v, omega, force, torque, gripper, frame: str = "base"):
+class TcpState(NamedTuple):
+    """A controlled point's measured state: position ``p``, rotation ``R``, linear and angular
+    velocity ``v``, ``omega``, and the Jacobian ``J`` = [J_p; J_r] (6 x n; None where a reading has
+    none, as a hardware driver's state vector needs no Jacobian); numpy or jax arrays alike (a
+    pytree, so jitted functions return it)."""
+
+    p: Any
+    R: Any
+    v: Any
+    omega: Any
+    J: Any = None
+
+
+def state_vector(p0, R0, tcp: TcpState, force, torque, gripper, frame: str = "base"):
     """Eq. 21 state q_t = [x_rel, twist, force, torque, gripper] of one arm.
 
-    (p0, R0): TCP pose at the episode start; (p, R, v, omega): TCP pose and
-    twist now; force/torque: the external wrench at the wrist; all given in
-    base axes and re-expressed in the current TCP axes for ``frame="tool"``.
+    (p0, R0): TCP pose at the episode start; ``tcp``: its pose and twist now (its J is not read);
+    force/torque: the external wrench at the wrist; all given in base axes and re-expressed in the
+    current TCP axes for ``frame="tool"``.
     """
+    p, R, v, omega = tcp.p, tcp.R, tcp.v, tcp.omega
     xp = namespace(p0, R0, p, R, v, omega, force, torque, gripper)
     x_rel = pose_delta(p0, R0, p, R, frame)
     vecs = [xp.asarray(a) for a in (v, omega, force, torque)]

@@ -23,7 +23,7 @@ from . import so3
 from .control import Gains, joint_torque
 from .interface import Representation, SafetyLimits
 from .pgi import STROKE
-from .sim import Names, arm_ids, in_base_frame, mjx_site_state, wrist_wrench
+from .sim import Names, TcpState, arm_ids, in_base_frame, mjx_site_state, wrist_wrench
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,9 +100,9 @@ def tcp_world(d, s: ArmSlot):
     return d.site_xpos[s.tcp], d.site_xmat[s.tcp]
 
 
-def tcp_state(mx, d, s: ArmSlot):
-    """TCP (p, R, v, omega) and the 6 x n arm Jacobian, all in the arm's base frame."""
-    return in_base_frame(*base_frame(d, s), *mjx_site_state(mx, d, s.tcp), s.dadr)
+def tcp_state(mx, d, s: ArmSlot) -> TcpState:
+    """The TCP's state and its 6 x n arm Jacobian, all in the arm's base frame."""
+    return in_base_frame(*base_frame(d, s), mjx_site_state(mx, d, s.tcp), s.dadr)
 
 
 def wrench(mx, d, s: ArmSlot):
@@ -125,18 +125,13 @@ def ee_ctrl(s: ArmSlot, g):
 
 def torque(mx, d, s: ArmSlot, p_des, R_des):
     """The arm's motor torques towards a base-frame target under its controller (Eq. 19 or 20)."""
-    p, R, v, w, J = tcp_state(mx, d, s)
     return joint_torque(
         s.controller,
         s.gains,
-        J,
+        tcp_state(mx, d, s),
         d.qfrc_bias[s.dadr],
         p_des,
         R_des,
-        p,
-        R,
-        v,
-        w,
         q=d.qpos[s.qadr],
         dq=d.qvel[s.dadr],
         q_home=s.home,
@@ -191,9 +186,9 @@ def ik(mx, d, qpos, slots, targets_world, iters: int = 12):
     def it(qpos, _):
         dd = mjx.com_pos(mx, mjx.kinematics(mx, d.replace(qpos=qpos)))
         for s, (pt, Rt) in zip(slots, targets_world):
-            p, R, _, _, J = mjx_site_state(mx, dd, s.tcp)
-            J = J[:, s.dadr]
-            e = jnp.concatenate([pt - p, so3.log(Rt @ R.T)])
+            m = mjx_site_state(mx, dd, s.tcp)
+            J = m.J[:, s.dadr]
+            e = jnp.concatenate([pt - m.p, so3.log(Rt @ m.R.T)])
             dq = J.T @ jnp.linalg.solve(J @ J.T + 1e-4 * jnp.eye(6), e)
             qpos = qpos.at[s.qadr].add(dq)
         return qpos, None

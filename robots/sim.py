@@ -4,7 +4,7 @@ The controllers (robots/control.py) need p, R, v, omega and the 6 x n
 Jacobian J = [J_p; J_r] of the controlled point, all in world axes (the arm
 base is at the world origin in the standalone models). ``site_state`` reads
 them from C MuJoCo, ``mjx_site_state`` from an MJX model/data pair (jit-able);
-both return (p, R, v, omega, J) with J over all nv dofs. ``in_base_frame``
+both return a ``TcpState`` with J over all nv dofs. ``in_base_frame``
 and ``wrist_wrench`` re-express them as the arm reports them, on numpy or jax
 arrays alike: ``ArmReader`` (C MuJoCo, here) and robots/mjx_arm.py (MJX) both
 use them, so the simulated robot reads the same way on either path.
@@ -17,6 +17,7 @@ import functools
 import mujoco
 import numpy as np
 
+from .interface import TcpState
 from .so3 import namespace
 
 
@@ -84,7 +85,7 @@ def site_state(m: mujoco.MjModel, d: mujoco.MjData, site: int | str):
     mujoco.mj_jacSite(m, d, jp, jr, sid)
     J = np.vstack([jp, jr])
     twist = J @ d.qvel
-    return d.site_xpos[sid].copy(), d.site_xmat[sid].reshape(3, 3).copy(), twist[:3], twist[3:], J
+    return TcpState(d.site_xpos[sid].copy(), d.site_xmat[sid].reshape(3, 3).copy(), twist[:3], twist[3:], J)
 
 
 def mjx_site_state(m, d, site_id: int):
@@ -96,15 +97,16 @@ def mjx_site_state(m, d, site_id: int):
     jp, jr = mjx.jac(m, d, p, int(m.site_bodyid[site_id]))  # (nv, 3) each: transposed w.r.t. mj_jacSite
     J = jnp.concatenate([jp.T, jr.T], 0)
     twist = J @ d.qvel
-    return p, d.site_xmat[site_id].reshape(3, 3), twist[:3], twist[3:], J
+    return TcpState(p, d.site_xmat[site_id].reshape(3, 3), twist[:3], twist[3:], J)
 
 
-def in_base_frame(pb, Rb, p, R, v, omega, J, dofs):
+def in_base_frame(pb, Rb, s: TcpState, dofs) -> TcpState:
     """A site state measured in world axes (as site_state returns it) in the frame (pb, Rb) of an
     arm's base, J cut to the arm's dof columns ``dofs``; numpy or jax."""
-    xp = namespace(Rb, J)
+    xp = namespace(Rb, s.J)
     Rt = Rb.T
-    return Rt @ (p - pb), Rt @ R, Rt @ v, Rt @ omega, xp.concatenate([Rt @ J[:3], Rt @ J[3:]], 0)[:, dofs]
+    J = xp.concatenate([Rt @ s.J[:3], Rt @ s.J[3:]], 0)[:, dofs]
+    return TcpState(Rt @ (s.p - pb), Rt @ s.R, Rt @ s.v, Rt @ s.omega, J)
 
 
 def wrist_wrench(m, d, ft: int, f_adr: int, t_adr: int, mount: int, R_base):
@@ -142,9 +144,9 @@ class ArmReader:
     def _base(self, d):
         return d.xpos[self.base], d.xmat[self.base].reshape(3, 3)
 
-    def tcp_state(self, d):
-        """(p, R, v, omega, J) of the TCP in the base frame; J is 6 x arm dofs."""
-        return in_base_frame(*self._base(d), *site_state(self.m, d, self.tcp), self.dadr)
+    def tcp_state(self, d) -> TcpState:
+        """The TCP's state in the base frame; J is 6 x arm dofs."""
+        return in_base_frame(*self._base(d), site_state(self.m, d, self.tcp), self.dadr)
 
     def q(self, d):
         return d.qpos[self.qadr].copy(), d.qvel[self.dadr].copy()

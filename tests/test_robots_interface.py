@@ -12,6 +12,7 @@ from robots.interface import (
     Representation,
     SafeCommander,
     SafetyLimits,
+    TcpState,
     UnsafeCommand,
     apply_delta,
     decode_targets,
@@ -55,13 +56,14 @@ def test_state_vector_layout():
     p0, R0 = _pose(rng)
     p, R = p0 + np.array([0.01, -0.02, 0.03]), so3.exp(np.array([0.0, 0.1, 0.0])) @ R0
     v, om, f, mu = (rng.normal(size=3) for _ in range(4))
-    q = state_vector(p0, R0, p, R, v, om, f, mu, 0.25)
+    tcp = TcpState(p, R, v, om)
+    q = state_vector(p0, R0, tcp, f, mu, 0.25)
     assert q.shape == (19,)
     np.testing.assert_allclose(q, np.concatenate([[0.01, -0.02, 0.03, 0, 0.1, 0], v, om, f, mu, [0.25]]), atol=1e-12)
-    qt = state_vector(p0, R0, p, R, v, om, f, mu, 0.25, frame="tool")
+    qt = state_vector(p0, R0, tcp, f, mu, 0.25, frame="tool")
     np.testing.assert_allclose(qt[6:9], R.T @ v, atol=1e-12)
     np.testing.assert_allclose(qt[12:15], R.T @ f, atol=1e-12)
-    hand = state_vector(p0, R0, p, R, v, om, f, mu, np.linspace(0, 1, 6))
+    hand = state_vector(p0, R0, tcp, f, mu, np.linspace(0, 1, 6))
     assert hand.shape == (24,)
     bimanual = np.concatenate([q, q])  # dual-arm platforms concatenate the arms
     assert bimanual.shape == (38,)
@@ -204,8 +206,9 @@ def test_actions_move_the_tcp_and_fill_the_state():
     u = _u(dp=(0.006, 0, -0.004), dr=(0, 0, 0.02), g=0.5)
     for _ in range(2):  # two decision steps of H_e = 3 actions
         _, (p_last, R_last, g) = _execute(m, d, r, cmd, [u] * 3)
-    p, R, v, om, _ = r.tcp_state(d)
-    q = state_vector(p0, R0, p, R, v, om, *r.wrench(d), r.gripper(d))
+    tcp = r.tcp_state(d)
+    p, R = tcp.p, tcp.R
+    q = state_vector(p0, R0, tcp, *r.wrench(d), r.gripper(d))
     assert q.shape == (19,)
     # Deltas are taken from the measured pose, which lags its target: between 3 and 6 actions' worth.
     assert 3 * 0.006 < q[0] < 6 * 0.006 and 3 * 0.02 < q[5] < 6 * 0.02

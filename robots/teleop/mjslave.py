@@ -66,16 +66,15 @@ class MjSlave:
         self.commander.reset()  # a new episode clears a latched force stop
 
     def tcp(self) -> tuple[np.ndarray, np.ndarray]:
-        p, R, *_ = self.arm.tcp_state(self.d)
-        return p, R
+        m = self.arm.tcp_state(self.d)
+        return m.p, m.R
 
     def q(self) -> np.ndarray:
         return self.arm.q(self.d)[0]
 
     def state(self) -> np.ndarray:
-        p, R, v, w, _ = self.arm.tcp_state(self.d)
         f, t = self.arm.wrench(self.d)
-        return state_vector(self.p0, self.R0, p, R, v, w, f, t, self.arm.gripper(self.d))
+        return state_vector(self.p0, self.R0, self.arm.tcp_state(self.d), f, t, self.arm.gripper(self.d))
 
     def privileged(self) -> np.ndarray:
         """TCP position in the world frame (what envs' privileged vector starts with)."""
@@ -102,8 +101,8 @@ class MjSlave:
             self.g = np.clip(u[6:], 0.0, 1.0)
         self.arm.set_ee(self.d, self.g)
         for _ in range(self.substeps):  # the env's controller law and gains (robots/control.py)
-            pc, Rc, v, w, J = self.arm.tcp_state(self.d)
-            tau = joint_torque("ur_force_mode", self.gains, J, self.arm.bias(self.d), p_des, R_des, pc, Rc, v, w)
+            tcp = self.arm.tcp_state(self.d)
+            tau = joint_torque("ur_force_mode", self.gains, tcp, self.arm.bias(self.d), p_des, R_des)
             self.arm.set_torque(self.d, tau)
             mujoco.mj_step(self.m, self.d)
         mujoco.mj_forward(self.m, self.d)  # so tcp()/state() read this step's end, not the last substep's start

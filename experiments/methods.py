@@ -71,10 +71,20 @@ import dataclasses
 
 from acob.config import ACoBConfig
 
-__all__ = ["METHODS", "ABLATIONS", "MethodSpec", "method_spec"]
+__all__ = ["ACOB_PACE", "ABLATIONS", "METHODS", "SERL_PACE", "MethodSpec", "method_spec"]
 
 METHODS = ("acob", "stage1_only", "bc_only", "pi0_bc", "conrft", "hil_serl")
 ABLATIONS = ("none", "no_critic_preference", "no_actor_bc", "no_relative_advantage")
+
+
+# ACoB: the paper gives no learner rate; 2 cycles per robot second is this codebase's choice of a
+# single learner keeping up with a 15 Hz actor (about 0.13 cycles per control step), the value
+# every ACoB result in docs/results.md ran at.
+ACOB_PACE = 2.0
+# HIL-SERL (Luo et al. 2024) and ConRFT's online stage (Chen et al. 2025, on HIL-SERL's learner
+# code): the learner runs freely beside the actor at an update-to-data ratio of one or more per
+# environment step; here one update per 15 Hz control step.
+SERL_PACE = 15.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +98,9 @@ class MethodSpec:
     model: tuple = ()  # ModelConfig overrides as (field, value) pairs (pi0_bc: the pi0 variant)
     offline: ACoBConfig | None = None  # an offline stage's learner config (conrft) ...
     offline_cycles: int = 0  # ... and its CTA cycles on the demonstrations, before the robot acts
+    # The learner's pace, in CTA cycles (SAC updates for hil_serl) per second of committed robot
+    # time (a run's --updates_per_robot_s overrides it): each method's own, from its paper.
+    updates_per_robot_s: float = ACOB_PACE
 
 
 def _renormalise(w):
@@ -116,9 +129,11 @@ def method_spec(method: str, ablation: str = "none", base: ACoBConfig = ACoBConf
         common = dict(policy_signal="q_max", lambda_rank=0.0, bc_mask="corrections", bc_rows="batch", cql_actions=10)
         offline = acob.replace(**common, actor_weights=_renormalise((1.0, 0.1, 0.0)), cql_alpha=0.1)
         online = acob.replace(**common, actor_weights=_renormalise((0.5, 1.0, 0.0)))
-        return MethodSpec(acob=online, demo_fraction=0.5, offline=offline, offline_cycles=2000)
+        return MethodSpec(
+            acob=online, demo_fraction=0.5, offline=offline, offline_cycles=2000, updates_per_robot_s=SERL_PACE
+        )
     if method == "hil_serl":
-        return MethodSpec(acob=acob, stage1=False, agent="sac", demo_fraction=0.5)
+        return MethodSpec(acob=acob, stage1=False, agent="sac", demo_fraction=0.5, updates_per_robot_s=SERL_PACE)
     w_bc, w_rel, w_ref = acob.actor_weights
     if ablation == "no_critic_preference":
         acob = acob.replace(lambda_rank=0.0, paired_comparison="aggregated_q")

@@ -168,7 +168,10 @@ class TrainConfig:
     actor_lr: float | None = None
     warmup_steps: int = 50
     n_pub: int = 10
-    updates_per_robot_s: float | None = 2.0  # about the paper's learner pace against a real-time robot
+    # CTA cycles per second of committed robot time: "method" (default) takes the method's own pace
+    # (experiments/methods.py: 2 for ACoB and its control, 15 for hil_serl and conrft, from their
+    # papers), resolved here so that config.json records the number; None: unpaced.
+    updates_per_robot_s: float | None | str = "method"
     lockstep: bool = True  # the actor also waits for the learner's paced updates (load-independent results)
     eval_trials: int = 20
     # Simulated robots the actor runs side by side (stream.actor_loop.ActorConfig.num_robots):
@@ -214,7 +217,13 @@ class TrainConfig:
         return out
 
     def __post_init__(self):
-        method_spec(self.method, self.ablation)  # validates both names
+        spec = method_spec(self.method, self.ablation)  # validates both names
+        if self.updates_per_robot_s == "method":
+            object.__setattr__(self, "updates_per_robot_s", spec.updates_per_robot_s)
+        elif isinstance(self.updates_per_robot_s, str):
+            raise ValueError(
+                f"updates_per_robot_s must be a number, None or 'method', got {self.updates_per_robot_s!r}"
+            )
         budget(self.task)
         if self.task not in envs.TASKS:  # in Table II, but no simulation of it yet
             raise ValueError(f"task {self.task!r} is not implemented in simulation; implemented: {sorted(envs.TASKS)}")

@@ -39,7 +39,10 @@ _BATCH = flags.DEFINE_integer("batch", D.batch, "Stage-II batch size B.")
 _ACTOR_LR = flags.DEFINE_float("actor_lr", None, "Stage II's LoRA learning rate (default: ACoBConfig.actor_lr).")
 _WARMUP = flags.DEFINE_integer("warmup_steps", D.warmup_steps, "Critic warm-up steps N_w.")
 _PACE = flags.DEFINE_float(
-    "updates_per_robot_s", D.updates_per_robot_s, "CTA cycles allowed per second of committed robot time (0: unpaced)."
+    "updates_per_robot_s",
+    None,
+    "CTA cycles allowed per second of committed robot time (default: the method's pace, experiments/methods.py; "
+    "0: unpaced).",
 )
 _LOCKSTEP = flags.DEFINE_bool(
     "lockstep",
@@ -138,7 +141,7 @@ def main(argv):
         batch=_BATCH.value,
         actor_lr=_ACTOR_LR.value,
         warmup_steps=_WARMUP.value,
-        updates_per_robot_s=_PACE.value or None,
+        updates_per_robot_s="method" if _PACE.value is None else (_PACE.value or None),
         lockstep=_LOCKSTEP.value,
         eval_trials=_TRIALS.value,
         num_robots=_ROBOTS.value,

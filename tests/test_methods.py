@@ -49,3 +49,20 @@ def test_the_bc_baselines_take_the_sft_budget_and_pi0_bc_the_pi0_model(tmp_path)
     assert dict(method_spec("pi0_bc").model) == {"variant": "pi0"} and method_spec("bc_only").model == ()
     assert il_steps_for(TrainConfig()) == budget("rubber_stopper_insertion").stage1_steps
     assert get_preset("small", **dict(method_spec("pi0_bc").model)).variant == "pi0"
+
+
+def test_each_method_runs_at_its_own_pace_unless_the_run_says_otherwise():
+    """HIL-SERL's and ConRFT's learners run freely (an update per control step and more); ACoB's at
+    2 CTA cycles per robot second. TrainConfig resolves "method" to the number config.json keeps."""
+    from experiments.methods import ACOB_PACE, SERL_PACE
+    from experiments.pipeline import TrainConfig
+
+    assert method_spec("hil_serl").updates_per_robot_s == SERL_PACE == 15.0
+    assert method_spec("conrft").updates_per_robot_s == SERL_PACE
+    assert method_spec("acob").updates_per_robot_s == method_spec("stage1_only").updates_per_robot_s == ACOB_PACE
+    assert TrainConfig(method="hil_serl").updates_per_robot_s == 15.0
+    assert TrainConfig().updates_per_robot_s == 2.0
+    assert TrainConfig(method="hil_serl", updates_per_robot_s=3.0).updates_per_robot_s == 3.0
+    assert TrainConfig(method="hil_serl", updates_per_robot_s=None).updates_per_robot_s is None  # unpaced
+    with pytest.raises(ValueError, match="updates_per_robot_s"):
+        TrainConfig(updates_per_robot_s="fast")

@@ -264,11 +264,12 @@ def train_command(config: dict) -> str:
     from experiments.pipeline import TrainConfig  # local: analysis stays importable without MuJoCo
 
     default = TrainConfig()
-    # Fields whose default follows the method (the learner's pace) compare with that method's.
+    # Every field's default is the run's method's (the learner's pace follows the method); the
+    # method and ablation themselves are given whenever they are not the defaults.
     of_method = TrainConfig(method=config.get("method", default.method), ablation=config.get("ablation", "none"))
     flags = []
     for k, v in config.items():
-        if getattr(of_method if k == "updates_per_robot_s" else default, k, object()) == v:
+        if getattr(default if k in ("method", "ablation") else of_method, k, object()) == v:
             continue
         flags.append(f"--{k}={'' if v is None else str(v).lower() if isinstance(v, bool) else v}")
     return "python -m experiments.train " + " ".join(flags)

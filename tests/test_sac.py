@@ -37,13 +37,13 @@ def _bandit_batch(rng, b):
     return StepBatch(obs=obs, action=a, reward=r, next_obs=obs, done=jnp.ones((b,)), mask=jnp.ones((b,)))
 
 
-def _per_update(rng, b, n=CFG.critic_updates):
-    """One fresh batch per critic update, stacked as cta_cycle takes them."""
-    return jax.tree.map(lambda *x: jnp.stack(x), *[_bandit_batch(rng, b) for _ in range(n)])
-
-
 def _stacked(*batches):
     return jax.tree.map(lambda *x: jnp.stack(x), *batches)
+
+
+def _per_update(rng, b, n=CFG.critic_updates):
+    """One fresh batch per critic update, stacked as cta_cycle takes them."""
+    return _stacked(*[_bandit_batch(rng, b) for _ in range(n)])
 
 
 @pytest.fixture(scope="module")

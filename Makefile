@@ -19,6 +19,9 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	# openpi's client (tests/test_pipeline.py serves it) pins numpy<2, which jax cannot run on;
+	# its client modules run on numpy 2, so it comes without its pins (its imports are in [test]).
+	$(BIN)/python -m pip install -q --no-deps 'openpi-client==0.1.2'
 	@ldconfig -p 2>/dev/null | grep -q libOSMesa || { \
 	  if ! command -v apt-get >/dev/null; then \
 	    echo "note: libOSMesa not found and no apt-get: install OSMesa for CPU rendering (or use MUJOCO_GL=egl on a GPU)"; \

@@ -80,6 +80,10 @@ __all__ = [
     "run_spec",
     "train",
     "evaluate_run",
+    "run_policy",
+    "served_policy",
+    "RunPolicy",
+    "POLICY_CHOICES",
     "evaluate_lora",
     "stage1_fit",
     "stage2_episodes",
@@ -763,6 +767,69 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
 
 
 # ---- evaluation and results ---------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class RunPolicy:
+    """A trained run's policy: the weights its actor used, and the expert LoRA on top of them."""
+
+    setup: RunSetup
+    il: object  # acob.state.ILState: Stage I's weights (the run's actor's, for an online run)
+    lora: object  # the expert LoRA: Stage I's (zero) or the latest Stage-II publication's
+    version: object  # stream.policy.PolicyVersion of ``lora``; None for Stage I's
+    stream_dir: str
+
+
+POLICY_CHOICES = ("stage1", "latest")
+
+
+def run_policy(run: str, which: str = "latest", *, setup: RunSetup | None = None, log=print) -> RunPolicy:
+    """The run's Stage-I policy (``which="stage1"``) or its final one (``"latest"``: the newest
+    Stage-II publication, Stage I's where Stage II never published)."""
+    if which not in POLICY_CHOICES:
+        raise ValueError(f"policy must be one of {POLICY_CHOICES}, got {which!r}")
+    if not os.path.exists(os.path.join(run, "config.json")):
+        raise FileNotFoundError(
+            f"{run} is not a training run directory (no config.json); pass the --out of experiments.train"
+        )
+    tc = TrainConfig.load(os.path.join(run, "config.json"))
+    r = setup or _setup(run, tc, log, collect=False)
+    if r.spec.agent == "sac":
+        raise ValueError(f"{run}: method {tc.method!r} acts through its SAC agent, not the VLA policy")
+    il = r.il
+    if r.spec.stage1:
+        il = restore_stage1(os.path.join(run, "stage1"), il)
+    stream_dir = os.path.join(run, "stream")
+    lora, version = il.lora["expert"], None
+    if r.spec.online and os.path.exists(RunLayout(stream_dir).run_json):
+        il = load_run(stream_dir).il  # the Stage-I weights the actor used
+        lora = il.lora["expert"]  # Stage II never ran (robot_minutes=0): Stage I's, zero LoRA
+        if which == "latest" and FileTransport(RunLayout(stream_dir).policy).latest_version() is not None:
+            version, lora = _final_lora(stream_dir, il.lora["expert"])
+    return RunPolicy(setup=r, il=il, lora=lora, version=version, stream_dir=stream_dir)
+
+
+def served_policy(run: str, which: str = "latest", *, follow: bool = False, seed: int = 0, log=print):
+    """A ``stream.serve.ServedPolicy`` of the run (``experiments.serve``). ``follow``: swap in each
+    newly published Stage-II LoRA while serving, through the actor's subscriber."""
+    from stream.policy import PolicySubscriber, make_placer
+    from stream.serve import ServedPolicy
+
+    if follow and which != "latest":
+        raise ValueError("follow serves the latest publication: use it with policy='latest'")
+    rp = run_policy(run, which, log=log)
+    r = rp.setup
+    params = {"prefix": rp.il.params["prefix"], "expert": rp.il.params["expert"]}
+    meta = {"run": os.path.abspath(run), "policy": which, "follow": bool(follow)}
+    if not follow:
+        return ServedPolicy(r.graphs, r.io, params, lora=rp.lora, version=rp.version, seed=seed, metadata=meta)
+    sub = PolicySubscriber(
+        FileTransport(RunLayout(rp.stream_dir).policy),
+        make_placer(rp.il.lora["expert"]),
+        initial=(rp.version, rp.lora),
+        log=log,
+    )
+    return ServedPolicy(r.graphs, r.io, params, subscriber=sub, seed=seed, metadata=meta)
+
+
 def evaluate_run(
     run: str,
     trials: int = 20,
@@ -787,20 +854,11 @@ def evaluate_run(
     tc = TrainConfig.load(os.path.join(run, "config.json"))
     seed = tc.seed + EVAL_SEED if seed is None else int(seed)
     r = _setup(run, tc, log, collect=False)
-    spec, env, io, graphs, il = r.spec, r.env, r.io, r.graphs, r.il
-    if spec.agent == "sac":
+    if r.spec.agent == "sac":
         return _evaluate_sac(run, tc, r, trials, seed, reuse, log)
-    if spec.stage1:
-        il = restore_stage1(os.path.join(run, "stage1"), il)
-    stream_dir = os.path.join(run, "stream")
-    lora, version = il.lora["expert"], None
-    if spec.online and os.path.exists(RunLayout(stream_dir).run_json):
-        il_run = load_run(stream_dir).il
-        il = il_run  # the Stage-I weights the actor used
-        if FileTransport(RunLayout(stream_dir).policy).latest_version() is not None:
-            version, lora = _final_lora(stream_dir, il.lora["expert"])
-        else:  # Stage II never ran (robot_minutes=0): the policy is Stage I's, zero LoRA
-            lora = il.lora["expert"]
+    rp = run_policy(run, "latest", setup=r)
+    env, io, graphs, il, lora, version = r.env, r.io, r.graphs, rp.il, rp.lora, rp.version
+    spec = r.spec
     eval_path = os.path.join(run, "eval.json")
     if reuse and os.path.exists(eval_path) and not video:
         prev = _read_json(eval_path)

@@ -441,3 +441,117 @@ def test_stage2_drift_replays_the_run_without_touching_it(run):
     assert sorted(os.listdir(os.path.join(out, "stream", "episodes"))) == before
     with pytest.raises(ValueError, match="unknown drift variants"):
         drift_table(out, variants=["bogus"])
+
+
+def test_an_openpi_client_gets_the_library_policys_chunk_and_errors_it_can_read(run, tmp_path):
+    """experiments.serve's server, driven by the real openpi client over loopback."""
+    import msgpack
+    import websockets.sync.client
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    from websockets.exceptions import InvalidStatus
+
+    from acob.lora import to_pure
+    from experiments.pipeline import run_policy, served_policy
+    from experiments.stage1 import make_policy
+    from stream.layout import RunLayout
+    from stream.policy import FileTransport, PolicyPublisher
+    from stream.serve import PolicyServer
+
+    out, _ = run
+    env = envs.make(NAME, max_decisions=60)
+    s = env.jit_reset(jax.random.key(5))
+    obs = {
+        "observation/state": np.asarray(s.obs["state"]),  # openpi's key for ours, "state"
+        "privileged": np.asarray(s.obs["privileged"]),
+        "prompt": env.instruction,
+        "seed": 11,
+    }
+    latest, stage1 = run_policy(out, "latest"), run_policy(out, "stage1")
+    assert latest.version is not None and stage1.version is None
+
+    def library_chunk(rp):
+        return np.asarray(make_policy(None, rp.setup.graphs, rp.setup.io, rp.il.params, rp.lora)(s, jax.random.key(11)))
+
+    with PolicyServer(served_policy(out, "latest"), port=0, api_key="secret") as server:
+        assert server.host == "127.0.0.1"
+        client = WebsocketClientPolicy("127.0.0.1", server.port, api_key="secret")
+        meta = client.get_server_metadata()
+        assert meta["task"] == NAME and meta["observation"]["state"]["shape"] == [19]
+        H = get_preset("tiny").horizon
+        assert meta["aliases"]["observation/state"] == "state" and meta["horizon"] == H
+        got = client.infer(obs)
+        assert got["actions"].shape == (H, 7) and got["actions"].dtype == np.float32
+        np.testing.assert_allclose(got["actions"], library_chunk(latest), atol=1e-6)
+        assert got["policy_version"] == str(latest.version) and got["server_timing"]["infer_ms"] > 0
+        with pytest.raises(RuntimeError, match=r"observation 'state': expected float of shape \[19\]"):
+            client.infer({**obs, "observation/state": np.zeros(18, np.float32)})
+        with pytest.raises(RuntimeError, match="missing observation 'privileged'"):
+            client.infer({k: v for k, v in obs.items() if k != "privileged"})
+        with pytest.raises(RuntimeError, match="non-finite"):
+            client.infer({**obs, "privileged": np.full_like(obs["privileged"], np.nan)})
+        with pytest.raises(RuntimeError, match="follows one instruction"):
+            client.infer({**obs, "prompt": "pour the acid"})
+        # What openpi's client will not send, sent raw: object arrays, lying shapes, garbage, text.
+        with websockets.sync.client.connect(
+            f"ws://127.0.0.1:{server.port}", additional_headers={"Authorization": "Api-Key secret"}
+        ) as raw:
+            raw.recv()  # the metadata
+            obj = {b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "|O", b"shape": [1]}
+            lying = {b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "<f4", b"shape": [19]}
+            for message, says in [
+                (msgpack.packb({"state": obj}), "dtype object refused"),
+                (msgpack.packb({"state": lying}), "holds 8 bytes"),
+                (b"\xc1 not msgpack", "cannot decode"),
+                ("a text message", "msgpack bytes"),
+            ]:
+                raw.send(message)
+                assert says in raw.recv()
+        # The connection still serves after every refusal, and the same seed gives the same chunk.
+        np.testing.assert_array_equal(client.infer(obs)["actions"], got["actions"])
+        unseeded = [client.infer({k: v for k, v in obs.items() if k != "seed"})["actions"] for _ in range(2)]
+        assert not np.allclose(unseeded[0], unseeded[1])  # the server's own noise stream moves on
+        with pytest.raises(InvalidStatus, match="401"):
+            WebsocketClientPolicy("127.0.0.1", server.port, api_key="wrong")
+        assert server.errors == 8
+
+    with PolicyServer(served_policy(out, "stage1"), port=0) as server:
+        got = WebsocketClientPolicy("127.0.0.1", server.port).infer(obs)
+        np.testing.assert_allclose(got["actions"], library_chunk(stage1), atol=1e-6)
+        assert got["policy_version"] == "stage1"
+
+    # --follow: a new publication is swapped in between two requests, never inside one.
+    copy = str(tmp_path / "run")
+    shutil.copytree(out, copy)
+    served = served_policy(copy, "latest", follow=True)
+    with PolicyServer(served, port=0) as server:
+        client = WebsocketClientPolicy("127.0.0.1", server.port)
+        before = client.infer(obs)
+        bumped = jax.tree.map(lambda x: x + 0.05, to_pure(latest.lora))
+        v = PolicyPublisher(FileTransport(RunLayout(os.path.join(copy, "stream")).policy)).publish(
+            7, bumped, block=True
+        )
+        served.refresh()
+        after = client.infer(obs)
+        assert before["policy_version"] == str(latest.version) and after["policy_version"] == str(v)
+        assert not np.allclose(after["actions"], before["actions"])
+    served.subscriber.close()
+    with pytest.raises(ValueError, match="follow serves the latest"):
+        served_policy(out, "stage1", follow=True)
+
+
+def test_a_real_robot_refuses_a_run_that_observes_the_simulators_object_poses(run):
+    import subprocess
+    import sys
+
+    out, _ = run
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run(
+        [sys.executable, "-m", "experiments.robot", "--robot=ur5e", "--host=192.168.1.10", f"--run={out}"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=root,
+        env=dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu"),
+    )
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "needs a run trained on images" in r.stderr.strip().splitlines()[-1]

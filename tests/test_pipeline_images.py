@@ -129,3 +129,32 @@ def io_stats(run):
 def test_config_rejects_an_unknown_observation_kind():
     with pytest.raises(ValueError, match="obs must be one of"):
         TrainConfig(obs="depth")
+
+
+def test_served_image_policy_reads_openpis_camera_keys(run, io):
+    """experiments.serve on an image run: openpi's image keys are our cameras (stream/serve.py)."""
+    from experiments.pipeline import run_policy, served_policy
+
+    out, _ = run
+    rp, served = run_policy(out, "latest"), served_policy(out, "latest")
+    assert io.env.scene.cameras == ("wrist_cam", "external")
+    assert set(served.metadata["observation"]) == {"state", "images/wrist_cam", "images/external"}
+    key = jax.random.key(4)
+    s = io.env.jit_reset(key)
+    images = np.asarray(s.obs["images"])
+    request = {
+        "observation/state": np.asarray(s.obs["state"]),
+        "observation/wrist_image": images[0],
+        "observation/image": images[1],
+        "seed": 9,
+    }
+    policy = make_policy(None, rp.setup.graphs, rp.setup.io, rp.il.params, rp.lora)
+    np.testing.assert_allclose(served.infer(request)["actions"], np.asarray(policy(s, jax.random.key(9))), atol=1e-6)
+    swapped = {**request, "observation/image": images[0], "observation/wrist_image": images[1]}
+    assert not np.allclose(
+        served.infer(swapped)["actions"], served.infer(request)["actions"]
+    )  # cameras are not interchangeable
+    with pytest.raises(ValueError, match=rf"'images/external': expected uint8 of shape \[{SIZE}, {SIZE}, 3\]"):
+        served.infer({**request, "observation/image": images[1].astype(np.uint16)})
+    with pytest.raises(ValueError, match="'observation/image' and 'images/external' both give 'images/external'"):
+        served.infer({**request, "images/external": images[1]})

@@ -29,6 +29,7 @@ from acob.critic import correction_flags_of
 from acob.learner import make_learner
 from acob.state import init_acob, init_il, merge_vla
 from acob.types import Observation, Transition
+from tests import env_cases
 
 # Set in the environment too, so that child processes (stream.launch roles) use the same cache.
 os.environ.setdefault(
@@ -132,21 +133,15 @@ def make_batch(cfg, vla, batch=8, seed=0, corrections=True):
 
 
 # The modules that take longest on two CPU cores (make test's --durations lists them), handed
-# out first: with `-n 2 --dist loadfile` a long module collected last (test_pipeline*.py sort
-# late) would otherwise run alone at the end while the other worker idles.
+# out first: with `-n 2 --dist loadgroup` (one group per module, or per task) a long module
+# collected last (test_pipeline*.py sort late) would otherwise run alone at the end while the
+# other worker idles.
 LONG_FIRST = (
     "test_pipeline.py",
+    "test_envs_tasks.py",  # with each task's own file and test_envs_operator.py: one group per task
     "test_pipeline_images.py",
     "test_learner.py",
-    "test_envs_tube.py",
     "test_envs_render.py",
-    "test_envs_vial.py",
-    "test_envs_bulb.py",
-    "test_envs_stopper.py",
-    "test_envs_lamp.py",
-    "test_envs_pipette_tip.py",
-    "test_envs_cuvette.py",
-    "test_envs_tube_rack.py",
     "test_vla.py",
     "test_sharding.py",
     "test_stream_processes.py",
@@ -154,6 +149,22 @@ LONG_FIRST = (
 )
 
 
+def _group(item) -> str:
+    """The xdist group (``--dist loadgroup``) an item runs in: its module's, except that every test
+    of one task (its case in test_envs_tasks.py, its own file, the stopper's operator tests) runs
+    in one worker, where tests/env_cases.py computes the task's episodes and compiles once."""
+    if item.path.name == "test_envs_tasks.py" and hasattr(item, "callspec"):
+        return f"task:{item.callspec.params['task']}"
+    name = getattr(item.module, "NAME", None)
+    if item.path.name.startswith("test_envs_") and name in env_cases.CASES and item.path.name != "test_envs_render.py":
+        return f"task:{name}"
+    return item.path.name
+
+
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FIRST)))  # stable: order within a module kept
+    task_rank = {f"task:{t}": i for i, t in enumerate(env_cases.CASES)}
+    # Long modules first, the task groups among them heaviest first; stable: order within a module kept.
+    items.sort(key=lambda item: (rank.get(item.path.name, len(LONG_FIRST)), task_rank.get(_group(item), 0)))
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))

@@ -1,5 +1,7 @@
-"""Bulb dropper transfer: API, contact penetration, the hand squeezes the bulb, tolerance is real, liquid
-failure modes, simulated master-arm operator.
+"""Bulb dropper transfer: what is special to it (tests/test_envs_tasks.py checks what every task must
+do, on the same env and episodes, tests/env_cases.py): its constants and hand, contact penetration,
+the hand squeezes the bulb, how 0.5x and 2x the tolerance end, liquid failure modes, the master
+arm's motion.
 
 One compiled reset/execute serves every episode here (expert parameters are array leaves, the operator
 drives the same env); episodes are capped at 60 decisions (the expert needs 25-50).
@@ -13,9 +15,8 @@ import pytest
 
 import envs
 from envs import bulb_dropper_transfer as bdt
-from envs.cameras import ExpertEpisode, expert_episode
-from envs.operator import SimulatedOperator
-from tests.camera_checks import assert_cameras_see_the_task
+from envs.cameras import ExpertEpisode
+from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "bulb_dropper_transfer"
@@ -25,7 +26,7 @@ CAP = 60
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME, max_decisions=CAP)
+    return env_cases.env(NAME)
 
 
 @pytest.fixture(scope="module")
@@ -37,23 +38,13 @@ def run(env):
     return go
 
 
-def test_api_shapes_and_vmap(env):
+def test_constants_and_the_hand(env):
     assert NAME in envs.TASKS and NAME not in envs.PLANNED
     assert bdt.ENV.default_config().max_decisions == 150 and env.max_decisions == CAP and env.platform == "ur5e_l20"
     assert env.tolerance_m == 6e-3 and env.variation_m == (0.4, 0.2) and env.instruction
     # Eq. 21 with the L20's six hand commands in place of one gripper value
     assert env.slots[0].n_g == 6 and env.action_size == 12 and env.state_size == 24 and env.substeps == 33
     assert env.operator_interface == "master"
-    keys = jax.random.split(jax.random.key(0), 3)
-    st = jax.eval_shape(jax.vmap(env.reset), keys)
-    assert st.obs["state"].shape == (3, 24) and st.obs["privileged"].shape == (3, env.privileged_size)
-    assert st.reward.shape == st.done.shape == st.success.shape == (3,)
-    nxt = jax.eval_shape(jax.vmap(env.step), st, jax.ShapeDtypeStruct((3, 12), jnp.float32))
-    assert jax.tree.structure(nxt) == jax.tree.structure(st)
-    # through the jitted policy call the episodes below use, so its trace is shared
-    policy = jax.vmap(envs.call_policy, in_axes=(None, 0, 0))
-    chunk = jax.eval_shape(policy, envs.scripted_expert(NAME, env=env), st, jax.random.split(jax.random.key(1), 3))
-    assert chunk.shape == (3, 10, 12)
     with pytest.raises(TypeError):
         envs.scripted_expert(NAME, env=env, grasp_z=0.03)
 
@@ -116,23 +107,17 @@ def test_resting_penetration_well_below_tolerance(env):
     assert d.qpos[env.bulb_q] < 0.02 * bdt.STROKE
 
 
-def test_expert_dispenses_within_half_tolerance(env):
-    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
-    out = ExpertEpisode.as_rollout(eps)
+def test_half_the_tolerance_dispenses(env):
+    out = ExpertEpisode.as_rollout(list(env_cases.half(NAME)))  # succeeds: test_envs_tasks.py
     m = out["metrics"]
-    assert out["success"].tolist() == [1.0] * N, m
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= bdt.DEPTH_OK)
     assert np.all(m["v_tgt"] >= bdt.V_OK) and np.all(m["v_spill"] <= bdt.SPILL_MAX)
-    assert np.all(out["decision_steps"] < env.max_decisions)
-    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_hits_the_rim(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)
-    for k in jax.random.split(jax.random.key(0), N):
-        s, T, _ = envs.run_episode(env, bad, k, max_decisions=40)  # at the neck by about decision 30
+    for s, T in env_cases.twice(NAME):  # at the neck by about decision 30 of 40
         m = jax.tree.map(float, s.metrics)
-        assert float(s.success) == 0 and T == 40
+        assert T == 40
         assert m["v_drop"] >= bdt.V_OK and m["v_tgt"] == 0  # loaded, never dispensed
         assert m["depth"] < bdt.DEPTH_OK and m["lateral"] > env.tolerance_m  # on the lip
 
@@ -150,21 +135,12 @@ def test_liquid_and_hold_failure_modes(env, run):
     assert float(s.metrics["dropped"]) == 1 and float(s.metrics["failed"]) == 1 and float(s.done) == 1
 
 
-def test_master_operator_rescues_a_rim_hitting_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # hits the lip on its own (above)
-    op = SimulatedOperator(env)
+def test_master_operator_corrects_with_tremor(env):
+    s, T, rec, op = env_cases.rescue(NAME, 1, 0)  # succeeds and hands back: test_envs_tasks.py
     assert op.interface == "master"
-    s, T, rec = envs.run_episode(env, bad, jax.random.key(1), operator=op, np_rng=np.random.default_rng(0))
-    assert float(s.success) == 1.0, s.metrics
     iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
     assert int(np.argmax(iv)) > 10  # nothing to correct at the beaker or while carrying
     assert np.sum(iv[:-1] & ~iv[1:]) >= 1  # hands back once the tip is in the neck
-    assert op.intervention_steps == 3 * iv.sum()
-    for r in rec:
-        assert r["proposal"].shape == (10, env.action_size) and r["executed"].shape == (3, env.action_size)
-        if not r["intervened"]:
-            np.testing.assert_array_equal(r["executed"], r["proposal"][:3])
     moved = [r for r in rec if r["intervened"]]
     assert all(not np.allclose(r["executed"][:, :6], r["proposal"][:3, :6]) for r in moved)
     # master motion carries tremor: no two executed steps repeat exactly, unlike keyboard increments

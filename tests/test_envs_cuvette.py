@@ -1,7 +1,8 @@
-"""Cuvette transfer: API and reset ranges, contact penetration, the square socket's lateral and
-angular clearance in C MuJoCo, the success predicate (lateral and yaw), tolerance is real in
-episodes (0.5x on both axes goes in, 2x the angular tolerance jams on the rim), pressing too hard
-breaks a cuvette, and the keyboard operator rescues a policy that turns the cuvette too far.
+"""Cuvette transfer: what is special to it (tests/test_envs_tasks.py checks what every task must do,
+on the same env and episodes, tests/env_cases.py): its constants and reset ranges, contact
+penetration, the square socket's lateral and angular clearance in C MuJoCo, the success predicate
+(lateral and yaw), how 0.5x (both axes) and 2x the angular tolerance end (2x jams on the rim),
+pressing too hard breaks a cuvette, the keyboard operator turns it back in increments.
 
 One env config and one compiled reset/step serve every episode here (expert parameters are array
 leaves, the operator drives the same env); episodes are capped at CAP decisions.
@@ -18,9 +19,8 @@ import pytest
 import envs
 from envs import cuvette_transfer as ct
 from envs import vial_transfer as vt
-from envs.cameras import ExpertEpisode, expert_episode
-from envs.operator import SimulatedOperator
-from tests.camera_checks import assert_cameras_see_the_task
+from envs.cameras import ExpertEpisode
+from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "cuvette_transfer"
@@ -29,7 +29,7 @@ CAP = 130
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME, max_decisions=CAP)
+    return env_cases.env(NAME)
 
 
 @pytest.fixture(scope="module")
@@ -45,21 +45,11 @@ def _heading(q):
     return 2 * np.arctan2(q[3], q[0])  # yaw of a z-rotation quaternion
 
 
-def test_api_shapes_and_reset_ranges(env):
+def test_constants_and_reset_ranges(env):
     assert NAME in envs.TASKS and env.platform == "fr3_pgi" and env.instruction
     assert ct.ENV.default_config().max_decisions == 260 and env.max_decisions == CAP
     assert env.tolerance_m == 3e-4 and env.tolerance_rad == pytest.approx(np.deg2rad(2.0))
     assert env.variation_m == (0.25, 0.25) and env.state_size == 19 and env.action_size == 7
-    keys = jax.random.split(jax.random.key(0), 3)
-    st = jax.eval_shape(jax.vmap(env.reset), keys)
-    assert st.obs["privileged"].shape == (3, env.privileged_size)
-    chunk = jax.eval_shape(
-        jax.vmap(envs.call_policy, in_axes=(None, 0, 0)),
-        envs.scripted_expert(NAME, env=env),
-        st,
-        jax.random.split(jax.random.key(1), 3),
-    )
-    assert chunk.shape == (3, 10, 7)
     c, half = np.asarray(vt.REGION_CENTER), np.asarray(env.variation_m) / 2
     for k in jax.random.split(jax.random.key(2), 3):
         s = env.jit_reset(k)
@@ -184,25 +174,21 @@ def test_success_is_geometric_in_position_and_yaw(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_transfers_both_within_half_tolerance(env):
-    ep = expert_episode(env, 0, lateral_error_m=0.5 * env.tolerance_m, yaw_error_rad=0.5 * env.tolerance_rad)
-    out = ExpertEpisode.as_rollout([ep])
+def test_half_the_tolerance_seats_both(env):
+    out = ExpertEpisode.as_rollout(list(env_cases.half(NAME)))  # succeeds: test_envs_tasks.py
     m = out["metrics"]
-    assert out["success"][0] == 1.0, m
     assert max(m["lateral_a"][0], m["lateral_b"][0]) <= env.tolerance_m
     assert max(abs(m["yaw_a"][0]), abs(m["yaw_b"][0])) <= env.tolerance_rad
     assert m["rim_steps"][0] < vt.JAM_STEPS and m["broken"][0] == 0
-    assert out["decision_steps"][0] < env.max_decisions
-    assert_cameras_see_the_task(env, ep)  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
-def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):
-    out = run(seed=0, yaw_error_rad=2.0 * env.tolerance_rad)
-    m = out["metrics"]
-    assert out["success"][0] == 0.0 and m["jammed"][0] == 1 and m["failed"][0] == 1
-    assert abs(m["depth_a"][0]) < 1e-3 and m["placed"][0] == 0  # standing on the rim
-    assert abs(m["yaw_a"][0]) > 1.5 * env.tolerance_rad and m["lateral_a"][0] < env.tolerance_m
-    assert out["decision_steps"][0] < env.max_decisions
+def test_twice_the_angular_tolerance_jams_on_the_rim(env):
+    for s, T in env_cases.twice(NAME):
+        m = jax.tree.map(float, s.metrics)
+        assert m["jammed"] == 1 and m["failed"] == 1
+        assert abs(m["depth_a"]) < 1e-3 and m["placed"] == 0  # standing on the rim
+        assert abs(m["yaw_a"]) > 1.5 * env.tolerance_rad and m["lateral_a"] < env.tolerance_m
+        assert T < env.max_decisions
 
 
 def test_pressing_too_hard_breaks_the_cuvette(env, run):
@@ -211,16 +197,11 @@ def test_pressing_too_hard_breaks_the_cuvette(env, run):
     assert out["success"][0] == 0.0 and m["broken"][0] == 1 and m["failed"][0] == 1 and m["placed"][0] == 0
 
 
-def test_keyboard_operator_rescues_a_policy_that_turns_too_far(env):
-    bad = envs.scripted_expert(NAME, env=env, yaw_error_rad=2.0 * env.tolerance_rad)  # jams on its own (above)
-    op = SimulatedOperator(env)
-    assert op.interface == "keyboard"
-    s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
+def test_keyboard_operator_turns_it_back_in_increments(env):
+    s, T, rec, op = env_cases.rescue(NAME, 0, 0)  # succeeds and hands back: test_envs_tasks.py
     m = jax.tree.map(float, s.metrics)
-    assert float(s.success) == 1.0 and m["jammed"] == 0, m
-    assert max(abs(m["yaw_a"]), abs(m["yaw_b"])) <= env.tolerance_rad
+    assert m["jammed"] == 0 and max(abs(m["yaw_a"]), abs(m["yaw_b"])) <= env.tolerance_rad
     iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
     assert np.argmax(iv) > 10  # nothing to correct while fetching cuvette A
     assert np.sum(iv[:-1] & ~iv[1:]) >= 1  # control handed back after cuvette A
     kb = op.keyboard

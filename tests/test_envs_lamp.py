@@ -1,6 +1,7 @@
-"""Alcohol lamp extinguishing: API and reset ranges, contact penetration, the success predicate,
-tolerance is real (0.5x seats the cap, 2x jams it on the collar), tipping the lamp fails, keyboard
-operator rescue.
+"""Alcohol lamp extinguishing: what is special to it (tests/test_envs_tasks.py checks what every task
+must do, on the same env and episodes, tests/env_cases.py): its constants and reset ranges,
+contact penetration, the success predicate, how 0.5x and 2x the tolerance end (2x jams the cap on
+the collar), tipping the lamp fails, the keyboard operator's two rescues.
 
 One env config (the task's defaults) and one compiled reset/step serve every episode here (expert
 parameters are array leaves, the operator drives the same env). The expert seats the cap in
@@ -17,43 +18,22 @@ import pytest
 
 import envs
 from envs import alcohol_lamp_extinguishing as ale
-from envs.cameras import ExpertEpisode, expert_episode
-from envs.operator import SimulatedOperator
-from tests.camera_checks import assert_cameras_see_the_task
+from envs.cameras import ExpertEpisode
+from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "alcohol_lamp_extinguishing"
-N = 2
 
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME)
+    return env_cases.env(NAME)
 
 
-@pytest.fixture(scope="module")
-def run(env):
-    def go(seed=0, n=N, **kw):
-        out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
-        return jax.tree.map(np.asarray, out)
-
-    return go
-
-
-def test_api_shapes_and_reset_ranges(env):
+def test_constants_and_reset_ranges(env):
     assert NAME in envs.TASKS and env.platform == "ur5e_pgi" and env.instruction
     assert env.max_decisions == 120 and env.tolerance_m == 1e-3 and env.variation_m == (0.4, 0.4)
     assert env.state_size == 19 and env.action_size == 7 and env.substeps == 33
-    keys = jax.random.split(jax.random.key(0), 3)
-    st = jax.eval_shape(jax.vmap(env.reset), keys)
-    assert st.obs["state"].shape == (3, 19) and st.obs["privileged"].shape == (3, env.privileged_size)
-    chunk = jax.eval_shape(
-        jax.vmap(envs.call_policy, in_axes=(None, 0, 0)),
-        envs.scripted_expert(NAME, env=env),
-        st,
-        jax.random.split(jax.random.key(1), 3),
-    )
-    assert chunk.shape == (3, 10, 7)
     c, half = np.asarray(ale.REGION_CENTER), np.asarray(env.variation_m) / 2
     for k in jax.random.split(jax.random.key(2), 3):
         s = env.jit_reset(k)
@@ -131,25 +111,20 @@ def test_success_is_geometric(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_seats_the_cap_within_half_tolerance(env):
-    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
-    out = ExpertEpisode.as_rollout(eps)
+def test_half_the_tolerance_seats_the_cap(env):
+    out = ExpertEpisode.as_rollout(list(env_cases.half(NAME)))  # succeeds: test_envs_tasks.py
     m = out["metrics"]
-    assert out["success"].tolist() == [1.0] * N, m
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= ale.DEPTH_OK)
-    assert np.all(m["lamp_upright"] > 0.999) and np.all(out["decision_steps"] < env.max_decisions)
-    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
+    assert np.all(m["lamp_upright"] > 0.999)
 
 
 def test_twice_the_tolerance_jams_on_the_collar(env):
     """The jam ends the episode with the skirt pressed on the collar's edge (a free cap there tips
     off the collar: the held one is the resting contact to check for penetration)."""
     tol = env.tolerance_m
-    bad = envs.scripted_expert(NAME, 2.0 * tol, env=env)
-    for seed in range(N):
-        s, T, _ = envs.run_episode(env, bad, jax.random.key(seed))
+    for s, T in env_cases.twice(NAME):
         m = jax.tree.map(float, s.metrics)
-        assert float(s.success) == 0.0 and m["jammed"] == 1 and m["failed"] == 1, m
+        assert m["jammed"] == 1 and m["failed"] == 1, m
         assert abs(m["depth"]) < 1e-3 and m["lateral"] > 1.5 * tol  # on the collar's edge
         assert T < env.max_decisions  # the jam ends the episode
         c = s.data._impl.contact
@@ -160,20 +135,13 @@ def test_twice_the_tolerance_jams_on_the_collar(env):
 
 def test_keyboard_operator_rescues_a_jamming_policy(env):
     """Two episodes: in one (seed 1) the operator hands back once the cap is over the collar and the
-    policy seats it; in the other it is still in control when the cap seats."""
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # jams on its own (above)
+    policy seats it; in the other it is still in control when the cap seats (both succeed:
+    test_envs_tasks.py)."""
     handed_back = []
     for seed in range(2):
-        op = SimulatedOperator(env)
-        s, T, rec = envs.run_episode(env, bad, jax.random.key(seed), operator=op, np_rng=np.random.default_rng(seed))
-        assert float(s.success) == 1.0, jax.tree.map(float, s.metrics)
+        s, T, rec, op = env_cases.rescue(NAME, seed, seed)
         assert float(s.metrics["jammed"]) == 0
         iv = np.array([r["intervened"] for r in rec])
-        assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
         assert np.argmax(iv) > 10  # nothing to correct while fetching the cap
-        assert op.intervention_steps == 3 * iv.sum()
-        for r in rec:
-            if not r["intervened"]:
-                np.testing.assert_array_equal(r["executed"], r["proposal"][:3])
         handed_back.append(bool(np.sum(iv[:-1] & ~iv[1:])))
     assert handed_back[1]

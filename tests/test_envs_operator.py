@@ -9,32 +9,25 @@ import pytest
 
 import envs
 from envs.operator import MasterArm, SimulatedOperator
+from tests import env_cases
 
 NAME = "rubber_stopper_insertion"
 
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME, max_decisions=60)  # the same env (and compiled code) as test_envs_stopper
+    return env_cases.env(NAME)  # the stopper's test env: its compiled code and episodes are shared
 
 
-def test_keyboard_operator_rescues_a_jamming_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # jams on its own (test_envs_stopper)
-    op = SimulatedOperator(env)
+def test_keyboard_operator_rescues_a_jamming_policy_in_keyboard_increments(env):
+    """The stopper's rescue episode (tests/test_envs_tasks.py checks it succeeds and hands back)."""
+    s, T, rec, op = env_cases.rescue(NAME, 0, 0)
     assert op.interface == "keyboard"
-    s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
-    assert float(s.success) == 1.0
     iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
     first = int(np.argmax(iv))
     assert first > 10  # nothing to correct while carrying
     hand_backs = np.sum(iv[:-1] & ~iv[1:])
     assert hand_backs >= 1  # it hands control back once recovered
-    assert op.intervention_steps == 3 * iv.sum()
-    for r in rec:
-        assert r["proposal"].shape == (10, env.action_size) and r["executed"].shape == (3, env.action_size)
-        if not r["intervened"]:
-            np.testing.assert_array_equal(r["executed"], r["proposal"][:3])
     kb = op.keyboard
     for r in (r for r in rec if r["intervened"]):
         assert not np.allclose(r["executed"], r["proposal"][:3])
@@ -47,7 +40,13 @@ def test_keyboard_operator_rescues_a_jamming_policy(env):
             | np.isclose(mag, kb.coarse_m, atol=1e-6)
         )
         assert ok.all(), world
-    # resettable per episode
+
+
+def test_an_operator_is_reset_per_episode(env):
+    op = SimulatedOperator(env)
+    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)
+    envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0), max_decisions=4)
+    assert len(op.records) == 4
     op.reset()
     assert not op.active and op.records == [] and op.intervention_steps == 0
 

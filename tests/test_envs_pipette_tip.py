@@ -1,5 +1,7 @@
-"""Pipette tip attachment: API and reset ranges, contact penetration, the success predicate, tolerance
-is real (0.5x attaches, 2x jams on the rim), pressing too hard crushes the tip, keyboard operator rescue.
+"""Pipette tip attachment: what is special to it (tests/test_envs_tasks.py checks what every task must
+do, on the same env and episodes, tests/env_cases.py): its constants and reset ranges, contact
+penetration, the success predicate, how 0.5x and 2x the tolerance end (2x jams on the rim),
+pressing too hard crushes the tip, the operator hands back with the nozzle in the bore.
 
 One env config (the task's defaults) and one compiled reset/step serve every episode here (expert
 parameters are array leaves, the operator drives the same env). The expert attaches in about 15
@@ -16,9 +18,8 @@ import pytest
 
 import envs
 from envs import pipette_tip_attachment as pta
-from envs.cameras import ExpertEpisode, expert_episode
-from envs.operator import SimulatedOperator
-from tests.camera_checks import assert_cameras_see_the_task
+from envs.cameras import ExpertEpisode
+from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "pipette_tip_attachment"
@@ -27,7 +28,7 @@ N = 2
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME)
+    return env_cases.env(NAME)
 
 
 @pytest.fixture(scope="module")
@@ -39,20 +40,10 @@ def run(env):
     return go
 
 
-def test_api_shapes_and_reset_ranges(env):
+def test_constants_and_reset_ranges(env):
     assert NAME in envs.TASKS and env.platform == "ur5e_pgi" and env.instruction
     assert env.max_decisions == 90 and env.tolerance_m == 2.5e-4
     assert env.state_size == 19 and env.action_size == 7 and env.substeps == 33
-    keys = jax.random.split(jax.random.key(0), 3)
-    st = jax.eval_shape(jax.vmap(env.reset), keys)
-    assert st.obs["state"].shape == (3, 19) and st.obs["privileged"].shape == (3, env.privileged_size)
-    chunk = jax.eval_shape(
-        jax.vmap(envs.call_policy, in_axes=(None, 0, 0)),
-        envs.scripted_expert(NAME, env=env),
-        st,
-        jax.random.split(jax.random.key(1), 3),
-    )
-    assert chunk.shape == (3, 10, 7)
     # resets: the box within its square and yaw range, the target tip in one of its 15 holes (the
     # hole varies), the pipette where the weld holds it (nozzle 70 mm below the TCP), jaws closed
     c, half = np.asarray(pta.REGION_CENTER), np.asarray(env.variation_m) / 2
@@ -155,24 +146,20 @@ def test_success_is_geometric(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_attaches_within_half_tolerance(env):
-    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
-    out = ExpertEpisode.as_rollout(eps)
+def test_half_the_tolerance_attaches(env):
+    out = ExpertEpisode.as_rollout(list(env_cases.half(NAME)))  # succeeds: test_envs_tasks.py
     m = out["metrics"]
-    assert out["success"].tolist() == [1.0] * N, m
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["depth"] >= pta.DEPTH_OK)
     assert np.all(m["peak_force"] >= pta.F_ATTACH) and np.all(m["peak_force"] <= pta.F_CRUSH)
     assert np.all(out["decision_steps"] < 30)
-    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
-def test_twice_the_tolerance_strikes_the_rim_and_jams(env, run):
-    out = run(seed=0, lateral_error_m=2.0 * env.tolerance_m)
-    m = out["metrics"]
-    assert out["success"].tolist() == [0.0] * N
-    assert np.all(m["jammed"] == 1) and np.all(m["failed"] == 1) and np.all(m["attached"] == 0)
-    assert np.all(np.abs(m["depth"]) < 1e-3) and np.all(m["lateral"] > 1.5 * env.tolerance_m)  # on the rim
-    assert np.all(out["decision_steps"] < env.max_decisions)  # the jam ends the episode
+def test_twice_the_tolerance_strikes_the_rim_and_jams(env):
+    for s, T in env_cases.twice(NAME):
+        m = jax.tree.map(float, s.metrics)
+        assert m["jammed"] == 1 and m["failed"] == 1 and m["attached"] == 0
+        assert abs(m["depth"]) < 1e-3 and m["lateral"] > 1.5 * env.tolerance_m  # on the rim
+        assert T < env.max_decisions  # the jam ends the episode
 
 
 def test_pressing_too_hard_crushes_the_tip(env, run):
@@ -182,18 +169,9 @@ def test_pressing_too_hard_crushes_the_tip(env, run):
     assert m["peak_force"][0] > pta.F_CRUSH
 
 
-def test_keyboard_operator_rescues_a_jamming_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # jams on its own (above)
-    op = SimulatedOperator(env)
-    assert op.interface == "keyboard"
-    s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
-    assert float(s.success) == 1.0, jax.tree.map(float, s.metrics)
-    assert float(s.metrics["jammed"]) == 0
+def test_keyboard_operator_hands_back_with_the_nozzle_in_the_bore(env):
+    s, T, rec, op = env_cases.rescue(NAME, 0, 0)  # succeeds: test_envs_tasks.py
+    assert op.interface == "keyboard" and float(s.metrics["jammed"]) == 0
     iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
     assert np.argmax(iv) > 3  # nothing to correct while moving over the box
     assert not iv[-1]  # handed back once the nozzle is in the bore: the policy presses the tip on
-    assert op.intervention_steps == 3 * iv.sum()
-    for r in rec:
-        if not r["intervened"]:
-            np.testing.assert_array_equal(r["executed"], r["proposal"][:3])

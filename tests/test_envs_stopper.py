@@ -12,8 +12,8 @@ import pytest
 
 import envs
 from envs import rubber_stopper_insertion as rsi
-from envs.cameras import ExpertEpisode, expert_episode
-from tests.camera_checks import assert_cameras_see_the_task
+from envs.cameras import ExpertEpisode
+from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "rubber_stopper_insertion"
@@ -22,7 +22,7 @@ N = 2
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME, max_decisions=60)
+    return env_cases.env(NAME)
 
 
 @pytest.fixture(scope="module")
@@ -34,26 +34,11 @@ def run(env):
     return go
 
 
-def test_api_shapes_and_vmap(env):
+def test_constants_and_unknown_tasks(env):
     assert NAME in envs.TASKS and rsi.ENV.default_config().max_decisions == 140 and env.max_decisions == 60
-    assert env.tolerance_m == 5e-4 and isinstance(env.instruction, str) and env.instruction
-    assert env.state_size == 19 and env.action_size == 7 and env.substeps == 33
-    keys = jax.random.split(jax.random.key(0), 3)
-    st = jax.eval_shape(jax.vmap(env.reset), keys)
-    assert st.obs["state"].shape == (3, 19) and st.obs["privileged"].shape == (3, env.privileged_size)
-    assert st.reward.shape == st.done.shape == st.success.shape == (3,)
-    nxt = jax.eval_shape(jax.vmap(env.step), st, jax.ShapeDtypeStruct((3, 7), jnp.float32))
-    assert jax.tree.structure(nxt) == jax.tree.structure(st)
-    # The compiled entry points nest in a user's jit/vmap too (compiler options are top-level only).
-    nested = jax.eval_shape(jax.jit(jax.vmap(env.jit_step)), st, jax.ShapeDtypeStruct((3, 7), jnp.float32))
-    assert jax.tree.structure(nested) == jax.tree.structure(st)
-    assert jax.eval_shape(jax.jit(lambda k: env.jit_reset(k)), keys[0]).reward.shape == ()
-    chunk = jax.eval_shape(jax.vmap(envs.scripted_expert(NAME, env=env)), st, jax.vmap(jax.random.key)(jnp.arange(3)))
-    assert chunk.shape == (3, 10, 7)
+    assert env.tolerance_m == 5e-4 and env.state_size == 19 and env.action_size == 7
     with pytest.raises(KeyError):
         envs.make("no_such_task")
-    with pytest.raises(TypeError, match="no option 'no_such_option'"):
-        envs.make(NAME, no_such_option=1)
 
 
 def test_envs_built_alike_share_compiled_functions(env):
@@ -120,21 +105,16 @@ def test_resting_penetration_well_below_tolerance(env):
     assert abs(d.qpos[env.stopper_q + 2] - 0.75) < 1e-4  # upright, not sunk
 
 
-def test_expert_inserts_within_half_tolerance(env):
-    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
-    out = ExpertEpisode.as_rollout(eps)
-    assert out["success"].tolist() == [1.0] * N, out["metrics"]
+def test_half_the_tolerance_seats_the_plug(env):
+    out = ExpertEpisode.as_rollout(list(env_cases.half(NAME)))  # succeeds: test_envs_tasks.py
     assert np.all(out["metrics"]["lateral"] <= env.tolerance_m)
     assert np.all(out["metrics"]["depth"] >= rsi.DEPTH_OK)
-    assert np.all(out["decision_steps"] < env.max_decisions)
-    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
-def test_twice_the_tolerance_jams(env, run):
-    out = run(seed=0, lateral_error_m=2.0 * env.tolerance_m)
-    assert out["success"].tolist() == [0.0] * N
-    assert np.all(out["metrics"]["depth"] < rsi.DEPTH_OK)  # stuck on the rim
-    assert np.all(out["decision_steps"] == env.max_decisions)
+def test_twice_the_tolerance_jams(env):
+    for s, T in env_cases.twice(NAME):
+        assert float(s.metrics["depth"]) < rsi.DEPTH_OK  # stuck on the rim
+        assert T == env.max_decisions
 
 
 def test_grasp_height_failure_modes(env, run):

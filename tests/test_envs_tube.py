@@ -1,55 +1,36 @@
-"""Tube brushing: API on two arms, contact penetration, tolerance is real, expert success, operator.
+"""Tube brushing: what is special to it (tests/test_envs_tasks.py checks what every task must do, on
+the same env and episodes, tests/env_cases.py): its two arms, contact penetration at the rim and
+in the bore, how 0.5x and 2x the tolerance end (2x hits the rim), the master operator's take-over.
 
 One compiled env serves every episode here (expert parameters are array
 leaves, so policies share the compiled policy call too); episodes are capped
 at 90 decisions (the expert needs about 65).
 """
 
-import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
 import envs
 from envs import tube_brushing as tb
-from envs.cameras import ExpertEpisode, expert_episode
-from envs.operator import SimulatedOperator
-from tests.camera_checks import assert_cameras_see_the_task
+from envs.cameras import ExpertEpisode
+from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "tube_brushing"
-N = 1  # one episode per check: MJX physics on two CPU cores is most of the suite's time
 
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME, max_decisions=90)
+    return env_cases.env(NAME)
 
 
-@pytest.fixture(scope="module")
-def run(env):
-    def go(seed=0, n=N, **kw):
-        out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
-        return jax.tree.map(np.asarray, out)
-
-    return go
-
-
-def test_api_shapes_and_vmap(env):
+def test_constants_of_two_arms(env):
     assert NAME in envs.TASKS and tb.ENV.default_config().max_decisions == 250 and env.max_decisions == 90
     assert env.tolerance_m == 3.25e-3 and env.platform == "dual_ur5e_pgi" and env.instruction
     assert env.variation_m == ((0.10, 0.10), (0.15, 0.10))  # left (tube), right (brush)
     assert len(env.slots) == 2 and env.state_size == 38 and env.action_size == 14
     assert env.action_slices() == [slice(0, 7), slice(7, 14)]  # u_t of Eq. 21 per arm, left first
-    keys = jax.random.split(jax.random.key(0), 3)
-    st = jax.eval_shape(jax.vmap(env.reset), keys)
-    assert st.obs["state"].shape == (3, 38) and st.obs["privileged"].shape == (3, env.privileged_size)
-    assert st.reward.shape == st.done.shape == st.success.shape == (3,)
-    # step keeps the state's structure: the compiled execute (a scan over steps) in the episodes below
-    # relies on it, so it is not traced a second time here
-    chunk = jax.eval_shape(jax.vmap(envs.scripted_expert(NAME, env=env)), st, jax.vmap(jax.random.key)(jnp.arange(3)))
-    assert chunk.shape == (3, 10, 14)
 
 
 def _settle(env, seconds):
@@ -117,40 +98,24 @@ def test_resting_penetration_well_below_tolerance(env):
     assert 0 < pen_wall < 0.05 * tol and abs(np.linalg.norm(rel[1:]) - tb.CLEARANCE) < 0.05 * tol
 
 
-def test_expert_brushes_within_half_tolerance(env):
-    eps = [expert_episode(env, 0, num_envs=N, index=i, lateral_error_m=0.5 * env.tolerance_m) for i in range(N)]
-    out = ExpertEpisode.as_rollout(eps)
-    assert out["success"].tolist() == [1.0] * N, out["metrics"]
+def test_half_the_tolerance_brushes(env):
+    out = ExpertEpisode.as_rollout(list(env_cases.half(NAME)))  # succeeds: test_envs_tasks.py
     m = out["metrics"]
     assert np.all(m["strokes"] >= tb.N_STROKES) and np.all(m["depth"] >= tb.DEEP) and not m["rim_hit"].any()
     assert np.all(m["lateral"] <= env.tolerance_m) and np.all(m["slip"] < tb.SLIP_FAIL)
-    assert np.all(out["decision_steps"] < env.max_decisions)
-    assert_cameras_see_the_task(env, eps[0])  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_hits_the_rim(env):
-    # the tip reaches the mouth after about 30 decisions; 45 show it stopped there
-    pol = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)
-    for seed in range(N):
-        s, T, _ = envs.run_episode(env, pol, jax.random.key(seed), max_decisions=45)
+    for s, _ in env_cases.twice(NAME):  # the tip reaches the mouth after about 30 decisions of 45
         m = {k: float(v) for k, v in s.metrics.items()}
-        assert float(s.success) == 0.0 and m["strokes"] == 0 and m["rim_hit"] == 1, m
+        assert m["strokes"] == 0 and m["rim_hit"] == 1, m
         assert m["max_depth"] < 0.1 * env.tolerance_m  # never past the rim face
 
 
-def test_master_operator_rescues_a_rim_hitting_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # hits the rim on its own
-    op = SimulatedOperator(env)
+def test_master_operator_takes_over_before_the_rim(env):
+    s, T, rec, op = env_cases.rescue(NAME, 0, 0)  # succeeds: test_envs_tasks.py
     assert op.interface == "master"
-    s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
-    assert float(s.success) == 1.0, {k: float(v) for k, v in s.metrics.items()}
     assert float(s.metrics["rim_hit"]) == 0.0  # taken over before the tip reached the rim
     iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
     assert int(np.argmax(iv)) > 15  # nothing to correct while picking and carrying
-    assert op.intervention_steps == 3 * iv.sum()
-    for r in rec:
-        assert r["proposal"].shape == (10, 14) and r["executed"].shape == (3, 14)
-        if not r["intervened"]:
-            np.testing.assert_array_equal(r["executed"], r["proposal"][:3])
     assert any(not np.allclose(r["executed"], r["proposal"][:3]) for r in rec if r["intervened"])

@@ -1,7 +1,8 @@
-"""Tube rack loading: API and reset ranges, contact penetration, the slot's lateral and angular
-clearance in C MuJoCo, the success predicate (lateral, yaw, seated, let go), tolerance is real in
-episodes (0.5x on both axes loads the rack, 2x the angular tolerance jams it on the rim), and the
-keyboard operator rescues a policy that turns the rack too far.
+"""Tube rack loading: what is special to it (tests/test_envs_tasks.py checks what every task must do,
+on the same env and episodes, tests/env_cases.py): its constants and reset ranges, contact
+penetration, the slot's lateral and angular clearance in C MuJoCo, the success predicate (lateral,
+yaw, seated, let go), how 0.5x (both axes) and 2x the angular tolerance end (2x jams on the rim),
+the operator turns the rack back within the tolerance.
 
 One env config and one compiled reset/step serve every episode here (expert parameters are array
 leaves, the operator drives the same env). The expert loads the rack in about 35 decisions.
@@ -17,9 +18,8 @@ import pytest
 
 import envs
 from envs import tube_rack_loading as trl
-from envs.cameras import ExpertEpisode, expert_episode
-from envs.operator import SimulatedOperator
-from tests.camera_checks import assert_cameras_see_the_task
+from envs.cameras import ExpertEpisode
+from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "tube_rack_loading"
@@ -27,38 +27,19 @@ NAME = "tube_rack_loading"
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME)
-
-
-@pytest.fixture(scope="module")
-def run(env):
-    def go(seed=0, n=1, **kw):
-        out = envs.rollout(env, envs.scripted_expert(NAME, env=env, **kw), jax.random.key(seed), num_envs=n)
-        return jax.tree.map(np.asarray, out)
-
-    return go
+    return env_cases.env(NAME)
 
 
 def _yaw(q):
     return 2 * np.arctan2(q[3], q[0])
 
 
-def test_api_shapes_and_reset_ranges(env):
+def test_constants_and_reset_ranges(env):
     assert NAME in envs.TASKS and env.platform == "fr3_pgi" and env.instruction
     assert (
         env.max_decisions == 150 and env.tolerance_m == 2.5e-4 and env.tolerance_rad == pytest.approx(np.deg2rad(0.3))
     )
     assert env.variation_m == (0.4, 0.4) and env.state_size == 19 and env.action_size == 7
-    keys = jax.random.split(jax.random.key(0), 3)
-    st = jax.eval_shape(jax.vmap(env.reset), keys)
-    assert st.obs["privileged"].shape == (3, env.privileged_size)
-    chunk = jax.eval_shape(
-        jax.vmap(envs.call_policy, in_axes=(None, 0, 0)),
-        envs.scripted_expert(NAME, env=env),
-        st,
-        jax.random.split(jax.random.key(1), 3),
-    )
-    assert chunk.shape == (3, 10, 7)
     c, half = np.asarray(trl.REGION_CENTER), np.asarray(env.variation_m) / 2
     for k in jax.random.split(jax.random.key(2), 3):
         s = env.jit_reset(k)
@@ -165,32 +146,25 @@ def test_success_is_geometric_in_position_and_yaw(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_loads_the_rack_within_half_tolerance(env):
-    ep = expert_episode(env, 0, lateral_error_m=0.5 * env.tolerance_m, yaw_error_rad=0.5 * env.tolerance_rad)
-    out = ExpertEpisode.as_rollout([ep])
+def test_half_the_tolerance_loads_the_rack(env):
+    out = ExpertEpisode.as_rollout(list(env_cases.half(NAME)))  # succeeds: test_envs_tasks.py
     m = out["metrics"]
-    assert out["success"][0] == 1.0, m
     assert m["lateral"][0] <= env.tolerance_m and abs(m["yaw"][0]) <= env.tolerance_rad
     assert m["rim_steps"][0] < trl.JAM_STEPS and m["damaged"][0] == 0 and m["depth"][0] >= trl.DEPTH_OK
-    assert out["decision_steps"][0] < env.max_decisions
-    assert_cameras_see_the_task(env, ep)  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
-def test_twice_the_angular_tolerance_jams_on_the_rim(env, run):
-    out = run(seed=0, yaw_error_rad=2.0 * env.tolerance_rad)
-    m = out["metrics"]
-    assert out["success"][0] == 0.0 and m["jammed"][0] == 1 and m["failed"][0] == 1
-    assert abs(m["depth"][0]) < 1e-3 and abs(m["yaw"][0]) > 1.5 * env.tolerance_rad
-    assert m["lateral"][0] < env.tolerance_m and out["decision_steps"][0] < env.max_decisions
+def test_twice_the_angular_tolerance_jams_on_the_rim(env):
+    for s, T in env_cases.twice(NAME):
+        m = jax.tree.map(float, s.metrics)
+        assert m["jammed"] == 1 and m["failed"] == 1
+        assert abs(m["depth"]) < 1e-3 and abs(m["yaw"]) > 1.5 * env.tolerance_rad
+        assert m["lateral"] < env.tolerance_m and T < env.max_decisions
 
 
-def test_keyboard_operator_rescues_a_policy_that_turns_too_far(env):
-    bad = envs.scripted_expert(NAME, env=env, yaw_error_rad=2.0 * env.tolerance_rad)  # jams on its own (above)
-    op = SimulatedOperator(env)
-    s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
+def test_keyboard_operator_turns_the_rack_back_within_the_tolerance(env):
+    s, T, rec, op = env_cases.rescue(NAME, 0, 0)  # succeeds and hands back: test_envs_tasks.py
     m = jax.tree.map(float, s.metrics)
-    assert float(s.success) == 1.0 and m["jammed"] == 0 and abs(m["yaw"]) <= env.tolerance_rad, m
+    assert m["jammed"] == 0 and abs(m["yaw"]) <= env.tolerance_rad, m
     iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and np.argmax(iv) > 5  # nothing to correct while fetching the rack
+    assert np.argmax(iv) > 5  # nothing to correct while fetching the rack
     assert np.sum(iv[:-1] & ~iv[1:]) >= 1  # control handed back once the rack is in
-    assert len(rec) == T == len(op.records) and op.intervention_steps == 3 * iv.sum()

@@ -1,5 +1,7 @@
-"""Vial transfer: API and reset ranges, contact penetration, the success predicate, tolerance is real
-(0.5x goes in, 2x jams on the rim), pressing too hard breaks the vial, keyboard operator rescue.
+"""Vial transfer: what is special to it (tests/test_envs_tasks.py checks what every task must do, on
+the same env and episodes, tests/env_cases.py): its constants and reset ranges, contact
+penetration seated, the success predicate, how 0.5x and 2x the tolerance end (2x jams on the rim),
+pressing too hard breaks the vial, the keyboard operator's increments.
 
 One compiled reset/execute serves every episode here (expert parameters are array leaves, the
 operator drives the same env); episodes are capped at 110 decisions (the expert needs 60-100 for
@@ -16,9 +18,8 @@ import pytest
 
 import envs
 from envs import vial_transfer as vt
-from envs.cameras import ExpertEpisode, expert_episode
-from envs.operator import SimulatedOperator
-from tests.camera_checks import assert_cameras_see_the_task
+from envs.cameras import ExpertEpisode
+from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "vial_transfer"
@@ -27,7 +28,7 @@ CAP = 110
 
 @pytest.fixture(scope="module")
 def env():
-    return envs.make(NAME, max_decisions=CAP)
+    return env_cases.env(NAME)
 
 
 @pytest.fixture(scope="module")
@@ -39,21 +40,12 @@ def run(env):
     return go
 
 
-def test_api_shapes_and_reset_ranges(env):
+def test_constants_and_reset_ranges(env):
     assert NAME in envs.TASKS and NAME not in envs.PLANNED
     assert vt.ENV.default_config().max_decisions == 250 and env.max_decisions == CAP and env.platform == "fr3_pgi"
     assert env.tolerance_m == 3.5e-4 and env.variation_m == (0.4, 0.4) and env.instruction
     assert env.state_size == 19 and env.action_size == 7 and env.substeps == 33
     assert env.operator_interface == "keyboard"
-    keys = jax.random.split(jax.random.key(0), 3)
-    st = jax.eval_shape(jax.vmap(env.reset), keys)
-    assert st.obs["state"].shape == (3, 19) and st.obs["privileged"].shape == (3, env.privileged_size)
-    assert st.reward.shape == st.done.shape == st.success.shape == (3,)
-    nxt = jax.eval_shape(jax.vmap(env.step), st, jax.ShapeDtypeStruct((3, 7), jnp.float32))
-    assert jax.tree.structure(nxt) == jax.tree.structure(st)
-    policy = jax.vmap(envs.call_policy, in_axes=(None, 0, 0))
-    chunk = jax.eval_shape(policy, envs.scripted_expert(NAME, env=env), st, jax.random.split(jax.random.key(1), 3))
-    assert chunk.shape == (3, 10, 7)
     with pytest.raises(TypeError):
         envs.scripted_expert(NAME, env=env, crush_z=0.03)
     # resets (the compiled reset the episodes below use): racks apart within the region, vials
@@ -143,25 +135,21 @@ def test_success_is_geometric_for_both_vials(env):
 
 
 # -- episodes --------------------------------------------------------------------------
-def test_expert_transfers_both_within_half_tolerance(env):
-    ep = expert_episode(env, 0, lateral_error_m=0.5 * env.tolerance_m)
-    out = ExpertEpisode.as_rollout([ep])
+def test_half_the_tolerance_seats_both(env):
+    out = ExpertEpisode.as_rollout(list(env_cases.half(NAME)))  # succeeds: test_envs_tasks.py
     m = out["metrics"]
-    assert out["success"][0] == 1.0, m
     assert m["lateral_a"][0] <= env.tolerance_m and m["lateral_b"][0] <= env.tolerance_m
     assert m["depth_a"][0] >= vt.DEPTH_OK and m["depth_b"][0] >= vt.DEPTH_OK
     assert m["rim_steps"][0] < vt.JAM_STEPS and m["broken"][0] == 0
-    assert out["decision_steps"][0] < env.max_decisions
-    assert_cameras_see_the_task(env, ep)  # its cameras at reset and critical phase (tests/camera_checks.py)
 
 
-def test_twice_the_tolerance_jams_on_the_rim(env, run):
-    out = run(seed=0, lateral_error_m=2.0 * env.tolerance_m)
-    m = out["metrics"]
-    assert out["success"][0] == 0.0 and m["jammed"][0] == 1 and m["failed"][0] == 1
-    assert abs(m["depth_a"][0]) < 1e-3 and m["placed"][0] == 0  # standing on the rim
-    assert m["lateral_a"][0] > 1.5 * env.tolerance_m
-    assert out["decision_steps"][0] < env.max_decisions  # the jam ends the episode
+def test_twice_the_tolerance_jams_on_the_rim(env):
+    for s, T in env_cases.twice(NAME):
+        m = jax.tree.map(float, s.metrics)
+        assert m["jammed"] == 1 and m["failed"] == 1
+        assert abs(m["depth_a"]) < 1e-3 and m["placed"] == 0  # standing on the rim
+        assert m["lateral_a"] > 1.5 * env.tolerance_m
+        assert T < env.max_decisions  # the jam ends the episode
 
 
 def test_pressing_too_hard_breaks_the_vial(env, run):
@@ -171,24 +159,16 @@ def test_pressing_too_hard_breaks_the_vial(env, run):
     assert m["placed"][0] == 0
 
 
-def test_keyboard_operator_rescues_a_jamming_policy(env):
-    bad = envs.scripted_expert(NAME, 2.0 * env.tolerance_m, env=env)  # jams on its own (above)
-    op = SimulatedOperator(env)
-    assert op.interface == "keyboard"
-    s, T, rec = envs.run_episode(env, bad, jax.random.key(0), operator=op, np_rng=np.random.default_rng(0))
-    assert float(s.success) == 1.0, jax.tree.map(float, s.metrics)
+def test_keyboard_operator_rescues_a_jamming_policy_in_increments(env):
+    s, T, rec, op = env_cases.rescue(NAME, 0, 0)  # succeeds and hands back: test_envs_tasks.py
     assert float(s.metrics["jammed"]) == 0
     iv = np.array([r["intervened"] for r in rec])
-    assert 0 < iv.sum() < T and len(rec) == T == len(op.records)
     assert np.argmax(iv) > 10  # nothing to correct while fetching vial A
     assert np.sum(iv[:-1] & ~iv[1:]) >= 1  # control handed back after vial A
-    assert op.intervention_steps == 3 * iv.sum()
     kb = op.keyboard
     Rb = np.asarray(op._bases(s))[0]
     for r in rec:
-        assert r["proposal"].shape == (10, env.action_size) and r["executed"].shape == (3, env.action_size)
         if not r["intervened"]:
-            np.testing.assert_array_equal(r["executed"], r["proposal"][:3])
             continue
         mag = np.abs(r["executed"][:, :3] @ Rb.T)  # keyboard increments on task-frame axes
         assert (

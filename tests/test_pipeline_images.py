@@ -158,3 +158,41 @@ def test_served_image_policy_reads_openpis_camera_keys(run, io):
         served.infer({**request, "observation/image": images[1].astype(np.uint16)})
     with pytest.raises(ValueError, match="'observation/image' and 'images/external' both give 'images/external'"):
         served.infer({**request, "images/external": images[1]})
+
+
+def test_an_image_run_drives_a_ur_arm_with_realsense_cameras_through_fakes(run, monkeypatch):
+    """experiments.robot's chain on this run: RealSense frames and the arm's q_t in, the served
+    policy's chunk out, its first H_e actions through the safety layer into UR force mode
+    (vendor APIs faked: tests/fake_vendors.py)."""
+    import sys
+
+    from experiments.pipeline import served_policy
+    from robots.interface import Representation
+    from robots.real.arm import RealArm, run_episode
+    from robots.real.realsense import RealSenseCamera, observe
+    from robots.real.ur import URDriver
+    from tests.fake_vendors import FakeUR, fake_realsense
+
+    out, _ = run
+    ur = FakeUR()
+    for name in ("rtde_receive", "rtde_control", "rtde_io", "dashboard_client"):
+        monkeypatch.setitem(sys.modules, name, ur.module(name))
+    frame = np.random.default_rng(1).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    rs, _ = fake_realsense(frame)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", rs)
+    policy = served_policy(out, "latest")
+    cams = {c: RealSenseCamera(f"serial-{c}", SIZE) for c in policy.io.env.scene.cameras}
+    seen = []
+
+    def infer(obs):
+        seen.append(obs)
+        return policy.infer(obs)
+
+    arm = RealArm(URDriver("192.168.1.10", dry_run=False), rep=Representation(horizon_exec=3))
+    res = run_episode(arm, infer, lambda: observe(cams), max_decisions=2, executed_steps=3)
+    arm.close()
+    assert res["decisions"] == 2 and res["stop"] is None
+    assert sorted(seen[0]) == ["images/external", "images/wrist_cam", "state"]
+    assert seen[0]["images/external"].shape == (SIZE, SIZE, 3) and seen[0]["state"].shape == (19,)
+    assert len([c for c in ur.calls if c[0] == "forceMode"]) >= 2 * 3 * 33  # every control period ran
+    assert ur.calls[-3:] == [("stopScript",), ("control.disconnect",), ("receive.disconnect",)]

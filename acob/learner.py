@@ -67,7 +67,9 @@ def _commit_state(fn):
     return call
 
 
-def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: bool = True) -> Learner:
+def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: bool = True, reward=None) -> Learner:
+    """``reward``: ``batch -> rewards [B, H_e]`` replacing the stored rewards in the TD target (a
+    learned dense reward, ``acob.progress.reward_fn``); None reads ``batch.rewards``."""
     cfg = graphs.model
     cdims = cfg.critic_dims()
     body = np.asarray(cfg.body_dims_mask())
@@ -107,7 +109,8 @@ def make_learner(graphs: Graphs, acob: ACoBConfig, *, jit: bool = True, donate: 
         if a_next is None:
             a_next = bootstrap_action(state, batch, rng)
         q_next = critic_of(state.target_critic)(batch.feat_next, batch.state_next, rep(a_next)).q
-        y = losses.td_target(batch.rewards, batch.done, jax.lax.stop_gradient(q_next), acob.gamma)
+        rewards = batch.rewards if reward is None else jax.lax.stop_gradient(reward(batch))
+        y = losses.td_target(rewards, batch.done, jax.lax.stop_gradient(q_next), acob.gamma)
         critic = critic_of(critic_params)
         omega = critic.omega(batch.feat, batch.state)
         v = critic.value_fn(omega)

@@ -16,13 +16,15 @@ import os
 
 import numpy as np
 
-from acob.metrics import wilson_interval
+from acob.metrics import mcnemar_p, paired_counts, wilson_interval
 
 __all__ = [
     "load_runs",
     "results_table",
     "table_one",
     "markdown",
+    "plot_table_one",
+    "write_report",
     "minutes_to_success",
     "label",
     "load_bench",
@@ -91,17 +93,32 @@ def _successes(ev: dict | None) -> tuple[int, int]:
     return (0, 0) if not ev else (int(ev["successes"]), int(ev["trials"]))
 
 
+# TrainConfig fields that differ between seeds of one recipe (where a seed's run reads its Stage I).
+_PER_SEED = ("seed", "stage1_from")
+
+
+def _recipe(run: dict) -> str:
+    """What makes runs seeds of one experiment: their config.json (experiments.train writes it)
+    without the seed; a run without one is an experiment of its own."""
+    path = os.path.join(run["dir"], "config.json")
+    if not os.path.exists(path):
+        return run["dir"]
+    return json.dumps({k: v for k, v in _json(path).items() if k not in _PER_SEED}, sort_keys=True)
+
+
 def table_one(runs: list[dict], level: float = 0.95) -> list[dict]:
-    """Table I's layout: one row per (task, method / ablation, preset, observations), the seeds'
-    evaluation trials pooled. Final and Stage-I success with Wilson 95% intervals, the Stage-I
+    """Table I's layout: one row per experiment (task, method / ablation, preset, observations and
+    the rest of its config.json: runs that differ in their seed alone), the seeds' evaluation
+    trials pooled. Final and Stage-I success with Wilson 95% intervals, the Stage-I
     to final gain, mean successful-trial time, and per seed the robot minutes until the rolling autonomous
     success first reached ``level`` (None where it never did)."""
     groups: dict[tuple, list[dict]] = {}
     for run in runs:
         r = run["results"]
-        groups.setdefault((r["task"], label(run), r.get("preset", ""), r.get("obs", "")), []).append(run)
+        key = (r["task"], label(run), r.get("preset", ""), r.get("obs", ""), _recipe(run))
+        groups.setdefault(key, []).append(run)
     rows = []
-    for (task, name, preset, obs), rs in sorted(groups.items()):
+    for (task, name, preset, obs, _), rs in sorted(groups.items(), key=lambda kv: kv[0][:4] + (str(kv[0][4]),)):
         k, n = map(sum, zip(*(_successes(r["eval"]) for r in rs)))
         k1, n1 = map(sum, zip(*(_successes(r["eval_stage1"]) for r in rs)))
         times = np.concatenate([trial_times(r) for r in rs])
@@ -111,6 +128,7 @@ def table_one(runs: list[dict], level: float = 0.95) -> list[dict]:
             "preset": preset,
             "obs": obs,
             "seeds": len(rs),
+            "runs": [os.path.basename(os.path.normpath(r["dir"])) for r in rs],
             "successes": k,
             "trials": n,
             "success_rate": k / n if n else None,
@@ -125,6 +143,18 @@ def table_one(runs: list[dict], level: float = 0.95) -> list[dict]:
         }
         online = any((m or 0) > 0 for m in row["robot_minutes"])
         row["gain"] = row["success_rate"] - row["stage1_success_rate"] if n and n1 and online else None
+        # Paired against Stage I trial by trial where a seed's two evaluations ran the same resets
+        # (the same number of trials from the same seed): exact one-sided McNemar over the pooled pairs.
+        before, after = [], []
+        for r in rs:
+            ev, ev1 = r["eval"] or {}, r["eval_stage1"] or {}
+            if ev.get("success") and len(ev["success"]) == len(ev1.get("success", [])):
+                if ev.get("seed") is None or ev1.get("seed") is None or ev["seed"] == ev1["seed"]:
+                    before += list(ev1["success"])
+                    after += list(ev["success"])
+        row["paired_trials"] = len(after)
+        row["gained_lost"] = paired_counts(before, after) if after and online else None
+        row["mcnemar_p"] = mcnemar_p(before, after) if after and online else None
         rows.append(row)
     return rows
 
@@ -139,20 +169,74 @@ def markdown(rows: list[dict]) -> str:
         return "" if w is None else f" [{pct(w[0])}, {pct(w[1])}]"
 
     out = [
-        "| task | method | preset, obs | seeds | success % [95% CI] | Stage I % [95% CI] | gain (points) | "
-        "mean time (s) | robot min to 95% |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| task | method | preset, obs | runs (seeds) | success % [95% CI] | Stage I % [95% CI] | gain (points) | "
+        "gained / lost, mcnemar_p | mean time (s) | robot min to 95% |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         mins = ", ".join("never" if m is None else f"{m:.1f}" for m in r["minutes_to_level"])
         t = "-" if r["mean_success_time_s"] is None else f"{r['mean_success_time_s']:.1f}"
         gain = "-" if r["gain"] is None else f"{100 * r['gain']:+.0f}"
+        gl = r.get("gained_lost")
+        paired = "-" if gl is None else f"{gl[0]} / {gl[1]}, {r['mcnemar_p']:.3g}"
         out.append(
-            f"| {r['task']} | {r['method']} | {r['preset']}, {r['obs']} | {r['seeds']} | "
+            f"| {r['task']} | {r['method']} | {r['preset']}, {r['obs']} | {', '.join(r.get('runs', []))} "
+            f"({r['seeds']}) | "
             f"{r['successes']}/{r['trials']} = {pct(r['success_rate'])}{ci(r['wilson'])} | "
-            f"{pct(r['stage1_success_rate'])}{ci(r['stage1_wilson'])} | {gain} | {t} | {mins} |"
+            f"{pct(r['stage1_success_rate'])}{ci(r['stage1_wilson'])} | {gain} | {paired} | {t} | {mins} |"
         )
     return "\n".join(out)
+
+
+TABLE_START, TABLE_END = "<!-- table_one:start -->", "<!-- table_one:end -->"
+
+
+def plot_table_one(rows: list[dict], path: str) -> str:
+    """Final and Stage-I success per (task, method) with Wilson 95% intervals, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in rows if r["trials"]]
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.55 * len(rows) + 2), 4.0))
+    x = np.arange(len(rows))
+    for off, key, wkey, color, name in (
+        (-0.18, "stage1_success_rate", "stage1_wilson", "0.6", "Stage I"),
+        (0.18, "success_rate", "wilson", "tab:blue", "final"),
+    ):
+        y = np.array([np.nan if r[key] is None else r[key] for r in rows], float)
+        lo = np.array([np.nan if r[wkey] is None else r[wkey][0] for r in rows], float)
+        hi = np.array([np.nan if r[wkey] is None else r[wkey][1] for r in rows], float)
+        ax.bar(x + off, 100 * y, 0.36, color=color, label=name)
+        ax.errorbar(x + off, 100 * y, yerr=100 * np.stack([y - lo, hi - y]), fmt="none", ecolor="k", lw=0.8)
+    ax.set_xticks(x, [f"{r['task']}\n{r['method']} ({r['preset']}, {r['obs']})" for r in rows], fontsize=6, rotation=60)
+    ax.set_ylabel("autonomous success %  (Wilson 95%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def write_report(root: str, md_path: str, png_path: str, level: float = 0.95) -> list[dict]:
+    """Table I of every run under ``root``: its Markdown between the table_one markers of
+    ``md_path`` (appended with them where absent), its figure at ``png_path``; returns the rows."""
+    from acob.atomic import atomic_write
+
+    rows = table_one(load_runs(root), level)
+    block = f"{TABLE_START}\n{markdown(rows)}\n{TABLE_END}"
+    text = open(md_path).read() if os.path.exists(md_path) else ""
+    if TABLE_START in text and TABLE_END in text:
+        head, rest = text.split(TABLE_START, 1)
+        text = head + block + rest.split(TABLE_END, 1)[1]
+    else:
+        text = text.rstrip("\n") + ("\n\n" if text else "") + "## Table I (generated)\n\n" + block + "\n"
+    atomic_write(md_path, text)
+    plot_table_one(rows, png_path)
+    return rows
 
 
 def trial_times(run: dict, executed_steps: int = 3, control_hz: float = 15.0) -> np.ndarray:

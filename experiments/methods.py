@@ -7,6 +7,8 @@
     pi0_bc                  pi0 BC: the same, on the pi0 variant of the model (ModelConfig.variant)
     conrft                  ConRFT's two stages on the same VLA: an offline Cal-QL stage on the demos, then
                             online Q maximisation plus BC on demos and interventions (see below)
+    robo_dopamine           conrft's learner with a dense reward: the change in a progress model's
+                            prediction, fitted on one demonstration (see below)
     hil_serl                HIL-SERL's SAC agent: a compact tanh-Gaussian policy trained in full, no VLA (below)
     ablation no_critic_preference   lambda_rank = 0, and the paired comparison uses aggregated Q differences
     ablation no_actor_bc            w_BC = 0, the remaining weights renormalised
@@ -48,6 +50,26 @@ conrft against ConRFT (Chen et al. 2025, its paper and code; matched / not match
                  codebase's, shared by every method; ConRFT's released code applies BC to the
                  whole mixed batch and uses beta = 0.1 online, we follow the paper.
 
+robo_dopamine against Robo-Dopamine (Table I's "ConRFT with dense rewards from a process reward
+model adapted with one demonstration"; matched / not matched):
+    matched      conrft's two stages exactly (above), with the TD target's reward replaced by a
+                 process reward: progress in [0, 1] regressed on the frozen prefix features of
+                 one demonstration's decision steps (labelled t / (T - 1); acob/progress.py), the
+                 reward of a transition the change in predicted progress (stream/task_io.py
+                 fit_progress_model fits it before Stage II; the learner reads it frozen).
+    not matched  the process reward model is a small MLP on this VLA's frozen prefix features,
+                 fitted here on the one demonstration (Robo-Dopamine's is a large pretrained
+                 model adapted with it); the reward is progress differences alone (no sparse
+                 success term), credited to a transition's last executed period; Cal-QL's Monte
+                 Carlo floor in the offline stage still reads the demonstrations' sparse returns.
+
+Shared with ACoB by every VLA baseline (conrft, robo_dopamine, bc_only, pi0_bc, stage1_only): the
+backbone (this codebase's VLA at the run's preset) and Stage I's weights as the start (the same
+Stage-I checkpoint where a run copies it), so that a difference between methods is the Stage-II
+algorithm's. The published baselines are on Octo; no pretrained weights can be loaded here, and
+every method starts from the same imitation instead. hil_serl shares nothing but the tasks, the
+operator and the robot-time budget: its paper trains a compact agent from scratch.
+
 hil_serl against HIL-SERL (Luo et al. 2024, its paper and code; matched / not matched):
     matched      no VLA and no Stage I: acob.sac's agent from scratch (tanh-Gaussian actor and an
                  ensemble of two critics, MLPs [256, 256] with LayerNorm and tanh, std in
@@ -73,7 +95,7 @@ from acob.config import ACoBConfig
 
 __all__ = ["ACOB_PACE", "ABLATIONS", "METHODS", "SERL_PACE", "MethodSpec", "method_spec"]
 
-METHODS = ("acob", "stage1_only", "bc_only", "pi0_bc", "conrft", "hil_serl")
+METHODS = ("acob", "stage1_only", "bc_only", "pi0_bc", "conrft", "robo_dopamine", "hil_serl")
 ABLATIONS = ("none", "no_critic_preference", "no_actor_bc", "no_relative_advantage")
 
 
@@ -101,6 +123,9 @@ class MethodSpec:
     # The learner's pace, in CTA cycles (SAC updates for hil_serl) per second of committed robot
     # time (a run's --updates_per_robot_s overrides it): each method's own, from its paper.
     updates_per_robot_s: float = ACOB_PACE
+    # The TD target's reward (stream.learner_loop.REWARDS): the task's sparse reward, or the
+    # change in a progress model's prediction fitted on one demonstration (robo_dopamine).
+    reward: str = "env"
 
 
 def _renormalise(w):
@@ -124,13 +149,18 @@ def method_spec(method: str, ablation: str = "none", base: ACoBConfig = ACoBConf
         return MethodSpec(acob=acob, online=False, sft_budget=True)
     if method == "pi0_bc":
         return MethodSpec(acob=acob, online=False, sft_budget=True, model=(("variant", "pi0"),))
-    if method == "conrft":
+    if method in ("conrft", "robo_dopamine"):
         # Weights (w_BC, w_Q, w_ref), normalised as Eq. 15's are (Adam makes the scale moot).
         common = dict(policy_signal="q_max", lambda_rank=0.0, bc_mask="corrections", bc_rows="batch", cql_actions=10)
         offline = acob.replace(**common, actor_weights=_renormalise((1.0, 0.1, 0.0)), cql_alpha=0.1)
         online = acob.replace(**common, actor_weights=_renormalise((0.5, 1.0, 0.0)))
         return MethodSpec(
-            acob=online, demo_fraction=0.5, offline=offline, offline_cycles=2000, updates_per_robot_s=SERL_PACE
+            acob=online,
+            demo_fraction=0.5,
+            offline=offline,
+            offline_cycles=2000,
+            updates_per_robot_s=SERL_PACE,
+            reward="progress" if method == "robo_dopamine" else "env",
         )
     if method == "hil_serl":
         return MethodSpec(acob=acob, stage1=False, agent="sac", demo_fraction=0.5, updates_per_robot_s=SERL_PACE)

@@ -65,6 +65,7 @@ from stream.task_io import (
     CORRECTION_LABELS,
     TaskIO,
     chunk_frame_stats,
+    fit_progress_model,
     model_overrides,
     preload_demos,
     preloaded_episodes,
@@ -718,6 +719,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                 lockstep=tc.lockstep and tc.updates_per_robot_s is not None,
                 unpaced_episodes=_read_json(os.path.join(demos, "meta.json"))["episodes"],
                 offline_cycles=spec.offline_cycles,
+                reward=spec.reward,
             )
             init_run(
                 stream_dir,
@@ -754,6 +756,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
                 env.executed_steps,
                 as_corrections=spec.demo_fraction > 0,
             )
+            if spec.reward == "progress" and not os.path.exists(RunLayout(stream_dir).progress_model):
+                fit_progress_model(stream_dir, demos, il, graphs, io, env.executed_steps, log=log)
             learner_summary = _run_stage2(out, tc, spec, scalars, log)
             if learner_summary:
                 scalars.write(

@@ -10,6 +10,7 @@ from ``RunLayout``.
     <run_dir>/checkpoints/     the learner's checkpoints (orbax)
     <run_dir>/learner_ready    marker: the learner has its first full batch and is updating
     <run_dir>/preloaded.json   marker: how many demonstrations were preloaded (written last)
+    <run_dir>/progress_model.npz  a learned dense reward (acob.progress; StreamConfig.reward="progress")
 """
 
 from __future__ import annotations
@@ -58,3 +59,7 @@ class RunLayout:
     @property
     def preloaded(self) -> str:
         return self._at("preloaded.json")
+
+    @property
+    def progress_model(self) -> str:
+        return self._at("progress_model.npz")

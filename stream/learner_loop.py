@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from acob import progress
 from acob.checkpoint import restore
 from acob.config import ACoBConfig
 from acob.learner import make_learner
@@ -55,6 +56,9 @@ __all__ = [
 ]
 
 
+REWARDS = ("env", "progress")
+
+
 @dataclasses.dataclass(frozen=True)
 class StreamConfig:
     """Actor-learner settings (Algorithm 1's B, N_w, N_pub) and the system mode."""
@@ -84,12 +88,17 @@ class StreamConfig:
     # the run's offline learner config, before the actor gets its first policy. Pacing counts
     # only the online updates after it.
     offline_cycles: int = 0
+    # The TD target's reward: "env" (the stored, sparse task reward) or "progress" (the change in
+    # a progress model's prediction, acob.progress, read from the run's progress_model.npz).
+    reward: str = "env"
     seed: int = 0
 
     def __post_init__(self):
         get_mode(self.mode)
         if self.updates_per_robot_s is not None and not self.updates_per_robot_s > 0:
             raise ValueError(f"updates_per_robot_s must be > 0 or None, got {self.updates_per_robot_s}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         if self.lockstep and self.updates_per_robot_s is None:
             raise ValueError("lockstep pacing needs updates_per_robot_s")
         if self.offline_cycles < 0 or (self.offline_cycles and not self.unpaced_episodes):
@@ -99,6 +108,16 @@ class StreamConfig:
             )
         if self.batch < 2 or self.batch % 2:
             raise ValueError(f"batch must be even and >= 2 (B/2 from R and from C), got {self.batch}")
+
+
+def learned_reward(run_dir: str, sc: StreamConfig):
+    """The TD target's reward function for ``sc.reward`` (None: the stored rewards)."""
+    if sc.reward == "env":
+        return None
+    path = RunLayout(run_dir).progress_model
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"StreamConfig.reward = 'progress' needs {path} (experiments.pipeline fits it)")
+    return progress.reward_fn(progress.load(path))
 
 
 def robot_steps_of(index: int, ep: dict, sc: StreamConfig) -> float:
@@ -274,7 +293,7 @@ def _offline_stage(
             f"offline stage: the preloaded episodes give |R| = {replay.size}, |C| = "
             f"{len(replay.corrections)}, fewer than B = {sc.batch} (preload them as corrections)"
         )
-    learner = make_learner(graphs, acob_offline)
+    learner = make_learner(graphs, acob_offline, reward=learned_reward(run_dir, sc))
     source.phase(need_current=True)
     step, m = int(state.step), {}
     log(f"learner: offline stage from update {step} to {sc.offline_cycles} on {replay.episodes} preloaded episodes")
@@ -369,7 +388,7 @@ def run_learner(
         if int(state.step) < offline:  # stopped during the offline stage: nothing is published
             mgr.close()
             return {"cta_cycles": 0, "ready": False, "step": int(state.step)}
-    learner = learner or make_learner(graphs, acob)
+    learner = learner or make_learner(graphs, acob, reward=learned_reward(run_dir, sc))
     publisher = PolicyPublisher(FileTransport(paths.policy), dtype=graphs.model.dtype)
     publisher.publish(int(state.step), to_pure(state.lora), block=True)
     t_start = time.perf_counter()

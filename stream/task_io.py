@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from acob import policy
+from acob import policy, progress
 from acob.atomic import atomic_write
 from acob.config import ModelConfig
 from acob.critic import clip_chunk
@@ -38,6 +38,7 @@ from stream.demos import action_chunks, load_demos
 from stream.layout import RunLayout
 
 __all__ = [
+    "fit_progress_model",
     "ACTION_FRAMES",
     "CORRECTION_LABELS",
     "TaskIO",
@@ -479,3 +480,26 @@ def preload_demos(
     finally:
         store.close()
     atomic_write(RunLayout(stream_dir).preloaded, json.dumps({"episodes": len(demos)}))
+
+
+def fit_progress_model(stream_dir: str, demos_dir: str, il, graphs, io, executed_steps: int, log=print) -> dict:
+    """robo_dopamine's process reward (acob.progress): progress regressed on the frozen prefix
+    features of ONE demonstration (the first successful one) at its decision steps and its end,
+    labelled t / (T - 1); saved to the run's ``progress_model.npz`` for the learner. Returns the
+    fit's figures."""
+    path = RunLayout(stream_dir).progress_model
+    demos = [e for e in load_demos(demos_dir) if float(e["success"]) > 0]
+    if not demos:
+        raise ValueError(f"{demos_dir} holds no successful demonstration to fit a progress model on")
+    e = demos[0]
+    n = len(e["actions"])
+    idx = np.append(np.arange(0, n, executed_steps), n)
+    images = io.episode_images(e, idx) if io.use_images else None
+    encode, _, _ = policy.jit_policy(graphs)
+    _, feat = encode(il.params["prefix"], io.obs_from(e["state"][idx], e["privileged"][idx], images))
+    params, mse = progress.fit(np.asarray(feat))
+    p = np.asarray(progress.predict(params, jnp.asarray(feat)))
+    monotone = float(np.mean(np.diff(p) > 0))
+    progress.save(path, params)
+    log(f"progress model: one demonstration of {len(idx)} decisions, mse {mse:.4f}, rising at {monotone:.0%} of steps")
+    return {"decisions": len(idx), "mse": mse, "rising": monotone}

@@ -11,7 +11,7 @@ from acob.metrics import wilson_interval
 from experiments import analysis
 
 
-def _run(root, name, method, successes, stage1, rolling, minutes=45.0, preset="small"):
+def _run(root, name, method, successes, stage1, rolling, minutes=45.0, preset="small", seed=0):
     d = os.path.join(root, name)
     os.makedirs(d)
     res = {
@@ -23,6 +23,8 @@ def _run(root, name, method, successes, stage1, rolling, minutes=45.0, preset="s
         "train_robot_minutes": minutes,
     }
     json.dump(res, open(os.path.join(d, "results.json"), "w"))
+    cfg = {"task": res["task"], "method": method, "preset": preset, "robot_minutes": minutes, "seed": seed}
+    json.dump(cfg, open(os.path.join(d, "config.json"), "w"))
     for fname, ok in (("eval.json", successes), ("eval_stage1.json", stage1)):
         json.dump(
             {"successes": sum(ok), "trials": len(ok), "success": ok, "decision_steps": [30] * len(ok)},
@@ -37,10 +39,14 @@ def _run(root, name, method, successes, stage1, rolling, minutes=45.0, preset="s
 
 def test_seeds_pool_into_one_row_with_gain_and_minutes_to_95(tmp_path):
     _run(tmp_path, "s0", "acob", [1] * 19 + [0], [1] * 10 + [0] * 10, [0.5, 0.9, 0.96, 0.99])
-    _run(tmp_path, "s1", "acob", [1] * 18 + [0] * 2, [1] * 12 + [0] * 8, [0.4, 0.8, 0.9])
+    _run(tmp_path, "s1", "acob", [1] * 18 + [0] * 2, [1] * 12 + [0] * 8, [0.4, 0.8, 0.9], seed=1)
+    _run(tmp_path, "longer", "acob", [1] * 20, [1] * 10 + [0] * 10, [], minutes=90.0)  # another recipe
     _run(tmp_path, "bc", "bc_only", [1] * 14 + [0] * 6, [1] * 14 + [0] * 6, [], minutes=0.0)
     _run(tmp_path, "other", "acob", [0] * 20, [0] * 20, [], preset="cpu")  # another preset: its own row
-    rows = {(r["method"], r["preset"]): r for r in analysis.table_one(analysis.load_runs(str(tmp_path)))}
+    table = analysis.table_one(analysis.load_runs(str(tmp_path)))
+    longer = [r for r in table if r["robot_minutes"] == [90.0]]
+    assert len(longer) == 1 and longer[0]["seeds"] == 1  # a different recipe is not pooled as a seed
+    rows = {(r["method"], r["preset"]): r for r in table if r not in longer}
     a = rows[("acob", "small")]
     assert (a["seeds"], a["successes"], a["trials"]) == (2, 37, 40)
     assert a["wilson"] == pytest.approx(wilson_interval(37, 40))
@@ -49,7 +55,7 @@ def test_seeds_pool_into_one_row_with_gain_and_minutes_to_95(tmp_path):
     assert a["mean_success_time_s"] == pytest.approx(30 * 3 / 15)
     assert rows[("bc_only", "small")]["gain"] is None  # no Stage II: no gain to report
     assert rows[("acob", "cpu")]["seeds"] == 1
-    md = analysis.markdown(list(rows.values()))
+    md = analysis.markdown(table)
     assert "37/40 = 92 [80, 97]" in md and "1.5, never" in md and "+38" in md
 
 
@@ -98,3 +104,25 @@ def test_summary_names_the_command_that_reproduces_the_run(tmp_path):
     assert json.load(open(os.path.join(tmp_path, "r", "summary.json"))) == s
     assert s["final"]["successes"] == 19 and s["stage1"]["rate"] == 0.5 and s["minutes_to_95"] == 1.0
     assert s["command"] == "python -m experiments.train --preset=small" and s["machine"] == "one NVIDIA H100"
+
+
+def test_table_one_pairs_each_seed_against_its_stage1_and_the_report_replaces_its_block(tmp_path):
+    from acob.metrics import mcnemar_p
+
+    runs = tmp_path / "runs"
+    _run(runs, "s0", "acob", [1] * 19 + [0], [1] * 10 + [0] * 10, [0.5, 0.9])
+    _run(runs, "s1", "acob", [1] * 18 + [0] * 2, [1] * 12 + [0] * 8, [0.4], seed=1)
+    row = analysis.table_one(analysis.load_runs(str(runs)))[0]
+    before, after = [1] * 10 + [0] * 10 + [1] * 12 + [0] * 8, [1] * 19 + [0] + [1] * 18 + [0] * 2
+    assert row["paired_trials"] == 40 and row["gained_lost"] == (15, 0)
+    assert row["mcnemar_p"] == pytest.approx(mcnemar_p(before, after)) and row["mcnemar_p"] < 1e-4
+    md = tmp_path / "results.md"
+    md.write_text("# Results\n\nprose kept\n")
+    png = tmp_path / "fig" / "table_one.png"
+    analysis.write_report(str(runs), str(md), str(png))
+    first = md.read_text()
+    assert first.startswith("# Results\n\nprose kept\n") and "15 / 0, 3.05e-05" in first and png.exists()
+    md.write_text(first + "\nafter the table\n")
+    analysis.write_report(str(runs), str(md), str(png))  # regenerated in place, the rest kept
+    again = md.read_text()
+    assert again.count(analysis.TABLE_START) == 1 and again.endswith("after the table\n")

@@ -1,5 +1,7 @@
 """Methods and ablations map to learner switches, and the switches change what the actor optimises."""
 
+import dataclasses
+
 import pytest
 
 from experiments.methods import ABLATIONS, METHODS, method_spec
@@ -32,6 +34,8 @@ def test_switches_follow_the_paper():
     assert off.actor_weights[0] == pytest.approx(10 * off.actor_weights[1]) and off.cql_alpha == 0.1  # beta 1, eta 0.1
     assert on.actor_weights[1] == pytest.approx(2 * on.actor_weights[0]) and on.cql_alpha == 0  # beta 0.5, eta 1
     assert c.offline_cycles > 0 and c.demo_fraction == 0.5 and c.stage1
+    d = method_spec("robo_dopamine")  # conrft's learner exactly, with the progress reward
+    assert dataclasses.replace(d, reward="env") == c and d.reward == "progress" and c.reward == "env"
     assert not method_spec("bc_only").online
     h = method_spec("hil_serl")
     assert not h.stage1 and h.demo_fraction == 0.5 and h.agent == "sac"

@@ -408,6 +408,29 @@ def test_conrft_runs_its_offline_stage_then_learns_online(run, tmp_path):
     assert res["training_episodes"] > 0 and res["train_robot_minutes"] >= TC.robot_minutes
 
 
+def test_robo_dopamine_learns_from_a_progress_reward_fitted_on_one_demonstration(run, tmp_path):
+    """conrft's two stages with the TD reward replaced by the change of a progress model's
+    prediction, fitted on one demonstration's frozen prefix features before Stage II."""
+    from acob import progress
+    from stream.layout import RunLayout
+
+    out, _ = run
+    out2 = str(tmp_path / "robo_dopamine")
+    shutil.copytree(os.path.join(out, "stage1"), os.path.join(out2, "stage1"))
+    tc = dataclasses.replace(TC, method="robo_dopamine", offline_cycles=4, demos=os.path.join(out, "demos"))
+    lines = []
+    res = train(out2, tc, log=lines.append)
+    stream_dir = os.path.join(out2, "stream")
+    assert json.load(open(RunLayout(stream_dir).run_json))["stream"]["reward"] == "progress"
+    params = progress.load(RunLayout(stream_dir).progress_model)
+    feat = np.load(os.path.join(stream_dir, "episodes", "ep_00000000.npz"))["feat"]
+    assert params["mu"].shape == (feat.shape[-1],)  # fitted on the features the critics read
+    fit = next(s for s in lines if s.startswith("progress model:"))
+    assert "one demonstration" in fit
+    ev = json.load(open(os.path.join(out2, "eval.json")))
+    assert ev["policy_version"][1] > 4 and res["training_episodes"] > 0
+
+
 def test_hil_serl_trains_its_sac_agent_one_step_at_a_time_and_resumes(run, tmp_path):
     out, _ = run
     out2 = str(tmp_path / "hil")

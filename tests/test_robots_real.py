@@ -119,7 +119,7 @@ def test_run_episode_sends_the_state_and_images_and_reports_a_stop(ur):
 
     def infer(obs):
         seen.append(obs)
-        return {"actions": np.stack([STEP] * 10)}
+        return {"actions": np.stack([STEP * [1, 1, 1, 1, 1, 1, 1.05]] * 10)}  # gripper 1.05: clipped to 1
 
     arm = _ur_arm()
     out = run_episode(arm, infer, lambda: {"images/external": np.zeros((8, 8, 3), np.uint8)}, max_decisions=2)
@@ -129,6 +129,20 @@ def test_run_episode_sends_the_state_and_images_and_reports_a_stop(ur):
     ur.force_after = (ur.moving + 5, [0.0, 0.0, 60.0, 0.0, 0.0, 0.0])
     out = run_episode(arm, infer, dict, max_decisions=5)
     assert out["decisions"] == 1 and "force stop" in out["stop"]
+    ur.force_after = None
+    arm.recover()
+    # a policy's step beyond the limit is projected onto it, as the simulator does; a NaN is refused
+    sent, execute = [], arm.execute
+    arm.execute = lambda a: (sent.append(np.array(a)), execute(a))[1]
+    far = run_episode(
+        arm, lambda obs: {"actions": np.stack([STEP * [10, 1, 1, 1, 1, 1, 1]] * 10)}, dict, max_decisions=1
+    )
+    assert far["stop"] is None and sent[0].shape == (3, 7)
+    np.testing.assert_allclose(sent[0][:, 0], 0.01)  # 2 cm a step asked, the 1 cm limit sent
+    n = len(ur.names("forceMode"))
+    with pytest.raises(UnsafeCommand, match="non-finite"):
+        run_episode(arm, lambda obs: {"actions": np.full((10, 7), np.nan)}, dict, max_decisions=1)
+    assert all(np.isfinite(c[3]).all() for c in ur.calls if c[0] == "forceMode") and ur.moving <= n + 1
     arm.close()
 
 

@@ -216,16 +216,21 @@ def run_episode(
 ) -> dict:
     """One policy episode on a real arm: each decision sends ``{"state": q_t, **observe()}`` (the
     cameras' ``images/<name>``) to ``infer`` (a ``stream.serve.ServedPolicy``'s, or an openpi
-    client's) and executes the first ``executed_steps`` actions of the returned chunk. Ends at
+    client's) and executes the first ``executed_steps`` actions of the returned chunk, each
+    projected onto the per-step limits as the simulator projects them. Ends at
     ``max_decisions`` or at a stop (reported, not raised); the arm is left holding its pose."""
     q = arm.reset()
     stop = None
     decisions = 0
     try:
         while decisions < max_decisions:
-            chunk = np.asarray(infer({"state": q.astype(np.float32), **observe()})["actions"])
+            chunk = np.array(infer({"state": q.astype(np.float32), **observe()})["actions"], float)
             decisions += 1
-            q = arm.execute(chunk[:executed_steps])
+            # Each action projected onto the per-step limits and the gripper into [0, 1], as the
+            # simulator's safety layer does (robots/mjx_arm.py guarded_target); a non-finite one
+            # is still refused before anything moves.
+            actions = np.stack([arm.commander.clip_action(u) for u in chunk[:executed_steps]])
+            q = arm.execute(actions)
     except (ForceStop, ProtectiveStop) as e:
         stop = str(e)
         log(f"robot: stopped at decision {decisions}: {e}")

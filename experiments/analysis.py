@@ -199,7 +199,7 @@ def plot_table_one(rows: list[dict], path: str) -> str:
     import matplotlib.pyplot as plt
 
     rows = [r for r in rows if r["trials"]]
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.55 * len(rows) + 2), 4.0))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.55 * len(rows) + 2), 6.0))
     x = np.arange(len(rows))
     for off, key, wkey, color, name in (
         (-0.18, "stage1_success_rate", "stage1_wilson", "0.6", "Stage I"),
@@ -210,8 +210,12 @@ def plot_table_one(rows: list[dict], path: str) -> str:
         hi = np.array([np.nan if r[wkey] is None else r[wkey][1] for r in rows], float)
         ax.bar(x + off, 100 * y, 0.36, color=color, label=name)
         ax.errorbar(x + off, 100 * y, yerr=100 * np.stack([y - lo, hi - y]), fmt="none", ecolor="k", lw=0.8)
-    ax.set_xticks(x, [f"{r['task']}\n{r['method']} ({r['preset']}, {r['obs']})" for r in rows], fontsize=6, rotation=60)
-    ax.set_ylabel("autonomous success %  (Wilson 95%)")
+    names = []
+    for r in rows:
+        more = f" + {len(r['runs']) - 1} seeds" if len(r["runs"]) > 1 else ""
+        names.append(f"{r['task']}: {r['method']} ({r['preset']}, {r['obs']})\n{r['runs'][0]}{more}")
+    ax.set_xticks(x, names, fontsize=6, rotation=60, ha="right")
+    ax.set_ylabel("autonomous success % (Wilson 95%)", fontsize=8)
     ax.set_ylim(0, 105)
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -1,6 +1,8 @@
 """robo_dopamine's process reward (acob/progress.py): a progress model fitted on one demonstration,
 the reward it gives, its file, and the learner's TD target reading it instead of the stored reward."""
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,9 +30,9 @@ def test_the_fitted_progress_rises_along_the_demonstration_and_its_reward_sums_t
     assert np.mean(np.diff(p) > 0) > 0.9
     # the reward of each decision is the change of progress; along the demonstration they add up to it
     T = len(feat)
-    batch = type("B", (), {})()
-    batch.feat, batch.feat_next = jnp.asarray(feat[:-1]), jnp.asarray(feat[1:])
-    batch.rewards = jnp.full((T - 1, 3), 5.0)
+    batch = SimpleNamespace(
+        feat=jnp.asarray(feat[:-1]), feat_next=jnp.asarray(feat[1:]), rewards=jnp.full((T - 1, 3), 5.0)
+    )
     r = np.asarray(progress.reward_fn(params)(batch))
     assert r.shape == (T - 1, 3) and np.all(r[:, :2] == 0.0)  # credited to the last executed period
     np.testing.assert_allclose(r[:, -1].sum(), p[-1] - p[0], atol=1e-5)

@@ -38,6 +38,7 @@ _MODULES = {
     "alcohol_lamp_extinguishing": "alcohol_lamp_extinguishing",
     "cuvette_transfer": "cuvette_transfer",
     "tube_rack_loading": "tube_rack_loading",
+    "pipette_transfer_and_ejection": "pipette_transfer_and_ejection",
 }
 TASKS = tuple(_MODULES)
 # Table II tasks of the first batch that have no env yet.

@@ -62,9 +62,21 @@ from robots import get_end_effector
 from robots._xml import Fragment
 from robots.sim import Names
 
-from .core import BIT_A, BIT_PAD, Env
+from .core import BIT_A, Env
 from .experts import lateral_offset
 from .geometry import quat_mul
+from .liquid import (
+    CONTACT,
+    RUBBER,
+    V_STROKE,
+    WALL_IN_TCP,
+    capsule_ring,
+    compression,
+    exchange,
+    holding,
+    thumb_wall_xml,
+    vessel_goal,
+)
 
 TOLERANCE = 0.006
 # dropper, in its own frame: origin at the tip's lowest point, z up the barrel
@@ -72,18 +84,10 @@ R_TIP, TIP_TOP = 0.0015, 0.022
 R_BARREL, BARREL = 0.0035, (0.025, 0.075)
 Z_BULB = 0.092  # bulb centre above the tip
 BULB = (0.0075, 0.0075, 0.013)  # bulb half sizes (visual ellipsoid)
-WALL_R, WALL_HALF = 0.004, 0.006
-STROKE = 0.005  # bulb wall travel at full squeeze
-K_BULB = 600.0  # N/m: about 3 N for a full squeeze
-V_BULB = 1.0  # mL displaced by a full squeeze
-SLACK = 0.03  # fraction of the stroke taken up before anything is displaced
 V_CAP = 1.5  # mL the barrel holds
-# dropper bulb centre in the TCP frame (the thumb/index pinch)
-BULB_IN_TCP = (0.004, -0.002, -0.006)
 # hand commands [thumb_rot, thumb_flex, index, middle, ring, little]
 HOLD = (1.0, 0.18, 0.5, 0.5, 0.5, 0.5)
 SQUEEZE_FLEX = 0.45
-HOLD_MIN = 0.25  # mean holding-finger flexion below which the dropper is let go
 # source beaker (inner radius, wall ring, rim and floor heights above the table)
 SRC_R, SRC_N, SRC_WALL = 0.020, 24, 0.002
 SRC_RIM, SRC_FLOOR = 0.060, 0.0  # the beaker's floor is the bench (table plane)
@@ -101,28 +105,10 @@ V_OK = 0.8
 SPILL_MAX = 0.1
 SUB_MIN = 0.001  # tip counts as submerged this far below the surface
 REGION_CENTER = (0.0, 0.15)
-CONTACT = 'solref="0.004 1" solimp="0.99 0.999 0.0005"'
-
-
-def _ring(n, rc, r, z0, z1, contact_bits, rgba):
-    out = []
-    for i in range(n):
-        a = 2 * np.pi * (i + 0.5) / n
-        x, y = rc * np.cos(a), rc * np.sin(a)
-        out.append(
-            f'<geom type="capsule" size="{r}" fromto="{x:.6f} {y:.6f} {z0:.6f} {x:.6f} {y:.6f} {z1:.6f}" '
-            f'contype="0" conaffinity="{contact_bits}" {CONTACT} rgba="{rgba}"/>'
-        )
-    return out
 
 
 def dropper_xml(pos, quat) -> str:
     glass = 'rgba="0.8 0.9 1 0.5"'
-    rubber = 'rgba="0.75 0.15 0.1 1"'
-    # the wall capsule sits flush with the bulb surface at rest; its priority makes its stiff contact
-    # parameters win over the finger's defaults (mixed, the thumb sank millimetres into it)
-    w = WALL_R
-    wy = BULB[1] - w
     # inertia above a real 10 g dropper's: the weld's stiffness scales with it, and at the real value the
     # thumb's push twisted the dropper in the hand
     return (
@@ -135,20 +121,13 @@ def dropper_xml(pos, quat) -> str:
         f'<geom name="dropper_barrel" type="capsule" size="{R_BARREL}" fromto="0 0 {BARREL[0]} 0 0 {BARREL[1]}" '
         f'contype="{BIT_A}" conaffinity="0" friction="0.3 0.005 0.0001" {CONTACT} {glass}/>'
         f'<geom type="ellipsoid" size="{BULB[0]} {BULB[1]} {BULB[2]}" pos="0 0 {Z_BULB}" contype="0" '
-        f'conaffinity="0" {rubber}/>'
-        f'<body name="bulb_wall" pos="0 {wy:.6f} {Z_BULB}">'
-        f'<joint name="bulb" type="slide" axis="0 -1 0" range="0 {STROKE}" stiffness="{K_BULB}" '
-        f'damping="2" armature="0.05" solreflimit="0.004 1" solimplimit="0.99 0.999 0.0005"/>'
-        '<inertial pos="0 0 0" mass="0.001" diaginertia="1e-8 1e-8 1e-8"/>'
-        f'<geom name="bulb_wall" type="capsule" size="{w} {WALL_HALF}" contype="{BIT_PAD}" conaffinity="0" '
-        f'priority="1" friction="1 0.005 0.0001" {CONTACT} {rubber}/></body>'
-        "</body>\n"
+        f'conaffinity="0" {RUBBER}/>' + thumb_wall_xml("bulb", Z_BULB, BULB[1]) + "</body>\n"
     )
 
 
 def beaker_xml() -> str:
     glass = "0.8 0.9 1 0.35"
-    g = _ring(SRC_N, SRC_R + SRC_WALL, SRC_WALL, SRC_FLOOR, SRC_RIM - SRC_WALL, BIT_A, glass)
+    g = capsule_ring(SRC_N, SRC_R + SRC_WALL, SRC_WALL, SRC_FLOOR, SRC_RIM - SRC_WALL, BIT_A, glass)
     return (
         '<body name="beaker" pos="0 0 0.75">'
         '<joint name="beaker_x" type="slide" axis="1 0 0" frictionloss="20" damping="50" armature="1"/>'
@@ -162,8 +141,8 @@ def beaker_xml() -> str:
 def flask_xml() -> str:
     glass = "0.8 0.9 1 0.4"
     z1 = TGT_RIM - NECK_WALL
-    g = _ring(NECK_N, NECK_RC, NECK_WALL, z1 - NECK_LEN, z1, BIT_A, glass)
-    g += _ring(NECK_N, LIP_RC, NECK_WALL, z1 - LIP_LEN, z1, BIT_A, glass)
+    g = capsule_ring(NECK_N, NECK_RC, NECK_WALL, z1 - NECK_LEN, z1, BIT_A, glass)
+    g += capsule_ring(NECK_N, LIP_RC, NECK_WALL, z1 - LIP_LEN, z1, BIT_A, glass)
     belly_h = (z1 - NECK_LEN) / 2
     g.append(
         f'<geom type="ellipsoid" size="0.035 0.035 {belly_h:.4f}" pos="0 0 {belly_h:.4f}" contype="0" '
@@ -196,7 +175,7 @@ class BulbDropperTransfer(Env):
     def _dropper_in_palm(self):
         """Dropper pose (tip position, quaternion) in the palm (= flange) frame: hanging from the pinch."""
         tcp = np.asarray(get_end_effector("linker_l20").tcp.xyz)
-        pos = tcp + np.asarray(BULB_IN_TCP) + np.array([0.0, 0.0, Z_BULB])
+        pos = tcp + np.asarray(WALL_IN_TCP) + np.array([0.0, 0.0, Z_BULB])
         return pos, np.array([0.0, 1.0, 0.0, 0.0])  # dropper z up = tool -z
 
     def objects(self):
@@ -270,8 +249,7 @@ class BulbDropperTransfer(Env):
     # -- physics: the hold -------------------------------------------------------------
     def holding(self, d):
         s = self.slots[0]
-        flex = d.qpos[self.hold_q] / s.ee_range[3:]
-        return jnp.mean(flex) >= HOLD_MIN
+        return holding(d.qpos[self.hold_q], s.ee_range[3:])
 
     def _physics(self, d, targets):
         eq = d.eq_active.at[self.weld].set(d.eq_active[self.weld] & self.holding(d))
@@ -288,8 +266,7 @@ class BulbDropperTransfer(Env):
         lat_src = jnp.linalg.norm((tip - floor)[:2])
         lateral = jnp.linalg.norm((tip - rim)[:2])
         depth = rim[2] - tip[2]
-        # the first 3% of the stroke is slack: wall jitter under arm accelerations pumps nothing
-        c = jnp.clip((d.qpos[self.bulb_q] / STROKE - SLACK) / (1.0 - SLACK), 0.0, 1.0)
+        c = compression(d.qpos[self.bulb_q])
         return dict(
             tcp=tcp,
             R=R,
@@ -309,18 +286,7 @@ class BulbDropperTransfer(Env):
     def task_update(self, d, info):
         g = self.geometry(d, info)
         info = dict(info)
-        dc = g["compression"] - info["c_prev"]
-        out = jnp.maximum(dc, 0.0) * V_BULB  # squeezed: liquid first
-        expelled = jnp.minimum(out, info["v_drop"])
-        intake = jnp.maximum(-dc, 0.0) * V_BULB  # released: liquid if submerged, else air
-        drawn = jnp.where(g["submerged"], jnp.minimum(intake, jnp.minimum(info["v_src"], V_CAP - info["v_drop"])), 0.0)
-        to_src = jnp.where(g["submerged"], expelled, 0.0)
-        to_tgt = jnp.where(g["in_neck"] & ~g["submerged"], expelled, 0.0)
-        info["v_drop"] = info["v_drop"] - expelled + drawn
-        info["v_src"] = info["v_src"] + to_src - drawn
-        info["v_tgt"] = info["v_tgt"] + to_tgt
-        info["v_spill"] = info["v_spill"] + expelled - to_src - to_tgt
-        info["c_prev"] = g["compression"]
+        info = exchange(info, g["compression"], g["submerged"], g["in_neck"], "src", V_CAP)
         loaded = info["v_drop"] >= V_OK
         info["phase"] = jnp.where(info["v_tgt"] >= V_OK, 3, jnp.where(loaded, jnp.where(g["in_neck"], 2, 1), 0))
         return info
@@ -381,7 +347,7 @@ class BulbDropperTransfer(Env):
                 1.0 - jnp.linalg.norm(disp - g["tip"]),
                 -jnp.linalg.norm(dip - g["tip"]) + 0.05 * g["compression"],
             )
-            + 2.0 * info["v_tgt"] / V_BULB
+            + 2.0 * info["v_tgt"] / V_STROKE
         )
         critical = loaded & (jnp.linalg.norm(err[:2]) < 0.02) & (g["depth"] < DEPTH_OK)
         return {"critical": critical, "error": err, "progress": progress}
@@ -410,17 +376,7 @@ def expert(env: BulbDropperTransfer, params, state, rng, horizon: int = 10):
     squeezing = info[f"g_{P}"][1] > 0.5 * (HOLD[1] + params["squeeze"])
 
     def towards(goal_xy, goal_z, rim_z, near):
-        """Tip goal: across at the travel height (out of a vessel first), aligned over the goal xy no lower than
-        15 mm over the rim, then down once within ``near`` (3 ``near`` once on the way down, so the arm's small
-        lateral drift while descending does not send it back up)."""
-        exy = jnp.linalg.norm(goal_xy - tip[:2])
-        far = exy > 0.02
-        descending = tip[2] < rim_z + 0.012
-        z_far = jnp.clip(tip[2], travel, travel + 0.05)
-        z_align = jnp.clip(tip[2], rim_z + 0.015, travel + 0.05)
-        z = jnp.where(far, z_far, jnp.where(exy > jnp.where(descending, 3 * near, near), z_align, goal_z))
-        xy = jnp.where(far & (tip[2] < travel - 0.005), tip[:2], goal_xy)
-        return jnp.concatenate([xy, z[None]]), exy
+        return vessel_goal(tip, goal_xy, goal_z, rim_z, near, travel)
 
     # empty: to the dip point, squeeze there, release there
     dip_xy = g["floor"][:2]

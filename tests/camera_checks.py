@@ -16,13 +16,23 @@ GRIPPER = 0.25  # the gripper's own geoms cover at most this much of any wrist f
 # Held tools seen end-on through the jaws: the dropper's glass tube and the pipette's nozzle are
 # 3-5 mm across and cover 0.8-0.9% (about 35 pixels) of the 64 px wrist frame while they enter
 # the neck or the tip; the targets around them cover 9-15%.
-THIN_OBJECT = {"bulb_dropper_transfer": 0.006, "pipette_tip_attachment": 0.006}
+# The pipette of the transfer task hangs 130 mm below the pinch: its 3 mm tip covers 0.42% (17
+# pixels) of the wrist frame in every phase, the tubes around it 3-5% as it enters the target.
+THIN_OBJECT = {"bulb_dropper_transfer": 0.006, "pipette_tip_attachment": 0.006, "pipette_transfer_and_ejection": 0.004}
 
 
-def assert_cameras_see_the_task(env, episode, before_end: int = CRITICAL_BEFORE_END) -> dict:
+def last_critical(env, episode):
+    """The episode's last state in a critical phase of the operator's view (for a task whose episode
+    ends past its critical phase, as the pipette transfer's ends with the tip's ejection)."""
+    crit = [st for st in episode.states if bool(env.operator_view(st.data, st.info)["critical"])]
+    assert crit, "the expert's episode never entered a critical phase"
+    return crit[-1]
+
+
+def assert_cameras_see_the_task(env, episode, before_end: int = CRITICAL_BEFORE_END, state=None) -> dict:
     """Both checks below on one expert episode; returns the critical phase's wrist shares."""
     assert_cameras_at_reset(env, episode)
-    return assert_wrist_sees_the_task(env, episode, before_end)
+    return assert_wrist_sees_the_task(env, episode, before_end, state)
 
 
 def assert_cameras_at_reset(env, episode) -> None:
@@ -42,10 +52,10 @@ def assert_cameras_at_reset(env, episode) -> None:
     assert np.asarray(rep["external"]["rgb"], float).mean() > 60  # lit, no black frame
 
 
-def assert_wrist_sees_the_task(env, episode, before_end: int = CRITICAL_BEFORE_END) -> dict:
-    """``before_end`` decisions before the expert's episode ends, some wrist camera shows the
-    object and its target (each at least its share) and no wrist camera is mostly gripper."""
-    rep = camera_report(env, episode.critical(before_end), size=SIZE)
+def assert_wrist_sees_the_task(env, episode, before_end: int = CRITICAL_BEFORE_END, state=None) -> dict:
+    """``before_end`` decisions before the expert's episode ends (or at ``state``), some wrist camera
+    shows the object and its target (each at least its share) and no wrist camera is mostly gripper."""
+    rep = camera_report(env, episode.critical(before_end) if state is None else state, size=SIZE)
     wrists = {c: r["shares"] for c, r in rep.items() if c.endswith("wrist_cam")}
     assert wrists, list(rep)
     lo = THIN_OBJECT.get(env.name, SHARE)

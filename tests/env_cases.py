@@ -31,12 +31,15 @@ class Case:
     twice: dict = field(default_factory=lambda: {"lateral_error_m": 2.0})
     twice_decisions: int | None = None  # a shorter cap where the 2x failure shows before the env's
     rescue_seeds: tuple = ((0, 0),)  # (episode key, operator rng) of each operator episode
+    cameras_at_critical: bool = False  # camera checks at the last critical state, not 3 before the end
 
 
 CASES = {  # heaviest first: conftest hands the groups out in this order
     "tube_brushing": Case(cap=90, twice_decisions=45),  # the tip reaches the mouth by decision 30
     "vial_transfer": Case(cap=110),
     "bulb_dropper_transfer": Case(cap=60, twice_decisions=40, rescue_seeds=((1, 0),)),
+    # the expert needs 39-52 decisions; at 2x the tip stands on the source's rim by decision 15
+    "pipette_transfer_and_ejection": Case(cap=70, twice_decisions=35, cameras_at_critical=True),
     "rubber_stopper_insertion": Case(cap=60, n=2),
     "alcohol_lamp_extinguishing": Case(cap=None, n=2, rescue_seeds=((0, 0), (1, 1))),
     "pipette_tip_attachment": Case(cap=None, n=2),

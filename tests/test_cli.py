@@ -22,10 +22,10 @@ def _script(*args):
 
 
 def test_a_script_error_is_one_line_naming_the_flag(tmp_path):
-    r = _script("experiments.train", "--task=pipette_transfer_and_ejection", f"--out={tmp_path / 'run'}")
+    r = _script("experiments.train", "--task=no_such_task", f"--out={tmp_path / 'run'}")
     assert r.returncode == 1 and "Traceback" not in r.stderr
     last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("train: error: task 'pipette_transfer_and_ejection' is not implemented in simulation")
+    assert last.startswith("train: error: ") and "no_such_task" in last and "Table II" in last
     assert not (tmp_path / "run").exists()  # refused before anything was written
     r = _script("experiments.collect_demos", "--episodes=-5", f"--out={tmp_path / 'd'}")
     assert r.returncode == 1 and "Traceback" not in r.stderr and "--episodes=-5" in r.stderr
@@ -38,10 +38,11 @@ def test_train_config_refuses_bad_values_before_writing():
         ({"batch": 0}, "batch must be >= 1"),
         ({"eval_trials": -1}, "eval_trials must be >= 0"),
         ({"il_lr": 0.0}, "il_lr"),
-        ({"task": "pipette_transfer_and_ejection"}, "not implemented in simulation"),
     ):
         with pytest.raises(ValueError, match=msg):
             TrainConfig(**kw)
+    with pytest.raises(KeyError, match="not in Table II"):
+        TrainConfig(task="no_such_task")
 
 
 def test_run_files_are_checked_with_their_path(tmp_path):

@@ -15,6 +15,7 @@ import pytest
 
 import envs
 from envs import bulb_dropper_transfer as bdt
+from envs import liquid
 from envs.cameras import ExpertEpisode
 from tests import env_cases
 from tests.mj_settle import settle
@@ -101,10 +102,10 @@ def test_resting_penetration_well_below_tolerance(env):
     # full squeeze: the thumb presses the bulb wall to the end of its stroke
     d = _data(env, thumb=bdt.SQUEEZE_FLEX)
     pen = _settle(env, d, 0.5)
-    assert d.qpos[env.bulb_q] > 0.97 * bdt.STROKE and pen < 0.05 * tol
+    assert d.qpos[env.bulb_q] > 0.97 * liquid.STROKE and pen < 0.05 * tol
     d = _data(env)  # released: no contact
     _settle(env, d, 0.3)
-    assert d.qpos[env.bulb_q] < 0.02 * bdt.STROKE
+    assert d.qpos[env.bulb_q] < 0.02 * liquid.STROKE
 
 
 def test_half_the_tolerance_dispenses(env):

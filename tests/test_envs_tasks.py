@@ -16,7 +16,7 @@ import pytest
 import envs
 from envs.cameras import ExpertEpisode
 from tests import env_cases
-from tests.camera_checks import assert_cameras_see_the_task
+from tests.camera_checks import assert_cameras_see_the_task, last_critical
 from tests.mj_settle import settle
 
 TASKS = list(env_cases.CASES)
@@ -116,7 +116,8 @@ def test_half_the_tolerance_succeeds_and_the_cameras_see_it(task, env):
     out = ExpertEpisode.as_rollout(list(eps))
     assert out["success"].tolist() == [1.0] * len(eps), out["metrics"]
     assert np.all(out["decision_steps"] < env.max_decisions)
-    assert_cameras_see_the_task(env, eps[0])  # at reset and at the critical phase (tests/camera_checks.py)
+    crit = last_critical(env, eps[0]) if env_cases.CASES[task].cameras_at_critical else None
+    assert_cameras_see_the_task(env, eps[0], state=crit)  # at reset and at the critical phase (tests/camera_checks.py)
 
 
 def test_twice_the_tolerance_fails(task, env):

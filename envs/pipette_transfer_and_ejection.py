@@ -302,7 +302,6 @@ class PipetteTransferAndEjection(Env):
         tip_on = d.eq_active[self.tip_weld]
         centre, bin_top = d.site_xpos[self.tip_centre], d.site_xpos[self.bin_top]
         in_bin = jnp.all(jnp.abs(centre[:2] - bin_top[:2]) < BIN_HALF) & (centre[2] < bin_top[2])
-        inside = lambda lat: lat < BORE - R_TIP + 0.0005  # noqa: E731
         return dict(
             tcp=tcp,
             R=R,
@@ -317,8 +316,8 @@ class PipetteTransferAndEjection(Env):
             src_lateral=src_lateral,
             src_depth=src_depth,
             compression=compression(d.qpos[self.plunger_q]),
-            submerged=tip_on & (tip[2] < surface - SUB_MIN) & inside(src_lateral) & (tip[2] > floor[2] - 0.002),
-            in_target=tip_on & (depth >= DEPTH_IN) & inside(lateral),
+            submerged=tip_on & (tip[2] < surface - SUB_MIN) & _in_bore(src_lateral) & (tip[2] > floor[2] - 0.002),
+            in_target=tip_on & (depth >= DEPTH_IN) & _in_bore(lateral),
             held=d.eq_active[self.weld],
             tip_on=tip_on,
             in_bin=~tip_on & in_bin,
@@ -408,6 +407,11 @@ class PipetteTransferAndEjection(Env):
         depth = jnp.where(at_src, g["src_depth"], g["depth"])
         critical = ~done & (jnp.linalg.norm(err[:2]) < 0.02) & (depth < DEPTH_OK)
         return {"critical": critical, "error": err, "progress": progress}
+
+
+def _in_bore(lateral):
+    """The tip's axis this far off a tube's lies inside its bore (with 0.5 mm to spare for contact)."""
+    return lateral < BORE - R_TIP + 0.0005
 
 
 def dip_z(g):

@@ -6,13 +6,18 @@ Geometry. The rack (80 g with its eight 1.5 mL tubes) is an 80 x 24 x 40 mm bloc
 slot's floor and meets the slot's walls, and vertical capsules along its long faces that the jaws
 grasp (at its middle, across its 24 mm width) and that carry it if it falls over. The loader is a
 fixture on the table (placed at reset): a base whose top is the slot's floor and a rectangular
-pocket of four walls, 12 mm tall, standing 0.3 mm outside the rack's faces, with a flat rim and no
-lead-in. The rack's half length h = 40 mm turns the angular tolerance into a lateral one at its
-ends: turned by theta and shifted by e across the slot, its corners reach
-12 cos(theta) + 40 sin(theta) + e mm from the axis. At 0.5x the tolerance on both axes (0.125 mm,
-0.15 degrees) they clear the walls by 0.07 mm; at 2x on either (0.5 mm, or 0.6 degrees: 0.42 mm at
-the ends) the edge stands on the rim. The pocket keeps the play it was built with (0.3 mm, about
-0.4 degrees), so a seated rack can still be out of tolerance.
+pocket of four walls, 12 mm tall, standing 0.25 mm outside the rack's faces (the lateral
+tolerance), with a flat rim and no lead-in. The rack's half length h = 40 mm turns the angular
+tolerance into a lateral one at its ends: turned by theta and shifted by e across the slot, its
+corners reach 12 cos(theta) + 40 sin(theta) + e mm from the axis, so it goes in while
+e + 40 sin(theta) < 0.25 mm: square to the slot up to 0.25 mm off its axis, on the axis turned by
+up to 0.36 degrees. At 0.5x the tolerance on both axes (0.125 mm, 0.15 degrees) the corners clear
+the walls by 0.02 mm; just beyond it on either axis alone (1.1x: 0.275 mm; 1.4x: 0.42 degrees,
+0.29 mm at the ends) the edge meets the rim's corner, and from 1.2x (1.6x of the angle) it stands
+on the flat rim. One rectangular fit cannot match both tolerances at once
+(a 0.25 mm play admits 0.36 degrees, a 0.3 degree fit would admit only 0.21 mm): turns between
+0.30 and 0.36 degrees go in and are failed by the success predicate alone. A seated rack keeps
+that play.
 
 Sequence: the expert turns the jaws square to the rack's long faces, grasps it at its middle,
 lifts, carries it over the slot while turning it to the slot's yaw (plus any injected yaw error),
@@ -55,7 +60,7 @@ from .operator import Keyboard
 HALF = (0.040, 0.012, 0.020)  # rack half sizes: length, width, height
 RHO = 0.00005
 CAP_R = 0.0015  # grasp capsules
-CLEARANCE = 0.0003
+CLEARANCE = 0.00025
 WALL_T, WALL_H = 0.0015, 0.012
 BASE_H = 0.010  # loader base: its top is the slot's floor
 DEPTH_OK = 0.010
@@ -355,8 +360,8 @@ def expert(env: TubeRackLoading, params, state, rng, horizon: int = 10):
         extra_error=HALF[0] * jnp.abs(turn_held),
     )
     in_slot = (g["depth"] >= SEATED) & (g["lateral"] < 0.002)
-    # seated: centre and square it in the slot's play (landing can push it 0.2 mm aside or turn it
-    # 0.4 degrees), then hold still and let go (rising while the pads still touch would drag it)
+    # seated: centre and square it in the slot's play (landing can push it up to the play aside or
+    # turn it as far), then hold still and let go (rising while the pads still touch would drag it)
     aim = (g["rim"] + lateral_offset(state, params["lateral_error_m"]) - bottom).at[2].set(0.0)
     square = yaw_offset(state, params["yaw_error_rad"]) - g["yaw"]
     centred = (jnp.linalg.norm(aim) < 0.0001) & (jnp.abs(square) < 0.0005)

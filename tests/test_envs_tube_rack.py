@@ -98,7 +98,15 @@ def test_the_slot_takes_half_the_tolerance_and_stops_twice_it(env):
     for dx, dy, yaw in [(0.0, 0.5 * tol, 0.5 * tol_r), (0.5 * tol, 0.0, -0.5 * tol_r), (0.0, -0.5 * tol, -0.5 * tol_r)]:
         for dz in (-2e-5, -0.006):
             assert len(_wall_contacts(env, dx, dy, yaw, dz)) == 0, (dx, dy, yaw, dz)
-    for dx, dy, yaw in [(2 * tol, 0.0, 0.0), (0.0, 2 * tol, 0.0), (0.0, 0.0, 2 * tol_r), (0.0, 0.0, -2 * tol_r)]:
+    # the play is the lateral tolerance: 0.9x goes in square to the slot, 0.8x of the angular one on the axis
+    for dx, dy, yaw in [(0.9 * tol, 0.0, 0.0), (0.0, -0.9 * tol, 0.0), (0.0, 0.0, 0.8 * tol_r)]:
+        assert len(_wall_contacts(env, dx, dy, yaw, -2e-5)) == 0, (dx, dy, yaw)
+    # just beyond it on either axis the edge meets the rim's corner (1.1x: 0.275 mm; 1.4x: 0.29 mm at the ends)
+    for dx, dy, yaw in [(1.1 * tol, 0.0, 0.0), (0.0, -1.1 * tol, 0.0), (0.0, 0.0, 1.4 * tol_r)]:
+        rim = _wall_contacts(env, dx, dy, yaw, -2e-5)
+        assert len(rim) and np.all(rim[:, 0] > 0.7), (dx, dy, yaw)
+    twice = [(2 * tol, 0.0, 0.0), (0.0, 2 * tol, 0.0), (0.0, 0.0, 2 * tol_r), (0.0, 0.0, -2 * tol_r)]
+    for dx, dy, yaw in [(1.2 * tol, 0.0, 0.0), (0.0, 0.0, 1.6 * tol_r)] + twice:
         rim = _wall_contacts(env, dx, dy, yaw, -2e-5)
         assert len(rim) and np.any(rim[:, 0] > 0.99), (dx, dy, yaw)  # the corners stand on the rim
         assert _wall_contacts(env, dx, dy, yaw, -0.006)[:, 1].max() > 0.5 * trl.RHO

@@ -9,12 +9,15 @@ Geometry. A cuvette is a standard 12.5 x 12.5 x 45 mm cell of 10 g: a bottom edg
 (radius 0.05 mm; four corners and three more along each side) that stands on the table or the
 socket floor and meets the socket walls, and four vertical capsules (radius 1.5 mm) along its
 corners that the jaws grasp. Each target socket is a square of four boxes, 12 mm tall, whose
-faces stand 0.32 mm outside the cuvette's faces, with a flat rim and no lead-in. With the
-cuvette's half width a = 6.25 mm, a cuvette turned by theta and shifted by e along a face
-normal reaches a (cos theta + sin theta) + e: on the socket axis it goes in turned by up to
-about 3 degrees, and square to the socket up to 0.32 mm off it; at 0.5x the tolerance on both
-(0.15 mm and 1 degree) it clears the wall by 0.07 mm, at 2x on either (0.6 mm, or 4 degrees)
-its edge stands on the rim. A seated cuvette keeps that play (0.32 mm, about 3 degrees).
+faces stand 0.3 mm (the lateral tolerance) outside the cuvette's faces, with a flat rim and no
+lead-in. With the cuvette's half width a = 6.25 mm, a cuvette turned by theta and shifted by e
+along a face normal reaches a (cos theta + sin theta) + e: square to the socket it goes in up to
+0.3 mm off the axis, and on the axis turned by up to 2.8 degrees; at 0.5x the tolerance on both
+(0.15 mm and 1 degree) it clears the wall by 0.04 mm; just beyond the lateral tolerance (1.1x)
+its edge meets the rim's corner, and at 1.2x (or 1.8x of the angle: 3.6 degrees) it stands on
+the flat rim. A square cell of this size cannot match both tolerances with one fit (a 2 degree
+fit would admit only 0.21 mm): turns between 2 and 2.8 degrees go in and are failed by the success
+predicate alone. A seated cuvette keeps that play.
 
 Sequence (vial_transfer's): cuvette A to the socket at (-12, -12) mm of the rack, cuvette B to
 (+12, +12) mm. The expert turns the jaws square to the cuvette's faces before it grasps, and
@@ -50,7 +53,7 @@ HALF = 0.00625  # the cuvette's half width
 HEIGHT = 0.045
 RHO = 0.00005  # the edge spheres: small, so that a corner turned 4 degrees lands on the rim
 CORNER_R = 0.0015  # the grasped corner capsules
-CLEARANCE = 0.00032  # socket face clearance
+CLEARANCE = 0.0003  # socket face clearance: the lateral tolerance
 WALL_T = 0.0015
 SOCKET_H = 0.012
 DEPTH_OK = 0.010

@@ -113,8 +113,9 @@ def _wall_contacts(env, dx=0.0, dy=0.0, yaw=0.0, dz=0.0):
 
 def test_the_square_socket_takes_half_the_tolerance_and_stops_twice_it(env):
     """Within 0.5x on both axes (any direction) the cuvette's edge clears the walls all the way
-    down; at 2x on either axis its edge spheres stand on the wall tops (vertical normals: the
-    jam rule's contacts) and would cut into the walls further down."""
+    down; just beyond the lateral tolerance it meets the rim; from 1.2x (and at 2x on either axis)
+    its edge spheres stand on the wall tops (vertical normals: the jam rule's contacts) and would
+    cut into the walls further down."""
     tol, tol_r = env.tolerance_m, env.tolerance_rad
     half = [
         (0.5 * tol, 0.0, 0.5 * tol_r),
@@ -124,7 +125,14 @@ def test_the_square_socket_takes_half_the_tolerance_and_stops_twice_it(env):
     for dx, dy, yaw in half:
         for dz in (-2e-5, -0.006):  # at the rim, and halfway down
             assert len(_wall_contacts(env, dx, dy, yaw, dz)) == 0, (dx, dy, yaw, dz)
-    for dx, dy, yaw in [(2 * tol, 0.0, 0.0), (0.0, 2 * tol, 0.0), (0.0, 0.0, 2 * tol_r), (0.0, 0.0, -2 * tol_r)]:
+    # the play is the lateral tolerance: 0.9x goes in square to the socket, 1.1x meets the rim's corner
+    for dx, dy, yaw in [(0.9 * tol, 0.0, 0.0), (0.0, -0.9 * tol, 0.0), (0.0, 0.0, 1.4 * tol_r)]:
+        assert len(_wall_contacts(env, dx, dy, yaw, -2e-5)) == 0, (dx, dy, yaw)
+    for dx, dy, yaw in [(1.1 * tol, 0.0, 0.0), (0.0, -1.1 * tol, 0.0), (0.0, 0.0, 1.6 * tol_r)]:
+        rim = _wall_contacts(env, dx, dy, yaw, -2e-5)
+        assert len(rim) and np.all(rim[:, 0] > 0.7), (dx, dy, yaw)
+    twice = [(2 * tol, 0.0, 0.0), (0.0, 2 * tol, 0.0), (0.0, 0.0, 2 * tol_r), (0.0, 0.0, -2 * tol_r)]
+    for dx, dy, yaw in [(1.2 * tol, 0.0, 0.0), (0.0, 0.0, 1.8 * tol_r)] + twice:
         rim = _wall_contacts(env, dx, dy, yaw, -2e-5)
         assert len(rim) and np.all(rim[:, 0] > 0.99), (dx, dy, yaw)
         assert _wall_contacts(env, dx, dy, yaw, -0.006)[:, 1].max() > 0.5 * ct.RHO

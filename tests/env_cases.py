@@ -42,7 +42,7 @@ CASES = {  # heaviest first: conftest hands the groups out in this order
     "pipette_transfer_and_ejection": Case(cap=70, twice_decisions=35, cameras_at_critical=True),
     "rubber_stopper_insertion": Case(cap=60, n=2),
     "alcohol_lamp_extinguishing": Case(cap=None, n=2, rescue_seeds=((0, 0), (1, 1))),
-    "pipette_tip_attachment": Case(cap=None, n=2),
+    "pipette_tip_attachment": Case(cap=None, n=2, twice_decisions=30),  # on the rim by decision 15
     "cuvette_transfer": Case(
         cap=130, half={"lateral_error_m": 0.5, "yaw_error_rad": 0.5}, twice={"yaw_error_rad": 2.0}
     ),

@@ -1,6 +1,6 @@
 """Pipette tip attachment: what is special to it (tests/test_envs_tasks.py checks what every task must
 do, on the same env and episodes, tests/env_cases.py): its constants and reset ranges, contact
-penetration, the success predicate, how 0.5x and 2x the tolerance end (2x jams on the rim),
+penetration, the success predicate, how 0.5x and 2x the tolerance end (2x stands on the rim; rammed onto it, it jams),
 pressing too hard crushes the tip, the operator hands back with the nozzle in the bore.
 
 One env config (the task's defaults) and one compiled reset/step serve every episode here (expert
@@ -154,12 +154,20 @@ def test_half_the_tolerance_attaches(env):
     assert np.all(out["decision_steps"] < 30)
 
 
-def test_twice_the_tolerance_strikes_the_rim_and_jams(env):
-    for s, T in env_cases.twice(NAME):
+def test_twice_the_tolerance_stands_on_the_rim(env):
+    for s, _ in env_cases.twice(NAME):  # entering at 0.5 mm a step, it stands on the rim: no tip
         m = jax.tree.map(float, s.metrics)
-        assert m["jammed"] == 1 and m["failed"] == 1 and m["attached"] == 0
+        assert m["attached"] == 0 and m["jammed"] == 0 and float(s.success) == 0
         assert abs(m["depth"]) < 1e-3 and m["lateral"] > 1.5 * env.tolerance_m  # on the rim
-        assert T < env.max_decisions  # the jam ends the episode
+
+
+def test_ramming_the_rim_jams(env, run):
+    """Twice the tolerance entered at 1.5 mm a step (the expert's speed before issue 31): pressed onto
+    the rim for 6 control steps, the tip jams and the episode ends."""
+    out = run(seed=0, n=2, lateral_error_m=2.0 * env.tolerance_m, entry_step_m=0.0015)
+    m = out["metrics"]
+    assert np.all(m["jammed"] == 1) and np.all(m["failed"] == 1) and np.all(m["attached"] == 0)
+    assert np.all(np.abs(m["depth"]) < 1e-3) and np.all(out["decision_steps"] < env.max_decisions)
 
 
 def test_pressing_too_hard_crushes_the_tip(env, run):

@@ -30,7 +30,10 @@ Failure modes (Section IV-A: "enough, but not too much, axial force"):
 - rim strike (jam): the nozzle pressed onto the rim, outside the bore (force
   over 3 N with the nozzle less than 1 mm into the bore), for 6 control
   steps in all: jammed, the episode fails. A real nozzle there chips or
-  deforms the tip's mouth.
+  deforms the tip's mouth. The rule models that damage; the geometry, not
+  the rule, keeps a misaligned nozzle out: without it (and entering at the
+  old 1.5 mm a step) the same 7 of 50 twice-tolerance attempts got in and
+  the other 43 stood on the rim until the time limit.
 
 Simplified (stated plainly):
 - the hold is a weld of the pipette to the gripper housing, standing in for

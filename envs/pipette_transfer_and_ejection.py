@@ -301,7 +301,7 @@ class PipetteTransferAndEjection(Env):
         src_depth, depth = src_rim[2] - tip[2], tgt_rim[2] - tip[2]
         tip_on = d.eq_active[self.tip_weld]
         centre, bin_top = d.site_xpos[self.tip_centre], d.site_xpos[self.bin_top]
-        in_bin = jnp.all(jnp.abs(centre[:2] - bin_top[:2]) < BIN_HALF) & (centre[2] < bin_top[2])
+        over_bin = jnp.all(jnp.abs(centre[:2] - bin_top[:2]) < BIN_HALF)
         return dict(
             tcp=tcp,
             R=R,
@@ -320,9 +320,9 @@ class PipetteTransferAndEjection(Env):
             in_target=tip_on & (depth >= DEPTH_IN) & _in_bore(lateral),
             held=d.eq_active[self.weld],
             tip_on=tip_on,
-            in_bin=~tip_on & in_bin,
-            # ejected and come down outside the bin (or into a tube)
-            lost=~tip_on & ~in_bin & (centre[2] < self.table_z + TUBE_RIM + 0.01),
+            in_bin=~tip_on & over_bin & (centre[2] < bin_top[2]),
+            # ejected and come down anywhere but over the bin (beside it, into a tube)
+            lost=~tip_on & ~over_bin & (centre[2] < self.table_z + TUBE_RIM + 0.01),
         )
 
     def task_update(self, d, info):

@@ -112,6 +112,11 @@ def test_liquid_ejection_and_hold_failure_modes(env):
     s = _steps(env, s0, hold.at[8].set(pte.EJECT_CMD), 4)
     assert float(s.metrics["ejected"]) == 1 and float(s.metrics["failed"]) == 1 and float(s.done) == 1
     assert float(s.success) == 0
+    # delivered, but ejected away from the bin: the tip comes down on the bench, the episode fails
+    info = dict(s0.info, v_tgt=jnp.asarray(1.0), v_src=s0.info["v_src"] - 1.0)
+    s = _steps(env, s0.replace(info=info), hold.at[8].set(pte.EJECT_CMD), 8)
+    assert float(s.metrics["ejected"]) == 1 and float(s.metrics["in_bin"]) == 0
+    assert float(s.metrics["failed"]) == 1 and float(s.success) == 0 and float(s.done) == 1
     # opening the holding fingers drops the pipette
     s = _steps(env, s0, hold.at[9:].set(0.0), 3)
     assert float(s.metrics["dropped"]) == 1 and float(s.metrics["failed"]) == 1 and float(s.done) == 1

@@ -58,23 +58,23 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from robots import get_end_effector
 from robots._xml import Fragment
 from robots.sim import Names
 
 from .core import BIT_A, Env
 from .experts import lateral_offset
-from .geometry import quat_mul
 from .liquid import (
     CONTACT,
     RUBBER,
     V_STROKE,
-    WALL_IN_TCP,
     capsule_ring,
     compression,
     exchange,
+    held_pose,
+    hold_weld,
     holding,
     thumb_wall_xml,
+    tool_in_palm,
     vessel_goal,
 )
 
@@ -174,17 +174,10 @@ class BulbDropperTransfer(Env):
     # -- model ---------------------------------------------------------------------
     def _dropper_in_palm(self):
         """Dropper pose (tip position, quaternion) in the palm (= flange) frame: hanging from the pinch."""
-        tcp = np.asarray(get_end_effector("linker_l20").tcp.xyz)
-        pos = tcp + np.asarray(WALL_IN_TCP) + np.array([0.0, 0.0, Z_BULB])
-        return pos, np.array([0.0, 1.0, 0.0, 0.0])  # dropper z up = tool -z
+        return tool_in_palm(Z_BULB)
 
     def objects(self):
-        pos, quat = self._dropper_in_palm()
-        weld = (
-            f'<weld name="hold" body1="l20_palm" body2="dropper" relpose="{pos[0]:.6f} {pos[1]:.6f} '
-            f'{pos[2]:.6f} {quat[0]} {quat[1]} {quat[2]} {quat[3]}" solref="0.005 1" '
-            'solimp="0.99 0.999 0.0005"/>'
-        )
+        weld = hold_weld("hold", "l20_palm", "dropper", self._dropper_in_palm())
         body = self.table_plane() + dropper_xml((0.0, 0.2, 1.0), (1, 0, 0, 0)) + beaker_xml() + flask_xml()
         return Fragment(body, equality=[weld])
 
@@ -236,11 +229,7 @@ class BulbDropperTransfer(Env):
             qpos = qpos.at[self.hand_q[f"{f}_dist"]].set(qpos[self.hand_q[f"{f}_flex"]])
         # dropper where the weld holds it
         dk = mjx.kinematics(self.mx, self._data0.replace(qpos=qpos))
-        pos, quat = self._dropper_in_palm()
-        Rp = dk.xmat[self.palm_b]
-        tip = dk.xpos[self.palm_b] + Rp @ jnp.asarray(pos)
-        q = quat_mul(dk.xquat[self.palm_b], jnp.asarray(quat))
-        qpos = qpos.at[self.dropper_q : self.dropper_q + 7].set(jnp.concatenate([tip, q]))
+        qpos = qpos.at[self.dropper_q : self.dropper_q + 7].set(held_pose(dk, self.palm_b, self._dropper_in_palm()))
         info[f"g0_{s.arm.prefix}"] = g0
         z = jnp.zeros(())
         info.update(v_src=z + V_SRC0, v_drop=z, v_tgt=z, v_spill=z, c_prev=z, phase=jnp.zeros((), jnp.int32))

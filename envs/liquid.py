@@ -17,7 +17,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from robots import get_end_effector
+
 from .core import BIT_PAD
+from .geometry import quat_mul
 
 # thumb-pressed wall of the tool: a capsule on a slide joint, flush with the tool's surface at rest
 WALL_R, WALL_HALF = 0.004, 0.006
@@ -30,6 +33,30 @@ WALL_IN_TCP = (0.004, -0.002, -0.006)
 HOLD_MIN = 0.25  # mean holding-finger flexion below which the tool is let go
 CONTACT = 'solref="0.004 1" solimp="0.99 0.999 0.0005"'
 RUBBER = 'rgba="0.75 0.15 0.1 1"'
+
+
+def tool_in_palm(z_wall: float):
+    """Pose (tip position, quaternion) in the L20's palm (= flange) frame of a tool held at the pinch
+    whose thumb-side wall is ``z_wall`` above its tip; the tool's z up is the palm's -z."""
+    tcp = np.asarray(get_end_effector("linker_l20").tcp.xyz)
+    return tcp + np.asarray(WALL_IN_TCP) + np.array([0.0, 0.0, z_wall]), np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def hold_weld(name: str, body1: str, body2: str, pose) -> str:
+    """A weld holding ``body2`` at ``pose`` (position, quaternion) in ``body1``'s frame."""
+    pos, quat = pose
+    return (
+        f'<weld name="{name}" body1="{body1}" body2="{body2}" relpose="{pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} '
+        f'{quat[0]} {quat[1]} {quat[2]} {quat[3]}" solref="0.005 1" solimp="0.99 0.999 0.0005"/>'
+    )
+
+
+def held_pose(kin, palm_b: int, pose):
+    """World pose (position, quaternion: a free joint's 7 values) of a tool held at ``pose`` in the
+    palm, from ``kin`` (an mjx.Data after kinematics)."""
+    pos, quat = pose
+    tip = kin.xpos[palm_b] + kin.xmat[palm_b] @ jnp.asarray(pos)
+    return jnp.concatenate([tip, quat_mul(kin.xquat[palm_b], jnp.asarray(quat))])
 
 
 def capsule_ring(n, rc, r, z0, z1, contact_bits, rgba) -> list[str]:

@@ -52,23 +52,23 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from robots import get_end_effector
 from robots._xml import Fragment
 from robots.sim import Names
 
 from .core import BIT_A, Env
 from .experts import lateral_offset
-from .geometry import quat_mul
 from .liquid import (
     CONTACT,
     RUBBER,
     V_STROKE,
-    WALL_IN_TCP,
     capsule_ring,
     compression,
     exchange,
+    held_pose,
+    hold_weld,
     holding,
     thumb_wall_xml,
+    tool_in_palm,
     vessel_goal,
 )
 
@@ -204,18 +204,11 @@ class PipetteTransferAndEjection(Env):
     # -- model ---------------------------------------------------------------------
     def _pipette_in_palm(self):
         """Pipette pose (tip position, quaternion) in the palm (= flange) frame: held at the pinch."""
-        tcp = np.asarray(get_end_effector("linker_l20").tcp.xyz)
-        pos = tcp + np.asarray(WALL_IN_TCP) + np.array([0.0, 0.0, Z_GRIP])
-        return pos, np.array([0.0, 1.0, 0.0, 0.0])  # pipette z up = tool -z
+        return tool_in_palm(Z_GRIP)
 
     def objects(self):
-        pos, quat = self._pipette_in_palm()
-        solid = 'solref="0.005 1" solimp="0.99 0.999 0.0005"'
-        hold = (
-            f'<weld name="hold" body1="l20_palm" body2="pipette" relpose="{pos[0]:.6f} {pos[1]:.6f} '
-            f'{pos[2]:.6f} {quat[0]} {quat[1]} {quat[2]} {quat[3]}" {solid}/>'
-        )
-        tip_on = f'<weld name="tip_on" body1="pipette" body2="pipette_tip" relpose="0 0 0 1 0 0 0" {solid}/>'
+        hold = hold_weld("hold", "l20_palm", "pipette", self._pipette_in_palm())
+        tip_on = hold_weld("tip_on", "pipette", "pipette_tip", (np.zeros(3), (1, 0, 0, 0)))
         body = (
             self.table_plane()
             + pipette_xml((0.0, 0.2, 1.0), (1, 0, 0, 0))
@@ -262,9 +255,7 @@ class PipetteTransferAndEjection(Env):
             qpos = qpos.at[dist].set(qpos[flex])
         # pipette where the palm weld holds it, the tip where the nozzle weld holds it
         dk = mjx.kinematics(self.mx, self._data0.replace(qpos=qpos))
-        pos, quat = self._pipette_in_palm()
-        tip = dk.xpos[self.palm_b] + dk.xmat[self.palm_b] @ jnp.asarray(pos)
-        pose = jnp.concatenate([tip, quat_mul(dk.xquat[self.palm_b], jnp.asarray(quat))])
+        pose = held_pose(dk, self.palm_b, self._pipette_in_palm())
         qpos = qpos.at[self.pipette_q : self.pipette_q + 7].set(pose).at[self.tip_q : self.tip_q + 7].set(pose)
         info[f"g0_{s.arm.prefix}"] = g0
         z = jnp.zeros(())

@@ -1,7 +1,8 @@
 """MJX chemistry-lab tasks (paper Section IV-A, Table II), scripted experts, rollout, simulated operator.
 
 - ``TASKS``: task names; ``make(name, **overrides)`` builds one from its task's ``default_config()``
-  with ``overrides`` replacing fields (envs/core.py: State, EnvConfig, Env).
+  with ``overrides`` replacing fields (envs/base.py: State, EnvConfig, Env; envs/arm_env.py: ArmEnv,
+  the base every task subclasses).
 - ``scripted_expert(name, lateral_error_m=0.0)``: a privileged policy ``(state, rng) -> chunk [H, A]``;
   ``lateral_error_m`` offsets its final alignment by that distance in a random horizontal direction
   (fixed per episode), which is how the tolerance tests show that clearances are real.
@@ -9,7 +10,7 @@
   of each chunk executed; returns success and decision steps per env.
 - envs/operator.py: the simulated human operator.
 
-A new task is one file defining an ``Env`` subclass ``ENV`` (with its ``Config``) and an
+A new task is one file defining an ``ArmEnv`` subclass ``ENV`` (with its ``Config``) and an
 ``expert(env, params, state, rng)`` function, plus its name in ``_MODULES``.
 """
 
@@ -23,11 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.tree_util import Partial
 
-import robots  # noqa: F401  (first: it silences mujoco-mjx's Warp probe before .core imports mjx)
+import robots  # noqa: F401  (first: it silences mujoco-mjx's Warp probe before envs imports mjx)
 from robots.mjx_arm import FAULTS
 
-from .core import Env, EnvConfig, State, batch_map, tree_where  # noqa: F401
-from .core import jit as core_jit
+from .arm_env import ArmEnv, ArmInfo
+from .base import Env, EnvConfig, State
+from .compile import batch_map, tree_where
+from .compile import jit as core_jit
 
 _MODULES = {
     "rubber_stopper_insertion": "rubber_stopper_insertion",
@@ -53,12 +56,12 @@ def _module(name: str):
     return importlib.import_module(f".{_MODULES[name]}", __name__)
 
 
-def make(name: str, **overrides) -> Env:
+def make(name: str, **overrides) -> ArmEnv:
     """A new env of task ``name``: its ``default_config()`` with ``overrides`` (render, max_decisions,
     ...) replacing fields; an unknown option raises a TypeError naming it.
 
     Building one is cheap after the first of its config: envs of one config share their compiled
-    functions (envs.core, keyed by the config), never the env objects themselves.
+    functions (envs/compile.py, keyed by the config), never the env objects themselves.
     """
     return _module(name).ENV(**overrides)
 
@@ -72,7 +75,7 @@ def _expert_policy(name, params, state, rng, env=None, horizon=10):
     return _module(name).expert(env, params, state, rng, horizon=horizon)
 
 
-def scripted_expert(name: str, lateral_error_m: float = 0.0, *, env: Env | None = None, horizon: int = 10, **params):
+def scripted_expert(name: str, lateral_error_m: float = 0.0, *, env: ArmEnv | None = None, horizon: int = 10, **params):
     """Privileged scripted policy for task ``name``: ``(state, rng) -> action chunk [horizon, action_size]``.
 
     ``params`` override the task's ``DEFAULT_PARAMS`` (e.g. the stopper grasp
@@ -107,7 +110,7 @@ class _ExpertFn:
         return isinstance(other, _ExpertFn) and other.key == self.key
 
 
-def episode(env: Env, policy, rng, executed_steps: int = 3, max_decisions: int | None = None):
+def episode(env: ArmEnv, policy, rng, executed_steps: int = 3, max_decisions: int | None = None):
     """One episode (jittable): decisions until done or the horizon; returns (final State, decisions)."""
     max_decisions = max_decisions or env.max_decisions
     k_reset, k_pol = jax.random.split(rng)
@@ -148,7 +151,7 @@ def call_policy(policy, state, rng):
 
 
 def run_episode(
-    env: Env,
+    env: ArmEnv,
     policy,
     rng,
     executed_steps: int = 3,
@@ -200,7 +203,7 @@ def run_episode(
 
 
 def rollout(
-    env: Env, policy, rng, num_envs: int = 1, executed_steps: int = 3, mode: str = "auto", batch: int | None = None
+    env: ArmEnv, policy, rng, num_envs: int = 1, executed_steps: int = 3, mode: str = "auto", batch: int | None = None
 ) -> dict:
     """Run ``num_envs`` whole episodes of ``policy`` from ``jax.random.split(rng, num_envs)``.
 
@@ -239,7 +242,7 @@ def _policy_rows(policy, states, rngs):
     return jax.vmap(lambda s, k: policy(s, k))(states, rngs)
 
 
-def _side_by_side(env: Env, policy, keys, executed_steps: int, width: int) -> list[dict]:
+def _side_by_side(env: ArmEnv, policy, keys, executed_steps: int, width: int) -> list[dict]:
     """``run_episode`` for each key, the episodes' decisions sharing one batched policy call (always
     ``width`` rows: one compiled shape), each env stepped with its compiled control period."""
     n = len(keys)
@@ -287,6 +290,9 @@ def stop_reason(state: State) -> str | None:
 
 __all__ = [
     "TASKS",
+    "ArmEnv",
+    "batch_map",
+    "ArmInfo",
     "Env",
     "EnvConfig",
     "State",

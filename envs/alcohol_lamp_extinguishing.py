@@ -42,8 +42,9 @@ import numpy as np
 
 from robots.sim import Names
 
-from .core import BIT_A, BIT_C, BIT_PAD, Env, box_ring, yaw_quat
+from .arm_env import ArmEnv
 from .experts import insert, pick
+from .geometry import BIT_A, BIT_C, BIT_PAD, box_ring, yaw_quat
 
 TOLERANCE = 0.001
 # lamp, in its own frame: origin at the base's centre on the table, z up
@@ -125,14 +126,14 @@ def cap_xml() -> str:
     )
 
 
-class AlcoholLampExtinguishing(Env):
+class AlcoholLampExtinguishing(ArmEnv):
     name = "alcohol_lamp_extinguishing"
     view_object, view_target = ("cap",), ("lamp",)  # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
     instruction = "put out the alcohol lamp with its cap"
 
     @dataclasses.dataclass(frozen=True)
-    class Config(Env.Config):
+    class Config(ArmEnv.Config):
         tolerance_m: float = TOLERANCE
         max_decisions: int = 120
         grip_force: float = 40.0  # N per jaw (PGI-140-80 minimum setting: a glass cap)

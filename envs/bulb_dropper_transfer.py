@@ -61,8 +61,9 @@ from mujoco import mjx
 from robots._xml import Fragment
 from robots.sim import Names
 
-from .core import BIT_A, Env
+from .arm_env import ArmEnv
 from .experts import lateral_offset
+from .geometry import BIT_A
 from .liquid import (
     CONTACT,
     RUBBER,
@@ -157,7 +158,7 @@ def flask_xml() -> str:
     )
 
 
-class BulbDropperTransfer(Env):
+class BulbDropperTransfer(ArmEnv):
     name = "bulb_dropper_transfer"
     view_object, view_target = ("dropper",), ("beaker", "flask")  # what its cameras must show (envs/cameras.py)
     platform = "ur5e_l20"
@@ -166,7 +167,7 @@ class BulbDropperTransfer(Env):
     operator_interface = "master"  # long sequence with hand actuation (Section III-D)
 
     @dataclasses.dataclass(frozen=True)
-    class Config(Env.Config):
+    class Config(ArmEnv.Config):
         tolerance_m: float = TOLERANCE
         max_decisions: int = 150
         variation_m: tuple = (0.4, 0.2)
@@ -213,6 +214,9 @@ class BulbDropperTransfer(Env):
         return np.array([[0.0, 0.0, -0.12]])  # dropper tip about 18 cm above the bench
 
     # -- reset ---------------------------------------------------------------------
+    def initial_ee_command(self, s):
+        return jnp.asarray(HOLD)  # the hand starts holding the dropper
+
     def reset_task(self, rng, qpos, info):
         kb, kf = jax.random.split(rng)
         c = jnp.asarray(REGION_CENTER)
@@ -223,14 +227,13 @@ class BulbDropperTransfer(Env):
         pf = cand[jnp.argmax(ok)]
         qpos = qpos.at[self.beaker_q : self.beaker_q + 2].set(pb).at[self.flask_q : self.flask_q + 2].set(pf)
         s = self.slots[0]
-        g0 = jnp.asarray(HOLD)
+        g0 = self.initial_ee_command(s)
         qpos = qpos.at[s.ee_qadr].set(g0 * s.ee_range)
         for f in ("thumb", "index", "middle", "ring", "little"):
             qpos = qpos.at[self.hand_q[f"{f}_dist"]].set(qpos[self.hand_q[f"{f}_flex"]])
         # dropper where the weld holds it
         dk = mjx.kinematics(self.mx, self._data0.replace(qpos=qpos))
         qpos = qpos.at[self.dropper_q : self.dropper_q + 7].set(held_pose(dk, self.palm_b, self._dropper_in_palm()))
-        info[f"g0_{s.arm.prefix}"] = g0
         z = jnp.zeros(())
         info.update(v_src=z + V_SRC0, v_drop=z, v_tgt=z, v_spill=z, c_prev=z, phase=jnp.zeros((), jnp.int32))
         return qpos, info
@@ -357,12 +360,11 @@ def expert(env: BulbDropperTransfer, params, state, rng, horizon: int = 10):
     injected lateral error), lower the tip 10 mm into the neck, squeeze."""
     d, info = state.data, state.info
     s = env.slots[0]
-    P = s.arm.prefix
     g = env.geometry(d, info)
     tip, c = g["tip"], g["compression"]
     travel = env.table_z + TRAVEL_Z
     loaded = info["v_drop"] >= V_OK + 0.05
-    squeezing = info[f"g_{P}"][1] > 0.5 * (HOLD[1] + params["squeeze"])
+    squeezing = info["arms"][0].g[1] > 0.5 * (HOLD[1] + params["squeeze"])
 
     def towards(goal_xy, goal_z, rim_z, near):
         return vessel_goal(tip, goal_xy, goal_z, rim_z, near, travel)

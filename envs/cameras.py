@@ -18,7 +18,8 @@ import numpy as np
 
 from robots.scene import is_end_effector_body
 
-from .core import Env, State
+from .arm_env import ArmEnv
+from .base import State
 from .render import Renderer, body_shares
 
 __all__ = ["CRITICAL_BEFORE_END", "ExpertEpisode", "camera_report", "expert_episode", "gripper_bodies"]
@@ -28,7 +29,7 @@ __all__ = ["CRITICAL_BEFORE_END", "ExpertEpisode", "camera_report", "expert_epis
 CRITICAL_BEFORE_END = 3
 
 
-def gripper_bodies(env: Env) -> set[str]:
+def gripper_bodies(env: ArmEnv) -> set[str]:
     """The end effectors' bodies (housing, jaws, fingers, mount) of every arm."""
     import mujoco
 
@@ -37,7 +38,7 @@ def gripper_bodies(env: Env) -> set[str]:
     return {n for n in names for a in env.scene.arms if is_end_effector_body(a, n)}
 
 
-def camera_report(env: Env, state: State, size: int | None = None) -> dict:
+def camera_report(env: ArmEnv, state: State, size: int | None = None) -> dict:
     """{camera: {"rgb": uint8 image, "shares": {"object", "target", "gripper"}, "bodies": {...}}}."""
     r = Renderer(env.mj_model, size or env.config.image_size, env.scene.cameras)
     try:
@@ -89,7 +90,7 @@ class ExpertEpisode:
 
 
 def expert_episode(
-    env: Env, seed: int = 0, executed_steps: int = 3, *, num_envs: int = 1, index: int = 0, **expert_kw
+    env: ArmEnv, seed: int = 0, executed_steps: int = 3, *, num_envs: int = 1, index: int = 0, **expert_kw
 ) -> ExpertEpisode:
     """The task's scripted expert (``expert_kw``: its error and failure knobs) for one episode:
     episode ``index`` of ``envs.rollout(env, expert, jax.random.key(seed), num_envs)``, so an env

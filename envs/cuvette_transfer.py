@@ -46,7 +46,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from .core import BIT_A, BIT_B, BIT_PAD, box_ring
+from .geometry import BIT_A, BIT_B, BIT_PAD, box_ring
 from .vial_transfer import CONTACT, PITCH, VialTransfer, expert, rack_xml, source_rack_xml
 
 HALF = 0.00625  # the cuvette's half width

@@ -4,11 +4,61 @@ files, which import them from here rather than from one another."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+import jax
 import jax.numpy as jnp
 
-from .core import Env, ramp
+if TYPE_CHECKING:
+    from .arm_env import ArmEnv
 
-__all__ = ["HOVER", "LIFT", "insert", "lateral_offset", "pick", "yaw_offset"]
+__all__ = [
+    "HOVER",
+    "LIFT",
+    "ROT_SHARE",
+    "ROT_STEP",
+    "expert_path",
+    "insert",
+    "lateral_offset",
+    "pick",
+    "ramp",
+    "yaw_offset",
+]
+
+# The scripted experts' largest rotation per control step (rad) when they bring the tool back to
+# its home orientation: three executed steps match the 0.04 rad a decision they used to command.
+ROT_STEP = 0.013
+# The share of the remaining rotation error an expert turns each control step (below ROT_STEP).
+# Turning all of it at once put a decision's whole turn in its first step and none in the next
+# two, so that a label depended on the step within its decision, which the policy does not see
+# (a linear fit of the stopper's per-step turn labels on the observation: R^2 0.44-0.49 before,
+# 0.75-0.87 with this law; 80 DART demonstrations). The stopper's expert uses it
+# (arm_deltas(rot_share=ROT_SHARE)); the other tasks' experts still turn all at once, as their
+# tolerance tests were measured with.
+ROT_SHARE = 1.0 / 3.0
+
+
+def expert_path(p, goal, vmax, horizon, share=1.0):
+    """Step-mode deltas (horizon, 3) moving p towards goal: each step ``share`` of what remains,
+    at most vmax. With share 1 a step takes all that remains once it is within vmax (and the
+    rest of the chunk is still); with share < 1 every step takes the same share of the
+    remaining error, so that the step a state is given does not depend on where in its
+    decision it falls (the law is the same from every state)."""
+
+    def body(cur, _):
+        dp = goal - cur
+        dp = dp * jnp.minimum(share, vmax / jnp.maximum(jnp.linalg.norm(dp), 1e-12))
+        return cur + dp, dp
+
+    return jax.lax.scan(body, p, None, length=horizon)[1]
+
+
+def ramp(x, lo, hi):
+    """A smooth 0-to-1 step of x between lo and hi (cubic smoothstep): the experts blend their
+    goals with it instead of switching at a threshold, so a chunk is a continuous function of
+    what the policy observes."""
+    t = jnp.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
 
 
 def lateral_offset(state, magnitude):
@@ -28,7 +78,7 @@ HOVER = 0.06  # TCP height over the grasp point while far from it
 LIFT = 0.02  # plug height over the rim while carrying
 
 
-def pick(env: Env, state, tcp, part, R_part, grasp_z, extra_error=0.0):
+def pick(env: ArmEnv, state, tcp, part, R_part, grasp_z, extra_error=0.0):
     """The free phase of a pick: (TCP goal, gripper command, speed) towards a grasp ``grasp_z`` above
     ``part`` (a point on the part's axis, ``R_part`` its orientation) on the table.
     ``extra_error`` (m) counts as lateral error too: a caller that must turn the jaws first passes

@@ -19,8 +19,7 @@ import numpy as np
 
 from robots import get_end_effector
 
-from .core import BIT_PAD
-from .geometry import quat_mul
+from .geometry import BIT_PAD, quat_mul
 
 # thumb-pressed wall of the tool: a capsule on a slide joint, flush with the tool's surface at rest
 WALL_R, WALL_HALF = 0.004, 0.006

@@ -47,7 +47,7 @@ Every command stays in the range the policy can output: within ``limits``
 (the demonstrations' per-step range in env units, which the task's
 ``TaskIO.to_env`` clips the policy to) where given, and the keyboard's
 coarse rotation key is the experts' largest per-step turn
-(``envs.core.ROT_STEP``).
+(``envs.experts.ROT_STEP``).
 
 Corrections come through one of the paper's interfaces, chosen per task
 (``env.operator_interface``):
@@ -77,7 +77,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .core import ROT_STEP
+from .experts import ROT_STEP
 
 # How eager the tolerance take-over is (SimulatedOperator's ``takeover``; see the module docstring).
 TAKEOVER_RULES = ("deviation", "imminent")

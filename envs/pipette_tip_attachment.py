@@ -67,9 +67,9 @@ from robots import get_end_effector
 from robots._xml import Fragment
 from robots.sim import Names
 
-from .core import BIT_A, Env, box_ring, ramp, yaw_quat
-from .experts import insert
-from .geometry import quat_mul
+from .arm_env import ArmEnv
+from .experts import insert, ramp
+from .geometry import BIT_A, box_ring, quat_mul, yaw_quat
 
 TOLERANCE = 0.00025
 # pipette, in its own frame: origin at the nozzle's bottom centre, z up the pipette
@@ -161,7 +161,7 @@ def tip_box_xml() -> str:
     return '<body name="tip_box" mocap="true" pos="0 0 0.75">' + "".join(g) + "</body>\n"
 
 
-class PipetteTipAttachment(Env):
+class PipetteTipAttachment(ArmEnv):
     name = "pipette_tip_attachment"
     view_object, view_target = ("pipette",), ("tip", "tip_box")  # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
@@ -169,7 +169,7 @@ class PipetteTipAttachment(Env):
     keep_robot_geoms = ()  # the welded pipette's nozzle is the only tool contact
 
     @dataclasses.dataclass(frozen=True)
-    class Config(Env.Config):
+    class Config(ArmEnv.Config):
         tolerance_m: float = TOLERANCE
         max_decisions: int = 90
         variation_m: tuple = (0.06, 0.06)
@@ -202,6 +202,9 @@ class PipetteTipAttachment(Env):
     def start_tcp_offset(self):
         return np.array([[0.0, 0.0, -0.12]])  # nozzle about 13 cm above the table, 13 cm beside the box
 
+    def initial_ee_command(self, s):
+        return jnp.ones(1)  # the jaws start closed on the handle
+
     def reset_task(self, rng, qpos, info):
         kb, ky, kh = jax.random.split(rng, 3)
         c = jnp.asarray(REGION_CENTER)
@@ -216,7 +219,6 @@ class PipetteTipAttachment(Env):
         info["tip_pose"] = jnp.concatenate([jnp.array([pt[0], pt[1], z + PLATE_Z]), yaw_quat(yaw)])
         info["hole"] = hole
         # jaws closed on the handle; the pipette where the weld holds it
-        s = self.slots[0]
         qpos = qpos.at[self.jaw_q].set(R_HANDLE)
         dk = mjx.kinematics(self.mx, self._data0.replace(qpos=qpos))
         pos, quat = self._pipette_in_housing()
@@ -225,7 +227,6 @@ class PipetteTipAttachment(Env):
         qpos = qpos.at[self.pipette_q : self.pipette_q + 7].set(
             jnp.concatenate([p, quat_mul(dk.xquat[self.housing_b], jnp.asarray(quat))])
         )
-        info[f"g0_{s.arm.prefix}"] = jnp.ones(1)
         info.update(
             attached=jnp.zeros((), bool),
             crushed=jnp.zeros((), bool),

@@ -55,8 +55,9 @@ from mujoco import mjx
 from robots._xml import Fragment
 from robots.sim import Names
 
-from .core import BIT_A, Env
+from .arm_env import ArmEnv
 from .experts import lateral_offset
+from .geometry import BIT_A
 from .liquid import (
     CONTACT,
     RUBBER,
@@ -187,7 +188,7 @@ def bin_xml() -> str:
     )
 
 
-class PipetteTransferAndEjection(Env):
+class PipetteTransferAndEjection(ArmEnv):
     name = "pipette_transfer_and_ejection"
     view_object, view_target = ("pipette", "pipette_tip"), ("src_tube", "tgt_tube", "waste_bin")
     platform = "ur5e_l20"
@@ -196,7 +197,7 @@ class PipetteTransferAndEjection(Env):
     operator_interface = "master"  # long sequence with hand actuation (Section III-D)
 
     @dataclasses.dataclass(frozen=True)
-    class Config(Env.Config):
+    class Config(ArmEnv.Config):
         tolerance_m: float = TOLERANCE
         max_decisions: int = 220
         variation_m: tuple = (0.2, 0.1)
@@ -238,6 +239,9 @@ class PipetteTransferAndEjection(Env):
         return np.array([[0.0, 0.0, -0.09]])  # tip about 18 cm above the bench
 
     # -- reset ---------------------------------------------------------------------
+    def initial_ee_command(self, s):
+        return jnp.asarray(HOLD)  # the hand starts holding the pipette
+
     def reset_task(self, rng, qpos, info):
         kr, ks, kt, kb, ky = jax.random.split(rng, 5)
         half = jnp.asarray(self.variation_m) / 2
@@ -249,7 +253,7 @@ class PipetteTransferAndEjection(Env):
         h = jnp.asarray(holes())
         info.update(rack_xy=rack, src_xy=rack + h[src], tgt_xy=rack + h[tgt], bin_xy=bin_xy, src=src, tgt=tgt)
         s = self.slots[0]
-        g0 = jnp.asarray(HOLD)
+        g0 = self.initial_ee_command(s)
         qpos = qpos.at[s.ee_qadr].set(g0 * s.ee_range)
         for flex, dist in self.hand_q.values():
             qpos = qpos.at[dist].set(qpos[flex])
@@ -257,7 +261,6 @@ class PipetteTransferAndEjection(Env):
         dk = mjx.kinematics(self.mx, self._data0.replace(qpos=qpos))
         pose = held_pose(dk, self.palm_b, self._pipette_in_palm())
         qpos = qpos.at[self.pipette_q : self.pipette_q + 7].set(pose).at[self.tip_q : self.tip_q + 7].set(pose)
-        info[f"g0_{s.arm.prefix}"] = g0
         z = jnp.zeros(())
         info.update(v_src=z + V_SRC0, v_drop=z, v_tgt=z, v_spill=z, c_prev=z, phase=jnp.zeros((), jnp.int32))
         return qpos, info
@@ -425,7 +428,7 @@ def expert(env: PipetteTransferAndEjection, params, state, rng, horizon: int = 1
     travel = env.table_z + TRAVEL_Z
     loaded = info["v_drop"] >= V_OK + 0.05
     done = info["v_tgt"] >= V_OK
-    pressing = info[f"g_{s.arm.prefix}"][1] > 0.5 * (HOLD[1] + params["press"])
+    pressing = info["arms"][0].g[1] > 0.5 * (HOLD[1] + params["press"])
     err = lateral_offset(state, params["lateral_error_m"])[:2]
 
     def into(rim, lateral, goal_z):

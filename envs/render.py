@@ -6,12 +6,16 @@
 - ``stacked_images(renderer, data)``: those images stacked in camera order (host side).
 - ``camera_images(renderer, d)``: the same from inside jit/vmap (a host callback), stacked in camera
   order: the env's obs["images"].
+- ``with_images`` / ``with_host_images`` / ``rendered``: an env State with obs["images"] added
+  inside a trace, on the host, or after a compiled camera-free reset or step (every image an env
+  makes comes from here).
 """
 
 from __future__ import annotations
 
 import atexit
 import dataclasses
+import functools
 import os
 import sys
 
@@ -19,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from .base import State
 
 _GL_SELECTED: str | None = None
 
@@ -136,3 +142,34 @@ def camera_images(renderer: Renderer, d):
         return stacked_images(renderer, _Frame(qpos, mocap_pos, mocap_quat))
 
     return jax.pure_callback(host, shape, d.qpos, d.mocap_pos, d.mocap_quat, vmap_method="sequential")
+
+
+def with_images(renderer: Renderer, s: State) -> State:
+    """``s`` with obs["images"] (a host callback: usable inside jit and vmap)."""
+    return s.replace(obs={**s.obs, "images": camera_images(renderer, s.data)})
+
+
+def with_host_images(renderer: Renderer, s: State) -> State:
+    """``s`` with obs["images"] rendered here on the host (what the callback in ``with_images`` renders)."""
+    return s.replace(obs={**s.obs, "images": jnp.asarray(stacked_images(renderer, s.data))})
+
+
+def _strip_images(x):
+    if isinstance(x, State) and "images" in x.obs:
+        return x.replace(obs={k: v for k, v in x.obs.items() if k != "images"})
+    return x
+
+
+def rendered(renderer: Renderer, plain, traced):
+    """``plain`` (a compiled reset or step without cameras) followed by the images rendered on the
+    host; inside a trace, ``traced`` (the env's own reset or step, a host callback rendering in it).
+    ``.physics`` is ``plain``."""
+
+    @functools.wraps(traced)
+    def call(*args):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
+            return traced(*args)
+        return with_host_images(renderer, plain(*map(_strip_images, args)))
+
+    call.physics = plain
+    return call

@@ -32,8 +32,9 @@ import numpy as np
 
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_PAD, ROT_SHARE, Env, box_ring, yaw_quat
-from .experts import insert, pick
+from .arm_env import ArmEnv
+from .experts import ROT_SHARE, insert, pick
+from .geometry import BIT_A, BIT_B, BIT_PAD, box_ring, yaw_quat
 
 R_PLUG = 0.004
 RHO = 0.00025
@@ -103,14 +104,14 @@ def bottle_xml() -> str:
     )
 
 
-class RubberStopperInsertion(Env):
+class RubberStopperInsertion(ArmEnv):
     name = "rubber_stopper_insertion"
     view_object, view_target = ("stopper",), ("bottle",)  # what its cameras must show (envs/cameras.py)
     platform = "ur5e_pgi"
     instruction = "insert the rubber stopper into the reagent bottle"
 
     @dataclasses.dataclass(frozen=True)
-    class Config(Env.Config):
+    class Config(ArmEnv.Config):
         tolerance_m: float = 0.0005
         max_decisions: int = 140
         grip_force: float = 40.0  # N per jaw (PGI-140-80 minimum setting: a rubber part)

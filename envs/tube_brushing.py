@@ -53,7 +53,8 @@ import numpy as np
 
 from robots.sim import Names
 
-from .core import BIT_PAD, Env
+from .arm_env import ArmEnv
+from .geometry import BIT_PAD
 
 BIT_BORE = 32  # tip ring vs bore walls only (the table plane ignores it)
 R_OUT, R_IN = 0.008, 0.007  # tube radii
@@ -144,7 +145,7 @@ def brush_xml() -> str:
     )
 
 
-class TubeBrushing(Env):
+class TubeBrushing(ArmEnv):
     name = "tube_brushing"
     view_object, view_target = ("brush",), ("tube",)  # what its cameras must show (envs/cameras.py)
     work_area = (-0.08, 0.12, 0.14)  # between the two arms' tools
@@ -153,7 +154,7 @@ class TubeBrushing(Env):
     operator_interface = "master"  # long bimanual sequence (Section III-D)
 
     @dataclasses.dataclass(frozen=True)
-    class Config(Env.Config):
+    class Config(ArmEnv.Config):
         tolerance_m: float = 0.00325
         max_decisions: int = 250
         variation_m: tuple = ((0.10, 0.10), (0.15, 0.10))  # left (tube), right (brush)
@@ -394,7 +395,7 @@ def expert(env: TubeBrushing, params, state, rng, horizon: int = 10):
     Rt = g["Rt"]
     # left arm
     grasp_t = g["mouth"] + Rt @ jnp.array([GRASP_TUBE, 0.0, GRASP_DZ])
-    goal_pick_l, grip_pick_l, v_pick_l = _pick(g["tcp_l"], grasp_t, info[f"g_{sl.arm.prefix}"][0], g["closure_l"], up)
+    goal_pick_l, grip_pick_l, v_pick_l = _pick(g["tcp_l"], grasp_t, info["arms"][0].g[0], g["closure_l"], up)
     hold = env.hold_mouth()
     lift_z = hold[2]
     e_hold = jnp.linalg.norm((hold - g["mouth"])[:2])
@@ -407,7 +408,7 @@ def expert(env: TubeBrushing, params, state, rng, horizon: int = 10):
     grip_l = jnp.where(tube, 1.0, grip_pick_l)
     # right arm
     grasp_b = g["tip"] + g["Rb"] @ jnp.array([GRASP_BRUSH, 0.0, GRASP_DZ])
-    goal_pick_r, grip_pick_r, v_pick_r = _pick(g["tcp_r"], grasp_b, info[f"g_{sr.arm.prefix}"][0], g["closure_r"], up)
+    goal_pick_r, grip_pick_r, v_pick_r = _pick(g["tcp_r"], grasp_b, info["arms"][1].g[0], g["closure_r"], up)
     out = Rt[:, 0]  # out of the mouth
     err = lateral_offset(state, params["lateral_error_m"], Rt[:, 1], Rt[:, 2])
     line0 = g["mouth"] + err  # the insertion line: line0 - s * out, s = depth

@@ -53,8 +53,9 @@ import numpy as np
 from robots import so3
 from robots.sim import Names
 
-from .core import BIT_A, BIT_PAD, Env, heading, ramp, wrap, yaw_quat
-from .experts import insert, lateral_offset, pick, yaw_offset
+from .arm_env import ArmEnv
+from .experts import insert, lateral_offset, pick, ramp, yaw_offset
+from .geometry import BIT_A, BIT_PAD, heading, wrap, yaw_quat
 from .operator import Keyboard
 
 HALF = (0.040, 0.012, 0.020)  # rack half sizes: length, width, height
@@ -131,14 +132,14 @@ def loader_xml() -> str:
     )
 
 
-class TubeRackLoading(Env):
+class TubeRackLoading(ArmEnv):
     name = "tube_rack_loading"
     view_object, view_target = ("rack",), ("loader",)  # what its cameras must show (envs/cameras.py)
     platform = "fr3_pgi"
     instruction = "load the tube rack into the slot"
 
     @dataclasses.dataclass(frozen=True)
-    class Config(Env.Config):
+    class Config(ArmEnv.Config):
         tolerance_m: float = 0.00025
         tolerance_rad: float = float(np.deg2rad(0.3))
         max_decisions: int = 150

@@ -65,8 +65,9 @@ import numpy as np
 from robots import so3
 from robots.sim import Names
 
-from .core import BIT_A, BIT_B, BIT_C, BIT_PAD, Env, box_ring, heading, wrap, yaw_quat
+from .arm_env import ArmEnv
 from .experts import lateral_offset, yaw_offset
+from .geometry import BIT_A, BIT_B, BIT_C, BIT_PAD, box_ring, heading, wrap, yaw_quat
 
 VIAL_R = 0.0058
 VIAL_H = 0.032
@@ -186,7 +187,7 @@ def source_rack_xml(ring=_ring, half=RACK_HALF, rgba="0.7 0.7 0.72 1") -> str:
     )
 
 
-class VialTransfer(Env):
+class VialTransfer(ArmEnv):
     name = "vial_transfer"
     view_object, view_target = ("vial_a", "vial_b"), ("rack",)  # what its cameras must show (envs/cameras.py)
     platform = "fr3_pgi"
@@ -214,7 +215,7 @@ class VialTransfer(Env):
     yaw_period = None
 
     @dataclasses.dataclass(frozen=True)
-    class Config(Env.Config):
+    class Config(ArmEnv.Config):
         tolerance_m: float = 0.00035
         max_decisions: int = 250
         # With the default 6 the solver occasionally fails to converge when both vials touch their
@@ -442,13 +443,12 @@ def expert(env: VialTransfer, params, state, rng, horizon: int = 10):
     Round vials keep the tool's home orientation."""
     d, info = state.data, state.info
     s = env.slots[0]
-    P = s.arm.prefix
     g = env.geometry(d)
     k = info["current"]
     tcp = g["tcp"]
     bottom, Rv, rim, depth = g["bottom"][k], g["Rv"][k], g["rim"][k], g["depth"][k]
     grasped = g["grasped"][k]
-    g_cmd = info[f"g_{P}"][0]
+    g_cmd = info["arms"][0].g[0]
     up = jnp.array([0.0, 0.0, 1.0])
     # yaw still to turn (0 for round parts): before the grasp the jaws to the faces, after it the part
     turn_free = g["grasp_yaw"][k]

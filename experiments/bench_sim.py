@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from absl import flags
 
 import envs
-from envs.core import batch_map
+from envs.compile import batch_map
 from experiments import cli
 
 FLAGS = flags.FLAGS

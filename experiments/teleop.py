@@ -187,9 +187,10 @@ class MjxSim:
         return self.observe()
 
     def observe(self) -> Obs:
-        s, P = self.s, self.slot.arm.prefix
+        s = self.s
         x = np.asarray(s.obs["state"], float)
-        p0, R0 = np.asarray(s.info[f"p0_{P}"], float), np.asarray(s.info[f"R0_{P}"], float)
+        arm = s.info["arms"][0]
+        p0, R0 = np.asarray(arm.p0, float), np.asarray(arm.R0, float)
         # Eq. 21 x_rel is the base-frame delta from the episode start: undo it for the absolute pose
         p, R = p0 + x[:3], so3.exp(x[3:6]) @ R0
         q = np.asarray(s.data.qpos)[self.slot.qadr].astype(float)

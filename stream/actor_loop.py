@@ -160,7 +160,7 @@ def _stack_obs(obs_list):
 
 
 def _env_fns(env):
-    # Envs that cache their compiled functions (envs.core.Env) share them with every other user.
+    # Envs that cache their compiled functions (envs.ArmEnv) share them with every other user.
     return getattr(env, "jit_step", None) or jax.jit(env.step), getattr(env, "jit_reset", None) or jax.jit(env.reset)
 
 

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from envs.core import batch_map, tree_where
-from envs.core import jit as core_jit
+from envs.compile import batch_map, tree_where
+from envs.compile import jit as core_jit
 from stream.demos import DemoWriter, load_demos
 
 __all__ = ["DEFAULT_DART_NOISE", "dart_noise", "record_demos"]

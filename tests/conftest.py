@@ -13,7 +13,7 @@ import os
 # Cheap compiles for the suite's model functions on CPU (set before JAX starts its backend, and
 # inherited by the subprocesses the stream tests start): without LLVM optimisation and with the
 # classic fusion emitters, test_conrft.py ran in 55 s instead of 114 s from an empty cache on two
-# cores. Env functions (envs.core.jit) set their own options and keep XLA's default optimisation.
+# cores. Env functions (envs.compile.jit) set their own options and keep XLA's default optimisation.
 # A subprocess that imports this module again finds the flags already there.
 _FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 _flags = os.environ.get("XLA_FLAGS", "").split()

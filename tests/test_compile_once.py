@@ -8,7 +8,7 @@ import numpy as np
 from jax import monitoring
 
 from acob.sharding import all_committed, committed
-from envs.core import jit as env_jit
+from envs.compile import jit as env_jit
 
 _COMPILES = []
 monitoring.register_event_duration_secs_listener(

@@ -52,31 +52,31 @@ def test_envs_built_alike_share_compiled_functions(env):
 
 def test_safety_layer_refuses_a_non_finite_command_before_it_moves(env):
     s = env.jit_reset(jax.random.key(0))
-    P = env.slots[0].arm.prefix
     p0 = np.asarray(env.arm_state(s.data, env.slots[0])[0])
     stopped = env.jit_step(s, jnp.zeros(7).at[1].set(jnp.nan))
     assert envs.stop_reason(stopped) == "non-finite command" and float(stopped.done) == 1.0
     assert stopped.metrics["fault"] == 1.0
-    np.testing.assert_array_equal(np.asarray(stopped.info[f"pt_{P}"]), p0)  # the target was the held pose
-    np.testing.assert_array_equal(np.asarray(stopped.info[f"g_{P}"]), np.asarray(s.info[f"g_{P}"]))
+    np.testing.assert_array_equal(np.asarray(stopped.info["arms"][0].pt), p0)  # the target was the held pose
+    np.testing.assert_array_equal(np.asarray(stopped.info["arms"][0].g), np.asarray(s.info["arms"][0].g))
     assert np.isfinite(np.asarray(stopped.data.qpos)).all()
     moved = env.jit_step(s, jnp.zeros(7).at[0].set(0.005))
     assert envs.stop_reason(moved) is None and float(moved.done) == 0.0
-    np.testing.assert_allclose(np.asarray(moved.info[f"pt_{P}"]), p0 + [0.005, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(moved.info["arms"][0].pt), p0 + [0.005, 0, 0], atol=1e-6)
 
 
 def test_a_wrist_force_over_the_limit_for_a_control_period_is_a_protective_stop(env):
-    """The monitor reads the wrench averaged over the last control period (info fmon_/tmon_)."""
+    """The monitor reads the wrench averaged over the last control period (ArmInfo.fmon / .tmon)."""
     s = env.jit_reset(jax.random.key(0))
-    P = env.slots[0].arm.prefix
     p0 = np.asarray(env.arm_state(s.data, env.slots[0])[0])
     moved = env.jit_step(s, jnp.zeros(7).at[0].set(0.005))
-    assert envs.stop_reason(moved) is None and np.linalg.norm(moved.info[f"fmon_{P}"]) < 0.25 * env.limits.max_force
-    pushed = s.replace(info={**s.info, f"fmon_{P}": jnp.array([0.0, 0.0, 1.2 * env.limits.max_force])})
+    assert envs.stop_reason(moved) is None and np.linalg.norm(moved.info["arms"][0].fmon) < 0.25 * env.limits.max_force
+    arm = s.info["arms"][0]
+    pushed = s.replace(info={**s.info, "arms": (arm.replace(fmon=jnp.array([0.0, 0.0, 1.2 * env.limits.max_force])),)})
     stopped = env.jit_step(pushed, jnp.zeros(7).at[0].set(0.005))
     assert envs.stop_reason(stopped) == "force/torque stop" and float(stopped.done) == 1.0
-    np.testing.assert_array_equal(np.asarray(stopped.info[f"pt_{P}"]), p0)  # held, not moved
-    twisted = s.replace(info={**s.info, f"tmon_{P}": jnp.array([1.2 * env.limits.max_torque, 0.0, 0.0])})
+    np.testing.assert_array_equal(np.asarray(stopped.info["arms"][0].pt), p0)  # held, not moved
+    twist = jnp.array([1.2 * env.limits.max_torque, 0.0, 0.0])
+    twisted = s.replace(info={**s.info, "arms": (arm.replace(tmon=twist),)})
     assert envs.stop_reason(env.jit_step(twisted, jnp.zeros(7))) == "force/torque stop"
 
 

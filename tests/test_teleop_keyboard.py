@@ -126,7 +126,7 @@ def test_actions_match_the_motion_of_the_force_controlled_arm():
     u = run(kb, "+".join(["UP"] * 4) + "*10,_*3", slave)  # 4 mm per step for 10 steps
     d = slave.tcp()[0] - p0
     cmd = u[:, :3].sum(0)
-    # the arm covers most of each step's delta within the period (envs/core: about 80%) ...
+    # the arm covers most of each step's delta within the period (envs/arm_env.py: about 80%) ...
     assert 0.75 < d @ cmd / (cmd @ cmd) <= 1.0
     # ... along the commanded axis
     assert np.linalg.norm(d - (d @ cmd) / (cmd @ cmd) * cmd) < 0.05 * np.linalg.norm(cmd)

@@ -1,7 +1,7 @@
 """C-MuJoCo slaves for teleoperation without MJX: tests and the plain-scene fallback of experiments/teleop.
 
 ``MjSlave`` steps one control period of a robots.scene platform the way
-envs/core.Env.step does: u_t (Eq. 21, base frame) is clipped to the safety
+envs.ArmEnv.step does: u_t (Eq. 21, base frame) is clipped to the safety
 limits and applied to the TCP pose measured at the start of the period, then
 ``substeps`` physics steps run the UR force-mode law (Eq. 19) as joint
 torques J^T w plus gravity/Coriolis compensation. ``KinematicSlave`` reaches

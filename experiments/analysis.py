@@ -407,7 +407,7 @@ def write_summary(run_dir: str, machine: str, note: str = "") -> dict:
 def _rate_trend(run: str) -> str:
     """Mean per-episode intervention rate over the first and the last fifth of Stage II."""
     stream = os.path.join(run, "stream")
-    from experiments.pipeline import stage2_episodes  # the pipeline imports this module
+    from stream.training_log import stage2_episodes  # loads jax: not at import
 
     rows = stage2_episodes(stream) if os.path.isdir(stream) else []
     if len(rows) < 2:

@@ -26,7 +26,6 @@ import dataclasses
 import json
 import os
 import shutil
-import threading
 import time
 
 import jax
@@ -35,41 +34,42 @@ import numpy as np
 import envs
 from acob.atomic import atomic_write
 from acob.config import get_preset
-from acob.lora import from_pure, lora_is_zero
-from acob.metrics import episode_metrics, mcnemar_p, paired_counts, rolling_mean
+from acob.lora import lora_is_zero
+from acob.metrics import mcnemar_p, paired_counts
 from acob.normalize import load_stats
 from acob.state import init_il
 from envs.operator import TAKEOVER_RULES
-from experiments.hil_serl import make_eval_policy, run_hil_serl
 from experiments.logs import Progress, ScalarLog, write_csv
 from experiments.methods import method_spec
-from experiments.stage1 import (
+from experiments.tasks import budget
+from stream.actor_loop import ActorConfig
+from stream.collect import record_demos
+from stream.hil_serl import make_eval_policy, run_hil_serl
+from stream.launch import init_run, load_run, run_in_process
+from stream.layout import RunLayout
+from stream.learner_loop import StreamConfig
+from stream.policy import FileTransport, latest_lora
+from stream.stage1 import (
     PolicyFn,
     action_fit,
     demo_dataset,
     evaluate_policy,
     make_policy,
+    record_videos,
     restore_stage1,
     train_stage1,
 )
-from experiments.tasks import budget
-from stream.actor_loop import ActorConfig
-from stream.buffers import TAKEOVER_REASONS, ExperienceLog
-from stream.collect import record_demos
-from stream.launch import actor_main, init_run, learner_main, load_run
-from stream.layout import RunLayout
-from stream.learner_loop import StreamConfig
-from stream.policy import FileTransport, unflatten
 from stream.task_io import (
     ACTION_FRAMES,
     CORRECTION_LABELS,
     TaskIO,
     chunk_frame_stats,
     fit_progress_model,
+    image_overrides,
     model_overrides,
     preload_demos,
-    preloaded_episodes,
 )
+from stream.training_log import committed_robot_minutes, stage2_episodes
 
 __all__ = [
     "DEMO_SEED",
@@ -77,7 +77,6 @@ __all__ = [
     "collect_demos",
     "TrainConfig",
     "il_steps_for",
-    "image_overrides",
     "run_spec",
     "train",
     "evaluate_run",
@@ -87,7 +86,6 @@ __all__ = [
     "POLICY_CHOICES",
     "evaluate_lora",
     "stage1_fit",
-    "stage2_episodes",
     "RESULT_KEYS",
 ]
 
@@ -308,52 +306,6 @@ class TrainConfig:
         return self.obs == "images"
 
 
-def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20) -> list[dict]:
-    """Per-episode training metrics (Section IV-A) from the committed experience, in commit order."""
-    log = ExperienceLog(stream_dir)
-    rows, minutes, cumulative, completed = [], 0.0, 0, 0
-    for i in log.indices()[preloaded_episodes(stream_dir) :]:  # demonstrations placed in the buffers are not robot time
-        with np.load(os.path.join(log.dir, f"ep_{i:08d}.npz"), allow_pickle=False) as z:
-            n_exec = z["n_exec"] if "n_exec" in z.files else np.full(len(z["intervened"]), 1.0)
-            intervened, success = z["intervened"], bool(z["success"][0] > 0)
-            takeover = z["takeover"] if "takeover" in z.files else np.zeros(len(intervened))
-            # Which robot ran it and the policy versions its decisions came from (-1: not recorded).
-            robot = int(z["robot"][0]) if "robot" in z.files else -1
-            steps = z["policy_step"] if "policy_step" in z.files else np.full(1, -1)
-        low = int(n_exec.sum())
-        corrected = int((n_exec * (intervened > 0)).sum())
-        minutes += low / control_hz / 60.0
-        cumulative += corrected
-        m = episode_metrics(success, corrected, low)
-        completed += success
-        reasons = {f"takeovers_{r}": int(np.sum(takeover == k + 1)) for k, r in enumerate(TAKEOVER_REASONS)}
-        # operator_completion: share of the Stage-II episodes so far that ended in success, assisted or not.
-        rows.append(
-            {
-                "episode": len(rows),
-                "robot": robot,
-                "policy_step_first": int(steps[0]),
-                "policy_step_last": int(steps[-1]),
-                "robot_minutes": minutes,
-                "low_level_steps": low,
-                **m,
-                **reasons,
-                "cumulative_interventions": cumulative,
-                "operator_completion": completed / (len(rows) + 1),
-            }
-        )
-    for key in ("autonomous_success", "effective_success", "intervention_rate"):
-        roll = rolling_mean([r[key] for r in rows], window) if rows else []
-        for r, v in zip(rows, roll):
-            r[f"{key}_rolling"] = float(v)
-    return rows
-
-
-def _robot_minutes(stream_dir: str) -> float:
-    rows = stage2_episodes(stream_dir)
-    return rows[-1]["robot_minutes"] if rows else 0.0
-
-
 def _log_episode(out: str, scalars: ScalarLog, prog: Progress, note: str = "") -> dict:
     """After each committed Stage-II episode: episodes.csv, the train/ scalars, the progress line."""
     rows = stage2_episodes(os.path.join(out, "stream"))
@@ -386,7 +338,7 @@ def _log_episode(out: str, scalars: ScalarLog, prog: Progress, note: str = "") -
 
 
 def _hil_serl(out: str, tc: TrainConfig, r: RunSetup, *, robot_minutes: float, scalars=None, log=print):
-    """hil_serl's online stage (experiments.hil_serl), or with robot_minutes=0 its saved state."""
+    """hil_serl's online stage (stream.hil_serl), or with robot_minutes=0 its saved state."""
     prog = Progress("hil_serl", tc.robot_minutes, " robot min") if scalars is not None else None
     try:
         return run_hil_serl(
@@ -410,58 +362,30 @@ def _hil_serl(out: str, tc: TrainConfig, r: RunSetup, *, robot_minutes: float, s
 
 def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log) -> dict:
     stream_dir = os.path.join(out, "stream")
-    done = _robot_minutes(stream_dir)
+    done = committed_robot_minutes(stream_dir)
     if done >= tc.robot_minutes:
         log(f"stage II: {done:.2f} robot minutes already committed; skipping")
         return {}
-    stop, actor_stop = threading.Event(), threading.Event()  # learner's, actor's
     prog = Progress("stage II", tc.robot_minutes, " robot min")
-    box: dict = {}
 
     def on_metrics(step, m):
-        box["step"], box["t_metrics"] = step, time.perf_counter()
         if step % 10 == 0:
             scalars.write(step, {f"learner/{k}": float(v) for k, v in m.items() if np.ndim(v) == 0})
 
-    def learner():
-        try:
-            box["learner"] = learner_main(stream_dir, stop=stop, log=log, on_metrics=on_metrics)
-        except BaseException as e:  # surfaced in the main thread
-            box["error"] = e
-            stop.set()
-            actor_stop.set()
-
     def on_episode(summary):
-        r = _log_episode(out, scalars, prog, f"policy v{max(summary['policy_versions'])}")
-        if r["robot_minutes"] >= tc.robot_minutes:
-            actor_stop.set()
+        _log_episode(out, scalars, prog, f"policy v{max(summary['policy_versions'])}")
 
-    th = threading.Thread(target=learner, name="learner", daemon=True)
-    th.start()
     try:
-        actor_main(stream_dir, stop=actor_stop, log=lambda s: None, on_episode=on_episode)
-        if tc.updates_per_robot_s and "error" not in box:
-            # A paced learner gets the updates the committed robot time allows before it stops
-            # (a real robot would have run while they were computed), unless it stops progressing.
-            target = tc.updates_per_robot_s * _robot_minutes(stream_dir) * 60.0 + spec.offline_cycles
-            box["t_metrics"] = time.perf_counter()
-            while th.is_alive() and box.get("step", 0) < target and time.perf_counter() - box["t_metrics"] < 60.0:
-                time.sleep(0.1)
+        return run_in_process(
+            stream_dir,
+            robot_minutes=tc.robot_minutes,
+            extra_cycles=spec.offline_cycles,
+            on_episode=on_episode,
+            on_metrics=on_metrics,
+            log=log,
+        )
     finally:
-        stop.set()
-        th.join()
         prog.close()
-    if "error" in box:
-        raise box["error"]
-    return box.get("learner", {})
-
-
-def _final_lora(stream_dir: str, like):
-    ft = FileTransport(RunLayout(stream_dir).policy)
-    v = ft.latest_version()
-    if v is None:
-        raise FileNotFoundError(f"no published policy in {stream_dir}")
-    return v, jax.device_put(from_pure(like, unflatten(ft.fetch(v))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -470,7 +394,7 @@ class RunSetup:
 
     spec: object  # experiments.methods.MethodSpec
     preset: str
-    env: object  # envs.core.Env
+    env: object  # envs.ArmEnv
     demos: str  # the demonstrations directory
     overrides: dict  # ModelConfig fields the task fixes (stream.task_io.model_overrides)
     cfg: object  # acob.config.ModelConfig
@@ -554,22 +478,6 @@ def _setup(out: str, tc: TrainConfig, log=print, collect: bool = True) -> RunSet
     return RunSetup(
         spec=spec, preset=preset, env=env, demos=demos, overrides=overrides, cfg=cfg, io=io, graphs=graphs, il=il
     )
-
-
-def image_overrides(cfg, image_size: int | None) -> dict:
-    """ModelConfig fields for cameras rendered at ``image_size`` instead of ``cfg.image_size``: the
-    patch grows with the image, so the prefix keeps the preset's tokens per image (its cost) and
-    each token sees more pixels (at the small preset, 128 px in 16 px patches: a 2.5 cm stopper
-    0.7 m from the external camera covers about 5 px instead of 2-3)."""
-    if image_size is None or image_size == cfg.image_size:
-        return {}
-    patch, rem = divmod(cfg.patch_size * image_size, cfg.image_size)
-    if rem or patch < 1:
-        raise ValueError(
-            f"--image_size={image_size}: must be a multiple of {cfg.image_size // cfg.patch_size} "
-            f"(the preset's {cfg.image_size // cfg.patch_size} patches a side)"
-        )
-    return {"image_size": int(image_size), "patch_size": int(patch)}
 
 
 def il_steps_for(tc: TrainConfig) -> int:
@@ -807,7 +715,7 @@ def run_policy(run: str, which: str = "latest", *, setup: RunSetup | None = None
         il = load_run(stream_dir).il  # the Stage-I weights the actor used
         lora = il.lora["expert"]  # Stage II never ran (robot_minutes=0): Stage I's, zero LoRA
         if which == "latest" and FileTransport(RunLayout(stream_dir).policy).latest_version() is not None:
-            version, lora = _final_lora(stream_dir, il.lora["expert"])
+            version, lora = latest_lora(RunLayout(stream_dir).policy, il.lora["expert"])
     return RunPolicy(setup=r, il=il, lora=lora, version=version, stream_dir=stream_dir)
 
 
@@ -888,7 +796,7 @@ def evaluate_run(
         )
     ev["policy_version"], ev["seed"] = (None if version is None else list(version)), seed
     if video:
-        ev["videos"] = _record_videos(run, env, policy, video, seed)
+        ev["videos"] = record_videos(env, policy, video, seed, os.path.join(run, "videos"))
     _write_json(eval_path, ev)
     log(
         f"evaluate: autonomous success {ev['autonomous_success_rate']:.2f} "
@@ -940,31 +848,6 @@ def stage1_fit(run: str, demos: str | None = None, *, max_samples: int = 1024) -
     fit["demos"] = os.path.abspath(demos)
     _write_json(os.path.join(run, f"stage1_fit_{os.path.basename(os.path.normpath(demos))}.json"), fit)
     return fit
-
-
-def _record_videos(run: str, env, policy, n: int, seed: int) -> list[str]:
-    """Frames of the first ``n`` trials from every camera, saved as uint8 npz (one per trial)."""
-    out_dir = os.path.join(run, "videos")
-    os.makedirs(out_dir, exist_ok=True)
-    keys = jax.random.split(jax.random.key(seed), n)
-    act = jax.jit(lambda s, k: policy(s, k))
-    step = env.jit_step
-    paths = []
-    for i, key in enumerate(keys):
-        k_reset, k_pol = jax.random.split(key)
-        s = env.jit_reset(k_reset)
-        frames = {c: [im] for c, im in env.render(s.data).items()}
-        for t in range(env.max_decisions):
-            for a in np.asarray(act(s, jax.random.fold_in(k_pol, t)))[: env.executed_steps]:
-                s = step(s, a)
-                for c, im in env.render(s.data).items():
-                    frames[c].append(im)
-            if float(s.done) > 0:
-                break
-        path = os.path.join(out_dir, f"trial_{i:03d}.npz")
-        np.savez_compressed(path, **{c: np.stack(v) for c, v in frames.items()})
-        paths.append(path)
-    return paths
 
 
 def paired_comparison(stage1: dict, final: dict) -> dict:

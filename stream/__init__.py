@@ -1,5 +1,6 @@
 """The online-RL stream: the context store K, episode commit and replay, sampling and retrieval,
-the system modes, policy publication and swap, the actor and learner processes and their run directory.
+the system modes, policy publication and swap, the actor and learner processes and their run directory;
+Stage I and autonomous evaluation (stage1.py); the hil_serl baseline's SAC loop (hil_serl.py).
 
 ``from stream import ContextStore`` works; names are imported on first use (acob/lazy.py), so
 ``import stream.demos`` stays light. stream may import acob and envs, never experiments.
@@ -20,6 +21,8 @@ _EXPORTS = {
     "launch": ("ENV_FACTORIES", "Run", "init_run", "load_run", "actor_main", "learner_main", "spawn"),
     "demos": ("DemoWriter", "load_demos", "demo_meta"),
     "task_io": ("TaskIO", "model_overrides", "instruction_tokens", "task_env"),
+    "stage1": ("train_stage1", "make_policy", "evaluate_policy", "demo_dataset"),
+    "hil_serl": ("run_hil_serl",),
 }
 
 __getattr__, __dir__, __all__ = lazy_face(__name__, _EXPORTS)

@@ -131,9 +131,11 @@ class ExperienceLog:
                 n += 1
         return n
 
-    def read(self, index: int) -> dict[str, np.ndarray]:
+    def read(self, index: int, keys=None) -> dict[str, np.ndarray]:
+        """Committed episode ``index``: every array, or only those of ``keys`` it holds (the others
+        are not read from the file)."""
         with np.load(os.path.join(self.dir, f"ep_{index:08d}.npz"), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            return {k: z[k] for k in z.files if keys is None or k in keys}
 
     def new_episodes(self):
         """Episodes not yet returned by this reader, in order (recovery and live tailing)."""

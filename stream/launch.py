@@ -301,6 +301,67 @@ def actor_main(
         subscriber.close()
 
 
+def run_in_process(
+    run_dir: str,
+    *,
+    robot_minutes: float,
+    extra_cycles: int = 0,
+    on_episode=None,
+    on_metrics=None,
+    log=print,
+    idle_s: float = 60.0,
+) -> dict:
+    """Both roles in this process (the learner on a thread, the actor here) until ``robot_minutes``
+    of summed robot time are committed; -> the learner's summary.
+
+    A paced learner (``StreamConfig.updates_per_robot_s``) then gets the CTA cycles the committed
+    robot time allows, plus ``extra_cycles`` (an offline stage's), before it is stopped: a real robot
+    would have run while they were computed. It is stopped sooner if it reports no cycle for
+    ``idle_s``. ``on_episode(summary)`` after each committed episode; ``on_metrics(step, metrics)``
+    after each learner cycle. An error on the learner's thread is raised here.
+    """
+    from stream.training_log import committed_robot_minutes
+
+    stop, actor_stop = threading.Event(), threading.Event()  # learner's, actor's
+    box: dict = {}
+
+    def metrics(step, m):
+        box["step"], box["t_metrics"] = step, time.perf_counter()
+        if on_metrics is not None:
+            on_metrics(step, m)
+
+    def learner():
+        try:
+            box["learner"] = learner_main(run_dir, stop=stop, log=log, on_metrics=metrics)
+        except BaseException as e:  # surfaced in the caller's thread
+            box["error"] = e
+            stop.set()
+            actor_stop.set()
+
+    def episode(summary):
+        if on_episode is not None:
+            on_episode(summary)
+        if committed_robot_minutes(run_dir) >= robot_minutes:
+            actor_stop.set()
+
+    pace = load_run(run_dir).stream.updates_per_robot_s
+    th = threading.Thread(target=learner, name="learner", daemon=True)
+    th.start()
+    try:
+        actor_main(run_dir, stop=actor_stop, log=lambda s: None, on_episode=episode)
+        if pace and "error" not in box:
+            target = pace * committed_robot_minutes(run_dir) * 60.0 + extra_cycles
+            box["t_metrics"] = time.perf_counter()
+            while th.is_alive() and box.get("step", 0) < target and time.perf_counter() - box["t_metrics"] < idle_s:
+                time.sleep(0.1)
+    finally:
+        stop.set()
+        th.join()
+    if "error" in box:
+        raise box["error"]
+    return box.get("learner", {})
+
+
 def spawn(run_dir: str, role: str, *extra: str, **popen_kw) -> subprocess.Popen:
     """Starts one role as a child process (``python -m stream.launch``)."""
     if role not in ("actor", "learner"):

@@ -336,3 +336,15 @@ def make_placer(like) -> Callable[[dict], object]:
         return from_pure(like, placed) if isinstance(like, nnx.State) else placed
 
     return place
+
+
+def latest_lora(policy_dir: str, like):
+    """(version, LoRA state shaped like ``like`` on the device) of the newest policy published in
+    ``policy_dir``; FileNotFoundError naming the directory when none is."""
+    from acob.lora import from_pure
+
+    ft = FileTransport(policy_dir)
+    v = ft.latest_version()
+    if v is None:
+        raise FileNotFoundError(f"no published policy in {policy_dir}")
+    return v, jax.device_put(from_pure(like, unflatten(ft.fetch(v))))

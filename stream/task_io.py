@@ -365,6 +365,22 @@ def _fit(chunk, h: int) -> np.ndarray:
     return chunk[:h] if len(chunk) >= h else np.concatenate([chunk, np.repeat(chunk[-1:], h - len(chunk), 0)])
 
 
+def image_overrides(cfg, image_size: int | None) -> dict:
+    """ModelConfig fields for cameras rendered at ``image_size`` instead of ``cfg.image_size``: the
+    patch grows with the image, so the prefix keeps the preset's tokens per image (its cost) and
+    each token sees more pixels (at the small preset, 128 px in 16 px patches: a 2.5 cm stopper
+    0.7 m from the external camera covers about 5 px instead of 2-3)."""
+    if image_size is None or image_size == cfg.image_size:
+        return {}
+    patch, rem = divmod(cfg.patch_size * image_size, cfg.image_size)
+    if rem or patch < 1:
+        raise ValueError(
+            f"--image_size={image_size}: must be a multiple of {cfg.image_size // cfg.patch_size} "
+            f"(the preset's {cfg.image_size // cfg.patch_size} patches a side)"
+        )
+    return {"image_size": int(image_size), "patch_size": int(patch)}
+
+
 def task_env(cfg: ModelConfig, spec: dict) -> ActorEnv:
     """The actor's env for a run of one of ``envs.TASKS``; ``spec["extra"]`` names it.
 

@@ -13,11 +13,11 @@ import pytest
 from acob.config import get_preset
 from acob.state import init_il
 from experiments.methods import method_spec
-from experiments.pipeline import stage2_episodes
 from stream.buffers import ExperienceLog, ReplayBuffer
 from stream.demos import DemoWriter, demo_meta
 from stream.launch import init_run, load_run
 from stream.task_io import TaskIO, model_overrides, preload_demos, preloaded_episodes
+from stream.training_log import stage2_episodes
 
 ENV = types.SimpleNamespace(
     name="stand_in",

@@ -21,11 +21,12 @@ import envs
 from acob.config import ACoBConfig, get_preset
 from acob.state import init_il
 from experiments.logs import read_events
-from experiments.pipeline import RESULT_KEYS, TrainConfig, evaluate_run, stage2_episodes, train
-from experiments.stage1 import action_fit, demo_dataset, train_stage1
+from experiments.pipeline import RESULT_KEYS, TrainConfig, evaluate_run, train
 from experiments.tasks import TABLE_II, budget
 from stream.demos import demo_meta, load_demos
+from stream.stage1 import action_fit, demo_dataset, train_stage1
 from stream.task_io import TaskIO, model_overrides
+from stream.training_log import stage2_episodes
 
 NAME = "rubber_stopper_insertion"
 TC = TrainConfig(
@@ -366,7 +367,7 @@ def test_a_config_written_before_the_power_map_reads_as_linear(tmp_path):
 
 
 def test_image_size_keeps_the_prefix_tokens_and_rejects_a_size_off_the_patch_grid():
-    from experiments.pipeline import image_overrides
+    from stream.task_io import image_overrides
 
     small = get_preset("small")
     kw = image_overrides(small, 128)
@@ -475,10 +476,10 @@ def test_an_openpi_client_gets_the_library_policys_chunk_and_errors_it_can_read(
 
     from acob.lora import to_pure
     from experiments.pipeline import run_policy, served_policy
-    from experiments.stage1 import make_policy
     from stream.layout import RunLayout
     from stream.policy import FileTransport, PolicyPublisher
     from stream.serve import PolicyServer
+    from stream.stage1 import make_policy
 
     out, _ = run
     env = envs.make(NAME, max_decisions=60)

@@ -20,8 +20,8 @@ from acob import policy as acob_policy
 from acob.config import ACoBConfig, get_preset
 from acob.state import init_il
 from experiments.pipeline import TrainConfig, train
-from experiments.stage1 import demo_dataset, make_policy
 from stream.demos import demo_meta, load_demos
+from stream.stage1 import demo_dataset, make_policy
 from stream.task_io import TaskIO, model_overrides
 
 NAME = "rubber_stopper_insertion"

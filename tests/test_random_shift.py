@@ -1,11 +1,11 @@
-"""Stage-I random-shift augmentation (experiments.stage1.random_shift)."""
+"""Stage-I random-shift augmentation (stream.stage1.random_shift)."""
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiments.stage1 import random_shift
+from stream.stage1 import random_shift
 
 
 @settings(max_examples=30, deadline=None)

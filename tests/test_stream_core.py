@@ -118,6 +118,9 @@ def test_commit_links_contexts_and_rebuilds_r_and_c(run):
     np.testing.assert_array_equal(first["next_ctx_id"][:-1], first["ctx_id"][1:])  # successor = next current
     np.testing.assert_array_equal(first["success"], 0.0)
     np.testing.assert_array_equal(first["feat_next"], obs["feat"][1:])
+    part = ExperienceLog(str(tmp_path)).read(0, keys=("success", "ctx_id", "no_such_key"))
+    assert set(part) == {"success", "ctx_id"}  # only the asked-for arrays the episode holds
+    np.testing.assert_array_equal(part["ctx_id"], first["ctx_id"])
     batch = retrieve(replay, np.array([2]), store, codec, need_current=True)
     k = batch.ctx_next.k
     np.testing.assert_array_equal(k[:, 0][:, codec.schema], ctx[0][:, 3][:, codec.schema])

@@ -9,6 +9,7 @@
   (prefix encoded once, ``num_sample_steps`` Euler steps, the given LoRA),
   usable with ``envs.rollout`` for vmapped evaluation on an accelerator.
 - ``evaluate_policy``: autonomous trials; success with its Wilson interval.
+- ``record_videos``: every camera's frames of the first evaluation trials.
 """
 
 from __future__ import annotations
@@ -299,3 +300,29 @@ def evaluate_policy(
         # flags): what a failed trial got wrong.
         "final_metrics": {k: np.round(np.asarray(v, np.float64), 6).tolist() for k, v in out["metrics"].items()},
     }
+
+
+def record_videos(env, policy, n: int, seed: int, out_dir: str) -> list[str]:
+    """Every camera's frames of ``n`` trials from the resets of ``evaluate_policy(.., seed=seed)``'s
+    first ``n`` (the policy's noise is drawn per decision with fold_in, not as the rollout draws it),
+    saved under ``out_dir`` as uint8 npz (one per trial, one array per camera); -> their paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    keys = jax.random.split(jax.random.key(seed), n)
+    act = jax.jit(lambda s, k: policy(s, k))
+    step = env.jit_step
+    paths = []
+    for i, key in enumerate(keys):
+        k_reset, k_pol = jax.random.split(key)
+        s = env.jit_reset(k_reset)
+        frames = {c: [im] for c, im in env.render(s.data).items()}
+        for t in range(env.max_decisions):
+            for a in np.asarray(act(s, jax.random.fold_in(k_pol, t)))[: env.executed_steps]:
+                s = step(s, a)
+                for c, im in env.render(s.data).items():
+                    frames[c].append(im)
+            if float(s.done) > 0:
+                break
+        path = os.path.join(out_dir, f"trial_{i:03d}.npz")
+        np.savez_compressed(path, **{c: np.stack(v) for c, v in frames.items()})
+        paths.append(path)
+    return paths

@@ -9,9 +9,12 @@ on one device. ``jax.pmap`` is in maintenance in current JAX (it is built on
 shard_map now), hence jit with ``NamedSharding``.
 
 Multi-host: call ``jax.distributed.initialize(coordinator_address, num_processes,
-process_id)`` in every learner process before building the mesh; ``jax.devices()``
-then spans all hosts, and each host places its own slice of the global batch
-(``jax.make_array_from_process_local_data``).
+process_id)`` in every learner process before building the mesh (on CPU, with
+``jax_cpu_collectives_implementation`` set to "gloo"); ``jax.devices()`` then spans all
+processes. ``replicate`` places the same host state on every device, each process its own
+copies, and ``shard_local_batch`` turns each process's slice of the global batch into global
+arrays (``jax.make_array_from_process_local_data``); the jitted learner steps are unchanged.
+tests/scripts/multihost_cta.py runs two such processes on loopback.
 """
 
 from __future__ import annotations
@@ -21,7 +24,15 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-__all__ = ["make_mesh", "replicate", "batch_sharding", "shard_batch", "committed", "all_committed"]
+__all__ = [
+    "make_mesh",
+    "replicate",
+    "batch_sharding",
+    "shard_batch",
+    "shard_local_batch",
+    "committed",
+    "all_committed",
+]
 
 
 def make_mesh(num_devices: int | None = None) -> Mesh:
@@ -52,7 +63,22 @@ def all_committed(tree) -> bool:
 
 
 def replicate(tree, mesh: Mesh):
-    return jax.device_put(tree, NamedSharding(mesh, P()))
+    """``tree`` replicated on every device of ``mesh``. With several processes each must pass the
+    same values: each places the copies of its own devices."""
+    sharding = NamedSharding(mesh, P())
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def one(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+    return jax.tree.map(one, jax.device_get(tree))
+
+
+def _batch_axis(path) -> int:
+    # contexts' k/v are (layers, batch, ...); everything else has the batch first
+    return 1 if any(getattr(k, "name", None) in ("k", "v") for k in path) else 0
 
 
 def batch_sharding(batch, mesh: Mesh):
@@ -62,8 +88,7 @@ def batch_sharding(batch, mesh: Mesh):
     def spec(path, x):
         if getattr(x, "ndim", 0) == 0:
             return NamedSharding(mesh, P())
-        is_kv = any(getattr(k, "name", None) in ("k", "v") for k in path)
-        axis = 1 if is_kv else 0
+        axis = _batch_axis(path)
         if x.shape[axis] % n:
             raise ValueError(
                 f"batch dim {x.shape[axis]} of {jax.tree_util.keystr(path)} is not divisible by {n} devices"
@@ -77,3 +102,28 @@ def batch_sharding(batch, mesh: Mesh):
 
 def shard_batch(batch, mesh: Mesh):
     return jax.device_put(batch, batch_sharding(batch, mesh))
+
+
+def shard_local_batch(local_batch, mesh: Mesh):
+    """Multi-host: this process's slice of the global batch (its rows along each leaf's batch axis,
+    process ``jax.process_index()`` of ``jax.process_count()`` in device order) as global arrays
+    sharded as ``batch_sharding`` shards a whole batch; scalars must be equal on every process."""
+    nproc = jax.process_count()
+
+    def one(path, x):
+        x = np.asarray(x)
+        if x.ndim == 0:
+            return jax.make_array_from_process_local_data(NamedSharding(mesh, P()), x, x.shape)
+        axis = _batch_axis(path)
+        shape = list(x.shape)
+        shape[axis] *= nproc
+        if shape[axis] % mesh.devices.size:
+            raise ValueError(
+                f"global batch dim {shape[axis]} of {jax.tree_util.keystr(path)} is not divisible by "
+                f"{mesh.devices.size} devices"
+            )
+        parts = [None] * x.ndim
+        parts[axis] = "data"
+        return jax.make_array_from_process_local_data(NamedSharding(mesh, P(*parts)), x, tuple(shape))
+
+    return jax.tree_util.tree_map_with_path(one, jax.device_get(local_batch))

@@ -144,6 +144,7 @@ LONG_FIRST = (
     "test_envs_render.py",
     "test_vla.py",
     "test_sharding.py",
+    "test_multihost.py",
     "test_stream_processes.py",
     "test_stream_soak.py",
 )

@@ -17,7 +17,11 @@ must not tip):
 - rim strike: the skirt pressed onto the collar's edge (the cap in hand, its
   mouth within 3 mm of the collar's top, the wrist reading over 3 N) for 6
   control steps in all: the cap is jammed on the collar (a real glass cap
-  rocks there and cracks or knocks the lamp); the episode fails;
+  rocks there and cracks or knocks the lamp); the episode fails. The rule
+  models that damage; the geometry keeps a misaligned cap off: without the
+  rule (JAM_STEPS = 10^6; 32 expert attempts at twice the tolerance, resets
+  from key 0, 2026-12-21) 0 of 32 got on, all 32 stood on the collar's edge
+  until the time limit (36 control steps pressed on it on average);
 - the lamp tipped (more than 25 degrees) or pushed off the table, the cap
   dropped off the table: the episode fails.
 

@@ -27,7 +27,11 @@ within +-45 degrees of the tool's home heading; the loader at least 15 cm from i
 
 Failure modes (Section IV-A: "a jammed or tilted rack fails"; precise force control):
 - jam: the rack in hand pressed on the rim (a contact with a vertical normal at rim height between
-  its edge and the walls) for 6 control steps in all (0.4 s): the episode fails;
+  its edge and the walls) for 6 control steps in all (0.4 s): the episode fails. The geometry, not
+  the rule, keeps a misaligned rack out; the rule ends, at 0.4 s, an episode that would otherwise
+  stand on the rim until the time limit. Measured without it (JAM_STEPS = 10^6; 32 expert attempts
+  at twice both tolerances, resets from key 0, 2026-12-21): 0 of 32 got in, 20 stood on the rim
+  until the time limit (69 control steps on it on average), 11 tilted over and 1 was damaged;
 - damage: more than 30 N on the wrist with the rack in hand and within 3 mm of the slot's floor
   (forcing a misaligned rack, or ramming it home): the episode fails;
 - tilt: the rack tilted more than 10 degrees (dropped, knocked over, levered on a wall) or off

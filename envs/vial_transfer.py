@@ -29,6 +29,10 @@ damage during insertion"; the multistep sequence):
   rim height) for 6 control steps in all (0.4 s) is jammed; the episode
   fails. Entering within tolerance never stands on the rim (edge contacts
   near the axis have slanted normals); the expert touches it 0-3 steps.
+  Measured without the rule (JAM_STEPS = 10^6; 32 expert attempts at twice
+  the tolerance, resets from key 0, 2026-12-21): 1 of 32 crept in, 28 stood
+  on the rim until the time limit (44 control steps on it on average) and 3
+  failed otherwise; with the rule 0 of 32 get in.
 - damage: pressing a glass vial into its rack too hard breaks it. Rule: the
   vial in hand and off the table, the wrist force sensor reads more than
   15 N at the end of a control period: broken, the episode fails. The

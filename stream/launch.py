@@ -344,7 +344,8 @@ def run_in_process(
         if committed_robot_minutes(run_dir) >= robot_minutes:
             actor_stop.set()
 
-    pace = load_run(run_dir).stream.updates_per_robot_s
+    with open(RunLayout(run_dir).run_json) as f:  # the pace only: load_run would build the models too
+        pace = StreamConfig(**json.load(f)["stream"]).updates_per_robot_s
     th = threading.Thread(target=learner, name="learner", daemon=True)
     th.start()
     try:

@@ -27,7 +27,11 @@ is random; both racks lie in the 25 x 25 cm region, at least 9 cm apart.
 
 Failure modes (fragile glass): a cuvette pressed on the rim for 6 control steps is jammed, more
 than 15 N on the wrist with the cuvette in hand and off the table breaks it, and a cuvette
-tilted more than 30 degrees or off the table, or a tipped rack, ends the episode.
+tilted more than 30 degrees or off the table, or a tipped rack, ends the episode. The jam rule
+(vial_transfer's JAM_STEPS) models the damage; the square socket keeps a misaligned cuvette out:
+without the rule (JAM_STEPS = 10^6; 32 expert attempts at twice both tolerances, resets from
+key 0, 2026-12-21) 0 of 32 got in, 24 stood on the rim until the time limit (86 control steps on
+it on average) and 8 tipped over.
 
 Materials: the cuvettes are clear glass (low alpha) with frosted grip faces, a coloured liquid
 (A blue, B red) and a dark rim; the racks are clear acrylic with visible edges. As for the

@@ -338,20 +338,26 @@ def run_in_process(
             stop.set()
             actor_stop.set()
 
+    with open(RunLayout(run_dir).run_json) as f:  # the configs only: load_run would build the models too
+        sc = StreamConfig(**json.load(f)["stream"])
+    # Robot minutes read once from the committed episodes, then counted from each new episode's
+    # summary (its executed control periods, as the committed file holds them): re-reading every
+    # episode file after each commit would make a run's bookkeeping quadratic in its episodes.
+    box["minutes"] = committed_robot_minutes(run_dir)
+
     def episode(summary):
+        box["minutes"] += summary["low_level_steps"] / sc.control_hz / 60.0
         if on_episode is not None:
             on_episode(summary)
-        if committed_robot_minutes(run_dir) >= robot_minutes:
+        if box["minutes"] >= robot_minutes:
             actor_stop.set()
 
-    with open(RunLayout(run_dir).run_json) as f:  # the pace only: load_run would build the models too
-        pace = StreamConfig(**json.load(f)["stream"]).updates_per_robot_s
     th = threading.Thread(target=learner, name="learner", daemon=True)
     th.start()
     try:
         actor_main(run_dir, stop=actor_stop, log=lambda s: None, on_episode=episode)
-        if pace and "error" not in box:
-            target = pace * committed_robot_minutes(run_dir) * 60.0 + extra_cycles
+        if sc.updates_per_robot_s and "error" not in box:
+            target = sc.updates_per_robot_s * box["minutes"] * 60.0 + extra_cycles
             box["t_metrics"] = time.perf_counter()
             while th.is_alive() and box.get("step", 0) < target and time.perf_counter() - box["t_metrics"] < idle_s:
                 time.sleep(0.1)

@@ -27,6 +27,7 @@ from jax.sharding import PartitionSpec as P
 __all__ = [
     "make_mesh",
     "replicate",
+    "batch_axis",
     "batch_sharding",
     "shard_batch",
     "shard_local_batch",
@@ -76,8 +77,9 @@ def replicate(tree, mesh: Mesh):
     return jax.tree.map(one, jax.device_get(tree))
 
 
-def _batch_axis(path) -> int:
-    # contexts' k/v are (layers, batch, ...); everything else has the batch first
+def batch_axis(path) -> int:
+    """The batch axis of a learner batch's leaf at ``path``: 1 for contexts' k/v (layers, batch,
+    ...), 0 for everything else."""
     return 1 if any(getattr(k, "name", None) in ("k", "v") for k in path) else 0
 
 
@@ -88,7 +90,7 @@ def batch_sharding(batch, mesh: Mesh):
     def spec(path, x):
         if getattr(x, "ndim", 0) == 0:
             return NamedSharding(mesh, P())
-        axis = _batch_axis(path)
+        axis = batch_axis(path)
         if x.shape[axis] % n:
             raise ValueError(
                 f"batch dim {x.shape[axis]} of {jax.tree_util.keystr(path)} is not divisible by {n} devices"
@@ -114,7 +116,7 @@ def shard_local_batch(local_batch, mesh: Mesh):
         x = np.asarray(x)
         if x.ndim == 0:
             return jax.make_array_from_process_local_data(NamedSharding(mesh, P()), x, x.shape)
-        axis = _batch_axis(path)
+        axis = batch_axis(path)
         shape = list(x.shape)
         shape[axis] *= nproc
         if shape[axis] % mesh.devices.size:

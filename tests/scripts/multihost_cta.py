@@ -16,7 +16,7 @@ import numpy as np  # noqa: E402
 
 from acob.config import ACoBConfig, get_preset  # noqa: E402
 from acob.learner import make_learner  # noqa: E402
-from acob.sharding import make_mesh, replicate, shard_local_batch  # noqa: E402
+from acob.sharding import batch_axis, make_mesh, replicate, shard_local_batch  # noqa: E402
 from acob.state import init_acob, init_il, merge_vla  # noqa: E402
 from tests.conftest import make_batch  # noqa: E402
 
@@ -28,7 +28,7 @@ def local_rows(batch, index: int, count: int):
         x = np.asarray(x)
         if x.ndim == 0:
             return x
-        axis = 1 if any(getattr(k, "name", None) in ("k", "v") for k in path) else 0
+        axis = batch_axis(path)
         b = x.shape[axis] // count
         return np.take(x, np.arange(index * b, (index + 1) * b), axis=axis)
 

@@ -30,6 +30,7 @@ from stream.layout import RunLayout
 __all__ = [
     "TAKEOVER_REASONS",
     "PROVENANCE_KEYS",
+    "EPISODE_COLUMNS",
     "EpisodeSteps",
     "commit_episode",
     "ExperienceLog",
@@ -82,12 +83,22 @@ OBS_KEYS = ("feat", "state")
 TAKEOVER_REASONS = ("tolerance", "stall")
 # Episode-file columns that say where an episode came from (which robot, which policy versions)
 # and that no loss reads: the replay buffer leaves them on disk.
-PROVENANCE_KEYS = ("robot", "policy_epoch", "policy_step")
+PROVENANCE_KEYS = ("robot", "policy_epoch", "policy_step", "source_actor", "source_episode")
 _EP = re.compile(r"^ep_(\d{8})\.npz$")
 # Episode-file columns of raw observations and of their successors, one per Observation field
 # (a flat .npz names its arrays).
 _RAW = {f.name: f"obs_{f.name}" for f in dataclasses.fields(Observation)}
 _RAW_NEXT = {f.name: f"obs_next_{f.name}" for f in dataclasses.fields(Observation)}
+# Every column an episode file can hold (commit_episode's; an uploaded episode also carries
+# ``source_actor`` and ``source_episode``: which actor committed it first, under which index).
+EPISODE_COLUMNS = frozenset(
+    {"ctx_id", "next_ctx_id", "ctx_mask", "next_ctx_mask", "c", "success"}
+    | {f"{k}{s}" for k in OBS_KEYS for s in ("", "_next")}
+    | {f.name for f in dataclasses.fields(EpisodeSteps)}
+    | set(PROVENANCE_KEYS)
+    | set(_RAW.values())
+    | set(_RAW_NEXT.values())
+)
 
 
 class ExperienceLog:

@@ -203,10 +203,31 @@ def learner_main(
     log=print,
     on_metrics=None,
     wait_s: float | None = None,
+    listen: str | None = None,
+    token: str | None = None,
+    tls: tuple[bytes, bytes] | None = None,
+    net=None,
 ) -> dict:
     """The learner role: CTA cycles until ``max_cycles``, ``max_seconds`` or ``stop``; waits at
-    most ``wait_s`` for its first full batch of experience (None: as long as it takes)."""
+    most ``wait_s`` for its first full batch of experience (None: as long as it takes).
+
+    ``listen`` (HOST:PORT): also serve actors on other hosts (stream.receiver.LearnerServer, with
+    the shared ``token``, TLS from ``tls`` = (key, certificate) PEM bytes, settings ``net``)."""
     r = load_run(run_dir)
+    server = None
+    if listen is not None:
+        from stream.net import NetConfig
+        from stream.receiver import LearnerServer
+
+        server = LearnerServer(run_dir, listen, token=token, tls=tls, cfg=net or NetConfig(), log=log).start()
+    try:
+        return _learn(r, run_dir, max_cycles, max_seconds, stop, log, on_metrics, wait_s)
+    finally:
+        if server is not None:
+            server.stop()
+
+
+def _learn(r: Run, run_dir, max_cycles, max_seconds, stop, log, on_metrics, wait_s) -> dict:
     keep_prefix = r.stream.mode == "no_kv_cache"
     summary = run_learner(
         run_dir,
@@ -261,10 +282,51 @@ def actor_main(
     on_episode=None,
     wait_s: float | None = DEFAULT_WAIT_S,
     num_robots: int | None = None,
+    learner: str | None = None,
+    token: str | None = None,
+    tls_ca: bytes | None = None,
+    net=None,
 ) -> list:
     """The actor role: acts until ``episodes`` are committed or ``stop``; waits at most
     ``wait_s`` for the learner's first policy. ``num_robots``: simulated robots side by side
-    (default: the run's ActorConfig)."""
+    (default: the run's ActorConfig).
+
+    ``learner`` (HOST:PORT): the learner runs on another host (``learner_main(listen=...)``).
+    ``run_dir`` is then this host's own copy (made from the learner's on first use), where
+    episodes are committed before they are uploaded; the call returns once all of them are on
+    the learner (or raises TimeoutError after ``wait_s`` without progress, leaving the rest for
+    the next start). ``token``: the shared token; ``tls_ca``: PEM root certificates for TLS."""
+    if learner is not None:
+        return _remote_actor(run_dir, learner, token, tls_ca, net, episodes, stop, log, on_episode, wait_s, num_robots)
+    files = FileTransport(RunLayout(run_dir).policy)
+    return _act(run_dir, files, None, episodes, stop, log, on_episode, wait_s, num_robots)
+
+
+def _remote_actor(run_dir, learner, token, tls_ca, net, episodes, stop, log, on_episode, wait_s, num_robots) -> list:
+    from stream.net import NetConfig
+    from stream.remote import EpisodeUploader, LearnerClient, RemotePolicyTransport, clone_run
+
+    client = LearnerClient(learner, token, tls_ca=tls_ca, cfg=net or NetConfig())
+    try:
+        clone_run(client, run_dir)
+        transport = RemotePolicyTransport(client, log=log)
+        uploader = EpisodeUploader(run_dir, client, log=log).start()
+        try:
+            out = _act(run_dir, transport, uploader, episodes, stop, log, on_episode, wait_s, num_robots)
+            if not uploader.drain(timeout=wait_s):
+                raise TimeoutError(
+                    f"actor: {uploader.pending()} committed episodes not yet on the learner at {learner} after "
+                    f"{wait_s:g} s; they stay in {run_dir} and go up when the actor next starts"
+                )
+            return out
+        finally:
+            uploader.close()
+            transport.close()
+    finally:
+        client.close()
+
+
+def _act(run_dir, transport, uploader, episodes, stop, log, on_episode, wait_s, num_robots) -> list:
     r = load_run(run_dir)
     factory = ENV_FACTORIES[r.spec["env_factory"]]
     if factory is None:
@@ -272,15 +334,30 @@ def actor_main(
     actor = r.actor if num_robots is None else dataclasses.replace(r.actor, num_robots=int(num_robots))
     ae = [factory(r.cfg, r.spec) for _ in range(actor.num_robots)]  # each robot its own operator
     lora_like = r.il.lora["expert"]
-    subscriber = PolicySubscriber(FileTransport(RunLayout(run_dir).policy), make_placer(lora_like), log=log)
+    subscriber = PolicySubscriber(transport, make_placer(lora_like), log=log)
     stop = stop or threading.Event()
+    where = RunLayout(run_dir).policy if uploader is None else f"the stream of {transport.client.address}"
     try:
-        wait_for_first_policy(subscriber, stop, wait_s=wait_s, where=RunLayout(run_dir).policy, log=log)
+        wait_for_first_policy(subscriber, stop, wait_s=wait_s, where=where, log=log)
     except BaseException:
         subscriber.close()
         raise
     core = ActorCore(r.graphs, r.il.params["prefix"], r.il.params["expert"], subscriber)
-    gate = LockstepGate(run_dir, r.stream, subscriber, stop, log) if r.stream.lockstep else None
+    ready = None
+    if uploader is not None:  # the learner on another host: its word, and every episode of ours on it
+
+        def ready():
+            return transport.learner_ready() and uploader.pending() == 0
+
+    gate = LockstepGate(run_dir, r.stream, subscriber, stop, log, ready=ready) if r.stream.lockstep else None
+
+    def before_episode():
+        for part in (uploader, transport if uploader is not None else None):
+            if part is not None and part.error is not None:  # a bad token: no retry cures it
+                raise part.error
+        if gate is not None:
+            gate.wait()
+
     try:
         return run_actor(
             run_dir,
@@ -291,7 +368,7 @@ def actor_main(
             critic_dims=r.cfg.critic_dims(),
             critic_steps=r.cfg.critic_steps(),
             correction_eps=r.acob.correction_eps,
-            before_episode=gate and gate.wait,
+            before_episode=before_episode,
             episodes=episodes,
             stop=stop,
             log=log,
@@ -407,7 +484,9 @@ def supervise(procs: dict[str, subprocess.Popen], *, log=print, poll_s: float = 
 
 def main(argv=None) -> int:
     """``python -m stream.launch --run_dir=D --role=actor|learner|both [--episodes N] [--num_robots N]
-    [--max_cycles N] [--max_seconds S] [--wait_s S]``; returns the exit code."""
+    [--max_cycles N] [--max_seconds S] [--wait_s S]``; across hosts ``--role=learner
+    --listen=HOST:PORT`` and ``--role=actor --learner=HOST:PORT`` (token in $VLA_STREAM_TOKEN or
+    ``--token_file``; TLS with ``--tls_cert/--tls_key`` and ``--tls_ca``); returns the exit code."""
     import argparse
 
     def checked(name, kind, what, ok, bound):
@@ -453,28 +532,53 @@ def main(argv=None) -> int:
         help="give up when the other role has not produced anything for this long: the actor "
         "waiting for a first policy, the learner for a first full batch",
     )
+    p.add_argument("--listen", default=None, help="learner: serve actors on other hosts at HOST:PORT (PORT: loopback)")
+    p.add_argument("--learner", default=None, help="actor: the learner host's HOST:PORT (run_dir is this host's copy)")
+    p.add_argument("--token_file", default=None, help="file holding the shared token (else $VLA_STREAM_TOKEN)")
+    p.add_argument("--tls_cert", default=None, help="learner: PEM certificate chain for TLS (with --tls_key)")
+    p.add_argument("--tls_key", default=None, help="learner: PEM private key for TLS")
+    p.add_argument("--tls_ca", default=None, help="actor: PEM root certificates that sign the learner's (TLS)")
     a = p.parse_args(argv)
-    if not os.path.exists(RunLayout(a.run_dir).run_json):
+    remote_actor = a.role == "actor" and a.learner is not None
+    if not remote_actor and not os.path.exists(RunLayout(a.run_dir).run_json):
         p.error(f"--run_dir={a.run_dir}: no run.json (make the run with stream.launch.init_run)")
+    if a.role == "both" and (a.listen or a.learner):
+        p.error("--listen goes with --role=learner and --learner with --role=actor")
+    if bool(a.tls_cert) != bool(a.tls_key):
+        p.error("--tls_cert and --tls_key go together")
 
     def say(s):
         return print(s, flush=True)
 
+    def pem(path, flag):
+        try:
+            with open(path, "rb") as f:
+                return f.read()
+        except OSError as e:
+            raise FileNotFoundError(f"--{flag}={path}: {e.strerror}") from None
+
     try:
+        net = {}
+        if a.listen or a.learner:
+            from stream.net import parse_address, read_token
+
+            net["token"] = read_token(a.token_file)
         if a.role == "actor":
-            actor_main(a.run_dir, episodes=a.episodes, log=say, wait_s=a.wait_s, num_robots=a.num_robots)
+            if a.learner:
+                net["learner"] = parse_address(a.learner, flag="learner")
+                net["tls_ca"] = a.tls_ca and pem(a.tls_ca, "tls_ca")
+            actor_main(a.run_dir, episodes=a.episodes, log=say, wait_s=a.wait_s, num_robots=a.num_robots, **net)
             return 0
         if a.role == "learner":
-            print(
-                json.dumps(
-                    learner_main(
-                        a.run_dir, max_cycles=a.max_cycles, max_seconds=a.max_seconds, log=say, wait_s=a.wait_s
-                    )
-                ),
-                flush=True,
+            if a.listen:
+                net["listen"] = parse_address(a.listen, flag="listen", listen=True)
+                net["tls"] = a.tls_cert and (pem(a.tls_key, "tls_key"), pem(a.tls_cert, "tls_cert"))
+            summary = learner_main(
+                a.run_dir, max_cycles=a.max_cycles, max_seconds=a.max_seconds, log=say, wait_s=a.wait_s, **net
             )
+            print(json.dumps(summary), flush=True)
             return 0
-    except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError) as e:
+    except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError, OSError, RuntimeError) as e:
         print(f"stream.launch --role={a.role}: {e}", file=sys.stderr, flush=True)
         return 1
 

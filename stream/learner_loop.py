@@ -141,8 +141,14 @@ class LockstepGate:
     this machine never decides how much robot time the Stage-I policy gets.
     ``subscriber.active()`` gives the actor's (version, params)."""
 
-    def __init__(self, run_dir: str, sc: StreamConfig, subscriber, stop: threading.Event, log=lambda s: None):
+    def __init__(
+        self, run_dir: str, sc: StreamConfig, subscriber, stop: threading.Event, log=lambda s: None, ready=None
+    ):
+        """``ready()``: whether the learner finished its warm-up and holds every episode committed
+        here (default: its marker in the shared run directory; an actor on another host asks the
+        learner's policy stream and its uploader)."""
         self.run_dir, self.sc, self.subscriber, self.stop, self.log = run_dir, sc, subscriber, stop, log
+        self.ready = ready or (lambda: os.path.exists(RunLayout(run_dir).learner_ready))
         self._log = ExperienceLog(run_dir)
         self.robot_steps = 0.0
         self.transitions = self.corrections = 0  # committed, as the learner's buffers will hold them
@@ -156,7 +162,7 @@ class LockstepGate:
         starts = learner_can_start(self.transitions, self.corrections, self.sc.batch)
         t0, said = time.perf_counter(), False
         while not self.stop.is_set():
-            if os.path.exists(RunLayout(self.run_dir).learner_ready):
+            if self.ready():
                 active = self.subscriber.active()
                 if active is not None and active[0].step >= need + self.sc.offline_cycles:
                     return

@@ -2,9 +2,6 @@
 
 import os
 import re
-import signal
-import subprocess
-import threading
 import time
 
 import numpy as np
@@ -12,52 +9,9 @@ import numpy as np
 from stream.actor_loop import ActorConfig
 from stream.buffers import ExperienceLog
 from stream.context_store import ContextStore
-from stream.launch import init_run, spawn
+from stream.launch import init_run
 from stream.learner_loop import StreamConfig
-
-
-class _Proc:
-    """A child process whose output a thread drains, so a full pipe can never stall it."""
-
-    def __init__(self, run_dir, role, *extra):
-        env = dict(os.environ, PYTHONPATH=os.getcwd(), PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
-        self.p = spawn(run_dir, role, *extra, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        self.lines: list[str] = []
-        self._t = threading.Thread(target=self._drain, daemon=True)
-        self._t.start()
-
-    def _drain(self):
-        for line in self.p.stdout:
-            self.lines.append(line)
-
-    def tail(self, n=30):
-        return "".join(self.lines[-n:])
-
-    def read_until(self, pattern, timeout, start=0):
-        """Waits for a line matching ``pattern`` at or after line ``start``; fails if the process dies first."""
-        rx, deadline, i = re.compile(pattern), time.time() + timeout, start
-        while time.time() < deadline:
-            while i < len(self.lines):
-                if m := rx.search(self.lines[i]):
-                    return m
-                i += 1
-            if self.p.poll() is not None:
-                self._t.join(5)
-                if any(rx.search(x) for x in self.lines[i:]):
-                    return next(rx.search(x) for x in self.lines[i:] if rx.search(x))
-                raise AssertionError(f"process exited ({self.p.returncode}) before {pattern!r}:\n" + self.tail())
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {pattern!r}:\n" + self.tail())
-
-    def kill(self):
-        self.p.send_signal(signal.SIGKILL)
-        self.p.wait()
-        self._t.join(5)
-
-    def wait(self, timeout):
-        self.p.wait(timeout=timeout)
-        self._t.join(5)
-        return self.p.returncode
+from tests.procs import Proc
 
 
 def test_kill_9_and_restart_loses_no_committed_transition(tmp_path):
@@ -70,12 +24,12 @@ def test_kill_9_and_restart_loses_no_committed_transition(tmp_path):
         actor=ActorConfig(max_decisions=12),
     )
     rng = np.random.default_rng(0)
-    learner = _Proc(run_dir, "learner")
-    actor1 = _Proc(run_dir, "actor", "--episodes=60")
+    learner = Proc(run_dir, "learner")
+    actor1 = Proc(run_dir, "actor", "--episodes=60")
     actor1.read_until(r"actor: episode (\d+)", 120)
     time.sleep(float(rng.uniform(0.0, 0.5)))
     actor1.kill()  # mid-episode or mid-commit
-    actor2 = _Proc(run_dir, "actor", "--episodes=40")
+    actor2 = Proc(run_dir, "actor", "--episodes=40")
     # Let the learner get past a checkpoint, then kill it at a random moment.
     learner.read_until(r"critic warm-up done", 240)
     ckpt_dir = os.path.join(run_dir, "checkpoints")
@@ -91,7 +45,7 @@ def test_kill_9_and_restart_loses_no_committed_transition(tmp_path):
     time.sleep(float(rng.uniform(0.0, 1.0)))
     learner.kill()
     before = saved()
-    learner = _Proc(run_dir, "learner", "--max_cycles=6")
+    learner = Proc(run_dir, "learner", "--max_cycles=6")
     m = learner.read_until(r"learner: rebuilt R \((\d+) transitions, (\d+) episodes\)", 180)
     r = learner.read_until(r"resumed from checkpoint at update (\d+)", 60)
     assert int(r.group(1)) >= before[-1] - 4  # the newest complete checkpoint (an in-flight one may be cut)

@@ -36,7 +36,7 @@ from stream.codec import ContextCodec, schema_mask
 from stream.context_store import ContextStore
 from stream.layout import RunLayout
 from stream.learner_loop import LockstepGate, StreamConfig, run_learner
-from stream.policy import FileTransport, PolicySubscriber, make_placer
+from stream.policy import FileTransport, PolicySubscriber, PolicyVersion, make_placer
 
 __all__ = [
     "ENV_FACTORIES",
@@ -286,33 +286,37 @@ def actor_main(
     token: str | None = None,
     tls_ca: bytes | None = None,
     net=None,
+    seed_offset: int = 0,
 ) -> list:
     """The actor role: acts until ``episodes`` are committed or ``stop``; waits at most
     ``wait_s`` for the learner's first policy. ``num_robots``: simulated robots side by side
-    (default: the run's ActorConfig).
+    (default: the run's ActorConfig); ``seed_offset`` is added to the run's actor seed (each
+    of several actors needs its own).
 
     ``learner`` (HOST:PORT): the learner runs on another host (``learner_main(listen=...)``).
     ``run_dir`` is then this host's own copy (made from the learner's on first use), where
     episodes are committed before they are uploaded; the call returns once all of them are on
     the learner (or raises TimeoutError after ``wait_s`` without progress, leaving the rest for
     the next start). ``token``: the shared token; ``tls_ca``: PEM root certificates for TLS."""
+    act = dict(episodes=episodes, stop=stop, log=log, on_episode=on_episode, wait_s=wait_s, num_robots=num_robots)
+    act["seed_offset"] = seed_offset
     if learner is not None:
-        return _remote_actor(run_dir, learner, token, tls_ca, net, episodes, stop, log, on_episode, wait_s, num_robots)
-    files = FileTransport(RunLayout(run_dir).policy)
-    return _act(run_dir, files, None, episodes, stop, log, on_episode, wait_s, num_robots)
+        return _remote_actor(run_dir, learner, token, tls_ca, net, act)
+    return _act(run_dir, FileTransport(RunLayout(run_dir).policy), None, **act)
 
 
-def _remote_actor(run_dir, learner, token, tls_ca, net, episodes, stop, log, on_episode, wait_s, num_robots) -> list:
+def _remote_actor(run_dir, learner, token, tls_ca, net, act: dict) -> list:
     from stream.net import NetConfig
     from stream.remote import EpisodeUploader, LearnerClient, RemotePolicyTransport, clone_run
 
     client = LearnerClient(learner, token, tls_ca=tls_ca, cfg=net or NetConfig())
     try:
         clone_run(client, run_dir)
-        transport = RemotePolicyTransport(client, log=log)
-        uploader = EpisodeUploader(run_dir, client, log=log).start()
+        transport = RemotePolicyTransport(client, log=act["log"])
+        uploader = EpisodeUploader(run_dir, client, log=act["log"]).start()
         try:
-            out = _act(run_dir, transport, uploader, episodes, stop, log, on_episode, wait_s, num_robots)
+            out = _act(run_dir, transport, uploader, **act)
+            wait_s = act["wait_s"]
             if not uploader.drain(timeout=wait_s):
                 raise TimeoutError(
                     f"actor: {uploader.pending()} committed episodes not yet on the learner at {learner} after "
@@ -326,12 +330,13 @@ def _remote_actor(run_dir, learner, token, tls_ca, net, episodes, stop, log, on_
         client.close()
 
 
-def _act(run_dir, transport, uploader, episodes, stop, log, on_episode, wait_s, num_robots) -> list:
+def _act(run_dir, transport, uploader, *, episodes, stop, log, on_episode, wait_s, num_robots, seed_offset) -> list:
     r = load_run(run_dir)
     factory = ENV_FACTORIES[r.spec["env_factory"]]
     if factory is None:
         raise ValueError(f"{run_dir}/run.json: env_factory 'none' has no env to act in")
     actor = r.actor if num_robots is None else dataclasses.replace(r.actor, num_robots=int(num_robots))
+    actor = dataclasses.replace(actor, seed=actor.seed + int(seed_offset))
     ae = [factory(r.cfg, r.spec) for _ in range(actor.num_robots)]  # each robot its own operator
     lora_like = r.il.lora["expert"]
     subscriber = PolicySubscriber(transport, make_placer(lora_like), log=log)
@@ -387,9 +392,12 @@ def run_in_process(
     on_metrics=None,
     log=print,
     idle_s: float = 60.0,
+    num_actors: int = 1,
+    ray_address: str | None = None,
 ) -> dict:
     """Both roles in this process (the learner on a thread, the actor here) until ``robot_minutes``
-    of summed robot time are committed; -> the learner's summary.
+    of summed robot time are committed; -> the learner's summary. With ``num_actors`` > 1 (or a
+    ``ray_address``) the actors are a Ray fleet instead (stream.fleet), whose robot time sums.
 
     A paced learner (``StreamConfig.updates_per_robot_s``) then gets the CTA cycles the committed
     robot time allows, plus ``extra_cycles`` (an offline stage's), before it is stopped: a real robot
@@ -432,7 +440,12 @@ def run_in_process(
     th = threading.Thread(target=learner, name="learner", daemon=True)
     th.start()
     try:
-        actor_main(run_dir, stop=actor_stop, log=lambda s: None, on_episode=episode)
+        if num_actors > 1 or ray_address is not None:
+            _fleet(run_dir, sc, num_actors, ray_address, episode, actor_stop, log)
+        else:
+            # No wait limit: the learner is on a thread here, and its end or error stops the actor
+            # (an offline stage, conrft's, publishes nothing for as long as it takes).
+            actor_main(run_dir, stop=actor_stop, log=lambda s: None, on_episode=episode, wait_s=None)
         if sc.updates_per_robot_s and "error" not in box:
             target = sc.updates_per_robot_s * box["minutes"] * 60.0 + extra_cycles
             box["t_metrics"] = time.perf_counter()
@@ -444,6 +457,40 @@ def run_in_process(
     if "error" in box:
         raise box["error"]
     return box.get("learner", {})
+
+
+def _fleet(run_dir, sc, num_actors, ray_address, on_episode, stop, log) -> list[dict]:
+    """A Ray fleet's actors until ``stop``; ``on_episode`` gets each upload as an actor's summary."""
+    from stream.fleet import Fleet
+    from stream.learner_loop import robot_steps_of
+
+    lock = threading.Lock()  # the server commits uploads on several threads
+
+    def committed(c):
+        with lock:
+            _summarize_upload(c)
+
+    def _summarize_upload(c):
+        cols = c["columns"]
+        versions = sorted({PolicyVersion(int(e), int(s)) for e, s in zip(cols["policy_epoch"], cols["policy_step"])})
+        summary = {
+            "episode": c["episode"],
+            "actor": c["actor"],
+            "robot": int(cols["robot"][0]) if "robot" in cols else 0,
+            "success": bool(cols["success"][0]),
+            "decisions": len(cols["ctx_id"]),
+            "low_level_steps": robot_steps_of(c["episode"], cols, sc),
+            "policy_versions": versions,
+        }
+        on_episode(summary)
+
+    fleet = Fleet(run_dir, num_actors, ray_address=ray_address, on_commit=committed, log=log)
+    try:
+        while not stop.wait(0.2):
+            fleet.check()
+    finally:
+        out = fleet.stop()
+    return out
 
 
 def spawn(run_dir: str, role: str, *extra: str, **popen_kw) -> subprocess.Popen:

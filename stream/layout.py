@@ -37,6 +37,11 @@ class RunLayout:
         return self._at("stage1")
 
     @property
+    def actors(self) -> str:
+        """The run directories of a Ray fleet's actors (stream.fleet), one per actor."""
+        return self._at("actors")
+
+    @property
     def contexts(self) -> str:
         return self._at("contexts")
 

@@ -80,13 +80,15 @@ class LearnerServer:
         cfg: NetConfig | None = None,
         log: Callable[[str], None] = print,
         before_commit: Callable[[int, int], None] | None = None,
+        on_commit: Callable[[int, int, int, dict], None] | None = None,
     ):
         """``tls``: (PEM private key, PEM certificate chain). ``before_commit(actor, index)`` runs
-        before each new episode is committed (a hook for metrics and tests; it may block)."""
+        before each new episode is committed (a hook for tests; it may block);
+        ``on_commit(actor, index, learner_index, columns)`` after it is."""
         if not token:
             raise ValueError("LearnerServer needs a token")
         cfg = cfg or NetConfig()
-        self.run_dir, self.cfg, self.log, self._before = run_dir, cfg, log, before_commit
+        self.run_dir, self.cfg, self.log, self._before, self._after = run_dir, cfg, log, before_commit, on_commit
         self._auth = f"Bearer {token}".encode()
         self._lock = threading.Lock()  # one commit at a time: the store has one writer
         self._slots = threading.BoundedSemaphore(cfg.max_inflight)
@@ -186,7 +188,9 @@ class LearnerServer:
             self._committed[key] = index
             self._template = self._template or cols
             self.uploads += 1
-            return index, False
+        if self._after is not None:
+            self._after(up.actor, up.index, index, cols)
+        return index, False
 
     def _subscribe(self, request, context):
         self._check(context)

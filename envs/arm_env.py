@@ -268,8 +268,16 @@ class ArmEnv(Env):
             ctrl = ctrl.at[s.ee_act].set(mjx_arm.ee_ctrl(s, g))
             arms.append(a.replace(pt=p_des, Rt=R_des, g=g))
             targets.append((p_des, R_des))
-        info["fault"] = fault
-        d, monitored = self._physics(d.replace(ctrl=ctrl), targets)
+        d_new, monitored = self._physics(d.replace(ctrl=ctrl), targets)
+        # A step whose physics came out non-finite is undone and ends the episode: no NaN ever
+        # reaches an observation, a context or a stored transition.
+        finite = jnp.all(jnp.isfinite(d_new.qpos)) & jnp.all(jnp.isfinite(d_new.qvel))
+        finite &= jnp.all(jnp.stack([jnp.all(jnp.isfinite(jnp.stack(w))) for w in monitored]))
+        d = envc.tree_where(finite, d_new, d)
+        info["fault"] = jnp.where(finite | (fault != mjx_arm.FAULT_NONE), fault, mjx_arm.FAULT_DIVERGED)
+        monitored = [
+            (jnp.where(finite, f, a.fmon), jnp.where(finite, t, a.tmon)) for a, (f, t) in zip(info["arms"], monitored)
+        ]
         info["arms"] = tuple(a.replace(fmon=f, tmon=t) for a, (f, t) in zip(arms, monitored))
         info["steps"] = state.info["steps"] + 1
         info = self.task_update(d, info)

@@ -144,8 +144,10 @@ def clip_norm(x, limit):
 
 
 # Why a guarded step held the arm instead of moving it (``guarded_target``); 0: it moved.
-FAULT_NONE, FAULT_NONFINITE, FAULT_FORCE = 0, 1, 2
-FAULTS = {FAULT_NONFINITE: "non-finite command", FAULT_FORCE: "force/torque stop"}
+# FAULT_DIVERGED: the simulated physics of a step came out non-finite, so the step was undone
+# (the simulator's own protective stop: MuJoCo's C engine resets a diverging simulation).
+FAULT_NONE, FAULT_NONFINITE, FAULT_FORCE, FAULT_DIVERGED = 0, 1, 2, 3
+FAULTS = {FAULT_NONFINITE: "non-finite command", FAULT_FORCE: "force/torque stop", FAULT_DIVERGED: "physics diverged"}
 
 
 def guarded_target(p, R, u, force, torque, limits: SafetyLimits = SafetyLimits()):

@@ -80,6 +80,18 @@ def test_a_wrist_force_over_the_limit_for_a_control_period_is_a_protective_stop(
     assert envs.stop_reason(env.jit_step(twisted, jnp.zeros(7))) == "force/torque stop"
 
 
+def test_a_step_whose_physics_diverges_is_undone_and_ends_the_episode(env):
+    """A diverging simulation (here a joint spun at 1e30 rad/s) never yields a NaN observation."""
+    s = env.jit_reset(jax.random.key(0))
+    spun = s.replace(data=s.data.replace(qvel=s.data.qvel.at[0].set(1e30)))
+    out = env.jit_step(spun, jnp.zeros(7).at[0].set(0.005))
+    assert envs.stop_reason(out) == "physics diverged" and float(out.done) == 1.0
+    np.testing.assert_array_equal(np.asarray(out.data.qpos), np.asarray(spun.data.qpos))  # the step undone
+    assert all(np.isfinite(np.asarray(v)).all() for v in out.obs.values())
+    assert all(np.isfinite(np.asarray(x)).all() for x in (out.info["arms"][0].fmon, out.info["arms"][0].tmon))
+    assert envs.stop_reason(env.jit_step(s, jnp.zeros(7))) is None
+
+
 def _settle(env, stopper_xyz, seconds, push=0.0):
     """C MuJoCo on the env's own model: arm held by gravity compensation; max penetration after 0.2 s."""
     m = env.mj_model

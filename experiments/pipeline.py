@@ -180,6 +180,9 @@ class TrainConfig:
     # Simulated robots the actor runs side by side (stream.actor_loop.ActorConfig.num_robots):
     # robot minutes are summed over them, and the learner's pace counts them all.
     num_robots: int = 1
+    # Actors (each with num_robots robots) as a Ray fleet feeding the one learner over the network
+    # link (stream.fleet): robot minutes are summed over them all. 1: one actor in the process.
+    num_actors: int = 1
     max_decisions: int | None = None  # cap episodes below Table II's max horizon (quick runs, tests)
     obs: str = "privileged"  # or "images": the rendered wrist and external cameras
     image_shift: int = 4  # Stage-I random-shift augmentation of the images, pixels (stage1.random_shift)
@@ -255,6 +258,8 @@ class TrainConfig:
             raise ValueError(f"correction_label must be one of {CORRECTION_LABELS}, got {self.correction_label!r}")
         if self.operator_takeover not in TAKEOVER_RULES:
             raise ValueError(f"operator_takeover must be one of {TAKEOVER_RULES}, got {self.operator_takeover!r}")
+        if self.num_actors > 1 and self.method == "hil_serl":
+            raise ValueError("num_actors > 1: hil_serl's SAC agent acts through one actor (stream.hil_serl)")
         if self.obs not in OBS_KINDS:
             raise ValueError(f"obs must be one of {OBS_KINDS}, got {self.obs!r}")
         for name, low in (
@@ -267,6 +272,7 @@ class TrainConfig:
             ("n_pub", 1),
             ("eval_trials", 0),
             ("num_robots", 1),
+            ("num_actors", 1),
             ("max_decisions", 1),
             ("image_shift", 0),
             ("image_size", 8),
@@ -360,7 +366,7 @@ def _hil_serl(out: str, tc: TrainConfig, r: RunSetup, *, robot_minutes: float, s
             prog.close()
 
 
-def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log) -> dict:
+def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log, ray_address=None) -> dict:
     stream_dir = os.path.join(out, "stream")
     done = committed_robot_minutes(stream_dir)
     if done >= tc.robot_minutes:
@@ -383,6 +389,8 @@ def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log) -> dic
             on_episode=on_episode,
             on_metrics=on_metrics,
             log=log,
+            num_actors=tc.num_actors,
+            ray_address=ray_address,
         )
     finally:
         prog.close()
@@ -541,8 +549,9 @@ def _copy_stage1(src: str, out: str, tc: TrainConfig, log) -> None:
     log(f"train: Stage I copied from {src}")
 
 
-def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
-    """Stage I, Stage-I evaluation, Stage II (unless bc_only), final evaluation, results.json."""
+def train(out: str, tc: TrainConfig = TrainConfig(), log=print, ray_address: str | None = None) -> dict:
+    """Stage I, Stage-I evaluation, Stage II (unless bc_only), final evaluation, results.json.
+    ``ray_address``: the Ray cluster a fleet of ``tc.num_actors`` joins (None: a local one)."""
     os.makedirs(out, exist_ok=True)
     cfg_path = os.path.join(out, "config.json")
     if tc.demos is not None and not os.path.exists(os.path.join(tc.demos, "meta.json")):
@@ -666,7 +675,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print) -> dict:
             )
             if spec.reward == "progress" and not os.path.exists(RunLayout(stream_dir).progress_model):
                 fit_progress_model(stream_dir, demos, il, graphs, io, env.executed_steps, log=log)
-            learner_summary = _run_stage2(out, tc, spec, scalars, log)
+            learner_summary = _run_stage2(out, tc, spec, scalars, log, ray_address=ray_address)
             if learner_summary:
                 scalars.write(
                     int(learner_summary.get("step", 0)), {"system/cta_per_s": learner_summary.get("cta_per_s", 0.0)}

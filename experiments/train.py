@@ -55,6 +55,13 @@ _ROBOTS = flags.DEFINE_integer(
     "Simulated robots the actor runs side by side (robot minutes are summed over them).",
     lower_bound=1,
 )
+_ACTORS = flags.DEFINE_integer(
+    "num_actors",
+    D.num_actors,
+    "Actors as a Ray fleet, each with --num_robots robots, feeding the one learner (robot minutes sum over all).",
+    lower_bound=1,
+)
+_RAY = flags.DEFINE_string("ray_address", None, "Ray cluster the --num_actors fleet joins (default: a local one).")
 _TRIALS = flags.DEFINE_integer("eval_trials", D.eval_trials, "Autonomous evaluation trials (Stage I and final).")
 _MAX_DECISIONS = flags.DEFINE_integer("max_decisions", None, "Cap episodes below Table II's horizon (quick runs).")
 _OBS = flags.DEFINE_enum(
@@ -145,6 +152,7 @@ def main(argv):
         lockstep=_LOCKSTEP.value,
         eval_trials=_TRIALS.value,
         num_robots=_ROBOTS.value,
+        num_actors=_ACTORS.value,
         max_decisions=_MAX_DECISIONS.value,
         obs=_OBS.value,
         image_shift=_SHIFT.value,
@@ -158,7 +166,7 @@ def main(argv):
         seed=_SEED.value,
         stage1_from=_STAGE1_FROM.value,
     )
-    print(json.dumps(train(_OUT.value, tc), indent=1))
+    print(json.dumps(train(_OUT.value, tc, ray_address=_RAY.value), indent=1))
 
 
 if __name__ == "__main__":

@@ -579,6 +579,19 @@ def main(argv=None) -> int:
         help="give up when the other role has not produced anything for this long: the actor "
         "waiting for a first policy, the learner for a first full batch",
     )
+    p.add_argument(
+        "--num_actors",
+        type=checked("num_actors", int, "an integer", lambda v: v >= 1, ">= 1"),
+        default=1,
+        help="both: this many actors as a Ray fleet feeding the learner (with --robot_minutes)",
+    )
+    p.add_argument("--ray_address", default=None, help="both: the Ray cluster the fleet joins (default: a local one)")
+    p.add_argument(
+        "--robot_minutes",
+        type=checked("robot_minutes", float, "a number", lambda v: v > 0, "> 0"),
+        default=None,
+        help="both, with a fleet: stop once this much robot time (summed over actors) is committed",
+    )
     p.add_argument("--listen", default=None, help="learner: serve actors on other hosts at HOST:PORT (PORT: loopback)")
     p.add_argument("--learner", default=None, help="actor: the learner host's HOST:PORT (run_dir is this host's copy)")
     p.add_argument("--token_file", default=None, help="file holding the shared token (else $VLA_STREAM_TOKEN)")
@@ -591,6 +604,9 @@ def main(argv=None) -> int:
         p.error(f"--run_dir={a.run_dir}: no run.json (make the run with stream.launch.init_run)")
     if a.role == "both" and (a.listen or a.learner):
         p.error("--listen goes with --role=learner and --learner with --role=actor")
+    fleet = a.num_actors > 1 or a.ray_address is not None
+    if fleet and (a.role != "both" or a.robot_minutes is None):
+        p.error("a Ray fleet (--num_actors > 1, --ray_address) runs with --role=both and --robot_minutes")
     if bool(a.tls_cert) != bool(a.tls_key):
         p.error("--tls_cert and --tls_key go together")
 
@@ -628,6 +644,18 @@ def main(argv=None) -> int:
     except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError, OSError, RuntimeError) as e:
         print(f"stream.launch --role={a.role}: {e}", file=sys.stderr, flush=True)
         return 1
+
+    if fleet:
+        try:
+            summary = run_in_process(
+                a.run_dir, robot_minutes=a.robot_minutes, num_actors=a.num_actors, ray_address=a.ray_address, log=say
+            )
+        except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError, OSError, RuntimeError) as e:
+            print(f"stream.launch --role=both: {e}", file=sys.stderr, flush=True)
+            return 1
+        summary.pop("state", None)
+        print(json.dumps(summary), flush=True)
+        return 0
 
     def opt(k, v):
         return [f"--{k}={v}"] if v is not None else []

@@ -6,9 +6,10 @@ import pytest
 from stream.actor_loop import ActorConfig
 from stream.buffers import ExperienceLog
 from stream.context_store import ContextStore
-from stream.launch import init_run, run_in_process
+from stream.launch import init_run, main
 from stream.layout import RunLayout
 from stream.learner_loop import StreamConfig
+from stream.training_log import committed_robot_minutes
 
 
 @pytest.fixture
@@ -28,9 +29,9 @@ def test_three_ray_actors_feed_one_learner_and_swap_to_its_policies(tmp_path, ra
         stream=StreamConfig(batch=8, warmup_steps=2, n_pub=2, checkpoint_every=1000, poll_s=0.1),
         actor=ActorConfig(max_decisions=12),
     )
-    seen = []
-    summary = run_in_process(run_dir, robot_minutes=1.0, num_actors=3, on_episode=seen.append, log=lambda s: None)
-    assert summary["cta_cycles"] > 0
+    # The command of the README's "Scaling out" section, in this process (its Ray cluster is local).
+    assert main([f"--run_dir={run_dir}", "--role=both", "--num_actors=3", "--robot_minutes=0.5"]) == 0
+    assert committed_robot_minutes(run_dir) >= 0.5  # robot minutes sum over the actors
     log = ExperienceLog(run_dir)
     store = ContextStore.open(RunLayout(run_dir).contexts, writable=False)
     keys = []
@@ -44,7 +45,6 @@ def test_three_ray_actors_feed_one_learner_and_swap_to_its_policies(tmp_path, ra
     actors = {a for a, _ in keys}
     assert len(actors) == 3 and len(set(keys)) == len(keys)  # all three, no episode twice
     assert log.indices() == list(range(len(keys)))  # one id sequence: no collisions
-    assert sum(s["low_level_steps"] for s in seen) / 15 / 60 >= 1.0  # robot minutes sum over actors
     # Each actor acted with published policies beyond the first, and its resets were its own.
     first_states = {}
     for i in range(3):

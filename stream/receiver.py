@@ -196,6 +196,12 @@ class LearnerServer:
         self._check(context)
         policies = FileTransport(RunLayout(self.run_dir).policy)
         ready_path = RunLayout(self.run_dir).learner_ready
+        try:
+            yield from self._stream(context, policies, ready_path)
+        finally:  # the actor went away, its link died (keepalive) or the server stops
+            self.log(f"learner: policy stream to {context.peer()} ended")
+
+    def _stream(self, context, policies, ready_path):
         sent, said_ready, last = None, None, 0.0
         while context.is_active() and not self._stop.is_set():
             version, ready = policies.latest_version(), os.path.exists(ready_path)

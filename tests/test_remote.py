@@ -295,6 +295,8 @@ def _publish(d, step, value):
 
 
 def test_policies_are_pushed_and_the_actor_reconnects_after_a_cut_and_a_dead_link(tmp_path, learner):
+    heard = []
+    learner.log = heard.append
     _publish(learner.run_dir, 1, 1.0)
     proxy = Proxy(learner.port)
     said = []
@@ -313,6 +315,7 @@ def test_policies_are_pushed_and_the_actor_reconnects_after_a_cut_and_a_dead_lin
         _publish(learner.run_dir, 3, 3.0)
         _wait(lambda: t.latest_version() == (0, 3), what="the policy after a cut")
         assert t.reconnects >= 1
+        _wait(lambda: any("policy stream to" in s and "ended" in s for s in heard), what="the learner's log of it")
         # A silently dead link (no byte moves, nothing closes): the heartbeat's absence finds it.
         proxy.frozen.set()
         _wait(lambda: any("no word from the learner" in s for s in said), timeout=30, what="dead-link detection")

@@ -34,7 +34,7 @@ class ActorWorker:
         self.seed_offset, self.num_robots = seed_offset, num_robots
         self._stop = threading.Event()
 
-    def run(self, wait_s: float) -> dict:
+    def run(self, wait_s: float | None) -> dict:
         """Acts until stopped, then uploads the rest; -> {episodes, robot_minutes, versions}."""
         from stream.launch import actor_main
 
@@ -96,7 +96,8 @@ class Fleet:
             remote.remote(os.path.join(base, str(i)), self.server.address, token, i * SEED_STRIDE, num_robots)
             for i in range(num_actors)
         ]
-        self._runs = [w.run.remote(wait_s) for w in self.workers]
+        # No first-policy limit: an offline stage (conrft's) publishes nothing for as long as it takes.
+        self._runs = [w.run.remote(None) for w in self.workers]
         log(f"fleet: {num_actors} actors on Ray feeding {self.server.address}")
 
     def check(self) -> None:

@@ -16,6 +16,7 @@ run directory is data, and never chooses code to import.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import subprocess
@@ -248,6 +249,11 @@ def _learn(r: Run, run_dir, max_cycles, max_seconds, stop, log, on_metrics, wait
     return summary
 
 
+def transport_error(transport) -> Exception | None:
+    """A transport's refusal no retry cures (a network transport's bad token), else None."""
+    return getattr(transport, "error", None)
+
+
 def wait_for_first_policy(
     subscriber: PolicySubscriber,
     stop: threading.Event,
@@ -256,11 +262,15 @@ def wait_for_first_policy(
     where: str,
     log=print,
     say_every_s: float = 30.0,
+    failed=lambda: None,
 ) -> None:
     """Blocks until a policy version is active; says so every ``say_every_s`` while it waits
-    and raises TimeoutError after ``wait_s`` (None: waits as long as it takes)."""
+    and raises TimeoutError after ``wait_s`` (None: waits as long as it takes), or at once what
+    ``failed()`` returns (the transport's refusal)."""
     t0 = last = time.monotonic()
     while subscriber.active() is None and not stop.is_set():  # the learner publishes at start
+        if (err := failed()) is not None:
+            raise err
         now = time.monotonic()
         if now - last >= say_every_s:  # said before giving up, however late this check runs
             log(f"actor: waiting for the learner's first policy in {where} ({now - t0:.0f} s)")
@@ -311,7 +321,7 @@ def _remote_actor(run_dir, learner, token, tls_ca, net, act: dict) -> list:
 
     client = LearnerClient(learner, token, tls_ca=tls_ca, cfg=net or NetConfig())
     try:
-        clone_run(client, run_dir)
+        clone_run(client, run_dir, wait_s=act["wait_s"], log=act["log"])
         transport = RemotePolicyTransport(client, log=act["log"])
         uploader = EpisodeUploader(run_dir, client, log=act["log"]).start()
         try:
@@ -343,7 +353,9 @@ def _act(run_dir, transport, uploader, *, episodes, stop, log, on_episode, wait_
     stop = stop or threading.Event()
     where = RunLayout(run_dir).policy if uploader is None else f"the stream of {transport.client.address}"
     try:
-        wait_for_first_policy(subscriber, stop, wait_s=wait_s, where=where, log=log)
+        wait_for_first_policy(
+            subscriber, stop, wait_s=wait_s, where=where, log=log, failed=functools.partial(transport_error, transport)
+        )
     except BaseException:
         subscriber.close()
         raise

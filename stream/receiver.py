@@ -103,10 +103,19 @@ class LearnerServer:
                 self._committed[(int(cols["source_actor"][0]), int(cols["source_episode"][0]))] = i
         if self.episodes.indices():
             self._template = self.episodes.read(self.episodes.indices()[-1])
+        self._actions = None  # the run's chunk (H, D), when its run.json says
+        if os.path.exists(RunLayout(run_dir).run_json):
+            from acob.config import get_preset
+
+            with open(RunLayout(run_dir).run_json) as f:
+                spec = json.load(f)
+            model, over = get_preset(spec["preset"]), spec["model_overrides"]
+            self._actions = (int(over.get("horizon", model.horizon)), int(over.get("action_dim", model.action_dim)))
         self.uploads = self.duplicates = self.refused = 0
         workers = cfg.max_inflight + cfg.max_streams + 2
+        self._pool = futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="learner-server")
         self._server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="learner-server"),
+            self._pool,
             options=cfg.server_options(),
             maximum_concurrent_rpcs=workers,  # more are refused at once, never queued without bound
         )
@@ -116,13 +125,14 @@ class LearnerServer:
             "RunFiles": grpc.unary_stream_rpc_method_handler(self._run_files),
         }
         self._server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
-        if tls is not None:
-            self.port = self._server.add_secure_port(address, grpc.ssl_server_credentials([tls]))
-        else:
-            self.port = self._server.add_insecure_port(address)
-        if not self.port:
+        try:
+            if tls is not None:
+                self.port = self._server.add_secure_port(address, grpc.ssl_server_credentials([tls]))
+            else:
+                self.port = self._server.add_insecure_port(address)
+        except RuntimeError as e:  # grpc raises when it cannot bind
             self.store.close()
-            raise OSError(f"cannot listen on {address}")
+            raise OSError(f"cannot listen on {address}: {e}") from None
         self.address = f"{address.rpartition(':')[0]}:{self.port}"
 
     def start(self) -> LearnerServer:
@@ -133,6 +143,7 @@ class LearnerServer:
     def stop(self, grace: float = 1.0) -> None:
         self._stop.set()
         self._server.stop(grace).wait()
+        self._pool.shutdown(wait=False, cancel_futures=True)
         with self._lock:
             self.store.close()
 
@@ -156,23 +167,28 @@ class LearnerServer:
         try:
             try:
                 data = join_chunks(request_iterator, self.cfg.max_upload_bytes, "upload")
-                up = read_upload(
-                    data,
-                    record_shape=self.store.record_shape,
-                    record_dtype=self.store.dtype,
-                    template=self._template,
-                )
+                return ack_message(*self._commit(data))
             except (BadMessage, ValueError) as e:
                 self.refused += 1
                 self.log(f"learner: refused an upload: {e}")
                 context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"upload refused: {e}")
-            return ack_message(*self._commit(up))
+            except (grpc.RpcError, OSError, RuntimeError) as e:  # the store refused or the disk failed
+                self.log(f"learner: could not commit an upload: {type(e).__name__}: {e}")
+                context.abort(grpc.StatusCode.FAILED_PRECONDITION, f"the learner could not commit it: {e}")
         finally:
             self._slots.release()
 
-    def _commit(self, up) -> tuple[int, bool]:
-        key = (up.actor, up.index)
+    def _commit(self, data: bytes) -> tuple[int, bool]:
+        """Validates (against the template of this moment) and commits one upload, under the lock."""
         with self._lock:
+            up = read_upload(
+                data,
+                record_shape=self.store.record_shape,
+                record_dtype=self.store.dtype,
+                template=self._template,
+                actions=self._actions,
+            )
+            key = (up.actor, up.index)
             if key in self._committed:
                 self.duplicates += 1
                 return self._committed[key], True
@@ -189,7 +205,10 @@ class LearnerServer:
             self._template = self._template or cols
             self.uploads += 1
         if self._after is not None:
-            self._after(up.actor, up.index, index, cols)
+            try:
+                self._after(key[0], key[1], index, cols)
+            except Exception as e:  # committed and acknowledged regardless: the hook is the caller's
+                self.log(f"learner: on_commit failed for upload {key}: {type(e).__name__}: {e}")
         return index, False
 
     def _subscribe(self, request, context):

@@ -177,7 +177,7 @@ class RemotePolicyTransport:
     def _watchdog(self) -> None:
         """A stream that stays silent past dead_after_s is cancelled: the loop reconnects."""
         dead = self.client.cfg.dead_after_s
-        while not self._stop.wait(min(dead / 4, 0.5)):
+        while not self._stop.wait(min(dead / 4, 0.5)) and self._thread.is_alive():
             call = self._call
             if call is not None and time.monotonic() - self._heard > dead:
                 self.log(f"actor: no word from the learner at {self.client.address} for {dead:g} s; reconnecting")
@@ -294,12 +294,30 @@ class EpisodeUploader:
             self._thread.join(timeout=self.client.cfg.deadline_s + 5)
 
 
-def clone_run(client: LearnerClient, run_dir: str) -> None:
-    """Makes ``run_dir`` an actor host's copy of the learner's run (nothing if it has a run.json)."""
+def clone_run(client: LearnerClient, run_dir: str, *, wait_s: float | None = None, log=print) -> None:
+    """Makes ``run_dir`` an actor host's copy of the learner's run (nothing if it has a run.json);
+    retries with backoff while the learner is unreachable, for at most ``wait_s`` (None: as long
+    as it takes). A half-made copy (a clone killed before its run.json) is made again."""
     layout = RunLayout(run_dir)
     if os.path.exists(layout.run_json):
         return
-    files = client.run_files()
+    backoff, t0 = _Backoff(client.cfg), time.monotonic()
+    while True:
+        try:
+            files = client.run_files()
+            break
+        except grpc.RpcError as e:
+            if (err := _fatal(e)) is not None:
+                raise err from None
+            if wait_s is not None and time.monotonic() - t0 > wait_s:
+                raise TimeoutError(f"actor: no answer from the learner at {client.address} in {wait_s:g} s") from None
+            wait = backoff.next()
+            log(f"actor: the learner at {client.address} is unreachable ({e.code().name}); retrying in {wait:.1f} s")
+            time.sleep(wait)
+    if os.path.exists(layout.contexts):  # a store left by a clone killed before its run.json
+        import shutil
+
+        shutil.rmtree(layout.contexts)
     for name in files:
         parts = name.split("/")
         ok = name in ("run.json", "norm_stats.json", "contexts/store.json") or (

@@ -62,21 +62,32 @@ def pack(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def unpack(data: bytes, *, max_arrays: int = 4096) -> dict[str, np.ndarray]:
-    """npz bytes -> ``{name: array}``: no pickle, numeric dtypes only, at most ``max_arrays``."""
+    """npz bytes -> ``{name: array}``: no pickle, numeric dtypes only, at most ``max_arrays``.
+
+    Only stored (uncompressed) ``.npy`` members are read, so a message never expands in memory
+    beyond its own size (``pack`` writes them so)."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise BadMessage(f"payload must be bytes, got {type(data).__name__}")
+    data = bytes(data)
     try:
-        with np.load(io.BytesIO(bytes(data)), allow_pickle=False) as z:
-            if len(z.files) > max_arrays:
-                raise BadMessage(f"{len(z.files)} arrays in one message (at most {max_arrays})")
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            infos = zf.infolist()
+            if len(infos) > max_arrays:
+                raise BadMessage(f"{len(infos)} arrays in one message (at most {max_arrays})")
+            for info in infos:
+                if not info.filename.endswith(".npy") or info.compress_type != zipfile.ZIP_STORED:
+                    raise BadMessage(f"member {info.filename!r} is not a stored .npy array")
+                if info.flag_bits & 0x1 or info.file_size > len(data):
+                    raise BadMessage(f"member {info.filename!r} is encrypted or larger than the message")
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
             out = {k: z[k] for k in z.files}
     except BadMessage:
         raise
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
+    except Exception as e:  # whatever a foreign or broken message makes numpy or zipfile raise
         raise BadMessage(f"not an npz of plain arrays ({type(e).__name__}: {e})") from None
     for name, a in out.items():
-        if a.dtype.kind not in _KINDS:
-            raise BadMessage(f"{name}: dtype {a.dtype} is not allowed (bool, integer or float only)")
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in _KINDS:
+            raise BadMessage(f"{name}: not a bool, integer or float array")
     return out
 
 
@@ -90,6 +101,16 @@ REQUIRED_COLUMNS = (
 SOURCE_COLUMNS = ("source_actor", "source_episode")  # set by the learner on commit, never sent
 # Columns the replay buffer fills in or drops when an episode lacks them (stream.buffers.ReplayBuffer).
 _OPTIONAL = {"a_bc", "truncated", "takeover"} | set(PROVENANCE_KEYS)
+# Dims of the columns whose layout the buffers and losses assume (per-step scalars, chunks).
+_NDIM = {
+    **dict.fromkeys(("ctx_id", "next_ctx_id", "intervened", "done", "c", "success", "truncated", "takeover"), 1),
+    **dict.fromkeys(("n_exec", "robot", "policy_epoch", "policy_step"), 1),
+    **dict.fromkeys(("ctx_mask", "next_ctx_mask", "rewards", "feat", "feat_next", "state", "state_next"), 2),
+    **dict.fromkeys(("a_exec", "a_prop", "a_bc"), 3),
+}
+# Columns that must have the shape of another (a step's successor, the chunk it was proposed as).
+_SAME_SHAPE = {"a_prop": "a_exec", "a_bc": "a_exec", "feat_next": "feat", "state_next": "state"}
+_SAME_SHAPE.update({k: "obs_" + k[len("obs_next_") :] for k in EPISODE_COLUMNS if k.startswith("obs_next_")})
 
 
 def episode_message(episode: dict[str, np.ndarray], store, *, actor: int, index: int) -> bytes:
@@ -116,11 +137,19 @@ class Upload:
 
 
 def read_upload(
-    data: bytes, *, record_shape: tuple, record_dtype, template: dict | None = None, max_steps: int = 1 << 20
+    data: bytes,
+    *,
+    record_shape: tuple,
+    record_dtype,
+    template: dict | None = None,
+    actions: tuple | None = None,
+    max_steps: int = 1 << 20,
 ) -> Upload:
     """Checks an upload against the schema and the learner store's records; ``template``: an
-    episode the learner already holds, whose columns' dtypes and trailing shapes (and key set, up
-    to the columns the buffers fill in) this one must match. Raises BadMessage naming the fault."""
+    episode the learner already holds, whose columns' dtype kinds and trailing shapes (and key
+    set, up to the columns the buffers fill in) this one must match (its columns are cast to the
+    template's dtypes); ``actions``: the run's chunk shape (H, D). Raises BadMessage naming the
+    fault."""
     m = unpack(data)
     key, raw = m.pop(UPLOAD_KEY, None), m.pop(RECORDS_KEY, None)
     if key is None or key.shape != (2,) or key.dtype.kind not in "iu":
@@ -139,8 +168,16 @@ def read_upload(
     for k, a in m.items():
         if a.ndim == 0 or a.shape[0] != t:
             raise BadMessage(f"column {k} must have leading dim {t} (the episode's steps), got shape {a.shape}")
+        if k in _NDIM and a.ndim != _NDIM[k]:
+            raise BadMessage(f"column {k} must have {_NDIM[k]} dims, got shape {a.shape}")
         if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
             raise BadMessage(f"column {k} contains NaN or inf")
+    for k, ref in _SAME_SHAPE.items():
+        if k in m and ref in m and m[k].shape != m[ref].shape:
+            raise BadMessage(f"column {k} must have the shape of {ref} {m[ref].shape}, got {m[k].shape}")
+    if actions is not None and m["a_exec"].shape[1:] != tuple(actions):
+        want = ", ".join(map(str, actions))
+        raise BadMessage(f"a_exec must be [T, {want}] (the run's chunk), got {m['a_exec'].shape}")
     dtype = np.dtype(record_dtype)
     nbytes = int(np.prod(record_shape)) * dtype.itemsize
     if raw.size == 0 or raw.size % nbytes:
@@ -159,11 +196,12 @@ def read_upload(
             raise BadMessage(f"columns {differ[:8]} differ from the episodes the learner holds")
         for k in set(m) & set(template):
             ref = np.asarray(template[k])
-            if m[k].dtype != ref.dtype or m[k].shape[1:] != ref.shape[1:]:
+            if m[k].dtype.kind != ref.dtype.kind or m[k].shape[1:] != ref.shape[1:]:
                 raise BadMessage(
                     f"column {k} is {m[k].dtype}{list(m[k].shape[1:])} per step; the learner's episodes "
                     f"hold {ref.dtype}{list(ref.shape[1:])}"
                 )
+            m[k] = m[k].astype(ref.dtype, copy=False)  # float64 from one writer, float32 from another
     records = raw.view(dtype).reshape(u, *record_shape)
     return Upload(actor=int(key[0]), index=int(key[1]), columns=m, records=records)
 

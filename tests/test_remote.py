@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import threading
 import time
+import zipfile
 
 import grpc
 import numpy as np
@@ -195,6 +196,23 @@ def test_malformed_and_oversized_uploads_are_refused_and_the_server_keeps_servin
         "not in the episode schema": _edited(good, source_actor=np.zeros(4, np.int64)),
         "exceeds": good + b"\x00" * (2 << 20),
     }
+    compressed = io.BytesIO()
+    with np.load(io.BytesIO(good), allow_pickle=False) as z:
+        np.savez_compressed(compressed, **{k: z[k] for k in z.files})
+    foreign = io.BytesIO()
+    with zipfile.ZipFile(foreign, "w") as zf, zipfile.ZipFile(io.BytesIO(good)) as src:
+        for info in src.infolist():
+            zf.writestr(info, src.read(info))
+        zf.writestr("notes.txt", b"not an array")
+    cases.update(
+        {
+            "not a stored .npy": compressed.getvalue(),
+            "'notes.txt' is not a stored": foreign.getvalue(),
+            "truncated must have 1 dims": _edited(good, truncated=np.zeros((4, 5), np.float32)),
+            "rewards must have 2 dims": _edited(good, rewards=np.zeros(4, np.float32)),
+            "a_prop must have the shape of a_exec": _edited(good, a_prop=np.zeros((4, 2, 4), np.float32)),
+        }
+    )
     small = NetConfig(**{**FAST.__dict__, "max_upload_bytes": len(good) + 1024})
     server.stop(grace=0)
     server = LearnerServer(d, "127.0.0.1:0", token=TOKEN, cfg=small, log=lambda s: None).start()
@@ -223,6 +241,29 @@ def test_an_upload_that_differs_from_the_learners_episodes_is_refused(tmp_path, 
         client.upload(_edited(wide, __upload__=np.array([7, 1])))
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     client.close()
+
+
+def test_an_actors_float64_columns_join_a_learner_whose_episodes_hold_float32(tmp_path, learner):
+    """The learner's log starts with preloaded demonstrations (float32 flags); a local actor writes
+    its flags as float64: same kind, same layout, so the upload is taken and cast."""
+    learner.stop(grace=0)
+    _commit(learner.run_dir, 1)  # stands for a preloaded demonstration (float32)
+    server = LearnerServer(learner.run_dir, "127.0.0.1:0", token=TOKEN, cfg=FAST, log=lambda s: None).start()
+    actor = _run_dir(tmp_path / "actor")
+    _commit(actor, 1)
+    ep = ExperienceLog(actor).read(0)
+    message = _edited(_good_message(actor), done=ep["done"].astype(np.float64), n_exec=np.full(4, 3.0))
+    client = LearnerClient(server.address, TOKEN, cfg=FAST)
+    try:
+        with pytest.raises(grpc.RpcError, match="n_exec"):  # a column the learner's episodes lack
+            client.upload(message)
+        index, _ = client.upload(_edited(message, n_exec=None))
+        assert ExperienceLog(learner.run_dir).read(index)["done"].dtype == np.float32
+        with pytest.raises(grpc.RpcError, match="done is bool"):  # another kind is refused
+            client.upload(_edited(message, n_exec=None, done=np.zeros(4, bool), __upload__=np.array([7, 5])))
+    finally:
+        client.close()
+        server.stop(grace=0)
 
 
 def test_read_upload_round_trip_and_schema():
@@ -265,14 +306,16 @@ def test_backpressure_one_upload_in_flight_and_the_backlog_waits_on_disk(tmp_pat
     server.start()
     actors = [_run_dir(tmp_path / f"actor{i}") for i in range(3)]
     clients = [LearnerClient(server.address, TOKEN, cfg=FAST) for _ in actors]
+    said = []
     try:
         _commit(actors[0], 1, seed=0)
         ups = [EpisodeUploader(actors[0], clients[0], log=lambda s: None).start()]
         assert entered.wait(60)  # the learner is stuck committing the first upload
         for i, a in enumerate(actors):
             _commit(a, 4, seed=10 + i)  # the actors go on committing locally
-        ups += [EpisodeUploader(a, c, log=lambda s: None).start() for a, c in zip(actors[1:], clients[1:])]
+        ups += [EpisodeUploader(a, c, log=said.append).start() for a, c in zip(actors[1:], clients[1:])]
         _wait(lambda: all(u.retries > 0 for u in ups[1:]), what="busy refusals")  # max_inflight = 1
+        assert any("RESOURCE_EXHAUSTED" in s for s in said)  # refused at once, not queued
         assert all(u.in_flight <= 1 for u in ups) and server.uploads == 0
         assert [u.pending() for u in ups] == [5, 4, 4]
         gate.set()

@@ -26,7 +26,11 @@ def test_three_ray_actors_feed_one_learner_and_swap_to_its_policies(tmp_path, ra
         run_dir,
         preset="tiny",
         env_factory="reach",
-        stream=StreamConfig(batch=8, warmup_steps=2, n_pub=2, checkpoint_every=1000, poll_s=0.1),
+        # Lockstep: each actor's episodes wait for the learner's paced updates, so that actors act
+        # with its later policies however fast or loaded this machine is.
+        stream=StreamConfig(
+            batch=8, warmup_steps=2, n_pub=2, checkpoint_every=1000, poll_s=0.1, updates_per_robot_s=4.0, lockstep=True
+        ),
         actor=ActorConfig(max_decisions=12),
     )
     # The command of the README's "Scaling out" section, in this process (its Ray cluster is local).

@@ -322,6 +322,7 @@ def _remote_actor(run_dir, learner, token, tls_ca, net, act: dict) -> list:
     client = LearnerClient(learner, token, tls_ca=tls_ca, cfg=net or NetConfig())
     try:
         clone_run(client, run_dir, wait_s=act["wait_s"], log=act["log"])
+        client.for_run(run_dir)
         transport = RemotePolicyTransport(client, log=act["log"])
         uploader = EpisodeUploader(run_dir, client, log=act["log"]).start()
         try:

@@ -17,11 +17,23 @@ Methods of ``vla_precision.Stream`` (``stream.receiver.LearnerServer`` serves th
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 
-__all__ = ["NetConfig", "SERVICE", "TOKEN_ENV", "read_token", "parse_address", "chunks", "join_chunks"]
+__all__ = [
+    "NetConfig",
+    "SERVICE",
+    "TOKEN_ENV",
+    "RUN_ID_KEY",
+    "run_id_of",
+    "read_token",
+    "parse_address",
+    "chunks",
+    "join_chunks",
+]
 
 SERVICE = "vla_precision.Stream"
+RUN_ID_KEY = "x-run-id"  # call metadata: which run an actor's directory was cloned from
 TOKEN_ENV = "VLA_STREAM_TOKEN"  # the shared token; or --token_file: never a flag value, which ps shows
 
 
@@ -81,6 +93,11 @@ class NetConfig:
             ("grpc.http2.max_ping_strikes", 0),
             ("grpc.so_reuseport", 0),  # a second learner on the same port fails instead of sharing it
         ]
+
+
+def run_id_of(run_json: bytes) -> str:
+    """A run's identity: the digest of the learner's run.json (an actor's copy keeps it)."""
+    return hashlib.blake2b(run_json, digest_size=12).hexdigest()
 
 
 def read_token(token_file: str | None = None) -> str:

@@ -32,7 +32,7 @@ import numpy as np
 
 from stream.buffers import ExperienceLog, open_writer
 from stream.layout import RunLayout
-from stream.net import SERVICE, NetConfig, chunks, join_chunks
+from stream.net import RUN_ID_KEY, SERVICE, NetConfig, chunks, join_chunks, run_id_of
 from stream.policy import CorruptPolicy, FileTransport
 from stream.wire import (
     HEARTBEAT,
@@ -104,7 +104,10 @@ class LearnerServer:
         if self.episodes.indices():
             self._template = self.episodes.read(self.episodes.indices()[-1])
         self._actions = None  # the run's chunk (H, D), when its run.json says
+        self.run_id = None  # what an actor's copy of this run says it was cloned from
         if os.path.exists(RunLayout(run_dir).run_json):
+            with open(RunLayout(run_dir).run_json, "rb") as f:
+                self.run_id = run_id_of(f.read())
             from acob.config import get_preset
 
             with open(RunLayout(run_dir).run_json) as f:
@@ -154,11 +157,19 @@ class LearnerServer:
         self.stop()
 
     # -- handlers ------------------------------------------------------------------------------
-    def _check(self, context) -> None:
-        got = dict(context.invocation_metadata()).get("authorization", "")
-        if not hmac.compare_digest(got.encode(), self._auth):
+    def _check(self, context, *, same_run: bool = True) -> None:
+        meta = dict(context.invocation_metadata())
+        if not hmac.compare_digest(meta.get("authorization", "").encode(), self._auth):
             self.refused += 1
             context.abort(grpc.StatusCode.UNAUTHENTICATED, "bad or missing token (the learner's VLA_STREAM_TOKEN)")
+        theirs = meta.get(RUN_ID_KEY)
+        if same_run and theirs and self.run_id and theirs != self.run_id:
+            self.refused += 1
+            context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"the actor's run directory is a copy of another run ({theirs}, this learner's is {self.run_id}): "
+                f"give the actor a new --run_dir",
+            )
 
     def _upload(self, request_iterator, context):
         self._check(context)
@@ -239,7 +250,7 @@ class LearnerServer:
             self._stop.wait(0.02)
 
     def _run_files(self, request, context):
-        self._check(context)
+        self._check(context, same_run=False)
         files = run_files(self.run_dir)
         data = pack({name: np.frombuffer(body, np.uint8) for name, body in files.items()})
         yield from chunks(data, self.cfg.chunk_bytes)

@@ -34,11 +34,13 @@ from acob.atomic import atomic_write
 from stream.buffers import ExperienceLog
 from stream.context_store import ContextStore
 from stream.layout import RunLayout
-from stream.net import SERVICE, NetConfig, chunks, join_chunks
+from stream.net import RUN_ID_KEY, SERVICE, NetConfig, chunks, join_chunks, run_id_of
 from stream.policy import PolicyVersion
 from stream.wire import BadMessage, episode_message, read_ack, read_policy, unpack
 
 __all__ = ["LearnerClient", "LinkError", "RemotePolicyTransport", "EpisodeUploader", "clone_run", "actor_id"]
+
+RUN_ID_FILE = "learner_run_id"  # in an actor's run directory: the run it was cloned from
 
 # Failures a retry can cure: the learner is down, restarting, busy or slow.
 _TRANSIENT = {
@@ -63,6 +65,7 @@ class LearnerClient:
         self.address, self.cfg = address, cfg or NetConfig()
         cfg = self.cfg
         self._meta = (("authorization", f"Bearer {token}"),)
+        self._token = token
         opts = cfg.channel_options()
         if tls_ca is not None:
             self.channel = grpc.secure_channel(address, grpc.ssl_channel_credentials(root_certificates=tls_ca), opts)
@@ -71,6 +74,15 @@ class LearnerClient:
         self._upload = self.channel.stream_unary(f"/{SERVICE}/Upload")
         self._subscribe = self.channel.unary_stream(f"/{SERVICE}/Subscribe")
         self._files = self.channel.unary_stream(f"/{SERVICE}/RunFiles")
+
+    def for_run(self, run_dir: str) -> None:
+        """Every later call names the run ``run_dir`` was cloned from; the learner refuses the calls
+        of a copy of another run."""
+        try:
+            with open(os.path.join(run_dir, RUN_ID_FILE)) as f:
+                self._meta = (("authorization", f"Bearer {self._token}"), (RUN_ID_KEY, f.read().strip()))
+        except FileNotFoundError:  # a directory made by hand: nothing to check against
+            pass
 
     def upload(self, message: bytes) -> tuple[int, bool]:
         """Sends one episode message; -> (the learner's episode index, whether it was a retry)."""
@@ -339,4 +351,5 @@ def clone_run(client: LearnerClient, run_dir: str, *, wait_s: float | None = Non
     if "norm_stats.json" in files:
         atomic_write(os.path.join(run_dir, "norm_stats.json"), files["norm_stats.json"])
         spec["extra"]["norm_stats"] = os.path.join(os.path.abspath(run_dir), "norm_stats.json")
+    atomic_write(os.path.join(run_dir, RUN_ID_FILE), run_id_of(files["run.json"]))
     atomic_write(layout.run_json, json.dumps(spec, indent=1))  # last: a run.json means a complete run directory

@@ -496,3 +496,36 @@ def test_network_roles_lose_nothing_through_kill_9_cut_links_and_an_actor_restar
             np.testing.assert_array_equal(held[(me, i)][0], store.get(ep["ctx_id"]))
     finally:
         store.close()
+
+
+def test_an_actor_cloned_from_another_run_is_refused_and_the_runs_chunk_shape_is_checked(tmp_path):
+    import json
+
+    from stream.net import run_id_of
+    from stream.remote import RUN_ID_FILE
+
+    d = _run_dir(tmp_path / "learner")
+    run_json = json.dumps({"preset": "tiny", "model_overrides": {"horizon": 2, "action_dim": 3}, "extra": {}})
+    with open(RunLayout(d).run_json, "w") as f:
+        f.write(run_json)
+    server = LearnerServer(d, "127.0.0.1:0", token=TOKEN, cfg=FAST, log=lambda s: None).start()
+    actor = _run_dir(tmp_path / "actor")
+    _commit(actor, 1)
+    client = LearnerClient(server.address, TOKEN, cfg=FAST)
+    try:
+        with open(os.path.join(actor, RUN_ID_FILE), "w") as f:
+            f.write(run_id_of(b"another run"))
+        client.for_run(actor)
+        with pytest.raises(grpc.RpcError, match="copy of another run") as e:
+            client.upload(_good_message(actor))
+        assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        with open(os.path.join(actor, RUN_ID_FILE), "w") as f:
+            f.write(run_id_of(run_json.encode()))
+        client.for_run(actor)
+        wide = _edited(_good_message(actor), **{k: np.zeros((4, 2, 4), np.float32) for k in ("a_exec", "a_prop")})
+        with pytest.raises(grpc.RpcError, match="the run's chunk"):
+            client.upload(wide)
+        assert client.upload(_good_message(actor)) == (0, False)
+    finally:
+        client.close()
+        server.stop(grace=0)

@@ -32,14 +32,14 @@ import numpy as np
 
 from stream.buffers import ExperienceLog, open_writer
 from stream.layout import RunLayout
-from stream.net import RUN_ID_KEY, SERVICE, NetConfig, chunks, join_chunks, run_id_of
+from stream.net import RUN_ID_KEY, SERVICE, NetConfig, join_chunks, run_id_of
 from stream.policy import CorruptPolicy, FileTransport
 from stream.wire import (
     HEARTBEAT,
     SOURCE_COLUMNS,
     BadMessage,
     ack_message,
-    pack,
+    file_chunk_message,
     policy_message,
     read_upload,
 )
@@ -47,23 +47,21 @@ from stream.wire import (
 __all__ = ["LearnerServer", "run_files"]
 
 
-def run_files(run_dir: str) -> dict[str, bytes]:
-    """What an actor host needs to act for a run: run.json, the Stage-I checkpoint, the norm
-    stats the task env reads (renamed ``norm_stats.json`` in the copy) and the store's layout."""
+def run_files(run_dir: str) -> dict[str, str]:
+    """What an actor host needs to act for a run, as {name in the copy: path here}: run.json,
+    the Stage-I checkpoint, the norm stats the task env reads (``norm_stats.json`` in the copy)
+    and the store's layout."""
     layout = RunLayout(run_dir)
-    with open(layout.run_json, "rb") as f:
-        files = {"run.json": f.read()}
+    files = {"run.json": layout.run_json}
     for root, _, names in os.walk(layout.stage1):
         for n in names:
             path = os.path.join(root, n)
-            with open(path, "rb") as f:
-                files["stage1/" + os.path.relpath(path, layout.stage1)] = f.read()
-    stats = json.loads(files["run.json"]).get("extra", {}).get("norm_stats")
+            files["stage1/" + os.path.relpath(path, layout.stage1)] = path
+    with open(layout.run_json) as f:
+        stats = json.load(f).get("extra", {}).get("norm_stats")
     if stats:
-        with open(stats if os.path.isabs(stats) else os.path.join(os.getcwd(), stats), "rb") as f:
-            files["norm_stats.json"] = f.read()
-    with open(os.path.join(layout.contexts, "store.json"), "rb") as f:
-        files["contexts/store.json"] = f.read()
+        files["norm_stats.json"] = stats if os.path.isabs(stats) else os.path.join(os.getcwd(), stats)
+    files["contexts/store.json"] = os.path.join(layout.contexts, "store.json")
     return files
 
 
@@ -92,6 +90,7 @@ class LearnerServer:
         self._auth = f"Bearer {token}".encode()
         self._lock = threading.Lock()  # one commit at a time: the store has one writer
         self._slots = threading.BoundedSemaphore(cfg.max_inflight)
+        self._clones = threading.BoundedSemaphore(cfg.max_inflight)
         self._stop = threading.Event()
         self.episodes = ExperienceLog(run_dir)
         self.store = open_writer(RunLayout(run_dir).contexts, self.episodes, say=log)
@@ -250,7 +249,17 @@ class LearnerServer:
             self._stop.wait(0.02)
 
     def _run_files(self, request, context):
+        """Each file in chunks read from disk as they are sent (a checkpoint of any size, in
+        bounded memory), at most ``max_inflight`` copies at once."""
         self._check(context, same_run=False)
-        files = run_files(self.run_dir)
-        data = pack({name: np.frombuffer(body, np.uint8) for name, body in files.items()})
-        yield from chunks(data, self.cfg.chunk_bytes)
+        if not self._clones.acquire(timeout=0.5):
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "learner busy (copies of the run in progress)")
+        try:
+            for name, path in run_files(self.run_dir).items():
+                size = os.path.getsize(path)
+                with open(path, "rb") as f:
+                    for offset in range(0, max(size, 1), self.cfg.chunk_bytes):
+                        data = np.frombuffer(f.read(self.cfg.chunk_bytes), np.uint8)
+                        yield file_chunk_message(name, offset, size, data)
+        finally:
+            self._clones.release()

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -34,9 +35,9 @@ from acob.atomic import atomic_write
 from stream.buffers import ExperienceLog
 from stream.context_store import ContextStore
 from stream.layout import RunLayout
-from stream.net import RUN_ID_KEY, SERVICE, NetConfig, chunks, join_chunks, run_id_of
+from stream.net import RUN_ID_KEY, SERVICE, NetConfig, chunks, run_id_of
 from stream.policy import PolicyVersion
-from stream.wire import BadMessage, episode_message, read_ack, read_policy, unpack
+from stream.wire import BadMessage, episode_message, read_ack, read_file_chunk, read_policy
 
 __all__ = ["LearnerClient", "LinkError", "RemotePolicyTransport", "EpisodeUploader", "clone_run", "actor_id"]
 
@@ -93,10 +94,54 @@ class LearnerClient:
         """The policy stream (an iterator of messages; ``cancel()`` ends it)."""
         return self._subscribe(b"", metadata=self._meta)
 
-    def run_files(self) -> dict[str, bytes]:
-        pieces = self._files(b"", timeout=self.cfg.deadline_s, metadata=self._meta)
-        m = unpack(join_chunks(pieces, self.cfg.max_upload_bytes, "the run's files"))
-        return {name: a.tobytes() for name, a in m.items()}
+    def run_files(self, dest: str) -> dict[str, bytes]:
+        """Copies the learner's run files: the Stage-I checkpoint into ``dest/stage1`` as it
+        arrives (any size, bounded memory), the small files returned. The call has no total
+        deadline (a checkpoint may take long on a slow link); it is cancelled once no chunk has
+        arrived for ``dead_after_s``."""
+        call = self._files(b"", metadata=self._meta)
+        heard = [time.monotonic()]
+        done = threading.Event()
+
+        def watchdog():
+            while not done.wait(0.2):
+                if time.monotonic() - heard[0] > self.cfg.dead_after_s:
+                    call.cancel()
+                    return
+
+        threading.Thread(target=watchdog, daemon=True).start()
+        small: dict[str, list[bytes]] = {}
+        handles: dict[str, object] = {}
+        sizes: dict[str, list[int]] = {}  # name -> [bytes announced, bytes received]
+        try:
+            for msg in call:
+                heard[0] = time.monotonic()
+                name, offset, size, body = read_file_chunk(msg)
+                _check_name(name)
+                got = sizes.setdefault(name, [size, 0])
+                if offset != got[1] or size != got[0]:
+                    raise BadMessage(f"{name}: chunk at {offset} of {size} bytes, expected {got[1]} of {got[0]}")
+                got[1] += len(body)
+                if name.startswith("stage1/"):
+                    path = os.path.join(dest, *name.split("/"))
+                    if name not in handles:
+                        os.makedirs(os.path.dirname(path), exist_ok=True)
+                        handles[name] = open(path, "wb")
+                    handles[name].write(body)
+                elif size > self.cfg.max_message_bytes:
+                    raise BadMessage(f"{name} is {size} bytes (at most {self.cfg.max_message_bytes})")
+                else:
+                    small.setdefault(name, []).append(body)
+        finally:
+            done.set()
+            for f in handles.values():
+                f.flush()
+                os.fsync(f.fileno())
+                f.close()
+        short = [n for n, (size, have) in sizes.items() if have != size]
+        if short:
+            raise BadMessage(f"the learner's run files ended short: {short[:4]}")
+        return {name: b"".join(parts) for name, parts in small.items()}
 
     def close(self) -> None:
         self.channel.close()
@@ -306,6 +351,16 @@ class EpisodeUploader:
             self._thread.join(timeout=self.client.cfg.deadline_s + 5)
 
 
+def _check_name(name: str) -> None:
+    """A run file's name must stay inside the run directory."""
+    parts = name.split("/")
+    ok = name in ("run.json", "norm_stats.json", "contexts/store.json") or (
+        parts[0] == "stage1" and len(parts) > 1 and all(p not in ("", ".", "..") for p in parts)
+    )
+    if not ok or os.path.isabs(name):
+        raise BadMessage(f"the learner sent a file outside a run directory: {name!r}")
+
+
 def clone_run(client: LearnerClient, run_dir: str, *, wait_s: float | None = None, log=print) -> None:
     """Makes ``run_dir`` an actor host's copy of the learner's run (nothing if it has a run.json);
     retries with backoff while the learner is unreachable, for at most ``wait_s`` (None: as long
@@ -314,9 +369,13 @@ def clone_run(client: LearnerClient, run_dir: str, *, wait_s: float | None = Non
     if os.path.exists(layout.run_json):
         return
     backoff, t0 = _Backoff(client.cfg), time.monotonic()
+    for part in (layout.contexts, layout.stage1):  # what a clone killed before its run.json left
+        if os.path.exists(part):
+            shutil.rmtree(part)
+    os.makedirs(run_dir, exist_ok=True)
     while True:
         try:
-            files = client.run_files()
+            files = client.run_files(run_dir)
             break
         except grpc.RpcError as e:
             if (err := _fatal(e)) is not None:
@@ -326,23 +385,9 @@ def clone_run(client: LearnerClient, run_dir: str, *, wait_s: float | None = Non
             wait = backoff.next()
             log(f"actor: the learner at {client.address} is unreachable ({e.code().name}); retrying in {wait:.1f} s")
             time.sleep(wait)
-    if os.path.exists(layout.contexts):  # a store left by a clone killed before its run.json
-        import shutil
-
-        shutil.rmtree(layout.contexts)
-    for name in files:
-        parts = name.split("/")
-        ok = name in ("run.json", "norm_stats.json", "contexts/store.json") or (
-            parts[0] == "stage1" and len(parts) > 1 and all(p not in ("", ".", "..") for p in parts)
-        )
-        if not ok or os.path.isabs(name):
-            raise BadMessage(f"the learner sent a file outside a run directory: {name!r}")
-    os.makedirs(run_dir, exist_ok=True)
-    for name, body in files.items():
-        if name.startswith("stage1/"):
-            path = os.path.join(run_dir, *name.split("/"))
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            atomic_write(path, body)
+    missing = [n for n in ("run.json", "contexts/store.json") if n not in files]
+    if missing:
+        raise BadMessage(f"the learner's run files lack {missing}")
     meta = json.loads(files["contexts/store.json"])
     ContextStore.create(
         layout.contexts, tuple(meta["record_shape"]), meta["dtype"], capacity=int(meta["capacity"])

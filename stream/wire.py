@@ -40,6 +40,8 @@ __all__ = [
     "read_ack",
     "policy_message",
     "read_policy",
+    "file_chunk_message",
+    "read_file_chunk",
 ]
 
 _KINDS = "biuf"  # bool, signed, unsigned, float: no objects, strings, void or complex
@@ -245,3 +247,27 @@ def read_policy(data: bytes) -> tuple[tuple[int, int] | None, dict[str, np.ndarr
     if min(version) < 0:
         raise BadMessage(f"policy version {version} is negative")
     return version, m, bool(r[0])
+
+
+# -- the run's files (learner -> a new actor host) ----------------------------------------------
+def file_chunk_message(name: str, offset: int, size: int, data: np.ndarray) -> bytes:
+    """Bytes ``offset``.. of file ``name`` (``size`` bytes in all)."""
+    return pack(
+        {
+            "name": np.frombuffer(name.encode(), np.uint8),
+            "at": np.array([offset, size], np.int64),
+            "data": np.asarray(data, np.uint8),
+        }
+    )
+
+
+def read_file_chunk(data: bytes) -> tuple[str, int, int, bytes]:
+    """-> (name, offset, size, bytes); BadMessage unless the chunk lies inside its file."""
+    m = unpack(data)
+    try:
+        name, (offset, size), body = m["name"].tobytes().decode(), m["at"].tolist(), m["data"]
+    except (KeyError, ValueError, UnicodeDecodeError) as e:
+        raise BadMessage(f"not a file chunk ({e})") from None
+    if body.dtype != np.uint8 or body.ndim != 1 or not 0 <= offset <= size or offset + body.size > size:
+        raise BadMessage(f"a chunk of {name!r} outside its {size} bytes")
+    return name, int(offset), int(size), body.tobytes()

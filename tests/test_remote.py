@@ -529,3 +529,43 @@ def test_an_actor_cloned_from_another_run_is_refused_and_the_runs_chunk_shape_is
     finally:
         client.close()
         server.stop(grace=0)
+
+
+def test_clone_run_copies_the_checkpoint_in_chunks_and_makes_an_empty_store(tmp_path):
+    import json
+
+    from stream.remote import RUN_ID_FILE, clone_run
+
+    d = _run_dir(tmp_path / "learner")
+    stats = tmp_path / "norm_stats.json"
+    stats.write_text('{"mean": [0.0]}')
+    spec = {"preset": "tiny", "model_overrides": {}, "extra": {"norm_stats": str(stats)}}
+    with open(RunLayout(d).run_json, "w") as f:
+        json.dump(spec, f)
+    rng = np.random.default_rng(0)
+    blobs = {"a": rng.bytes(3500), "sub/b": rng.bytes(10), "empty": b""}
+    for name, body in blobs.items():
+        os.makedirs(os.path.dirname(os.path.join(RunLayout(d).stage1, name)), exist_ok=True)
+        with open(os.path.join(RunLayout(d).stage1, name), "wb") as f:
+            f.write(body)
+    cfg = NetConfig(**{**FAST.__dict__, "chunk_bytes": 1000})  # four chunks of "a"
+    server = LearnerServer(d, "127.0.0.1:0", token=TOKEN, cfg=cfg, log=lambda s: None).start()
+    client = LearnerClient(server.address, TOKEN, cfg=cfg)
+    actor = str(tmp_path / "actor")
+    try:
+        os.makedirs(os.path.join(actor, "stage1"))
+        open(os.path.join(actor, "stage1", "stale"), "w").close()  # a clone killed before its run.json
+        clone_run(client, actor, log=lambda s: None)
+    finally:
+        client.close()
+        server.stop(grace=0)
+    for name, body in blobs.items():
+        with open(os.path.join(actor, "stage1", name), "rb") as f:
+            assert f.read() == body
+    assert not os.path.exists(os.path.join(actor, "stage1", "stale"))
+    copy = json.load(open(RunLayout(actor).run_json))
+    assert copy["preset"] == "tiny" and open(copy["extra"]["norm_stats"]).read() == stats.read_text()
+    assert open(os.path.join(actor, RUN_ID_FILE)).read() == server.run_id
+    store = ContextStore.open(RunLayout(actor).contexts, writable=False)
+    assert store.record_shape == SHAPE
+    store.close()

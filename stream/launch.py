@@ -654,7 +654,7 @@ def main(argv=None) -> int:
             )
             print(json.dumps(summary), flush=True)
             return 0
-    except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError, OSError, RuntimeError) as e:
+    except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError, OSError) as e:  # OSError: a link refused
         print(f"stream.launch --role={a.role}: {e}", file=sys.stderr, flush=True)
         return 1
 
@@ -663,7 +663,7 @@ def main(argv=None) -> int:
             summary = run_in_process(
                 a.run_dir, robot_minutes=a.robot_minutes, num_actors=a.num_actors, ray_address=a.ray_address, log=say
             )
-        except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError, OSError, RuntimeError) as e:
+        except (TimeoutError, ValueError, FloatingPointError, FileNotFoundError, OSError) as e:
             print(f"stream.launch --role=both: {e}", file=sys.stderr, flush=True)
             return 1
         summary.pop("state", None)

@@ -46,7 +46,9 @@ class NetConfig:
     largest episode the learner takes. max_message_bytes: any other message. chunk_bytes: upload
     and file chunk size. max_inflight: uploads the learner commits at once (more are refused
     with RESOURCE_EXHAUSTED and retried by the actor after a backoff). max_streams: policy
-    subscriptions served at once."""
+    subscriptions served at once. min_rate_bytes_s: an upload's deadline allows this slow a
+    link (the learner refuses uploads without a deadline, or with a longer one than its largest
+    upload needs, so that no client holds a commit slot without end)."""
 
     deadline_s: float = 60.0
     heartbeat_s: float = 1.0
@@ -58,6 +60,11 @@ class NetConfig:
     chunk_bytes: int = 1 << 20
     max_inflight: int = 2
     max_streams: int = 64
+    min_rate_bytes_s: float = 1 << 20  # the slowest link an upload's deadline allows for
+
+    def upload_deadline(self, nbytes: int) -> float:
+        """An upload's deadline: ``deadline_s`` plus its size at ``min_rate_bytes_s``."""
+        return self.deadline_s + nbytes / self.min_rate_bytes_s
 
     def __post_init__(self):
         for f in dataclasses.fields(self):

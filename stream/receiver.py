@@ -172,6 +172,10 @@ class LearnerServer:
 
     def _upload(self, request_iterator, context):
         self._check(context)
+        left = context.time_remaining()
+        # Any finite deadline a client of another configuration may set, but not an endless one.
+        if left is None or left > 4 * self.cfg.upload_deadline(self.cfg.max_upload_bytes):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "an upload needs a deadline (its size at the link's rate)")
         if not self._slots.acquire(timeout=0.5):
             context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"learner busy ({self.cfg.max_inflight} uploads)")
         try:

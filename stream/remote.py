@@ -55,7 +55,7 @@ _TRANSIENT = {
 }
 
 
-class LinkError(RuntimeError):
+class LinkError(ConnectionError):
     """A refusal no retry cures: a bad token, or a message the learner will not take."""
 
 
@@ -86,8 +86,15 @@ class LearnerClient:
             pass
 
     def upload(self, message: bytes) -> tuple[int, bool]:
-        """Sends one episode message; -> (the learner's episode index, whether it was a retry)."""
-        call = self._upload(chunks(message, self.cfg.chunk_bytes), timeout=self.cfg.deadline_s, metadata=self._meta)
+        """Sends one episode message; -> (the learner's episode index, whether it was a retry).
+        Its deadline grows with its size (``NetConfig.upload_deadline``)."""
+        if len(message) > self.cfg.max_upload_bytes:
+            raise LinkError(
+                f"an episode of {len(message)} bytes exceeds NetConfig.max_upload_bytes = "
+                f"{self.cfg.max_upload_bytes}; raise it on both hosts"
+            )
+        deadline = self.cfg.upload_deadline(len(message))
+        call = self._upload(chunks(message, self.cfg.chunk_bytes), timeout=deadline, metadata=self._meta)
         return read_ack(call)
 
     def subscribe(self):

@@ -224,6 +224,9 @@ def test_malformed_and_oversized_uploads_are_refused_and_the_server_keeps_servin
             assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, what
             assert what in e.value.details(), (what, e.value.details())
         assert server.refused == len(cases) and not ExperienceLog(d).indices()
+        raw = client.channel.stream_unary("/vla_precision.Stream/Upload")
+        with pytest.raises(grpc.RpcError, match="needs a deadline"):  # it could hold a commit slot for ever
+            raw(iter([good]), metadata=(("authorization", f"Bearer {TOKEN}"),))
         assert client.upload(good) == (0, False)  # still serving
     finally:
         client.close()

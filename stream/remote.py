@@ -400,6 +400,9 @@ def clone_run(client: LearnerClient, run_dir: str, *, wait_s: float | None = Non
         layout.contexts, tuple(meta["record_shape"]), meta["dtype"], capacity=int(meta["capacity"])
     ).close()
     spec = json.loads(files["run.json"])
+    # The learner's first episodes are its preloaded demonstrations; this copy's log holds only
+    # this actor's, so its lockstep gate counts every one of them as robot time.
+    spec["stream"]["unpaced_episodes"] = 0
     if "norm_stats.json" in files:
         atomic_write(os.path.join(run_dir, "norm_stats.json"), files["norm_stats.json"])
         spec["extra"]["norm_stats"] = os.path.join(os.path.abspath(run_dir), "norm_stats.json")

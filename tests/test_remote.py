@@ -543,6 +543,7 @@ def test_clone_run_copies_the_checkpoint_in_chunks_and_makes_an_empty_store(tmp_
     stats = tmp_path / "norm_stats.json"
     stats.write_text('{"mean": [0.0]}')
     spec = {"preset": "tiny", "model_overrides": {}, "extra": {"norm_stats": str(stats)}}
+    spec["stream"] = {"unpaced_episodes": 80}  # the learner's 80 preloaded demonstrations
     with open(RunLayout(d).run_json, "w") as f:
         json.dump(spec, f)
     rng = np.random.default_rng(0)
@@ -568,6 +569,7 @@ def test_clone_run_copies_the_checkpoint_in_chunks_and_makes_an_empty_store(tmp_
     assert not os.path.exists(os.path.join(actor, "stage1", "stale"))
     copy = json.load(open(RunLayout(actor).run_json))
     assert copy["preset"] == "tiny" and open(copy["extra"]["norm_stats"]).read() == stats.read_text()
+    assert copy["stream"]["unpaced_episodes"] == 0  # the copy's log holds no demonstrations
     assert open(os.path.join(actor, RUN_ID_FILE)).read() == server.run_id
     store = ContextStore.open(RunLayout(actor).contexts, writable=False)
     assert store.record_shape == SHAPE

@@ -7,7 +7,20 @@ import subprocess
 import threading
 import time
 
-from stream.launch import spawn
+from stream.actor_loop import ActorConfig
+from stream.launch import init_run, spawn
+from stream.learner_loop import StreamConfig
+
+
+def tiny_reach_run(run_dir: str) -> None:
+    """The run the process tests kill and restart: tiny preset, reach env, a quick learner."""
+    init_run(
+        run_dir,
+        preset="tiny",
+        env_factory="reach",
+        stream=StreamConfig(batch=8, warmup_steps=2, n_pub=2, checkpoint_every=4, poll_s=0.1),
+        actor=ActorConfig(max_decisions=12),
+    )
 
 
 class Proc:

@@ -441,19 +441,10 @@ def test_network_roles_lose_nothing_through_kill_9_cut_links_and_an_actor_restar
     (-9) during uploads and restarted on another port, the link cut twice, the actor killed and
     restarted. Every episode the actor committed locally ends on the learner exactly once, with
     its contexts, and the restarted learner's policies reach the actor."""
-    from stream.actor_loop import ActorConfig
-    from stream.launch import init_run
-    from stream.learner_loop import StreamConfig
-    from tests.procs import Proc
+    from tests.procs import Proc, tiny_reach_run
 
     learner_dir, actor_dir = str(tmp_path / "learner"), str(tmp_path / "actor")
-    init_run(
-        learner_dir,
-        preset="tiny",
-        env_factory="reach",
-        stream=StreamConfig(batch=8, warmup_steps=2, n_pub=2, checkpoint_every=4, poll_s=0.1),
-        actor=ActorConfig(max_decisions=12),
-    )
+    tiny_reach_run(learner_dir)
     env = {"VLA_STREAM_TOKEN": TOKEN}
     listen = "--listen=127.0.0.1:0"
     served = r"listening on 127\.0\.0\.1:(\d+) \((\d+) uploaded episodes held\)"

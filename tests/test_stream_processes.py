@@ -6,23 +6,14 @@ import time
 
 import numpy as np
 
-from stream.actor_loop import ActorConfig
 from stream.buffers import ExperienceLog
 from stream.context_store import ContextStore
-from stream.launch import init_run
-from stream.learner_loop import StreamConfig
-from tests.procs import Proc
+from tests.procs import Proc, tiny_reach_run
 
 
 def test_kill_9_and_restart_loses_no_committed_transition(tmp_path):
     run_dir = str(tmp_path / "run")
-    init_run(
-        run_dir,
-        preset="tiny",
-        env_factory="reach",
-        stream=StreamConfig(batch=8, warmup_steps=2, n_pub=2, checkpoint_every=4, poll_s=0.1),
-        actor=ActorConfig(max_decisions=12),
-    )
+    tiny_reach_run(run_dir)
     rng = np.random.default_rng(0)
     learner = Proc(run_dir, "learner")
     actor1 = Proc(run_dir, "actor", "--episodes=60")

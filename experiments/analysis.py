@@ -17,6 +17,7 @@ import os
 import numpy as np
 
 from acob.metrics import mcnemar_p, paired_counts, wilson_interval
+from experiments.layout import TrainLayout
 
 __all__ = [
     "load_runs",
@@ -47,13 +48,13 @@ def load_runs(root: str) -> list[dict]:
     for res in sorted(glob.glob(os.path.join(root, "**", "results.json"), recursive=True)):
         d = os.path.dirname(res)
         run = {"dir": d, "results": _json(res), "episodes": [], "eval": None, "eval_stage1": None}
-        ep = os.path.join(d, "episodes.csv")
+        ep = TrainLayout(d).episodes_csv
         if os.path.exists(ep):
             with open(ep) as f:
                 run["episodes"] = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
-        for key, name in (("eval", "eval.json"), ("eval_stage1", "eval_stage1.json")):
-            if os.path.exists(os.path.join(d, name)):
-                run[key] = _json(os.path.join(d, name))
+        for key, path in (("eval", TrainLayout(d).eval), ("eval_stage1", TrainLayout(d).eval_stage1)):
+            if os.path.exists(path):
+                run[key] = _json(path)
         out.append(run)
     return out
 
@@ -100,7 +101,7 @@ _PER_SEED = ("seed", "stage1_from")
 def _recipe(run: dict) -> str:
     """What makes runs seeds of one experiment: their config.json (experiments.train writes it)
     without the seed; a run without one is an experiment of its own."""
-    path = os.path.join(run["dir"], "config.json")
+    path = TrainLayout(run["dir"]).config
     if not os.path.exists(path):
         return run["dir"]
     return json.dumps({k: v for k, v in _json(path).items() if k not in _PER_SEED}, sort_keys=True)
@@ -225,12 +226,79 @@ def plot_table_one(rows: list[dict], path: str) -> str:
     return path
 
 
-def write_report(root: str, md_path: str, png_path: str, level: float = 0.95) -> list[dict]:
+def training_dynamics(runs: list[dict], task: str, names: list[str] | None = None) -> list[dict]:
+    """The Stage-II curves of every online run of ``task`` (of those named in ``names``, by their
+    directory's name, where given): {"run", "method", "minutes", "autonomous_success_rolling",
+    "intervention_rate_rolling"} (episodes.csv's, over robot minutes), in the order of ``runs``;
+    runs without Stage-II episodes are left out."""
+    out = []
+    for run in runs:
+        rows, name = run["episodes"], os.path.basename(os.path.normpath(run["dir"]))
+        if run["results"].get("task") != task or not rows or (names and name not in names):
+            continue
+        out.append(
+            {
+                "run": name,
+                "method": label(run),
+                "minutes": [r["robot_minutes"] for r in rows],
+                "autonomous_success_rolling": [r.get("autonomous_success_rolling", np.nan) for r in rows],
+                "intervention_rate_rolling": [r.get("intervention_rate_rolling", np.nan) for r in rows],
+            }
+        )
+    return out
+
+
+def plot_training_dynamics(
+    runs: list[dict], path: str, task: str = "rubber_stopper_insertion", names: list[str] | None = None
+) -> str:
+    """docs/figures/training_dynamics.png: rolling autonomous success and intervention rate over
+    robot minutes, one line per online run of ``task`` (``training_dynamics``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = training_dynamics(runs, task, names)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.2), sharex=True)
+    colors = plt.get_cmap("tab10")
+    for i, c in enumerate(curves):
+        kw = {"color": colors(i % 10), "lw": 1.2, "label": f"{c['method']} ({c['run']})"}
+        ax1.plot(c["minutes"], c["autonomous_success_rolling"], **kw)
+        ax2.plot(c["minutes"], c["intervention_rate_rolling"], **kw)
+    ax1.set_ylabel("autonomous success (rolling, 20 episodes)", fontsize=8)
+    ax2.set_ylabel("intervention rate (rolling, 20 episodes)", fontsize=8)
+    for ax in (ax1, ax2):
+        ax.set_xlabel("robot minutes", fontsize=8)
+        ax.set_ylim(-0.02, 1.02)
+    ax1.set_title(f"{task}: Stage II training episodes", fontsize=9)
+    if not curves:
+        ax1.text(0.5, 0.5, "no online runs", ha="center", transform=ax1.transAxes)
+    else:
+        ax2.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def write_report(
+    root: str,
+    md_path: str,
+    png_path: str,
+    level: float = 0.95,
+    dynamics_png: str | None = None,
+    dynamics_task: str = "rubber_stopper_insertion",
+    dynamics_runs: list[str] | None = None,
+) -> list[dict]:
     """Table I of every run under ``root``: its Markdown between the table_one markers of
-    ``md_path`` (appended with them where absent), its figure at ``png_path``; returns the rows."""
+    ``md_path`` (appended with them where absent), its figure at ``png_path``, and with
+    ``dynamics_png`` the training dynamics of every online run of ``dynamics_task`` (of those named
+    in ``dynamics_runs`` where given); returns the rows."""
     from acob.atomic import atomic_write
 
-    rows = table_one(load_runs(root), level)
+    runs = load_runs(root)
+    rows = table_one(runs, level)
     block = f"{TABLE_START}\n{markdown(rows)}\n{TABLE_END}"
     text = open(md_path).read() if os.path.exists(md_path) else ""
     if TABLE_START in text and TABLE_END in text:
@@ -240,6 +308,8 @@ def write_report(root: str, md_path: str, png_path: str, level: float = 0.95) ->
         text = text.rstrip("\n") + ("\n\n" if text else "") + "## Table I (generated)\n\n" + block + "\n"
     atomic_write(md_path, text)
     plot_table_one(rows, png_path)
+    if dynamics_png:
+        plot_training_dynamics(runs, dynamics_png, dynamics_task, dynamics_runs)
     return rows
 
 
@@ -369,7 +439,7 @@ def write_summary(run_dir: str, machine: str, note: str = "") -> dict:
     from acob.atomic import atomic_write
 
     run = next(r for r in load_runs(run_dir) if os.path.samefile(r["dir"], run_dir))
-    config = _json(os.path.join(run_dir, "config.json"))
+    config = _json(TrainLayout(run_dir).config)
     res = run["results"]
 
     def ev(e):
@@ -406,7 +476,7 @@ def write_summary(run_dir: str, machine: str, note: str = "") -> dict:
 
 def _rate_trend(run: str) -> str:
     """Mean per-episode intervention rate over the first and the last fifth of Stage II."""
-    stream = os.path.join(run, "stream")
+    stream = TrainLayout(run).stream
     from stream.training_log import stage2_episodes  # loads jax: not at import
 
     rows = stage2_episodes(stream) if os.path.isdir(stream) else []

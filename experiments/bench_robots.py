@@ -14,6 +14,7 @@ from absl import flags
 
 from acob.config import PRESETS
 from experiments import cli
+from experiments.layout import TrainLayout
 from experiments.logs import quiet_library_logs
 from experiments.pipeline import TrainConfig, train
 from experiments.robots_bench import bench_robots
@@ -48,7 +49,7 @@ def main(argv):
         ),
     )
     res = bench_robots(
-        os.path.join(prep, "stream"),
+        TrainLayout(prep).stream,
         robots,
         episodes_per_robot=_EPISODES.value,
         work=os.path.join(_OUT.value, "work"),

@@ -19,6 +19,7 @@ import json
 import os
 
 from acob.atomic import atomic_write
+from experiments.layout import TrainLayout
 from experiments.pipeline import DEMO_SEED, TrainConfig, collect_demos, train
 from experiments.tasks import budget
 
@@ -76,9 +77,9 @@ def horizon_study(
                 action_power=1.0,
             )  # the study as measured: linear maps
             train(run, tc, log=log)
-            with open(os.path.join(run, "stage1_fit.json")) as f:
+            with open(TrainLayout(run).stage1_fit) as f:
                 fit = json.load(f)
-            with open(os.path.join(run, "eval_stage1.json")) as f:
+            with open(TrainLayout(run).eval_stage1) as f:
                 ev = json.load(f)
             rows.append(
                 {

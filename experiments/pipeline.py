@@ -4,17 +4,7 @@
     python -m experiments.train --task=rubber_stopper_insertion --preset=tiny --robot_minutes=5 --out=/tmp/run
     python -m experiments.evaluate --run=/tmp/run --trials=20
 
-A run directory (``train --out``) holds:
-
-    config.json       the TrainConfig
-    demos/            the demonstrations (stream/demos.py format) unless --demos points elsewhere
-    stage1/           orbax checkpoints of Stage I
-    stream/           the actor-learner run (run.json, contexts/, episodes/, policy/, checkpoints/)
-    tb/, scalars.csv  learner and Stage-I scalars (TensorBoard, long-format CSV)
-    episodes.csv      per-episode training metrics over robot minutes (the paper's four, + rolling),
-                      with the robot that ran each episode and its first and last policy step
-    eval_stage1.json, eval.json   autonomous trials of the Stage-I and the final policy
-    results.json      the summary keys of RESULT_KEYS
+A run directory (``train --out``) is laid out as ``experiments.layout.TrainLayout`` says.
 
 Every stage is resumable: rerunning the same command skips finished stages and
 continues the unfinished one from its files.
@@ -29,6 +19,7 @@ import shutil
 import numpy as np
 
 from acob.atomic import atomic_write
+from experiments.layout import TrainLayout
 from experiments.logs import Progress, ScalarLog, write_csv
 from experiments.run_config import (
     DEMO_SEED,
@@ -87,8 +78,8 @@ __all__ = [
 
 def _log_episode(out: str, scalars: ScalarLog, prog: Progress, note: str = "") -> dict:
     """After each committed Stage-II episode: episodes.csv, the train/ scalars, the progress line."""
-    rows = stage2_episodes(os.path.join(out, "stream"))
-    write_csv(os.path.join(out, "episodes.csv"), rows)
+    rows = stage2_episodes(TrainLayout(out).stream)
+    write_csv(TrainLayout(out).episodes_csv, rows)
     r = rows[-1]
     scalars.write(
         r["episode"],
@@ -117,7 +108,7 @@ def _log_episode(out: str, scalars: ScalarLog, prog: Progress, note: str = "") -
 
 
 def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log, ray_address=None) -> dict:
-    stream_dir = os.path.join(out, "stream")
+    stream_dir = TrainLayout(out).stream
     done = committed_robot_minutes(stream_dir)
     if done >= tc.robot_minutes:
         log(f"stage II: {done:.2f} robot minutes already committed; skipping")
@@ -171,32 +162,33 @@ STAGE1_FIELDS = (
 def _copy_stage1(src: str, out: str, tc: TrainConfig, log) -> None:
     """Copies ``src``'s Stage I (checkpoint, stage1_fit.json, eval_stage1.json) into ``out``
     unless ``out`` has its own; ``src`` must be a finished Stage I with the same settings."""
-    if os.path.exists(os.path.join(out, "stage1")):
+    if os.path.exists(TrainLayout(out).stage1):
         return
     try:
-        other = TrainConfig.load(os.path.join(src, "config.json"))
+        other = TrainConfig.load(TrainLayout(src).config)
     except FileNotFoundError:
         raise FileNotFoundError(f"--stage1_from={src}: no run there (no config.json)") from None
     differ = [f for f in STAGE1_FIELDS if f != "demos" and getattr(other, f) != getattr(tc, f)]
 
     def demo_dir(t, run):
-        return os.path.realpath(t.demos or os.path.join(run, "demos"))
+        return os.path.realpath(t.demos or TrainLayout(run).demos)
 
     if demo_dir(other, src) != demo_dir(tc, out):
         differ.append("demos")
     if differ:
         raise ValueError(f"--stage1_from={src}: its Stage I differs from this run's in {differ}")
-    need = [n for n in ("stage1", "eval_stage1.json") if not os.path.exists(os.path.join(src, n))]
+    have, dst = TrainLayout(src), TrainLayout(out)
+    need = [os.path.basename(p) for p in (have.stage1, have.eval_stage1) if not os.path.exists(p)]
     if need:
         raise FileNotFoundError(f"--stage1_from={src}: its Stage I is not finished (no {need})")
-    for name in ("eval_stage1.json", "stage1_fit.json"):
-        if os.path.exists(os.path.join(src, name)):
-            with open(os.path.join(src, name), "rb") as f:
-                atomic_write(os.path.join(out, name), f.read())
+    for a, b in ((have.eval_stage1, dst.eval_stage1), (have.stage1_fit, dst.stage1_fit)):
+        if os.path.exists(a):
+            with open(a, "rb") as f:
+                atomic_write(b, f.read())
     tmp = os.path.join(out, ".stage1_copy")
     shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(os.path.join(src, "stage1"), tmp)
-    os.replace(tmp, os.path.join(out, "stage1"))  # the checkpoint appears whole or not at all
+    shutil.copytree(TrainLayout(src).stage1, tmp)
+    os.replace(tmp, TrainLayout(out).stage1)  # the checkpoint appears whole or not at all
     log(f"train: Stage I copied from {src}")
 
 
@@ -204,7 +196,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print, ray_address: str
     """Stage I, Stage-I evaluation, Stage II (unless bc_only), final evaluation, results.json.
     ``ray_address``: the Ray cluster a fleet of ``tc.num_actors`` joins (None: a local one)."""
     os.makedirs(out, exist_ok=True)
-    cfg_path = os.path.join(out, "config.json")
+    cfg_path = TrainLayout(out).config
     if tc.demos is not None and not os.path.exists(os.path.join(tc.demos, "meta.json")):
         raise FileNotFoundError(
             f"--demos={tc.demos}: no demonstrations there (no meta.json); record them with "
@@ -238,14 +230,14 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print, ray_address: str
                 io,
                 steps=steps,
                 batch=tc.il_batch,
-                ckpt_dir=os.path.join(out, "stage1"),
+                ckpt_dir=TrainLayout(out).stage1,
                 seed=tc.seed,
                 progress=prog,
                 image_shift=tc.image_shift,
                 on_metrics=lambda s, m: scalars.write(s, {f"stage1/{k}": float(v) for k, v in m.items()}),
             )
             prog.close()
-            fit_path = os.path.join(out, "stage1_fit.json")
+            fit_path = TrainLayout(out).stage1_fit
             if not os.path.exists(fit_path):
                 fit = action_fit(graphs, il, io, data, seed=tc.seed)
                 write_json(fit_path, fit)
@@ -254,7 +246,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print, ray_address: str
                     f"{fit['chunk_mse_predict_mean']:.4f}); R^2 per dim " + " ".join(f"{r:.2f}" for r in fit["r2"])
                 )
         fn = PolicyFn(graphs, io)
-        stage1_eval_path = os.path.join(out, "eval_stage1.json")
+        stage1_eval_path = TrainLayout(out).eval_stage1
         if tc.eval_trials and spec.stage1 and not os.path.exists(stage1_eval_path):
             ev = evaluate_policy(
                 env,
@@ -267,7 +259,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print, ray_address: str
             ev["seed"] = tc.seed + EVAL_SEED
             write_json(stage1_eval_path, ev)
             log(f"stage I: autonomous success {ev['autonomous_success_rate']:.2f} over {ev['trials']} trials")
-        stream_dir = os.path.join(out, "stream")
+        stream_dir = TrainLayout(out).stream
         if spec.agent == "sac":
             prog = Progress("hil_serl", tc.robot_minutes, " robot min")
             try:

@@ -17,6 +17,7 @@ from acob.config import get_preset
 from acob.normalize import load_stats
 from acob.state import init_il
 from envs.operator import TAKEOVER_RULES
+from experiments.layout import TrainLayout
 from experiments.logs import Progress
 from experiments.methods import method_spec
 from experiments.tasks import budget
@@ -316,7 +317,7 @@ def setup_run(out: str, tc: TrainConfig, log=print, collect: bool = True) -> Run
     env = envs.make(
         tc.task, **tc.env_overrides, **({"render": True, "image_size": image_size} if tc.use_images else {})
     )
-    demos = tc.demos or os.path.join(out, "demos")
+    demos = tc.demos or TrainLayout(out).demos
     want = tc.num_demos or (b.sft_demos if spec.sft_budget else b.stage1_demos)
     if (
         not os.path.exists(os.path.join(demos, "meta.json"))
@@ -345,7 +346,7 @@ def setup_run(out: str, tc: TrainConfig, log=print, collect: bool = True) -> Run
     stats = load_stats(os.path.join(demos, "norm_stats.json"))
     chunk_stats = None
     if tc.action_frame == "chunk":
-        path = os.path.join(out, "chunk_norm_stats.json")
+        path = TrainLayout(out).chunk_norm_stats
         if not os.path.exists(path):
             write_json(path, chunk_frame_stats(demos, cfg))
         chunk_stats = read_json(path)

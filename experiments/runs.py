@@ -11,6 +11,7 @@ import numpy as np
 
 from acob.lora import lora_is_zero
 from acob.metrics import mcnemar_p, paired_counts
+from experiments.layout import TrainLayout
 from experiments.run_config import (
     EVAL_SEED,
     RunSetup,
@@ -75,18 +76,18 @@ def run_policy(run: str, which: str = "latest", *, setup: RunSetup | None = None
     Stage-II publication, Stage I's where Stage II never published)."""
     if which not in POLICY_CHOICES:
         raise ValueError(f"policy must be one of {POLICY_CHOICES}, got {which!r}")
-    if not os.path.exists(os.path.join(run, "config.json")):
+    if not os.path.exists(TrainLayout(run).config):
         raise FileNotFoundError(
             f"{run} is not a training run directory (no config.json); pass the --out of experiments.train"
         )
-    tc = TrainConfig.load(os.path.join(run, "config.json"))
+    tc = TrainConfig.load(TrainLayout(run).config)
     r = setup or setup_run(run, tc, log, collect=False)
     if r.spec.agent == "sac":
         raise ValueError(f"{run}: method {tc.method!r} acts through its SAC agent, not the VLA policy")
     il = r.il
     if r.spec.stage1:
-        il = restore_stage1(os.path.join(run, "stage1"), il)
-    stream_dir = os.path.join(run, "stream")
+        il = restore_stage1(TrainLayout(run).stage1, il)
+    stream_dir = TrainLayout(run).stream
     lora, version = il.lora["expert"], None
     if r.spec.online and os.path.exists(RunLayout(stream_dir).run_json):
         il = load_run(stream_dir).il  # the Stage-I weights the actor used
@@ -136,11 +137,11 @@ def evaluate_run(
     and seed. ``num_robots``: trials side by side (default: the run's robots); the trials and
     their resets are the same at any number.
     """
-    if not os.path.exists(os.path.join(run, "config.json")):
+    if not os.path.exists(TrainLayout(run).config):
         raise FileNotFoundError(
             f"{run} is not a training run directory (no config.json); pass the --out of experiments.train"
         )
-    tc = TrainConfig.load(os.path.join(run, "config.json"))
+    tc = TrainConfig.load(TrainLayout(run).config)
     seed = tc.seed + EVAL_SEED if seed is None else int(seed)
     r = setup_run(run, tc, log, collect=False)
     if r.spec.agent == "sac":
@@ -148,7 +149,7 @@ def evaluate_run(
     rp = run_policy(run, "latest", setup=r)
     env, io, graphs, il, lora, version = r.env, r.io, r.graphs, rp.il, rp.lora, rp.version
     spec = r.spec
-    eval_path = os.path.join(run, "eval.json")
+    eval_path = TrainLayout(run).eval
     if reuse and os.path.exists(eval_path) and not video:
         prev = read_json(eval_path)
         if (prev.get("policy_version"), prev.get("trials"), prev.get("seed")) == (
@@ -157,7 +158,7 @@ def evaluate_run(
             seed,
         ):
             return summarize(run)
-    s1_path = os.path.join(run, "eval_stage1.json")
+    s1_path = TrainLayout(run).eval_stage1
     # The final policy is Stage I's when Stage II never ran or never changed it (the stage1_only
     # control publishes its zero-B LoRA: it adds exactly nothing, as Stage I's adds nothing).
     unchanged = version is None or (lora_is_zero(lora) and lora_is_zero(il.lora["expert"]))
@@ -173,7 +174,7 @@ def evaluate_run(
         )
     ev["policy_version"], ev["seed"] = (None if version is None else list(version)), seed
     if video:
-        ev["videos"] = record_videos(env, policy, video, seed, os.path.join(run, "videos"))
+        ev["videos"] = record_videos(env, policy, video, seed, TrainLayout(run).videos)
     write_json(eval_path, ev)
     log(
         f"evaluate: autonomous success {ev['autonomous_success_rate']:.2f} "
@@ -185,10 +186,10 @@ def evaluate_run(
 def evaluate_lora(run: str, lora, trials: int, *, seed: int | None = None) -> dict:
     """Autonomous trials of the run's Stage-II policy with ``lora`` in place of its learned one (an
     offline replay's, experiments.stage2_replay), on the Stage-I evaluation's resets; writes nothing."""
-    tc = TrainConfig.load(os.path.join(run, "config.json"))
+    tc = TrainConfig.load(TrainLayout(run).config)
     seed = tc.seed + EVAL_SEED if seed is None else int(seed)
     r = setup_run(run, tc, lambda s: None, collect=False)
-    il = load_run(os.path.join(run, "stream")).il  # the Stage-I weights the actor used
+    il = load_run(TrainLayout(run).stream).il  # the Stage-I weights the actor used
     policy = make_policy(None, r.graphs, r.io, il.params, lora)
     return evaluate_policy(r.env, policy, trials, seed=seed, executed_steps=r.env.executed_steps)
 
@@ -197,7 +198,7 @@ def _evaluate_sac(run: str, tc: TrainConfig, r: RunSetup, trials: int, seed: int
     """evaluate_run for hil_serl: its SAC policy's mean action, one control step per decision."""
     env, act, state, _ = hil_serl_stage(run, tc, r, robot_minutes=0.0)
     version = [int(state.step)]
-    eval_path = os.path.join(run, "eval.json")
+    eval_path = TrainLayout(run).eval
     if reuse and os.path.exists(eval_path):
         prev = read_json(eval_path)
         if (prev.get("policy_version"), prev.get("trials"), prev.get("seed")) == (version, trials, seed):
@@ -215,11 +216,11 @@ def _evaluate_sac(run: str, tc: TrainConfig, r: RunSetup, trials: int, seed: int
 def stage1_fit(run: str, demos: str | None = None, *, max_samples: int = 1024) -> dict:
     """``action_fit`` of the run's Stage-I policy on ``demos`` (default: the run's own); the result
     is also written to ``<run>/stage1_fit_<basename of demos>.json``."""
-    if not os.path.exists(os.path.join(run, "config.json")):
+    if not os.path.exists(TrainLayout(run).config):
         raise FileNotFoundError(f"{run} is not a training run directory (no config.json)")
-    tc = TrainConfig.load(os.path.join(run, "config.json"))
+    tc = TrainConfig.load(TrainLayout(run).config)
     r = setup_run(run, tc, print, collect=False)
-    il = restore_stage1(os.path.join(run, "stage1"), r.il)
+    il = restore_stage1(TrainLayout(run).stage1, r.il)
     demos = demos or r.demos
     fit = action_fit(r.graphs, il, r.io, demo_dataset(demos, r.io, r.cfg.horizon), max_samples=max_samples)
     fit["demos"] = os.path.abspath(demos)
@@ -252,14 +253,11 @@ def paired_comparison(stage1: dict, final: dict) -> dict:
 
 def summarize(run: str) -> dict:
     """results.json from the run's files (training episodes, evaluations)."""
-    tc = TrainConfig.load(os.path.join(run, "config.json"))
-    rows = stage2_episodes(os.path.join(run, "stream")) if os.path.isdir(os.path.join(run, "stream")) else []
-    ev = read_json(os.path.join(run, "eval.json")) if os.path.exists(os.path.join(run, "eval.json")) else {}
-    ev1 = (
-        read_json(os.path.join(run, "eval_stage1.json"))
-        if os.path.exists(os.path.join(run, "eval_stage1.json"))
-        else {}
-    )
+    lay = TrainLayout(run)
+    tc = TrainConfig.load(lay.config)
+    rows = stage2_episodes(lay.stream) if os.path.isdir(lay.stream) else []
+    ev = read_json(lay.eval) if os.path.exists(lay.eval) else {}
+    ev1 = read_json(lay.eval_stage1) if os.path.exists(lay.eval_stage1) else {}
     last = rows[-1] if rows else {}
     nan = float("nan")
     res = {
@@ -289,5 +287,5 @@ def summarize(run: str) -> dict:
     res.update(paired_comparison(ev1, ev))
     # Strict JSON: an undefined figure (no successful trial, no evaluation) is null, not NaN.
     res = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in res.items()}
-    write_json(os.path.join(run, "results.json"), res)
+    write_json(TrainLayout(run).results, res)
     return res

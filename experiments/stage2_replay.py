@@ -20,6 +20,7 @@ from absl import flags
 from acob.atomic import atomic_write
 from acob.metrics import mcnemar_p, paired_counts
 from experiments import cli
+from experiments.layout import TrainLayout
 from experiments.logs import quiet_library_logs
 from experiments.pipeline import evaluate_lora
 from stream.drift import VARIANTS, replayed_policies
@@ -40,7 +41,7 @@ def main(argv):
     del argv
     quiet_library_logs()
     run = _RUN.value
-    with open(os.path.join(run, "eval_stage1.json")) as f:
+    with open(TrainLayout(run).eval_stage1) as f:
         s1 = json.load(f)
     trials = min(_TRIALS.value, int(s1["trials"]))
     before = np.asarray(s1["success"][:trials], np.float64)

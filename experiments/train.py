@@ -7,7 +7,7 @@
     python -m experiments.train --task=rubber_stopper_insertion --preset=small --obs=images --out=runs/rsi_img
 
 Rerunning the same command continues an interrupted run. Writes results.json
-(see experiments/pipeline.py for the run directory's layout).
+(see experiments/layout.py for the run directory's layout).
 """
 
 import json

@@ -126,3 +126,25 @@ def test_table_one_pairs_each_seed_against_its_stage1_and_the_report_replaces_it
     analysis.write_report(str(runs), str(md), str(png))  # regenerated in place, the rest kept
     again = md.read_text()
     assert again.count(analysis.TABLE_START) == 1 and again.endswith("after the table\n")
+
+
+def test_training_dynamics_draws_every_online_run_of_the_task_from_its_episodes(tmp_path):
+    runs = tmp_path / "runs"
+    _run(runs, "acob10", "acob", [1] * 4, [1] * 4, [0.1, 0.4, 0.8])
+    _run(runs, "control10", "stage1_only", [1] * 4, [1] * 4, [0.2, 0.2])
+    _run(runs, "bc", "bc_only", [1] * 4, [1] * 4, [], minutes=0.0)  # no Stage-II episodes
+    other = runs / "other_task"
+    _run(other, "vial", "acob", [1] * 4, [1] * 4, [0.5])
+    res = json.load(open(other / "vial" / "results.json"))
+    json.dump(dict(res, task="vial_transfer"), open(other / "vial" / "results.json", "w"))
+    loaded = analysis.load_runs(str(runs))
+    curves = {c["run"]: c for c in analysis.training_dynamics(loaded, "rubber_stopper_insertion")}
+    assert sorted(curves) == ["acob10", "control10"]  # the offline run and the other task are left out
+    assert curves["acob10"]["minutes"] == [0.5, 1.0, 1.5]
+    assert curves["acob10"]["autonomous_success_rolling"] == [0.1, 0.4, 0.8]
+    assert curves["control10"]["method"] == "stage1_only"
+    named = analysis.training_dynamics(loaded, "rubber_stopper_insertion", names=["control10"])
+    assert [c["run"] for c in named] == ["control10"]
+    md, png, dyn = tmp_path / "r.md", tmp_path / "t.png", tmp_path / "figs" / "training_dynamics.png"
+    analysis.write_report(str(runs), str(md), str(png), dynamics_png=str(dyn))
+    assert dyn.exists() and dyn.stat().st_size > 1000

@@ -258,7 +258,7 @@ def hil_serl_stage(out: str, tc: TrainConfig, r: RunSetup, *, robot_minutes: flo
     """hil_serl's online stage (stream.hil_serl) for ``robot_minutes``, or with 0 its saved state;
     ``on_episode`` is called after each committed episode."""
     return run_hil_serl(
-        out,
+        TrainLayout(out).stream,
         task=tc.task,
         env_overrides=tc.env_overrides,
         io=r.io,

@@ -142,7 +142,7 @@ def _demo_episodes(demos_dir: str, io, use_images: bool):
 
 
 def run_hil_serl(
-    out: str,
+    stream_dir: str,
     *,
     task: str,
     env_overrides: dict,
@@ -157,9 +157,8 @@ def run_hil_serl(
     on_episode=None,
     log=print,
 ):
-    """Runs (or resumes) the online stage in ``out/stream``; returns (env, act, final SAC state).
+    """Runs (or resumes) the online stage in ``stream_dir``; returns (env, act, final SAC state).
     ``operator_takeover``: the simulated operator's take-over rule (envs.operator.TAKEOVER_RULES)."""
-    stream_dir = os.path.join(out, "stream")
     env = single_step_env(
         task, env_overrides, **({"render": True, "image_size": io.cfg.image_size} if use_images else {})
     )

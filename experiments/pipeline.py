@@ -51,7 +51,7 @@ from stream.layout import RunLayout
 from stream.learner_loop import StreamConfig
 from stream.stage1 import PolicyFn, action_fit, demo_dataset, evaluate_policy, make_policy, train_stage1
 from stream.task_io import fit_progress_model, preload_demos
-from stream.training_log import committed_robot_minutes, stage2_episodes
+from stream.training_log import Stage2Rows, committed_robot_minutes
 
 # The pipeline's face: its steps (train) and, re-exported, the run's configuration
 # (experiments.run_config) and readers (experiments.runs) that scripts and notebooks use with it.
@@ -76,35 +76,42 @@ __all__ = [
 ]
 
 
-def _log_episode(out: str, scalars: ScalarLog, prog: Progress, note: str = "") -> dict:
-    """After each committed Stage-II episode: episodes.csv, the train/ scalars, the progress line."""
-    rows = stage2_episodes(TrainLayout(out).stream)
-    write_csv(TrainLayout(out).episodes_csv, rows)
-    r = rows[-1]
-    scalars.write(
-        r["episode"],
-        {
-            f"train/{k}": r[k]
-            for k in (
-                "robot_minutes",
-                "autonomous_success",
-                "effective_success",
-                "interventions",
-                "intervention_rate",
-                "cumulative_interventions",
-                "autonomous_success_rolling",
-                "effective_success_rolling",
-                "intervention_rate_rolling",
-            )
-        },
-    )
-    scalars.flush()
-    prog.update(
-        r["robot_minutes"],
-        f"ep {r['episode']} auto {r['autonomous_success_rolling']:.2f} "
-        f"intv {r['intervention_rate_rolling']:.2f} {note}",
-    )
-    return r
+_TRAIN_SCALARS = (
+    "robot_minutes",
+    "autonomous_success",
+    "effective_success",
+    "interventions",
+    "intervention_rate",
+    "cumulative_interventions",
+    "autonomous_success_rolling",
+    "effective_success_rolling",
+    "intervention_rate_rolling",
+)
+
+
+def _episode_logger(out: str, scalars: ScalarLog, prog: Progress):
+    """The callback after each committed Stage-II episode: episodes.csv, the train/ scalars of
+    every episode committed since the last call, the progress line. It reads only the new
+    episodes (stream.training_log.Stage2Rows)."""
+    rows, logged = Stage2Rows(TrainLayout(out).stream), 0
+
+    def log_episode(note: str = "") -> dict:
+        nonlocal logged
+        all_rows = rows.update()
+        write_csv(TrainLayout(out).episodes_csv, all_rows)
+        for r in all_rows[logged:]:
+            scalars.write(r["episode"], {f"train/{k}": r[k] for k in _TRAIN_SCALARS})
+        logged = len(all_rows)
+        scalars.flush()
+        r = all_rows[-1]
+        prog.update(
+            r["robot_minutes"],
+            f"ep {r['episode']} auto {r['autonomous_success_rolling']:.2f} "
+            f"intv {r['intervention_rate_rolling']:.2f} {note}",
+        )
+        return r
+
+    return log_episode
 
 
 def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log, ray_address=None) -> dict:
@@ -119,8 +126,10 @@ def _run_stage2(out: str, tc: TrainConfig, spec, scalars: ScalarLog, log, ray_ad
         if step % 10 == 0:
             scalars.write(step, {f"learner/{k}": float(v) for k, v in m.items() if np.ndim(v) == 0})
 
+    log_episode = _episode_logger(out, scalars, prog)
+
     def on_episode(summary):
-        _log_episode(out, scalars, prog, f"policy v{max(summary['policy_versions'])}")
+        log_episode(f"policy v{max(summary['policy_versions'])}")
 
     try:
         return run_in_process(
@@ -263,9 +272,8 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print, ray_address: str
         if spec.agent == "sac":
             prog = Progress("hil_serl", tc.robot_minutes, " robot min")
             try:
-                hil_serl_stage(
-                    out, tc, r, robot_minutes=tc.robot_minutes, on_episode=lambda e: _log_episode(out, scalars, prog)
-                )
+                log_episode = _episode_logger(out, scalars, prog)
+                hil_serl_stage(out, tc, r, robot_minutes=tc.robot_minutes, on_episode=lambda e: log_episode())
             finally:
                 prog.close()
         elif spec.online and tc.action_frame == "step":

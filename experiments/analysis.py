@@ -17,7 +17,7 @@ import os
 import numpy as np
 
 from acob.metrics import mcnemar_p, paired_counts, wilson_interval
-from experiments.layout import TrainLayout
+from experiments.layout import RESULT_KEYS, TrainLayout
 
 __all__ = [
     "load_runs",
@@ -65,21 +65,8 @@ def label(run: dict) -> str:
 
 
 def results_table(runs: list[dict]) -> list[dict]:
-    keys = (
-        "task",
-        "method",
-        "ablation",
-        "autonomous_success_rate",
-        "wilson_low",
-        "wilson_high",
-        "effective_success_rate",
-        "interventions",
-        "intervention_rate",
-        "mean_success_time_s",
-        "train_robot_minutes",
-        "trials",
-    )
-    return [{k: run["results"].get(k) for k in keys} for run in runs]
+    """One row per run: its results.json's headline keys (RESULT_KEYS)."""
+    return [{k: run["results"].get(k) for k in RESULT_KEYS} for run in runs]
 
 
 def minutes_to_success(run: dict, level: float = 0.95, key: str = "autonomous_success_rolling") -> float | None:

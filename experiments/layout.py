@@ -19,7 +19,23 @@ from __future__ import annotations
 import dataclasses
 import os
 
-__all__ = ["TrainLayout"]
+__all__ = ["RESULT_KEYS", "TrainLayout"]
+
+# The headline keys of results.json (experiments.runs.summarize writes these and more).
+RESULT_KEYS = (
+    "task",
+    "method",
+    "ablation",
+    "autonomous_success_rate",
+    "effective_success_rate",
+    "interventions",
+    "intervention_rate",
+    "mean_success_time_s",
+    "train_robot_minutes",
+    "trials",
+    "wilson_low",
+    "wilson_high",
+)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,7 +11,7 @@ import numpy as np
 
 from acob.lora import lora_is_zero
 from acob.metrics import mcnemar_p, paired_counts
-from experiments.layout import TrainLayout
+from experiments.layout import RESULT_KEYS, TrainLayout
 from experiments.run_config import (
     EVAL_SEED,
     RunSetup,
@@ -40,21 +40,6 @@ __all__ = [
     "stage1_fit",
     "summarize",
 ]
-
-RESULT_KEYS = (
-    "task",
-    "method",
-    "ablation",
-    "autonomous_success_rate",
-    "effective_success_rate",
-    "interventions",
-    "intervention_rate",
-    "mean_success_time_s",
-    "train_robot_minutes",
-    "trials",
-    "wilson_low",
-    "wilson_high",
-)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,5 +1,5 @@
 """Readers of a finished (or running) training run directory: its policies, autonomous
-evaluations, Stage-I fit, paired comparison and results.json (the layout is experiments.pipeline's)."""
+evaluations, Stage-I fit, paired comparison and results.json (laid out as experiments.layout.TrainLayout says)."""
 
 from __future__ import annotations
 

@@ -31,7 +31,6 @@ class Stage2Rows:
         self._reset()
 
     def _reset(self) -> None:
-        self._read: set[int] = set()
         self.rows: list[dict] = []
         self._minutes, self._cumulative, self._completed = 0.0, 0, 0
 
@@ -41,10 +40,10 @@ class Stage2Rows:
         if skip != self._skip:  # preloading ended since the last call: the rows start later
             self._skip = skip
             self._reset()
-        new = [i for i in self._log.indices()[self._skip :] if i not in self._read]
+        # Episodes commit in index order: the rows so far are the first ones after the preloaded.
+        new = self._log.indices()[self._skip + len(self.rows) :]
         first = len(self.rows)
         for i in new:
-            self._read.add(i)
             self.rows.append(self._row(self._log.read(i, keys=_KEYS)))
         if new:
             self._roll(first)
@@ -80,10 +79,11 @@ class Stage2Rows:
     def _roll(self, first: int) -> None:
         """Rolling means of the rows from ``first`` on: each the mean of its own window (the last
         ``window`` rows, fewer at the start), so a row's value does not depend on when it was read."""
+        lo = max(first + 1 - self._window, 0)  # the oldest row a new row's window reaches
         for key in ("autonomous_success", "effective_success", "intervention_rate"):
-            vals = np.asarray([r[key] for r in self.rows], np.float64)
+            vals = np.asarray([r[key] for r in self.rows[lo:]], np.float64)
             for j in range(first, len(self.rows)):
-                self.rows[j][f"{key}_rolling"] = float(vals[max(j + 1 - self._window, 0) : j + 1].mean())
+                self.rows[j][f"{key}_rolling"] = float(vals[max(j + 1 - self._window, 0) - lo : j + 1 - lo].mean())
 
 
 def stage2_episodes(stream_dir: str, control_hz: float = 15.0, window: int = 20) -> list[dict]:

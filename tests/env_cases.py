@@ -36,7 +36,7 @@ class Case:
 
 CASES = {  # heaviest first: conftest hands the groups out in this order
     "tube_brushing": Case(cap=90, twice_decisions=45),  # the tip reaches the mouth by decision 30
-    "vial_transfer": Case(cap=110),
+    "vial_transfer": Case(cap=140),  # the operator rescue of key 0 takes 118 decisions
     "bulb_dropper_transfer": Case(cap=60, twice_decisions=40, rescue_seeds=((1, 0),)),
     # the expert needs 39-52 decisions; at 2x the tip stands on the source's rim by decision 15
     "pipette_transfer_and_ejection": Case(cap=70, twice_decisions=35, cameras_at_critical=True),

@@ -48,8 +48,8 @@ def test_sizes_and_the_api_nest_in_jit_and_vmap(task, env):
     assert st.obs["state"].shape == (3, env.state_size) and st.obs["privileged"].shape == (3, env.privileged_size)
     assert st.reward.shape == st.done.shape == st.success.shape == (3,)
     act = jax.ShapeDtypeStruct((3, env.action_size), jnp.float32)
-    assert jax.tree.structure(jax.eval_shape(jax.vmap(env.step), st, act)) == jax.tree.structure(st)
-    # the compiled entry points nest in a user's jit/vmap (compiler options are top-level only)
+    # the compiled step nests in a user's jit over vmap (compiler options are top-level only); one
+    # trace, since tracing an MJX step costs 15-20 s on two cores and jit_step is step compiled
     nested = jax.eval_shape(jax.jit(jax.vmap(env.jit_step)), st, act)
     assert jax.tree.structure(nested) == jax.tree.structure(st)
     policy = jax.vmap(envs.call_policy, in_axes=(None, 0, 0))

@@ -23,7 +23,7 @@ from tests import env_cases
 from tests.mj_settle import settle
 
 NAME = "vial_transfer"
-CAP = 110
+CAP = env_cases.CASES[NAME].cap  # the task contract's env (one compile)
 
 
 @pytest.fixture(scope="module")

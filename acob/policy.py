@@ -14,7 +14,10 @@ of Eq. 11).
 
 from __future__ import annotations
 
+import functools
+
 import jax
+import numpy as np
 from flax import nnx, struct
 from jaxtyping import Array, Float
 
@@ -22,7 +25,7 @@ from acob.state import Graphs, merge_expert, merge_prefix
 from acob.types import Context, Observation
 from acob.vla import sample_actions, sample_actions_pair
 
-__all__ = ["PolicyOutput", "encode", "sample", "sample_pair", "noise", "act", "jit_policy"]
+__all__ = ["PolicyOutput", "encode", "encode_padded", "sample", "sample_pair", "noise", "act", "jit_policy"]
 
 
 @struct.dataclass
@@ -37,6 +40,23 @@ class PolicyOutput:
 def encode(graphs: Graphs, prefix: nnx.State, obs: Observation) -> tuple[Context, jax.Array]:
     """-> (z_t, feat): the prefix KV cache and the frozen features omega is built from."""
     return merge_prefix(graphs, prefix).encode(obs)
+
+
+def encode_padded(encode_fn, prefix: nnx.State, obs: Observation) -> tuple[Context, np.ndarray]:
+    """``encode_fn(prefix, obs)`` (a jitted ``encode``) with the batch padded to the next power of
+    two by repeating its last row; returns the context and features of the batch's rows, on the
+    host (numpy).
+
+    For batches whose size varies from call to call (a demonstration episode's decisions): each
+    size is a new program, and at the ``small`` preset on a GPU one costs 3-5 s to compile, so
+    80 demonstrations of 23 lengths spent two minutes compiling. Padding and cutting happen on
+    the host, which compiles nothing. Rows are encoded independently, so padding changes no row."""
+    b = obs.batch_size
+    size = 1 << max(b - 1, 0).bit_length()
+    pad = jax.tree.map(lambda x: np.concatenate([x, np.repeat(np.asarray(x)[-1:], size - b, axis=0)]), obs)
+    ctx, feat = jax.device_get(encode_fn(prefix, pad))
+    cut = Context(k=ctx.k[:, :b], v=ctx.v[:, :b], mask=ctx.mask[:b], state=None if ctx.state is None else ctx.state[:b])
+    return cut, feat[:b]
 
 
 def sample(
@@ -69,9 +89,11 @@ def act(graphs: Graphs, params: dict, lora: nnx.State, obs: Observation, rng: ja
     return PolicyOutput(ctx=ctx, feat=feat, actions=sample(graphs, params["expert"], lora, ctx, eps))
 
 
+@functools.lru_cache(maxsize=8)
 def jit_policy(graphs: Graphs):
-    """Jitted (encode, sample, act) for one model: compiled once per input shape, shared by callers
-    that hold a ``graphs`` (static) and pass parameters and LoRAs as arguments."""
+    """Jitted (encode, sample, act) for one model: compiled once per input shape and process,
+    shared by every caller with an equal ``graphs`` (static; graphs compare by structure, so a
+    run loaded twice shares them), which passes parameters and LoRAs as arguments."""
     return (
         jax.jit(lambda prefix, obs: encode(graphs, prefix, obs)),
         jax.jit(lambda expert, lora, ctx, eps: sample(graphs, expert, lora, ctx, eps)),

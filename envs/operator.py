@@ -71,6 +71,7 @@ definitions: ``intervention_steps = executed_steps * #intervened decisions``.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import jax
@@ -144,6 +145,14 @@ class SimulatedOperator:
         self._view = jax.jit(lambda st: env.operator_view(st.data, st.info))
         self._bases = jax.jit(lambda st: jnp.stack([env.base_frame(st.data, s)[1] for s in env.slots]))
         self.reset()
+
+    def spawn(self) -> SimulatedOperator:
+        """Another robot's operator: the same rule and compiled functions (the scripted expert's
+        and the views'), its own episode state. Everything an episode changes is set in
+        ``reset``, so the copy shares nothing mutable."""
+        new = copy.copy(self)
+        new.reset()
+        return new
 
     # -- episode state ----------------------------------------------------------
     def reset(self) -> None:

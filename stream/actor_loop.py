@@ -55,6 +55,15 @@ class ActorEnv:
         np.asarray(getattr(state, "metrics", {}).get("truncated", 0.0)) > 0
     )
 
+    def for_robot(self) -> ActorEnv:
+        """Another robot's ActorEnv: the same env and compiled functions, its own operator state.
+
+        A stateful operator (one with ``spawn``) gives a copy that starts fresh; a stateless one
+        is shared. Robots built this way compile each function once, not once per robot (on a
+        GPU at 64 robots, per-robot copies compiled for minutes before the first episode)."""
+        spawn = getattr(self.operator, "spawn", None)
+        return self if spawn is None else dataclasses.replace(self, operator=spawn())
+
 
 @dataclasses.dataclass(frozen=True)
 class ActorConfig:
@@ -399,11 +408,13 @@ def _run_batched(live: list[_Episode], cmds, envs_, batched, n: int, ac: ActorCo
     """All live robots' chunks as one batched call (idle rows repeat a live robot and hold still).
     The robots are copies of one task: the first robot's env steps them all."""
     rows = live + [live[0]] * (n - len(live))
-    states = jax.tree.map(lambda *x: jnp.stack(x), *[ep.state for ep in rows])
+    # Robots' States live on the host between calls: one transfer each way per decision. Slicing
+    # and stacking device arrays leaf by leaf costs a dispatch per leaf and robot (an MJX State
+    # has about 110 leaves: 50 ms per robot per decision on CPU, and new programs per shape).
+    states = jax.tree.map(lambda *x: np.stack(x), *[jax.device_get(ep.state) for ep in rows])
     a = np.stack([cmds[j][0] if j < len(live) else cmds[0][0] for j in range(n)])
     alive = np.arange(n) < len(live)
-    out, rewards, done = batched(states, jnp.asarray(a), jnp.asarray(alive))
-    rewards, done = np.asarray(rewards), np.asarray(done)
+    out, rewards, done = jax.device_get(batched(states, jnp.asarray(a), jnp.asarray(alive)))
     for j, (ep, (cmd, label, intervened)) in enumerate(zip(live, cmds)):
         ended = np.flatnonzero(done[j] > 0)
         n_exec = int(ended[0]) + 1 if ended.size else ac.executed_steps

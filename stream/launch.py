@@ -341,6 +341,15 @@ def _remote_actor(run_dir, learner, token, tls_ca, net, act: dict) -> list:
         client.close()
 
 
+@functools.lru_cache(maxsize=4)
+def _robot_env(factory: str, cfg, spec_json: str):
+    """The run's ActorEnv, built once per process and run spec: a second actor in one process
+    (the benchmark's passes, a restarted actor thread) reuses its compiled functions instead of
+    compiling them again inside its timed episodes. Robots act through ``for_robot`` copies, so
+    no operator state outlives an actor."""
+    return ENV_FACTORIES[factory](cfg, json.loads(spec_json))
+
+
 def _act(run_dir, transport, uploader, *, episodes, stop, log, on_episode, wait_s, num_robots, seed_offset) -> list:
     r = load_run(run_dir)
     factory = ENV_FACTORIES[r.spec["env_factory"]]
@@ -348,7 +357,9 @@ def _act(run_dir, transport, uploader, *, episodes, stop, log, on_episode, wait_
         raise ValueError(f"{run_dir}/run.json: env_factory 'none' has no env to act in")
     actor = r.actor if num_robots is None else dataclasses.replace(r.actor, num_robots=int(num_robots))
     actor = dataclasses.replace(actor, seed=actor.seed + int(seed_offset))
-    ae = [factory(r.cfg, r.spec) for _ in range(actor.num_robots)]  # each robot its own operator
+    # Each robot its own operator, all of them (and later actors of this process) one set of programs.
+    template = _robot_env(r.spec["env_factory"], r.cfg, json.dumps(r.spec, sort_keys=True))
+    ae = [template.for_robot() for _ in range(actor.num_robots)]
     lora_like = r.il.lora["expert"]
     subscriber = PolicySubscriber(transport, make_placer(lora_like), log=log)
     stop = stop or threading.Event()

@@ -17,6 +17,7 @@ chunks back for the learner. Everything in TaskIO is jnp and jittable.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 
@@ -338,6 +339,13 @@ class OperatorAdapter:
         self.op.reset()
         self._label = None
 
+    def spawn(self) -> OperatorAdapter:
+        """Another robot's adapter: a fresh operator sharing this one's compiled functions."""
+        new = copy.copy(self)
+        new.op = self.op.spawn()
+        new._label = None
+        return new
+
     @property
     def last_takeover(self) -> str | None:
         """Why the last call began a take-over ("tolerance", "stall"), None if it did not."""
@@ -460,7 +468,7 @@ def preload_demos(
             obs_idx = np.append(t_obs, n)
             images = io.episode_images(e, obs_idx) if io.use_images else None
             obs = io.obs_from(e["state"][obs_idx], e["privileged"][obs_idx], images)
-            ctx, feat = encode(il.params["prefix"], obs)
+            ctx, feat = policy.encode_padded(encode, il.params["prefix"], obs)  # one program for all lengths
             # a_exec: what the robot executed (a DART demonstration's noisy commands), the critic's
             # data; a_bc: the clean labels, what BC imitates. Each chunk covers the H control steps
             # from its decision on, as the actor builds an online episode's (executed_chunks).
@@ -512,7 +520,8 @@ def fit_progress_model(stream_dir: str, demos_dir: str, il, graphs, io, executed
     idx = np.append(np.arange(0, n, executed_steps), n)
     images = io.episode_images(e, idx) if io.use_images else None
     encode, _, _ = policy.jit_policy(graphs)
-    _, feat = encode(il.params["prefix"], io.obs_from(e["state"][idx], e["privileged"][idx], images))
+    obs = io.obs_from(e["state"][idx], e["privileged"][idx], images)
+    _, feat = policy.encode_padded(encode, il.params["prefix"], obs)
     params, mse = progress.fit(np.asarray(feat))
     p = np.asarray(progress.predict(params, jnp.asarray(feat)))
     monotone = float(np.mean(np.diff(p) > 0))

@@ -23,6 +23,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from jax import monitoring  # noqa: E402
 
 from acob.config import ACoBConfig, get_preset
 from acob.critic import correction_flags_of
@@ -169,3 +170,18 @@ def pytest_collection_modifyitems(session, config, items):
     items.sort(key=lambda item: (rank.get(item.path.name, len(LONG_FIRST)), task_rank.get(_group(item), 0)))
     for item in items:
         item.add_marker(pytest.mark.xdist_group(_group(item)))
+
+
+_LOWERED = []
+monitoring.register_event_duration_secs_listener(
+    lambda event, secs, **kw: (
+        _LOWERED.append(event) if event == "/jax/core/compile/jaxpr_to_mlir_module_duration" else None
+    )
+)
+
+
+def count_compiles(fn) -> int:
+    """Programs lowered while fn runs (each then compiles, or loads from the persistent cache)."""
+    n = len(_LOWERED)
+    fn()
+    return len(_LOWERED) - n

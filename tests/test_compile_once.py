@@ -5,24 +5,10 @@ by a jitted call (committed) would otherwise compile the whole program twice."""
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import monitoring
 
 from acob.sharding import all_committed, committed
 from envs.compile import jit as env_jit
-
-_COMPILES = []
-monitoring.register_event_duration_secs_listener(
-    lambda event, secs, **kw: (
-        _COMPILES.append(event) if event == "/jax/core/compile/jaxpr_to_mlir_module_duration" else None
-    )
-)
-
-
-def _compiles(fn):
-    """Programs lowered while fn runs (each then compiles, or loads from the persistent cache)."""
-    n = len(_COMPILES)
-    fn()
-    return len(_COMPILES) - n
+from tests.conftest import count_compiles as _compiles
 
 
 def test_committed_places_only_what_is_not_yet_placed():
@@ -55,3 +41,26 @@ def test_a_learner_update_compiles_once_for_loaded_and_updated_states(tiny_model
     again = loaded()
     assert _compiles(lambda: tiny_learner.target_update(again)) == 0
     assert _compiles(lambda: tiny_learner.target_update(s)) == 0  # an updated (committed) state
+
+
+def test_padded_encoding_compiles_one_program_for_every_length_and_changes_no_row(tiny_cfg, tiny_models):
+    """Demonstration episodes of many lengths are encoded through one compiled program (a new
+    length would otherwise be a new program: two minutes of compiles for the shipped demos on a
+    GPU), and padding changes no row's context or features."""
+    from acob import policy
+    from tests.conftest import make_obs
+
+    graphs, il = tiny_models
+    encode, _, _ = policy.jit_policy(graphs)
+    prefix = il.params["prefix"]
+    obs = jax.tree.map(np.asarray, make_obs(tiny_cfg, 8, 3))  # as a demonstration file gives it
+    rows = lambda b: jax.tree.map(lambda x: x[:b], obs)  # noqa: E731
+    assert _compiles(lambda: policy.encode_padded(encode, prefix, rows(5))) == 1
+    assert _compiles(lambda: [policy.encode_padded(encode, prefix, rows(b)) for b in (6, 7, 8)]) == 0
+    full_ctx, full_feat = encode(prefix, obs)
+    for b in (5, 8):
+        ctx, feat = policy.encode_padded(encode, prefix, rows(b))
+        assert ctx.k.shape[1] == ctx.v.shape[1] == ctx.mask.shape[0] == feat.shape[0] == b
+        np.testing.assert_allclose(ctx.k, full_ctx.k[:, :b], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(feat, full_feat[:b], rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(ctx.mask, full_ctx.mask[:b])

@@ -263,6 +263,29 @@ def test_four_robots_on_the_stopper_commit_their_own_episodes_with_each_decision
     assert (eps[0]["policy_step"] == 0).all()
 
 
+def test_robots_of_one_actor_share_compiled_functions_but_not_the_operators_episode(run):
+    """ActorEnv.for_robot (issue 28): another robot's env runs the first one's compiled programs
+    (at 64 robots on a GPU, per-robot copies compiled for minutes) with an operator of its own
+    episode state."""
+    from stream.launch import load_run
+    from stream.task_io import task_env
+    from tests.conftest import count_compiles
+
+    r = load_run(os.path.join(run[0], "stream"))
+    first = task_env(r.cfg, r.spec)
+    other = first.for_robot()
+    state = first.env.jit_reset(jax.random.key(3))
+    prop = np.zeros((r.cfg.horizon, first.env.action_size), np.float32)
+    rng = np.random.default_rng(0)
+    first.operator(state, prop, rng)
+    first.obs_fn(state), first.to_model(prop)
+    assert len(first.operator.op.records) == 1 and other.operator.op.records == []
+    assert count_compiles(lambda: (other.operator(state, prop, rng), other.obs_fn(state), other.to_model(prop))) == 0
+    assert len(first.operator.op.records) == len(other.operator.op.records) == 1
+    other.operator.reset()
+    assert other.operator.op.records == [] and len(first.operator.op.records) == 1
+
+
 def test_replayed_variants_are_evaluated_on_the_paired_resets_without_touching_the_run(run):
     """experiments.stage2_replay's parts: each variant replayed from the same start, then its policy
     evaluated on the Stage-I evaluation's resets; a variant that BC-imitates nothing but the

@@ -55,10 +55,20 @@ def correction_flags_of(a_exec, a_prop, intervened, *, dims, steps: int | None, 
     is computed. The stream calls it once per committed episode and stores the flags; the
     learner reads the stored flags."""
 
-    def rep(a):
-        return critic_action_repr(jnp.asarray(a, jnp.float32), dims, steps)
+    # Rows padded to at least 64 and a power of two (zeros, cut off after): an episode's length
+    # would otherwise be a new shape for each of the few operations below, each compiled again for
+    # every new length (on a GPU about 0.1 s each). Episodes up to 64 decisions share one shape.
+    n = len(intervened)
+    size = max(64, 1 << max(n - 1, 0).bit_length())
 
-    return np.asarray(correction_flags(rep(a_exec), rep(a_prop), jnp.asarray(intervened, jnp.float32), eps))
+    def pad(a):
+        a = np.asarray(a, np.float32)
+        return np.concatenate([a, np.zeros((size - n,) + a.shape[1:], np.float32)])
+
+    def rep(a):
+        return critic_action_repr(jnp.asarray(pad(a)), dims, steps)
+
+    return np.asarray(correction_flags(rep(a_exec), rep(a_prop), jnp.asarray(pad(intervened)), eps))[:n]
 
 
 @struct.dataclass

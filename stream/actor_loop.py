@@ -168,9 +168,21 @@ def _stack_obs(obs_list):
     return jax.tree.map(lambda *x: np.concatenate([np.asarray(v) for v in x], axis=0), *obs_list)
 
 
+_JITTED: dict[int, tuple] = {}  # id(env) -> (env, step, reset): the few envs without their own
+
+
 def _env_fns(env):
-    # Envs that cache their compiled functions (envs.ArmEnv) share them with every other user.
-    return getattr(env, "jit_step", None) or jax.jit(env.step), getattr(env, "jit_reset", None) or jax.jit(env.reset)
+    # Envs that cache their compiled functions (envs.ArmEnv) share them with every other user;
+    # another env is jitted once per env object (the process's ActorEnv: one pair of programs for
+    # every actor of the process). The entry holds the env, so its id is not reused meanwhile.
+    step, reset = getattr(env, "jit_step", None), getattr(env, "jit_reset", None)
+    if step is not None and reset is not None:
+        return step, reset
+    if id(env) not in _JITTED:
+        while len(_JITTED) >= 8:
+            _JITTED.pop(next(iter(_JITTED)))
+        _JITTED[id(env)] = (env, step or jax.jit(env.step), reset or jax.jit(env.reset))
+    return _JITTED[id(env)][1:]
 
 
 def run_actor(

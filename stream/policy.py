@@ -19,6 +19,7 @@ polling, so a later good one still arrives.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import re
@@ -299,6 +300,24 @@ class PolicySubscriber:
         self._thread.join(timeout=5)
 
 
+@functools.lru_cache(maxsize=8)
+def _unpacker(shapes: tuple, dtypes: tuple):
+    """The jitted unpack (split, reshape, cast) of one LoRA layout, one per process: an actor built
+    again (a benchmark's next pass, a restarted actor thread) compiles nothing again. One compile
+    per dtype layout of the received buffers (one in practice)."""
+    sizes = [int(np.prod(s)) for s in shapes]
+
+    def _unpack(bufs, groups):
+        out, cursor = [], {}
+        for shape, size, dtype, g in zip(shapes, sizes, dtypes, groups):
+            start = cursor.get(g, 0)
+            out.append(jax.lax.slice_in_dim(bufs[g], start, start + size).reshape(shape).astype(dtype))
+            cursor[g] = start + size
+        return out
+
+    return jax.jit(_unpack, static_argnums=1)
+
+
 def make_placer(like) -> Callable[[dict], object]:
     """The actor's ``place`` for ``PolicySubscriber``: a received ``{path: array}`` tree (any float
     dtype) -> a state shaped and typed like ``like`` on the device, through one host-to-device copy
@@ -311,17 +330,7 @@ def make_placer(like) -> Callable[[dict], object]:
     pure_like = to_pure(like) if isinstance(like, nnx.State) else like
     leaves_like, tree = jax.tree.flatten(pure_like)
     shapes = [tuple(x.shape) for x in leaves_like]
-    sizes = [int(np.prod(s)) for s in shapes]
-
-    def _unpack(bufs, groups):
-        out, cursor = [], {}
-        for shape, size, ref, g in zip(shapes, sizes, leaves_like, groups):
-            start = cursor.get(g, 0)
-            out.append(jax.lax.slice_in_dim(bufs[g], start, start + size).reshape(shape).astype(ref.dtype))
-            cursor[g] = start + size
-        return out
-
-    unpack = jax.jit(_unpack, static_argnums=1)  # one compile per dtype layout (one in practice)
+    unpack = _unpacker(tuple(shapes), tuple(np.dtype(x.dtype).name for x in leaves_like))
 
     def place(pure: dict):
         leaves = jax.tree.leaves(pure)

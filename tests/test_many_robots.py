@@ -80,6 +80,11 @@ def test_robots_stepped_as_one_batched_program_run_the_same_episodes(tmp_path):
             [(s["episode"], s["robot"], s["success"]) for s in summaries],
             [log.read(i) for i in log.indices()],
         )
+    # A second actor in this process (the benchmark's timed pass, a restarted actor thread) runs
+    # the first one's programs: the env maps, the operator and the policy compile nothing again.
+    from tests.conftest import count_compiles
+
+    assert count_compiles(lambda: actor_main(run_dir, episodes=3, log=lambda s: None, wait_s=60)) == 0
     assert got["host"][0] == got["vmap"][0] and len(got["host"][1]) == 7
     assert len({r for _, r, _ in got["host"][0]}) == 3
     for a, b in zip(got["host"][1], got["vmap"][1]):

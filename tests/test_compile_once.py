@@ -55,8 +55,10 @@ def test_padded_encoding_compiles_one_program_for_every_length_and_changes_no_ro
     prefix = il.params["prefix"]
     obs = jax.tree.map(np.asarray, make_obs(tiny_cfg, 8, 3))  # as a demonstration file gives it
     rows = lambda b: jax.tree.map(lambda x: x[:b], obs)  # noqa: E731
-    assert _compiles(lambda: policy.encode_padded(encode, prefix, rows(5))) == 1
-    assert _compiles(lambda: [policy.encode_padded(encode, prefix, rows(b)) for b in (6, 7, 8)]) == 0
+    # At most one program for four lengths (none if an earlier test of this process encoded 8 rows
+    # of this model: jit_policy is one per model and process); unpadded, each length is one.
+    assert _compiles(lambda: [policy.encode_padded(encode, prefix, rows(b)) for b in (5, 6, 7, 8)]) <= 1
+    assert _compiles(lambda: [policy.encode_padded(encode, prefix, rows(b)) for b in (5, 6, 7, 8)]) == 0
     full_ctx, full_feat = encode(prefix, obs)
     for b in (5, 8):
         ctx, feat = policy.encode_padded(encode, prefix, rows(b))

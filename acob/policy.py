@@ -43,8 +43,8 @@ def encode(graphs: Graphs, prefix: nnx.State, obs: Observation) -> tuple[Context
 
 
 def encode_padded(encode_fn, prefix: nnx.State, obs: Observation) -> tuple[Context, np.ndarray]:
-    """``encode_fn(prefix, obs)`` (a jitted ``encode``) with the batch padded to the next power of
-    two by repeating its last row; returns the context and features of the batch's rows, on the
+    """``encode_fn(prefix, obs)`` (a jitted ``encode``) with the batch padded to at least 64 rows and
+    a power of two by repeating its last row; returns the context and features of the batch's rows, on the
     host (numpy).
 
     For batches whose size varies from call to call (a demonstration episode's decisions): each
@@ -52,7 +52,7 @@ def encode_padded(encode_fn, prefix: nnx.State, obs: Observation) -> tuple[Conte
     80 demonstrations of 23 lengths spent two minutes compiling. Padding and cutting happen on
     the host, which compiles nothing. Rows are encoded independently, so padding changes no row."""
     b = obs.batch_size
-    size = 1 << max(b - 1, 0).bit_length()
+    size = max(64, 1 << max(b - 1, 0).bit_length())  # episodes up to 64 decisions: one program
     pad = jax.tree.map(lambda x: np.concatenate([x, np.repeat(np.asarray(x)[-1:], size - b, axis=0)]), obs)
     ctx, feat = jax.device_get(encode_fn(prefix, pad))
     cut = Context(k=ctx.k[:, :b], v=ctx.v[:, :b], mask=ctx.mask[:b], state=None if ctx.state is None else ctx.state[:b])

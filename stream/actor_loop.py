@@ -11,6 +11,7 @@ observation into the model's (batch of one).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import threading
@@ -62,7 +63,11 @@ class ActorEnv:
         is shared. Robots built this way compile each function once, not once per robot (on a
         GPU at 64 robots, per-robot copies compiled for minutes before the first episode)."""
         spawn = getattr(self.operator, "spawn", None)
-        return self if spawn is None else dataclasses.replace(self, operator=spawn())
+        if spawn is not None:
+            return dataclasses.replace(self, operator=spawn())
+        if hasattr(self.operator, "reset"):  # stateful without spawn: a copy of its own
+            return dataclasses.replace(self, operator=copy.deepcopy(self.operator))
+        return self
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,11 +183,12 @@ def _env_fns(env):
     step, reset = getattr(env, "jit_step", None), getattr(env, "jit_reset", None)
     if step is not None and reset is not None:
         return step, reset
-    if id(env) not in _JITTED:
+    entry = _JITTED.get(id(env))
+    if entry is None:
         while len(_JITTED) >= 8:
-            _JITTED.pop(next(iter(_JITTED)))
-        _JITTED[id(env)] = (env, step or jax.jit(env.step), reset or jax.jit(env.reset))
-    return _JITTED[id(env)][1:]
+            _JITTED.pop(next(iter(_JITTED)), None)
+        entry = _JITTED[id(env)] = (env, step or jax.jit(env.step), reset or jax.jit(env.reset))
+    return entry[1:]
 
 
 def run_actor(
@@ -239,6 +245,8 @@ def run_actor(
             return
         ae = envs_[i]
         state = fns[i][1](jax.random.fold_in(key, number))
+        if vmapped:  # batched robots' States live on the host (_run_batched), from the first decision on
+            state = jax.device_get(state)
         if hasattr(ae.operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh
             ae.operator.reset()
         robots[i] = _Episode(i, number, state, ac.keep_observations)

@@ -341,8 +341,19 @@ def _remote_actor(run_dir, learner, token, tls_ca, net, act: dict) -> list:
         client.close()
 
 
+def _files_stamp(spec: dict) -> tuple:
+    """(absolute path, mtime, size) of each file the env factory reads (``extra``'s paths: the norm
+    stats): a file rewritten in this process builds a new ActorEnv instead of reusing a stale one."""
+    out = []
+    for v in sorted(map(str, spec.get("extra", {}).values())):
+        if os.path.isfile(v):
+            st = os.stat(v)
+            out.append((os.path.abspath(v), st.st_mtime_ns, st.st_size))
+    return tuple(out)
+
+
 @functools.lru_cache(maxsize=4)
-def _robot_env(factory: str, cfg, spec_json: str):
+def _robot_env(factory: str, cfg, spec_json: str, files: tuple):
     """The run's ActorEnv, built once per process and run spec: a second actor in one process
     (the benchmark's passes, a restarted actor thread) reuses its compiled functions instead of
     compiling them again inside its timed episodes. Robots act through ``for_robot`` copies, so
@@ -358,7 +369,7 @@ def _act(run_dir, transport, uploader, *, episodes, stop, log, on_episode, wait_
     actor = r.actor if num_robots is None else dataclasses.replace(r.actor, num_robots=int(num_robots))
     actor = dataclasses.replace(actor, seed=actor.seed + int(seed_offset))
     # Each robot its own operator, all of them (and later actors of this process) one set of programs.
-    template = _robot_env(r.spec["env_factory"], r.cfg, json.dumps(r.spec, sort_keys=True))
+    template = _robot_env(r.spec["env_factory"], r.cfg, json.dumps(r.spec, sort_keys=True), _files_stamp(r.spec))
     ae = [template.for_robot() for _ in range(actor.num_robots)]
     lora_like = r.il.lora["expert"]
     subscriber = PolicySubscriber(transport, make_placer(lora_like), log=log)

@@ -468,7 +468,7 @@ def preload_demos(
             obs_idx = np.append(t_obs, n)
             images = io.episode_images(e, obs_idx) if io.use_images else None
             obs = io.obs_from(e["state"][obs_idx], e["privileged"][obs_idx], images)
-            ctx, feat = policy.encode_padded(encode, il.params["prefix"], obs)  # one program for all lengths
+            ctx, feat = policy.encode_padded(encode, il.params["prefix"], obs)  # one program up to 64 decisions
             # a_exec: what the robot executed (a DART demonstration's noisy commands), the critic's
             # data; a_bc: the clean labels, what BC imitates. Each chunk covers the H control steps
             # from its decision on, as the actor builds an online episode's (executed_chunks).

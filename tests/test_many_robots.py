@@ -90,3 +90,31 @@ def test_robots_stepped_as_one_batched_program_run_the_same_episodes(tmp_path):
     for a, b in zip(got["host"][1], got["vmap"][1]):
         for k in ("a_exec", "a_prop", "rewards", "n_exec", "done", "truncated", "intervened"):
             np.testing.assert_allclose(a[k], b[k], atol=1e-6, err_msg=k)
+
+
+def test_each_robot_gets_its_own_state_of_a_stateful_operator():
+    """ActorEnv.for_robot: an operator with ``spawn`` spawns, one with only ``reset`` is copied,
+    a plain function (stateless) is shared; the env and maps are always shared."""
+    from stream.actor_loop import ActorEnv
+
+    class Counting:  # a stateful operator without spawn
+        def __init__(self):
+            self.calls = []
+
+        def reset(self):
+            self.calls = []
+
+        def __call__(self, state, proposal, rng):
+            self.calls.append(state)
+            return False, proposal
+
+    def stateless(state, proposal, rng):
+        return False, proposal
+
+    env = object()
+    first = ActorEnv(env=env, obs_fn=len, operator=Counting(), to_env=abs, to_model=abs)
+    other = first.for_robot()
+    other.operator(1, [0.0], None)
+    assert other.operator.calls == [1] and first.operator.calls == [] and other.env is env
+    plain = ActorEnv(env=env, obs_fn=len, operator=stateless, to_env=abs, to_model=abs)
+    assert plain.for_robot() is plain

@@ -19,6 +19,7 @@ from jaxtyping import Array, Float
 from acob.config import ModelConfig
 from acob.layers import layer_norm
 from acob.losses import correction_flags
+from acob.types import padded_rows
 
 __all__ = [
     "CriticEnsemble",
@@ -59,7 +60,7 @@ def correction_flags_of(a_exec, a_prop, intervened, *, dims, steps: int | None, 
     # would otherwise be a new shape for each of the few operations below, each compiled again for
     # every new length (on a GPU about 0.1 s each). Episodes up to 64 decisions share one shape.
     n = len(intervened)
-    size = max(64, 1 << max(n - 1, 0).bit_length())
+    size = padded_rows(n)
 
     def pad(a):
         a = np.asarray(a, np.float32)

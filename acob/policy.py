@@ -22,7 +22,7 @@ from flax import nnx, struct
 from jaxtyping import Array, Float
 
 from acob.state import Graphs, merge_expert, merge_prefix
-from acob.types import Context, Observation
+from acob.types import Context, Observation, padded_rows
 from acob.vla import sample_actions, sample_actions_pair
 
 __all__ = ["PolicyOutput", "encode", "encode_padded", "sample", "sample_pair", "noise", "act", "jit_policy"]
@@ -52,7 +52,7 @@ def encode_padded(encode_fn, prefix: nnx.State, obs: Observation) -> tuple[Conte
     80 demonstrations of 23 lengths spent two minutes compiling. Padding and cutting happen on
     the host, which compiles nothing. Rows are encoded independently, so padding changes no row."""
     b = obs.batch_size
-    size = max(64, 1 << max(b - 1, 0).bit_length())  # episodes up to 64 decisions: one program
+    size = padded_rows(b)
     pad = jax.tree.map(lambda x: np.concatenate([x, np.repeat(np.asarray(x)[-1:], size - b, axis=0)]), obs)
     ctx, feat = jax.device_get(encode_fn(prefix, pad))
     cut = Context(k=ctx.k[:, :b], v=ctx.v[:, :b], mask=ctx.mask[:b], state=None if ctx.state is None else ctx.state[:b])

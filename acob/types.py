@@ -21,7 +21,14 @@ import jax.numpy as jnp
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
-__all__ = ["Context", "Observation", "Transition", "ILBatch", "StepBatch"]
+__all__ = ["Context", "Observation", "Transition", "ILBatch", "StepBatch", "padded_rows"]
+
+
+def padded_rows(n: int) -> int:
+    """The batch size a varying batch of ``n`` rows is padded to: at least 64, a power of two. Each
+    new batch size is a new compiled program, so episodes of any length up to 64 decisions share
+    one (acob.policy.encode_padded, acob.critic.correction_flags_of)."""
+    return max(64, 1 << max(n - 1, 0).bit_length())
 
 
 @struct.dataclass

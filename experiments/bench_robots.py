@@ -4,7 +4,7 @@ whole Stage-II loop, with the learner's share (experiments/robots_bench.py says 
     python -m experiments.bench_robots --task=rubber_stopper_insertion --preset=small --num_robots=1,4,16,64,256
 
 It prepares (or reuses) a Stage-II run directory under --out with a short Stage I (the policy's
-quality does not matter to the timing), then times each N on copies of it.
+quality does not matter to the timing), then times each N on copies of it, and writes <out>/bench.json after each N.
 """
 
 import json
@@ -12,6 +12,7 @@ import os
 
 from absl import flags
 
+from acob.atomic import atomic_write
 from acob.config import PRESETS
 from experiments import cli
 from experiments.layout import TrainLayout
@@ -48,14 +49,21 @@ def main(argv):
             max_decisions=_MAX_DECISIONS.value,
         ),
     )
+
+    def write(rows):  # after each N, so that a run cut short keeps the rows it made
+        doc = {"task": _TASK.value, "preset": _PRESET.value, "rows": rows}
+        atomic_write(os.path.join(_OUT.value, "bench.json"), json.dumps(doc, indent=1))
+        return doc
+
     res = bench_robots(
         TrainLayout(prep).stream,
         robots,
         episodes_per_robot=_EPISODES.value,
         work=os.path.join(_OUT.value, "work"),
         loop=_LOOP.value,
+        on_row=write,
     )
-    print(json.dumps({"task": _TASK.value, "preset": _PRESET.value, "rows": res}, indent=1), flush=True)
+    print(json.dumps(write(res), indent=1), flush=True)
 
 
 if __name__ == "__main__":

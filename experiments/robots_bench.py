@@ -58,19 +58,22 @@ def _actor_alone(run_dir: str, n: int, episodes: int) -> dict:
     pub.publish(0, to_pure(r.il.lora["expert"]), block=True)
     pub.close()
     actor_main(run_dir, episodes=n, num_robots=n, log=lambda s: None)  # compiles
-    wall, minutes = _timed(run_dir, n, episodes)
-    return {"wall_s": wall, "robot_minutes": minutes, "s_per_robot_minute": wall / minutes}
+    wall, minutes, phases = _timed(run_dir, n, episodes)
+    return {"wall_s": wall, "robot_minutes": minutes, "s_per_robot_minute": wall / minutes, **phases}
 
 
-def _timed(run_dir: str, n: int, episodes: int) -> tuple[float, float]:
-    """(wall s of ``episodes`` episodes at ``n`` robots less the actor's setup, their robot minutes)."""
+def _timed(run_dir: str, n: int, episodes: int) -> tuple[float, float, dict]:
+    """(wall s of ``episodes`` episodes at ``n`` robots less the actor's setup, their robot minutes,
+    {"phase_s_per_robot_minute": {phase: s}}: where the actor's time went, stream.actor_loop.PHASES)."""
     t0 = time.perf_counter()
     actor_main(run_dir, episodes=0, num_robots=n, log=lambda s: None)  # the setup alone
     setup = time.perf_counter() - t0
     first = ExperienceLog(run_dir).next_index()
+    phase_s: dict[str, float] = {}
     t0 = time.perf_counter()
-    actor_main(run_dir, episodes=episodes, num_robots=n, log=lambda s: None)
-    return time.perf_counter() - t0 - setup, _robot_minutes(run_dir, first)
+    actor_main(run_dir, episodes=episodes, num_robots=n, log=lambda s: None, phase_s=phase_s)
+    wall, minutes = time.perf_counter() - t0 - setup, _robot_minutes(run_dir, first)
+    return wall, minutes, {"phase_s_per_robot_minute": {k: v / minutes for k, v in phase_s.items()}}
 
 
 def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20) -> dict:
@@ -96,7 +99,7 @@ def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20
                 f"{max_warmup_passes} passes of {n} episodes"
             )
         c0, b0 = box["cycles"], box["busy"]
-        wall, minutes = _timed(run_dir, n, episodes)
+        wall, minutes, phases = _timed(run_dir, n, episodes)
         c1, busy = box["cycles"], box["busy"] - b0  # the timed pass's cycles only
     finally:
         stop.set()
@@ -107,6 +110,7 @@ def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20
         "s_per_robot_minute": wall / minutes,
         "cta_cycles": c1 - c0,
         "learner_share": min(busy / max(wall, 1e-9), 1.0),
+        **phases,
     }
 
 
@@ -118,9 +122,11 @@ def bench_robots(
     work: str | None = None,
     loop: bool = True,
     log=print,
+    on_row=None,
 ) -> dict:
     """{N: {"actor": {...}, "loop": {...}}} for each N of ``robots`` (see the module docstring);
-    ``stream_dir``: a prepared run's stream directory, copied per N and phase under ``work``."""
+    ``stream_dir``: a prepared run's stream directory, copied per N and phase under ``work``.
+    ``on_row(rows)`` is called with the rows so far after each N (a cut run keeps its rows)."""
     if not os.path.exists(RunLayout(stream_dir).run_json):
         raise FileNotFoundError(f"{stream_dir}: no run.json (prepare it with experiments.train --robot_minutes=0)")
     if preloaded_episodes(stream_dir) != len(ExperienceLog(stream_dir).indices()):
@@ -133,6 +139,8 @@ def bench_robots(
         if loop:
             row["loop"] = _whole_loop(_copy(stream_dir, os.path.join(work, f"loop_{n}")), n, episodes)
         out[n] = row
+        if on_row is not None:
+            on_row(dict(out))
         log(
             f"bench_robots: N={n}: actor {row['actor']['s_per_robot_minute']:.1f} s per robot minute"
             + (
@@ -141,5 +149,7 @@ def bench_robots(
                 if loop
                 else ""
             )
+            + "; actor phases, s per robot minute: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in row["actor"]["phase_s_per_robot_minute"].items())
         )
     return out

@@ -11,6 +11,7 @@ observation into the model's (batch of one).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import functools
@@ -29,7 +30,7 @@ from stream.buffers import TAKEOVER_REASONS, EpisodeSteps, ExperienceLog, commit
 from stream.codec import ContextCodec
 from stream.policy import PolicySubscriber, PolicyVersion
 
-__all__ = ["ActorConfig", "ActorCore", "ActorEnv", "Operator", "executed_chunks", "run_actor"]
+__all__ = ["PHASES", "ActorConfig", "ActorCore", "ActorEnv", "Operator", "executed_chunks", "run_actor"]
 
 # operator(env_state, proposal [H, D] in env units, rng) -> (intervened, command chunk [H, D]).
 # An operator may also expose ``last_takeover``: why its last call began a take-over (one of
@@ -206,6 +207,7 @@ def run_actor(
     before_episode: Callable[[], None] | None = None,
     log: Callable[[str], None] = lambda s: None,
     on_episode: Callable[[dict], None] | None = None,
+    phase_s: dict[str, float] | None = None,
 ) -> list:
     """Runs episodes until ``episodes`` or ``stop``; commits each (Algorithm 1, actor side).
 
@@ -217,7 +219,10 @@ def run_actor(
 
     ``critic_dims``/``critic_steps`` (P_c) and ``correction_eps`` (eps_a, ACoBConfig) define the
     correction flag c_t stored with each transition. ``before_episode`` runs at every episode
-    start (lockstep pacing waits there for the learner)."""
+    start (lockstep pacing waits there for the learner). ``phase_s``, if given, gathers the wall
+    seconds spent in each of ``PHASES`` (host clock: device work still running when a phase ends is
+    counted in the phase that waits for it), for benchmarks to say where an actor's time goes."""
+    clock = _PhaseClock(phase_s)
     envs_ = list(actor_env) if isinstance(actor_env, (list, tuple)) else [actor_env]
     n = len(envs_)
     if n != ac.num_robots:
@@ -240,13 +245,15 @@ def run_actor(
     def start(i: int) -> None:
         nonlocal number
         if before_episode is not None:
-            before_episode()
+            with clock("gate"):
+                before_episode()
         if stop.is_set():
             return
         ae = envs_[i]
-        state = fns[i][1](jax.random.fold_in(key, number))
-        if vmapped:  # batched robots' States live on the host (_run_batched), from the first decision on
-            state = jax.device_get(state)
+        with clock("reset"):
+            state = fns[i][1](jax.random.fold_in(key, number))
+            # batched robots' States live on the host (_run_batched), from the first decision on
+            state = jax.device_get(state) if vmapped else jax.block_until_ready(state)
         if hasattr(ae.operator, "reset"):  # a stateful operator (take-over, hold) starts each episode fresh
             ae.operator.reset()
         robots[i] = _Episode(i, number, state, ac.keep_observations)
@@ -316,32 +323,65 @@ def run_actor(
             live = [r for r in robots if r is not None]
             if not live:
                 break
-            obs_rows = [envs_[r.robot].obs_fn(r.state) for r in live]
-            # Always n rows (idle robots' rows repeat a live one): one compiled shape per run.
-            obs = _stack_obs(obs_rows + [obs_rows[0]] * (n - len(live)))
+            with clock("observe"):
+                obs_rows = [envs_[r.robot].obs_fn(r.state) for r in live]
+                # Always n rows (idle robots' rows repeat a live one): one compiled shape per run.
+                obs = _stack_obs(obs_rows + [obs_rows[0]] * (n - len(live)))
             first = live[0]  # with one robot: the key of (episode, decision), as always
-            ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, first.number * 100_003 + first.t))
-            a_prop = np.asarray(a_prop)
+            with clock("policy"):
+                ctx, feat, a_prop, version = core.act(obs, jax.random.fold_in(key, first.number * 100_003 + first.t))
+                a_prop = np.asarray(a_prop)
             if not np.all(np.isfinite(a_prop[: len(live)])):  # nothing moves on a broken policy
                 raise FloatingPointError(
                     f"actor: policy version {version} proposed a non-finite chunk at "
                     f"episode {first.number}, decision {first.t}; nothing of it was executed"
                 )
-            cmds = [
-                _decide(ep, envs_[ep.robot], obs, ctx, feat, a_prop[j], version, j, np_rng) for j, ep in enumerate(live)
-            ]
-            if vmapped:
-                _run_batched(live, cmds, envs_, batched, n, ac)
-            else:
-                for ep, (cmd, label, intervened) in zip(live, cmds):
-                    _run_chunk(ep, envs_[ep.robot], fns[ep.robot][0], cmd, label, intervened, ac)
+            with clock("operator"):
+                cmds = [
+                    _decide(ep, envs_[ep.robot], obs, ctx, feat, a_prop[j], version, j, np_rng)
+                    for j, ep in enumerate(live)
+                ]
+            with clock("physics"):
+                if vmapped:
+                    _run_batched(live, cmds, envs_, batched, n, ac)
+                else:
+                    for ep, (cmd, label, intervened) in zip(live, cmds):
+                        _run_chunk(ep, envs_[ep.robot], fns[ep.robot][0], cmd, label, intervened, ac)
             for ep in live:
                 if ep.done or ep.t >= ac.max_decisions:
-                    finish(ep)
+                    with clock("commit"):
+                        finish(ep)
                     robots[ep.robot] = None
     finally:
         store.close()  # releases the writer lock, also when an episode raised
     return summaries
+
+
+# Where an actor's wall time goes, in the order of a decision (run_actor's ``phase_s``): waiting at
+# an episode start (lockstep), resets, model observations, the batched policy call, the operators
+# (and the decision's bookkeeping), the control periods, committing finished episodes.
+PHASES = ("gate", "reset", "observe", "policy", "operator", "physics", "commit")
+
+
+class _PhaseClock:
+    """``with clock(phase):`` adds the block's wall seconds to ``out[phase]`` (nothing if out is None)."""
+
+    def __init__(self, out: dict[str, float] | None):
+        self.out = out
+        if out is not None:
+            for p in PHASES:
+                out.setdefault(p, 0.0)
+
+    @contextlib.contextmanager
+    def __call__(self, phase: str):
+        if self.out is None:
+            yield
+            return
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.out[phase] += time.perf_counter() - t0
 
 
 def _decide(ep: _Episode, ae: ActorEnv, obs, ctx, feat, a_prop, version, j: int, np_rng):

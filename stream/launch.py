@@ -297,6 +297,7 @@ def actor_main(
     tls_ca: bytes | None = None,
     net=None,
     seed_offset: int = 0,
+    phase_s: dict | None = None,
 ) -> list:
     """The actor role: acts until ``episodes`` are committed or ``stop``; waits at most
     ``wait_s`` for the learner's first policy. ``num_robots``: simulated robots side by side
@@ -307,9 +308,10 @@ def actor_main(
     ``run_dir`` is then this host's own copy (made from the learner's on first use), where
     episodes are committed before they are uploaded; the call returns once all of them are on
     the learner (or raises TimeoutError after ``wait_s`` without progress, leaving the rest for
-    the next start). ``token``: the shared token; ``tls_ca``: PEM root certificates for TLS."""
+    the next start). ``token``: the shared token; ``tls_ca``: PEM root certificates for TLS.
+    ``phase_s``: filled with the wall seconds of each of ``stream.actor_loop.PHASES``."""
     act = dict(episodes=episodes, stop=stop, log=log, on_episode=on_episode, wait_s=wait_s, num_robots=num_robots)
-    act["seed_offset"] = seed_offset
+    act.update(seed_offset=seed_offset, phase_s=phase_s)
     if learner is not None:
         return _remote_actor(run_dir, learner, token, tls_ca, net, act)
     return _act(run_dir, FileTransport(RunLayout(run_dir).policy), None, **act)
@@ -361,7 +363,9 @@ def _robot_env(factory: str, cfg, spec_json: str, files: tuple):
     return ENV_FACTORIES[factory](cfg, json.loads(spec_json))
 
 
-def _act(run_dir, transport, uploader, *, episodes, stop, log, on_episode, wait_s, num_robots, seed_offset) -> list:
+def _act(
+    run_dir, transport, uploader, *, episodes, stop, log, on_episode, wait_s, num_robots, seed_offset, phase_s=None
+) -> list:
     r = load_run(run_dir)
     factory = ENV_FACTORIES[r.spec["env_factory"]]
     if factory is None:
@@ -413,6 +417,7 @@ def _act(run_dir, transport, uploader, *, episodes, stop, log, on_episode, wait_
             stop=stop,
             log=log,
             on_episode=on_episode,
+            phase_s=phase_s,
         )
     finally:
         subscriber.close()

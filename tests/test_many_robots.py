@@ -84,7 +84,17 @@ def test_robots_stepped_as_one_batched_program_run_the_same_episodes(tmp_path):
     # the first one's programs: the env maps, the operator and the policy compile nothing again.
     from tests.conftest import count_compiles
 
-    assert count_compiles(lambda: actor_main(run_dir, episodes=3, log=lambda s: None, wait_s=60)) == 0
+    import time
+
+    from stream.actor_loop import PHASES
+
+    phase_s, t0 = {}, time.perf_counter()
+    assert count_compiles(lambda: actor_main(run_dir, episodes=3, log=lambda s: None, wait_s=60, phase_s=phase_s)) == 0
+    wall = time.perf_counter() - t0
+    # Where the actor's time went: every phase counted, disjoint, within the call's wall time.
+    assert list(phase_s) == list(PHASES) and all(v >= 0 for v in phase_s.values())
+    assert phase_s["policy"] > 0 and phase_s["physics"] > 0 and phase_s["commit"] > 0
+    assert sum(phase_s.values()) <= wall
     assert got["host"][0] == got["vmap"][0] and len(got["host"][1]) == 7
     assert len({r for _, r, _ in got["host"][0]}) == 3
     for a, b in zip(got["host"][1], got["vmap"][1]):

@@ -82,11 +82,10 @@ def test_robots_stepped_as_one_batched_program_run_the_same_episodes(tmp_path):
         )
     # A second actor in this process (the benchmark's timed pass, a restarted actor thread) runs
     # the first one's programs: the env maps, the operator and the policy compile nothing again.
-    from tests.conftest import count_compiles
-
     import time
 
     from stream.actor_loop import PHASES
+    from tests.conftest import count_compiles
 
     phase_s, t0 = {}, time.perf_counter()
     assert count_compiles(lambda: actor_main(run_dir, episodes=3, log=lambda s: None, wait_s=60, phase_s=phase_s)) == 0

@@ -27,6 +27,12 @@ _EPISODES = flags.DEFINE_integer("episodes_per_robot", 2, "Timed episodes per ro
 _DEMOS = flags.DEFINE_string("demos", "demos/rsi80", "Demonstrations (the run's norm stats and preloaded data).")
 _MAX_DECISIONS = flags.DEFINE_integer("max_decisions", 40, "Episode cap in decisions.", lower_bound=1)
 _LOOP = flags.DEFINE_bool("loop", True, "Also time the whole Stage-II loop (actor and learner).")
+_LAG = flags.DEFINE_integer(
+    "lag_per_robot",
+    0,
+    "Time the loop with pipelined lockstep, a lag of this many episodes per robot (0: plain lockstep).",
+    lower_bound=0,
+)
 _OUT = flags.DEFINE_string("out", "runs/bench_robots", "Work directory.")
 
 
@@ -61,6 +67,7 @@ def main(argv):
         episodes_per_robot=_EPISODES.value,
         work=os.path.join(_OUT.value, "work"),
         loop=_LOOP.value,
+        lag_per_robot=_LAG.value,
         on_row=write,
     )
     print(json.dumps(write(res), indent=1), flush=True)

@@ -76,7 +76,13 @@ def _timed(run_dir: str, n: int, episodes: int) -> tuple[float, float, dict]:
     return wall, minutes, {"phase_s_per_robot_minute": {k: v / minutes for k, v in phase_s.items()}}
 
 
-def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20) -> dict:
+def _whole_loop(run_dir: str, n: int, episodes: int, lag: int = 0, max_warmup_passes: int = 20) -> dict:
+    if lag:  # pipelined lockstep (StreamConfig.lockstep_lag): the roles overlap, lag episodes apart
+        path = RunLayout(run_dir).run_json
+        with open(path) as f:
+            spec = json.load(f)
+        spec["stream"]["lockstep_lag"] = int(lag)
+        atomic_write(path, json.dumps(spec, indent=1).encode())
     stop, box = threading.Event(), {"cycles": 0, "busy": 0.0}
 
     def on_metrics(step, m):  # per CTA cycle: the learner's time in it
@@ -110,6 +116,7 @@ def _whole_loop(run_dir: str, n: int, episodes: int, max_warmup_passes: int = 20
         "s_per_robot_minute": wall / minutes,
         "cta_cycles": c1 - c0,
         "learner_share": min(busy / max(wall, 1e-9), 1.0),
+        "lockstep_lag": int(lag),
         **phases,
     }
 
@@ -121,12 +128,14 @@ def bench_robots(
     episodes_per_robot: int = 2,
     work: str | None = None,
     loop: bool = True,
+    lag_per_robot: int = 0,
     log=print,
     on_row=None,
 ) -> dict:
     """{N: {"actor": {...}, "loop": {...}}} for each N of ``robots`` (see the module docstring);
     ``stream_dir``: a prepared run's stream directory, copied per N and phase under ``work``.
-    ``on_row(rows)`` is called with the rows so far after each N (a cut run keeps its rows)."""
+    ``on_row(rows)`` is called with the rows so far after each N (a cut run keeps its rows).
+    ``lag_per_robot``: the loop runs pipelined lockstep with a lag of that many episodes per robot."""
     if not os.path.exists(RunLayout(stream_dir).run_json):
         raise FileNotFoundError(f"{stream_dir}: no run.json (prepare it with experiments.train --robot_minutes=0)")
     if preloaded_episodes(stream_dir) != len(ExperienceLog(stream_dir).indices()):
@@ -137,7 +146,9 @@ def bench_robots(
         episodes = max(n * episodes_per_robot, n)
         row = {"actor": _actor_alone(_copy(stream_dir, os.path.join(work, f"actor_{n}")), n, episodes)}
         if loop:
-            row["loop"] = _whole_loop(_copy(stream_dir, os.path.join(work, f"loop_{n}")), n, episodes)
+            row["loop"] = _whole_loop(
+                _copy(stream_dir, os.path.join(work, f"loop_{n}")), n, episodes, lag_per_robot * n
+            )
         out[n] = row
         if on_row is not None:
             on_row(dict(out))

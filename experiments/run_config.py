@@ -118,6 +118,10 @@ class TrainConfig:
     # papers), resolved here so that config.json records the number; None: unpaced.
     updates_per_robot_s: float | None | str = "method"
     lockstep: bool = True  # the actor also waits for the learner's paced updates (load-independent results)
+    # Pipelined lockstep (stream.learner_loop.StreamConfig.lockstep_lag): episodes start with the
+    # learner's version of all committed robot time but the last this many episodes', so actor and
+    # learner overlap; 0: the actor waits for every update (the setting of every result so far).
+    lockstep_lag: int = 0
     eval_trials: int = 20
     # Simulated robots the actor runs side by side (stream.actor_loop.ActorConfig.num_robots):
     # robot minutes are summed over them, and the learner's pace counts them all.
@@ -177,6 +181,8 @@ class TrainConfig:
             raise ValueError(f"task {self.task!r} is not implemented in simulation; implemented: {sorted(envs.TASKS)}")
         if self.robot_minutes < 0:
             raise ValueError(f"robot_minutes must be >= 0, got {self.robot_minutes}")
+        if self.lockstep_lag < 0 or (self.lockstep_lag and not self.lockstep):
+            raise ValueError(f"--lockstep_lag={self.lockstep_lag}: must be >= 0 and needs --lockstep")
         if self.executed_steps is not None and self.executed_steps > get_preset(self.preset).horizon:
             raise ValueError(
                 f"executed_steps={self.executed_steps} exceeds the {self.preset} preset's chunk of "

@@ -49,6 +49,13 @@ _LOCKSTEP = flags.DEFINE_bool(
     D.lockstep,
     "The actor waits at each episode start for the learner's paced updates (results independent of machine load).",
 )
+_LAG = flags.DEFINE_integer(
+    "lockstep_lag",
+    D.lockstep_lag,
+    "Pipelined lockstep: episodes start with the learner's version of all committed robot time but the last "
+    "this many episodes' (actor and learner overlap; outcomes still independent of machine speed). 0: none.",
+    lower_bound=0,
+)
 _ROBOTS = flags.DEFINE_integer(
     "num_robots",
     D.num_robots,
@@ -150,6 +157,7 @@ def main(argv):
         warmup_steps=_WARMUP.value,
         updates_per_robot_s="method" if _PACE.value is None else (_PACE.value or None),
         lockstep=_LOCKSTEP.value,
+        lockstep_lag=_LAG.value,
         eval_trials=_TRIALS.value,
         num_robots=_ROBOTS.value,
         num_actors=_ACTORS.value,

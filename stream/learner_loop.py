@@ -8,6 +8,7 @@ checkpoint, and continues; nothing committed is lost.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import os
@@ -51,6 +52,7 @@ __all__ = [
     "BatchSource",
     "run_learner",
     "paced_updates",
+    "lagged_need",
     "robot_steps_of",
     "LockstepGate",
 ]
@@ -82,6 +84,13 @@ class StreamConfig:
     # every update the committed robot time allows. Robot time and updates then advance in
     # lockstep, and a run's outcome does not depend on how fast or loaded the machine is.
     lockstep: bool = False
+    # Pipelined lockstep: with L > 0, an episode that starts after n committed episodes acts with
+    # exactly the learner's version for the robot time of the first n - L of them, while the
+    # learner already makes the updates of the other L. Outcomes still depend only on the order of
+    # the episodes, not on machine speed, and the two roles overlap instead of taking turns (with
+    # many robots an episode ends about every decision, so at L = 0 the actor waits at nearly
+    # every one). The actor then swaps versions only at episode starts. One host (file transport).
+    lockstep_lag: int = 0
     # The first this many committed episodes (preloaded demonstrations) are not robot time.
     unpaced_episodes: int = 0
     # An offline stage (ConRFT's): this many CTA cycles on those preloaded episodes alone, with
@@ -101,6 +110,8 @@ class StreamConfig:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         if self.lockstep and self.updates_per_robot_s is None:
             raise ValueError("lockstep pacing needs updates_per_robot_s")
+        if self.lockstep_lag < 0 or (self.lockstep_lag and not self.lockstep):
+            raise ValueError(f"lockstep_lag must be >= 0 and needs lockstep, got {self.lockstep_lag}")
         if self.offline_cycles < 0 or (self.offline_cycles and not self.unpaced_episodes):
             raise ValueError(
                 f"offline_cycles must be >= 0 and needs preloaded episodes (unpaced_episodes > 0), "
@@ -132,6 +143,14 @@ def paced_updates(sc: StreamConfig, robot_steps: float) -> int:
     return math.ceil(sc.updates_per_robot_s * robot_steps / sc.control_hz - 1e-9)
 
 
+def lagged_need(sc: StreamConfig, robot_steps: list[float]) -> int:
+    """The update step whose version an episode starting now acts with, under lockstep pacing,
+    given the robot steps of every committed episode in commit order: the offline stage plus the
+    paced updates of all of them, or with ``lockstep_lag`` = L of all but the last L."""
+    kept = robot_steps[: max(len(robot_steps) - sc.lockstep_lag, 0)]
+    return sc.offline_cycles + paced_updates(sc, float(sum(kept)))
+
+
 class LockstepGate:
     """Actor side of lockstep pacing: ``wait()`` at an episode start returns once the active
     policy is the learner's version for all robot time committed so far. While the committed
@@ -150,22 +169,35 @@ class LockstepGate:
         self.run_dir, self.sc, self.subscriber, self.stop, self.log = run_dir, sc, subscriber, stop, log
         self.ready = ready or (lambda: os.path.exists(RunLayout(run_dir).learner_ready))
         self._log = ExperienceLog(run_dir)
-        self.robot_steps = 0.0
+        self.episode_steps: list[float] = []  # robot steps of each committed episode, in commit order
         self.transitions = self.corrections = 0  # committed, as the learner's buffers will hold them
+        if sc.lockstep_lag and not hasattr(subscriber.transport, "versions"):
+            raise ValueError(
+                f"lockstep_lag = {sc.lockstep_lag} needs the learner's versions by step (the file "
+                f"transport of one host); an actor on another host runs with lockstep_lag = 0"
+            )
+
+    @property
+    def robot_steps(self) -> float:
+        return float(sum(self.episode_steps))
 
     def wait(self) -> None:
         for i, ep in self._log.new_episodes():
-            self.robot_steps += robot_steps_of(i, ep, self.sc)
+            self.episode_steps.append(robot_steps_of(i, ep, self.sc))
             self.transitions += len(ep["ctx_id"])
             self.corrections += int(np.count_nonzero(ep["c"] > 0)) if "c" in ep else 0
-        need = paced_updates(self.sc, self.robot_steps)
+        need = lagged_need(self.sc, self.episode_steps)
         starts = learner_can_start(self.transitions, self.corrections, self.sc.batch)
         t0, said = time.perf_counter(), False
         while not self.stop.is_set():
             if self.ready():
-                active = self.subscriber.active()
-                if active is not None and active[0].step >= need + self.sc.offline_cycles:
-                    return
+                if self.sc.lockstep_lag:  # exactly that version, though the learner may be past it
+                    if self.subscriber.pin_step(need):
+                        return
+                else:
+                    active = self.subscriber.active()
+                    if active is not None and active[0].step >= need:
+                        return
             elif not starts:
                 return
             if not said and time.perf_counter() - t0 > 30.0:
@@ -362,15 +394,38 @@ def run_learner(
     source = BatchSource(sc, replay, store, codec, jnp.dtype(graphs.model.dtype), sharding=sharding)
 
     robot_steps = [0.0]  # control periods of committed experience
+    # Pipelined lockstep: the update step after each committed episode, where the learner publishes
+    # (and keeps) its version for actors that start an episode sc.lockstep_lag episodes later.
+    pins: collections.deque[int] = collections.deque()
+    # Under pipelined lockstep the learner reads episodes ahead of its updates; each waits here and
+    # joins the buffers once the updates of the episodes before it are made (at the step where an
+    # unlagged learner would have received it), so which data each update samples from does not
+    # depend on how far ahead the actor ran. Until the online updates begin, every episode joins.
+    held: collections.deque[tuple[int, dict]] = collections.deque()
+    online = [False]
 
     def ingest():
         n = 0
         for i, ep in log_r.new_episodes():
+            if sc.lockstep_lag:
+                held.append((offline + paced_updates(sc, robot_steps[0]), ep))
+            else:
+                replay.add(ep)
+                source.admit(ep)
+            robot_steps[0] += robot_steps_of(i, ep, sc)
+            if sc.lockstep_lag:
+                pins.append(offline + paced_updates(sc, robot_steps[0]))
+            n += 1
+        if not online[0]:
+            admit(None)
+        return n
+
+    def admit(step):
+        """Held episodes into the buffers: all (step None), or those due by update ``step``."""
+        while held and (step is None or held[0][0] <= step):
+            ep = held.popleft()[1]
             replay.add(ep)
             source.admit(ep)
-            robot_steps[0] += robot_steps_of(i, ep, sc)
-            n += 1
-        return n
 
     def paced(step):
         """True while the learner is ahead of the robot-time budget (then it waits for experience)."""
@@ -395,7 +450,9 @@ def run_learner(
             mgr.close()
             return {"cta_cycles": 0, "ready": False, "step": int(state.step)}
     learner = learner or make_learner(graphs, acob, reward=learned_reward(run_dir, sc))
-    publisher = PolicyPublisher(FileTransport(paths.policy), dtype=graphs.model.dtype)
+    # A lagged actor may still ask for the version of any of the last lockstep_lag + 1 episodes.
+    transport = FileTransport(paths.policy, keep=max(3, sc.lockstep_lag + 2))
+    publisher = PolicyPublisher(transport, dtype=graphs.model.dtype)
     publisher.publish(int(state.step), to_pure(state.lora), block=True)
     t_start = time.perf_counter()
 
@@ -434,6 +491,13 @@ def run_learner(
     # max_seconds bounds the timed cycles: warm-up and the first (compiling) cycle do not count.
     while not (stop.is_set() or (cycles > 0 and out_of_time())) and (max_cycles is None or cycles < max_cycles):
         step = int(state.step)
+        online[0] = True
+        admit(step)
+        while pins and pins[0] < step:
+            pins.popleft()
+        if pins and pins[0] == step and (publisher.last_published is None or publisher.last_published.step != step):
+            publisher.close()  # an episode boundary: the lagged actor asks for exactly this version
+            publisher.publish(step, to_pure(state.lora), block=True)
         if paced(step):
             if sc.lockstep:  # caught up: publish this version, which the waiting actor asks for
                 publisher.close()  # an asynchronous publication still in flight lands first
@@ -457,7 +521,7 @@ def run_learner(
         step += 1
         if on_metrics is not None:
             on_metrics(step, m)
-        if step % sc.n_pub == 0:
+        if step % sc.n_pub == 0 and not sc.lockstep_lag:  # lagged actors take boundary versions only
             publisher.publish(step, to_pure(state.lora))
         if step % sc.checkpoint_every == 0:
             mgr.save(step, args=ocp.args.StandardSave(state))

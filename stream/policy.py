@@ -254,6 +254,7 @@ class PolicySubscriber:
         self.transport, self._place, self._poll, self._log = transport, place, poll_s, log
         self._lock = threading.Lock()
         self._active = initial
+        self._follow = True  # swap to each newer publication (False once pin_step chose one)
         self.rejected: list[tuple[PolicyVersion, str]] = []  # skipped publications and why
         self._stop = threading.Event()
         self.swap_latency_s: list[float] = []
@@ -266,6 +267,8 @@ class PolicySubscriber:
             self._stop.wait(self._poll)
 
     def poll_once(self) -> bool:
+        if not self._follow:
+            return False
         version = self.transport.latest_version()
         current = None if self._active is None else self._active[0]
         if version is None or (current is not None and version <= current):
@@ -288,6 +291,37 @@ class PolicySubscriber:
         with self._lock:
             self._active = (version, params)
         self.swap_latency_s.append(time.perf_counter() - t0)
+        return True
+
+    def pin_step(self, step: int) -> bool:
+        """Makes the publication of update ``step`` (of the newest epoch that has one) the active
+        version and stops following newer ones; True once it is active. A learner resumed from a
+        checkpoint past ``step`` published it in an earlier epoch or not at all: then the newest
+        epoch's first version after it. False while neither is there (the learner is not yet at it).
+        Needs a transport that lists its versions (``FileTransport``)."""
+        self._follow = False
+        current = self.active()
+        if current is not None and current[0].step == step:
+            return True
+        present = sorted(self.transport.versions())
+        exact = [v for v in present if v.step == step]
+        newest = [v for v in present if present and v.epoch == present[-1].epoch]
+        later = [v for v in newest if v.step > step]
+        choice = exact[-1] if exact else (later[0] if later and newest[0].step > step else None)
+        if choice is None:
+            return False
+        try:
+            flat = self.transport.fetch(choice)
+            bad = nonfinite_leaves(flat)
+            if bad:
+                raise CorruptPolicy(f"non-finite parameters in {bad[:3]}")
+        except FileNotFoundError:  # pruned while we looked
+            return False
+        except CorruptPolicy as e:
+            raise CorruptPolicy(f"actor: the policy of update {step} ({choice}) cannot be used: {e}") from None
+        params = self._place(unflatten(flat))
+        with self._lock:
+            self._active = (choice, params)
         return True
 
     def active(self):

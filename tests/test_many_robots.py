@@ -127,3 +127,59 @@ def test_each_robot_gets_its_own_state_of_a_stateful_operator():
     assert other.operator.calls == [1] and first.operator.calls == [] and other.env is env
     plain = ActorEnv(env=env, obs_fn=len, operator=stateless, to_env=abs, to_model=abs)
     assert plain.for_robot() is plain
+
+
+def _lagged_run(run_dir, *, slow_learner: bool, slow_actor: bool):
+    """Three robots on the reach env under pipelined lockstep (lag 3); one role slowed down."""
+    import time
+
+    sc = StreamConfig(
+        batch=8, warmup_steps=2, n_pub=2, updates_per_robot_s=2.0, lockstep=True, lockstep_lag=3, poll_s=0.02
+    )
+    init_run(run_dir, preset="tiny", env_factory="reach", stream=sc, actor=ActorConfig(max_decisions=10))
+    stop, seen = threading.Event(), []
+
+    def on_metrics(step, m):
+        seen.append(step)
+        if slow_learner:
+            time.sleep(0.05)
+
+    th = threading.Thread(
+        target=lambda: learner_main(run_dir, stop=stop, log=lambda s: None, on_metrics=on_metrics), daemon=True
+    )
+    th.start()
+    try:
+        summaries = actor_main(
+            run_dir,
+            episodes=12,
+            num_robots=3,
+            log=lambda s: None,
+            wait_s=600,
+            on_episode=(lambda s: time.sleep(0.3)) if slow_actor else None,
+        )
+    finally:
+        stop.set()
+        th.join(600)
+    log = ExperienceLog(run_dir)
+    return sc, summaries, [log.read(i) for i in log.indices()]
+
+
+def test_pipelined_lockstep_acts_with_the_versions_commit_order_fixes_whichever_role_is_slower(tmp_path):
+    """StreamConfig.lockstep_lag: an episode starting after n committed episodes acts with the
+    learner's version of the first n - L; every decision's version is one of those, and the same
+    versions come out when the learner or the actor is the slow one."""
+    from stream.learner_loop import lagged_need
+
+    sc, s_a, eps_a = _lagged_run(str(tmp_path / "a"), slow_learner=True, slow_actor=False)
+    _, s_b, eps_b = _lagged_run(str(tmp_path / "b"), slow_learner=False, slow_actor=True)
+    assert len(eps_a) == len(eps_b) == 12
+    steps = [robot_steps_of(i, ep, sc) for i, ep in enumerate(eps_a)]
+    boundaries = {lagged_need(sc, steps[:k]) for k in range(len(steps) + 1)}
+    used = [int(v) for ep in eps_a for v in ep["policy_step"]]
+    assert set(used) <= boundaries and max(used) > 0  # the learner made updates, the actor used them
+    # The lag is in force: no decision ran a version for the robot time of the last 3 episodes.
+    assert max(used) <= lagged_need(sc, steps)
+    assert max(used) < paced_updates(sc, sum(steps))
+    for a, b in zip(eps_a, eps_b):
+        assert a["policy_step"].tolist() == b["policy_step"].tolist()
+        assert a["robot"].tolist() == b["robot"].tolist()

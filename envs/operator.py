@@ -144,6 +144,15 @@ class SimulatedOperator:
         self._intent = jax.jit(lambda st: intent(st, jax.random.key(0)))
         self._view = jax.jit(lambda st: env.operator_view(st.data, st.info))
         self._bases = jax.jit(lambda st: jnp.stack([env.base_frame(st.data, s)[1] for s in env.slots]))
+        # What each decision reads, as one program: one transfer of the State and one of the
+        # results per decision instead of three (a State on the host is about 150 KB).
+        self._perceive = jax.jit(
+            lambda st: (
+                env.operator_view(st.data, st.info),
+                jnp.stack([env.base_frame(st.data, s)[1] for s in env.slots]),
+                intent(st, jax.random.key(0)),
+            )
+        )
         self.reset()
 
     def spawn(self) -> SimulatedOperator:
@@ -326,10 +335,9 @@ class SimulatedOperator:
 
     def __call__(self, env_state, proposal_chunk, np_rng):
         proposal = np.asarray(proposal_chunk, dtype=np.float64)
-        view = jax.tree.map(np.asarray, self._view(env_state))
-        Rb = np.asarray(self._bases(env_state), dtype=np.float64)
+        view, Rb, intent = jax.device_get(self._perceive(env_state))
+        Rb, intent = np.asarray(Rb, dtype=np.float64), np.asarray(intent, dtype=np.float64)
         self.progress.append(float(view["progress"]))
-        intent = np.asarray(self._intent(env_state), dtype=np.float64)
         violates = self._violates(view, proposal, intent, Rb)
         self.last_takeover = None
         if not self.active:

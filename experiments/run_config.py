@@ -118,7 +118,7 @@ class TrainConfig:
     # papers), resolved here so that config.json records the number; None: unpaced.
     updates_per_robot_s: float | None | str = "method"
     lockstep: bool = True  # the actor also waits for the learner's paced updates (load-independent results)
-    # Pipelined lockstep (stream.learner_loop.StreamConfig.lockstep_lag): episodes start with the
+    # Pipelined lockstep (stream.learner_loop.StreamConfig.lockstep_lag): each episode start pins the
     # learner's version of all committed robot time but the last this many episodes', so actor and
     # learner overlap; 0: the actor waits for every update (the setting of every result so far).
     lockstep_lag: int = 0
@@ -183,6 +183,11 @@ class TrainConfig:
             raise ValueError(f"robot_minutes must be >= 0, got {self.robot_minutes}")
         if self.lockstep_lag < 0 or (self.lockstep_lag and not self.lockstep):
             raise ValueError(f"--lockstep_lag={self.lockstep_lag}: must be >= 0 and needs --lockstep")
+        if self.lockstep_lag and (self.updates_per_robot_s is None or self.num_actors > 1 or self.method == "hil_serl"):
+            raise ValueError(
+                f"--lockstep_lag={self.lockstep_lag}: needs paced updates, one actor on the learner's host "
+                f"(--num_actors=1) and a VLA learner (not --method=hil_serl)"
+            )
         if self.executed_steps is not None and self.executed_steps > get_preset(self.preset).horizon:
             raise ValueError(
                 f"executed_steps={self.executed_steps} exceeds the {self.preset} preset's chunk of "

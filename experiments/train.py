@@ -52,8 +52,8 @@ _LOCKSTEP = flags.DEFINE_bool(
 _LAG = flags.DEFINE_integer(
     "lockstep_lag",
     D.lockstep_lag,
-    "Pipelined lockstep: episodes start with the learner's version of all committed robot time but the last "
-    "this many episodes' (actor and learner overlap; outcomes still independent of machine speed). 0: none.",
+    "Pipelined lockstep: each episode start pins the learner's version of all committed robot time but the last "
+    "this many episodes' (actor and learner overlap; the versions used still independent of machine speed). 0: none.",
     lower_bound=0,
 )
 _ROBOTS = flags.DEFINE_integer(

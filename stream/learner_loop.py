@@ -84,12 +84,13 @@ class StreamConfig:
     # every update the committed robot time allows. Robot time and updates then advance in
     # lockstep, and a run's outcome does not depend on how fast or loaded the machine is.
     lockstep: bool = False
-    # Pipelined lockstep: with L > 0, an episode that starts after n committed episodes acts with
-    # exactly the learner's version for the robot time of the first n - L of them, while the
-    # learner already makes the updates of the other L. Outcomes still depend only on the order of
-    # the episodes, not on machine speed, and the two roles overlap instead of taking turns (with
-    # many robots an episode ends about every decision, so at L = 0 the actor waits at nearly
-    # every one). The actor then swaps versions only at episode starts. One host (file transport).
+    # Pipelined lockstep: with L > 0, at each episode start (any robot's) the actor pins exactly
+    # the learner's version for the robot time of all committed episodes but the last L, and every
+    # robot acts with it until the next episode start; the learner meanwhile makes the updates of
+    # the other L. The versions used depend only on the order of the episodes, not on machine
+    # speed, and the two roles overlap instead of taking turns (with many robots an episode ends
+    # about every wave of decisions, so at L = 0 the actor waits at nearly every one). One host
+    # (file transport); the learner keeps L + 2 versions on disk.
     lockstep_lag: int = 0
     # The first this many committed episodes (preloaded demonstrations) are not robot time.
     unpaced_episodes: int = 0
@@ -433,11 +434,15 @@ def run_learner(
             return False
         return step - offline >= paced_updates(sc, robot_steps[0])
 
-    ingest()
-    log(f"learner: rebuilt R ({replay.size} transitions, {replay.episodes} episodes) and C ({len(replay.corrections)})")
     mgr = _checkpointer(paths.checkpoints)
-    state = init_state()
     latest = mgr.latest_step()
+    # A learner resumed past its first online update admits, under pipelined lockstep, only the
+    # episodes due by its checkpoint; the rest join as its updates reach them.
+    online[0] = latest is not None and latest > offline
+    ingest()
+    admit(latest if online[0] else None)
+    log(f"learner: rebuilt R ({replay.size} transitions, {replay.episodes} episodes) and C ({len(replay.corrections)})")
+    state = init_state()
     if latest is not None:
         state = restore(mgr, latest, state, paths.checkpoints)
         log(f"learner: resumed from checkpoint at update {latest}")
@@ -476,6 +481,7 @@ def run_learner(
             said = now
         time.sleep(0.05)
         ingest()
+        admit(None)  # nothing to update from yet: every episode read joins
     if latest is None and not offline:  # the offline stage trained the critic already
         source.phase(need_current=acob.cql_alpha > 0)  # Cal-QL samples policy actions at z_t
         for w in range(sc.warmup_steps):

@@ -289,6 +289,8 @@ class PolicySubscriber:
             return False
         params = self._place(unflatten(flat))
         with self._lock:
+            if not self._follow:  # pin_step chose a version while this poll was fetching: keep it
+                return False
             self._active = (version, params)
         self.swap_latency_s.append(time.perf_counter() - t0)
         return True
@@ -299,8 +301,9 @@ class PolicySubscriber:
         checkpoint past ``step`` published it in an earlier epoch or not at all: then the newest
         epoch's first version after it. False while neither is there (the learner is not yet at it).
         Needs a transport that lists its versions (``FileTransport``)."""
-        self._follow = False
-        current = self.active()
+        with self._lock:
+            self._follow = False  # under the lock: a poll in flight cannot swap after this
+            current = self._active
         if current is not None and current[0].step == step:
             return True
         present = sorted(self.transport.versions())

@@ -164,13 +164,30 @@ def _lagged_run(run_dir, *, slow_learner: bool, slow_actor: bool):
     return sc, summaries, [log.read(i) for i in log.indices()]
 
 
-def test_pipelined_lockstep_acts_with_the_versions_commit_order_fixes_whichever_role_is_slower(tmp_path):
-    """StreamConfig.lockstep_lag: an episode starting after n committed episodes acts with the
-    learner's version of the first n - L; every decision's version is one of those, and the same
+def test_pipelined_lockstep_acts_with_the_versions_commit_order_fixes_whichever_role_is_slower(tmp_path, monkeypatch):
+    """StreamConfig.lockstep_lag: at an episode start after n committed episodes the actor pins
+    the learner's version of the first n - L; every decision's version is one of those, and the same
     versions come out when the learner or the actor is the slow one."""
+    from stream import learner_loop
     from stream.learner_loop import lagged_need
 
+    gates = []  # (robot steps of the committed episodes, the step then active) at every episode start
+    wait = learner_loop.LockstepGate.wait
+
+    def recording_wait(self):
+        wait(self)
+        active = self.subscriber.active()
+        gates.append((list(self.episode_steps), None if active is None else active[0].step))
+
+    monkeypatch.setattr(learner_loop.LockstepGate, "wait", recording_wait)
     sc, s_a, eps_a = _lagged_run(str(tmp_path / "a"), slow_learner=True, slow_actor=False)
+    # Once the learner runs, each start pinned exactly the version of all committed episodes but
+    # the last 3 (an off-by-one lag fails here); before, the Stage-I version (step 0) acts.
+    def expected(steps):  # written out here, not through lagged_need
+        return paced_updates(sc, sum(steps[: max(len(steps) - 3, 0)]))
+
+    pinned = [(steps, step) for steps, step in gates if step is not None and expected(steps) > 0]
+    assert len(pinned) >= 5 and all(step == expected(steps) for steps, step in pinned)
     _, s_b, eps_b = _lagged_run(str(tmp_path / "b"), slow_learner=False, slow_actor=True)
     assert len(eps_a) == len(eps_b) == 12
     steps = [robot_steps_of(i, ep, sc) for i, ep in enumerate(eps_a)]

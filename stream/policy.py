@@ -151,6 +151,9 @@ class FileTransport:
         tag = f"{version.epoch:06d}_{version.step:010d}_{os.getpid()}"
         with atomic_open(self.path(version), "wb", tmp_name=f".tmp_{tag}.npz") as f:
             np.savez(f, **flat, **{_CHECKSUM: checksum(flat)})
+        start = os.path.join(self.dir, f"START_{version.epoch:06d}")
+        if not os.path.exists(start):  # the step an epoch began at: pin_step tells a resume from a prune
+            atomic_write(start, str(version.step), tmp_name=f".START.{tag}")
         # The pointer last: LATEST only ever names a complete file.
         atomic_write(os.path.join(self.dir, "LATEST"), f"{version.epoch} {version.step}", tmp_name=f".LATEST.{tag}")
         for old in sorted(self.versions())[: -self.keep]:  # (epoch, step) order: the newest is always kept
@@ -162,6 +165,14 @@ class FileTransport:
     def versions(self) -> list[PolicyVersion]:
         """The versions whose files are present (pruning keeps the newest ``keep``)."""
         return [PolicyVersion(int(m.group(1)), int(m.group(2))) for f in os.listdir(self.dir) if (m := _VER.match(f))]
+
+    def epoch_start(self, epoch: int) -> int | None:
+        """The step of ``epoch``'s first publication (None if unknown)."""
+        try:
+            with open(os.path.join(self.dir, f"START_{int(epoch):06d}")) as f:
+                return int(f.read())
+        except (FileNotFoundError, ValueError):
+            return None
 
     def latest_version(self) -> PolicyVersion | None:
         try:
@@ -308,10 +319,19 @@ class PolicySubscriber:
             return True
         present = sorted(self.transport.versions())
         exact = [v for v in present if v.step == step]
-        newest = [v for v in present if present and v.epoch == present[-1].epoch]
+        newest = [v for v in present if v.epoch == present[-1].epoch] if present else []
         later = [v for v in newest if v.step > step]
-        choice = exact[-1] if exact else (later[0] if later and newest[0].step > step else None)
-        if choice is None:
+        if exact:
+            choice = exact[-1]
+        elif later:
+            began = self.transport.epoch_start(newest[0].epoch)
+            if began is None or began <= step:  # it was published in this epoch and is gone
+                raise RuntimeError(
+                    f"actor: the policy of update {step} was pruned from {getattr(self.transport, 'dir', '?')} "
+                    f"before this actor used it (the learner keeps too few versions for its lockstep_lag)"
+                )
+            choice = later[0]  # the learner resumed past it: the first version of its new epoch
+        else:
             return False
         try:
             flat = self.transport.fetch(choice)

@@ -181,6 +181,7 @@ def test_pipelined_lockstep_acts_with_the_versions_commit_order_fixes_whichever_
 
     monkeypatch.setattr(learner_loop.LockstepGate, "wait", recording_wait)
     sc, s_a, eps_a = _lagged_run(str(tmp_path / "a"), slow_learner=True, slow_actor=False)
+
     # Once the learner runs, each start pinned exactly the version of all committed episodes but
     # the last 3 (an off-by-one lag fails here); before, the Stage-I version (step 0) acts.
     def expected(steps):  # written out here, not through lagged_need

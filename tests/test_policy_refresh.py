@@ -44,3 +44,29 @@ def test_a_bf16_forward_computes_the_same_with_bf16_rounded_lora():
     np.testing.assert_array_equal(
         np.asarray(dense(p, "w", x, 0.5), np.float32), np.asarray(dense(rounded, "w", x, 0.5), np.float32)
     )
+
+
+def test_pin_step_takes_exactly_that_version_and_says_so_when_it_was_pruned(tmp_path):
+    """PolicySubscriber.pin_step (pipelined lockstep): the version of exactly that update, never a
+    newer one; not yet there -> False; pruned before use -> an error; a learner resumed past it in
+    a new epoch -> that epoch's first version."""
+    from stream.policy import PolicySubscriber, PolicyVersion
+
+    ft = FileTransport(str(tmp_path), keep=3)
+    for step in (0, 5, 9):
+        ft.publish(PolicyVersion(0, step), {"w": np.full(2, step, np.float32)})
+    sub = PolicySubscriber(ft, lambda tree: tree, poll_s=3600.0, log=lambda s: None)
+    try:
+        assert sub.pin_step(5) and sub.active()[0] == PolicyVersion(0, 5)
+        assert float(sub.active()[1]["w"][0]) == 5.0
+        assert not sub.pin_step(12)  # the learner is not there yet
+        assert sub.poll_once() is False and sub.active()[0].step == 5  # pinned: LATEST is not followed
+        for step in (12, 13):  # keep=3: 9, 12 and 13 stay; 0 and 5 are pruned
+            ft.publish(PolicyVersion(0, step), {"w": np.full(2, step, np.float32)})
+        assert sub.pin_step(12) and sub.active()[0].step == 12
+        with pytest.raises(RuntimeError, match="pruned"):
+            sub.pin_step(5)
+        ft.publish(PolicyVersion(1, 20), {"w": np.full(2, 20, np.float32)})  # resumed from a checkpoint at 20
+        assert sub.pin_step(15) and sub.active()[0] == PolicyVersion(1, 20)
+    finally:
+        sub.close()

@@ -141,18 +141,17 @@ class SimulatedOperator:
                 f"{[x.shape for x in self.limits]}"
             )
         intent = expert or scripted_expert(env.name, 0.0, env=env)
-        self._intent = jax.jit(lambda st: intent(st, jax.random.key(0)))
-        self._view = jax.jit(lambda st: env.operator_view(st.data, st.info))
-        self._bases = jax.jit(lambda st: jnp.stack([env.base_frame(st.data, s)[1] for s in env.slots]))
+
+        def view(st):
+            return env.operator_view(st.data, st.info)
+
+        def bases(st):
+            return jnp.stack([env.base_frame(st.data, s)[1] for s in env.slots])
+
+        self._bases = jax.jit(bases)
         # What each decision reads, as one program: one transfer of the State and one of the
         # results per decision instead of three (a State on the host is about 150 KB).
-        self._perceive = jax.jit(
-            lambda st: (
-                env.operator_view(st.data, st.info),
-                jnp.stack([env.base_frame(st.data, s)[1] for s in env.slots]),
-                intent(st, jax.random.key(0)),
-            )
-        )
+        self._perceive = jax.jit(lambda st: (view(st), bases(st), intent(st, jax.random.key(0))))
         self.reset()
 
     def spawn(self) -> SimulatedOperator:

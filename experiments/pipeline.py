@@ -291,7 +291,7 @@ def train(out: str, tc: TrainConfig = TrainConfig(), log=print, ray_address: str
                 updates_per_robot_s=tc.updates_per_robot_s,
                 seed=tc.seed,
                 lockstep=tc.lockstep and tc.updates_per_robot_s is not None,
-                lockstep_lag=tc.lockstep_lag if tc.lockstep and tc.updates_per_robot_s is not None else 0,
+                lockstep_lag=tc.lockstep_lag,  # TrainConfig refuses a lag without lockstep and pacing
                 unpaced_episodes=read_json(os.path.join(demos, "meta.json"))["episodes"],
                 offline_cycles=spec.offline_cycles,
                 reward=spec.reward,

@@ -45,14 +45,19 @@ def _copy(stream_dir: str, dst: str) -> str:
     return dst
 
 
-def _actor_alone(run_dir: str, n: int, episodes: int) -> dict:
-    # No learner here: lockstep off, or the actor would wait for a learner that never comes once
-    # the committed episodes could start one.
+def _set_stream(run_dir: str, **fields) -> None:
+    """Overrides StreamConfig fields in a bench copy's run file."""
     path = RunLayout(run_dir).run_json
     with open(path) as f:
         spec = json.load(f)
-    spec["stream"]["lockstep"] = False
+    spec["stream"].update(fields)
     atomic_write(path, json.dumps(spec, indent=1).encode())
+
+
+def _actor_alone(run_dir: str, n: int, episodes: int) -> dict:
+    # No learner here: lockstep off, or the actor would wait for a learner that never comes once
+    # the committed episodes could start one.
+    _set_stream(run_dir, lockstep=False)
     r = load_run(run_dir)
     pub = PolicyPublisher(FileTransport(RunLayout(run_dir).policy), dtype=r.graphs.model.dtype)
     pub.publish(0, to_pure(r.il.lora["expert"]), block=True)
@@ -78,11 +83,7 @@ def _timed(run_dir: str, n: int, episodes: int) -> tuple[float, float, dict]:
 
 def _whole_loop(run_dir: str, n: int, episodes: int, lag: int = 0, max_warmup_passes: int = 20) -> dict:
     if lag:  # pipelined lockstep (StreamConfig.lockstep_lag): the roles overlap, lag episodes apart
-        path = RunLayout(run_dir).run_json
-        with open(path) as f:
-            spec = json.load(f)
-        spec["stream"]["lockstep_lag"] = int(lag)
-        atomic_write(path, json.dumps(spec, indent=1).encode())
+        _set_stream(run_dir, lockstep_lag=int(lag))
     stop, box = threading.Event(), {"cycles": 0, "busy": 0.0}
 
     def on_metrics(step, m):  # per CTA cycle: the learner's time in it

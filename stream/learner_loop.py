@@ -408,14 +408,14 @@ def run_learner(
     def ingest():
         n = 0
         for i, ep in log_r.new_episodes():
+            due = offline + paced_updates(sc, robot_steps[0])  # the updates owed before this episode
+            robot_steps[0] += robot_steps_of(i, ep, sc)
             if sc.lockstep_lag:
-                held.append((offline + paced_updates(sc, robot_steps[0]), ep))
+                held.append((due, ep))
+                pins.append(offline + paced_updates(sc, robot_steps[0]))
             else:
                 replay.add(ep)
                 source.admit(ep)
-            robot_steps[0] += robot_steps_of(i, ep, sc)
-            if sc.lockstep_lag:
-                pins.append(offline + paced_updates(sc, robot_steps[0]))
             n += 1
         if not online[0]:
             admit(None)
@@ -461,6 +461,12 @@ def run_learner(
     publisher.publish(int(state.step), to_pure(state.lora), block=True)
     t_start = time.perf_counter()
 
+    def publish_now(step):
+        """This step's version, landed before the next update (a waiting actor asks for it)."""
+        publisher.close()  # an asynchronous publication still in flight lands first
+        if publisher.last_published is None or publisher.last_published.step != step:
+            publisher.publish(step, to_pure(state.lora), block=True)
+
     def out_of_time():
         return stop.is_set() or (max_seconds is not None and time.perf_counter() - t_start > max_seconds)
 
@@ -501,14 +507,11 @@ def run_learner(
         admit(step)
         while pins and pins[0] < step:
             pins.popleft()
-        if pins and pins[0] == step and (publisher.last_published is None or publisher.last_published.step != step):
-            publisher.close()  # an episode boundary: the lagged actor asks for exactly this version
-            publisher.publish(step, to_pure(state.lora), block=True)
+        if pins and pins[0] == step:  # an episode boundary: a lagged actor asks for exactly this version
+            publish_now(step)
         if paced(step):
             if sc.lockstep:  # caught up: publish this version, which the waiting actor asks for
-                publisher.close()  # an asynchronous publication still in flight lands first
-                if publisher.last_published is None or publisher.last_published.step != step:
-                    publisher.publish(step, to_pure(state.lora), block=True)
+                publish_now(step)
             time.sleep(0.05)
             ingest()
             continue

@@ -288,10 +288,7 @@ class PolicySubscriber:
             return False
         t0 = time.perf_counter()
         try:
-            flat = self.transport.fetch(version)
-            bad = nonfinite_leaves(flat)
-            if bad:
-                raise CorruptPolicy(f"non-finite parameters in {bad[:3]}")
+            flat = self._fetch(version)
         except FileNotFoundError:  # superseded while we looked; the next poll gets the newer one
             return False
         except CorruptPolicy as e:  # keep acting with the current version; a later one may be good
@@ -305,6 +302,14 @@ class PolicySubscriber:
             self._active = (version, params)
         self.swap_latency_s.append(time.perf_counter() - t0)
         return True
+
+    def _fetch(self, version: PolicyVersion) -> dict[str, np.ndarray]:
+        """The arrays of ``version``; CorruptPolicy if unreadable or non-finite."""
+        flat = self.transport.fetch(version)
+        bad = nonfinite_leaves(flat)
+        if bad:
+            raise CorruptPolicy(f"non-finite parameters in {bad[:3]}")
+        return flat
 
     def pin_step(self, step: int) -> bool:
         """Makes the publication of update ``step`` (of the newest epoch that has one) the active
@@ -334,10 +339,7 @@ class PolicySubscriber:
         else:
             return False
         try:
-            flat = self.transport.fetch(choice)
-            bad = nonfinite_leaves(flat)
-            if bad:
-                raise CorruptPolicy(f"non-finite parameters in {bad[:3]}")
+            flat = self._fetch(choice)
         except FileNotFoundError:  # pruned while we looked
             return False
         except CorruptPolicy as e:

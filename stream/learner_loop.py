@@ -408,12 +408,12 @@ def run_learner(
     def ingest():
         n = 0
         for i, ep in log_r.new_episodes():
-            due = offline + paced_updates(sc, robot_steps[0])  # the updates owed before this episode
-            robot_steps[0] += robot_steps_of(i, ep, sc)
-            if sc.lockstep_lag:
-                held.append((due, ep))
+            if sc.lockstep_lag:  # (a lag needs pacing: TrainConfig refuses one without it)
+                held.append((offline + paced_updates(sc, robot_steps[0]), ep))  # updates owed before it
+                robot_steps[0] += robot_steps_of(i, ep, sc)
                 pins.append(offline + paced_updates(sc, robot_steps[0]))
             else:
+                robot_steps[0] += robot_steps_of(i, ep, sc)
                 replay.add(ep)
                 source.admit(ep)
             n += 1

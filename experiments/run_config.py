@@ -23,6 +23,7 @@ from experiments.methods import method_spec
 from experiments.tasks import budget
 from stream.collect import record_demos
 from stream.hil_serl import run_hil_serl
+from stream.learner_loop import REWARDS
 from stream.task_io import (
     ACTION_FRAMES,
     CORRECTION_LABELS,
@@ -148,6 +149,9 @@ class TrainConfig:
     # gained 1 where "deviation" gained 2 and lost 1 (docs/results.md): not yet the default.
     operator_takeover: str = "deviation"
     offline_cycles: int | None = None  # conrft's offline stage (default: the method's, methods.MethodSpec)
+    # The TD target's reward (stream.learner_loop.REWARDS; default: the method's): the task's
+    # sparse reward, or robo_dopamine's dense progress reward, which acob can be given as well.
+    reward: str | None = None
     seed: int = 0
     # Another run directory whose Stage I (checkpoint, fit and evaluation) this run starts from
     # instead of training its own: arms of one comparison (acob and its stage1_only control)
@@ -211,6 +215,8 @@ class TrainConfig:
             raise ValueError(f"correction_label must be one of {CORRECTION_LABELS}, got {self.correction_label!r}")
         if self.operator_takeover not in TAKEOVER_RULES:
             raise ValueError(f"operator_takeover must be one of {TAKEOVER_RULES}, got {self.operator_takeover!r}")
+        if self.reward is not None and (self.reward not in REWARDS or self.method == "hil_serl"):
+            raise ValueError(f"--reward={self.reward!r}: must be one of {REWARDS}, for a VLA learner (not hil_serl)")
         if self.num_actors > 1 and self.method == "hil_serl":
             raise ValueError("num_actors > 1: hil_serl's SAC agent acts through one actor (stream.hil_serl)")
         if self.obs not in OBS_KINDS:
@@ -315,6 +321,8 @@ def run_spec(tc: TrainConfig):
         if spec.offline is None:
             raise ValueError(f"offline_cycles: method {tc.method!r} has no offline stage (conrft has)")
         spec = dataclasses.replace(spec, offline_cycles=int(tc.offline_cycles))
+    if tc.reward is not None:
+        spec = dataclasses.replace(spec, reward=tc.reward)
     return spec
 
 

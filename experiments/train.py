@@ -20,6 +20,7 @@ from experiments import cli
 from experiments.logs import quiet_library_logs
 from experiments.methods import ABLATIONS, METHODS
 from experiments.pipeline import OBS_KINDS, TrainConfig, train
+from stream.learner_loop import REWARDS
 from stream.task_io import ACTION_FRAMES, CORRECTION_LABELS
 
 D = TrainConfig()
@@ -128,6 +129,13 @@ _OFFLINE = flags.DEFINE_integer(
     "conrft: CTA cycles of its offline Cal-QL stage on the demonstrations (default: the method's).",
     lower_bound=0,
 )
+_REWARD = flags.DEFINE_enum(
+    "reward",
+    None,
+    list(REWARDS),
+    "The TD target's reward: 'env' (the task's sparse success) or 'progress' (robo_dopamine's "
+    "dense change in a progress model fitted on one demonstration; default: the method's).",
+)
 _SEED = flags.DEFINE_integer("seed", D.seed, "Random seed.")
 _STAGE1_FROM = flags.DEFINE_string(
     "stage1_from",
@@ -171,6 +179,7 @@ def main(argv):
         correction_label=_LABEL.value,
         operator_takeover=_TAKEOVER.value,
         offline_cycles=_OFFLINE.value,
+        reward=_REWARD.value,
         seed=_SEED.value,
         stage1_from=_STAGE1_FROM.value,
     )

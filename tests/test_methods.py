@@ -70,3 +70,17 @@ def test_each_method_runs_at_its_own_pace_unless_the_run_says_otherwise():
     assert TrainConfig(method="hil_serl", updates_per_robot_s=None).updates_per_robot_s is None  # unpaced
     with pytest.raises(ValueError, match="updates_per_robot_s"):
         TrainConfig(updates_per_robot_s="fast")
+
+
+def test_a_run_can_give_acob_the_progress_reward_and_nothing_else_changes():
+    """--reward replaces only the TD target's reward of the method's spec; a bad name or the SAC
+    agent (which has no progress model) is refused with the flag named."""
+    from experiments.pipeline import TrainConfig, run_spec
+
+    base, dense = run_spec(TrainConfig()), run_spec(TrainConfig(reward="progress"))
+    assert base.reward == "env" and dense.reward == "progress"
+    assert dataclasses.replace(dense, reward="env") == base
+    assert run_spec(TrainConfig(method="robo_dopamine", reward="env")) == run_spec(TrainConfig(method="conrft"))
+    for bad in (dict(reward="shaped"), dict(method="hil_serl", reward="progress")):
+        with pytest.raises(ValueError, match="--reward"):
+            TrainConfig(**bad)

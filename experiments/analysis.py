@@ -60,8 +60,17 @@ def load_runs(root: str) -> list[dict]:
 
 
 def label(run: dict) -> str:
+    """The run's method and ablation, and its TD reward where its config.json gave the method
+    another (``--reward``): acob with the progress reward is not the paper's method."""
+    from experiments.methods import method_spec
+
     r = run["results"]
-    return r["method"] if r.get("ablation", "none") == "none" else f"{r['method']}-{r['ablation']}"
+    name = r["method"] if r.get("ablation", "none") == "none" else f"{r['method']}-{r['ablation']}"
+    path = TrainLayout(run["dir"]).config
+    reward = _json(path).get("reward") if os.path.exists(path) else None
+    if reward is not None and reward != method_spec(r["method"]).reward:
+        name += f" ({reward} reward)"
+    return name
 
 
 def results_table(runs: list[dict]) -> list[dict]:

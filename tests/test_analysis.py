@@ -11,7 +11,7 @@ from acob.metrics import wilson_interval
 from experiments import analysis
 
 
-def _run(root, name, method, successes, stage1, rolling, minutes=45.0, preset="small", seed=0):
+def _run(root, name, method, successes, stage1, rolling, minutes=45.0, preset="small", seed=0, reward=None):
     d = os.path.join(root, name)
     os.makedirs(d)
     res = {
@@ -24,6 +24,8 @@ def _run(root, name, method, successes, stage1, rolling, minutes=45.0, preset="s
     }
     json.dump(res, open(os.path.join(d, "results.json"), "w"))
     cfg = {"task": res["task"], "method": method, "preset": preset, "robot_minutes": minutes, "seed": seed}
+    if reward is not None:
+        cfg["reward"] = reward
     json.dump(cfg, open(os.path.join(d, "config.json"), "w"))
     for fname, ok in (("eval.json", successes), ("eval_stage1.json", stage1)):
         json.dump(
@@ -148,3 +150,19 @@ def test_training_dynamics_draws_every_online_run_of_the_task_from_its_episodes(
     md, png, dyn = tmp_path / "r.md", tmp_path / "t.png", tmp_path / "figs" / "training_dynamics.png"
     analysis.write_report(str(runs), str(md), str(png), dynamics_png=str(dyn))
     assert dyn.exists() and dyn.stat().st_size > 1000
+
+
+def test_a_run_given_another_reward_than_its_methods_gets_its_own_labelled_row(tmp_path):
+    _run(tmp_path, "sparse", "acob", [1] * 10, [1] * 5 + [0] * 5, [])
+    _run(tmp_path, "sparse_said", "acob", [1] * 10, [1] * 5 + [0] * 5, [], seed=1, reward="env")
+    _run(tmp_path, "dense", "acob", [0] * 10, [1] * 5 + [0] * 5, [], reward="progress")
+    _run(tmp_path, "dopamine", "robo_dopamine", [1] * 10, [1] * 5 + [0] * 5, [], reward="progress")
+    runs = {os.path.basename(r["dir"]): analysis.label(r) for r in analysis.load_runs(str(tmp_path))}
+    assert runs == {
+        "sparse": "acob",
+        "sparse_said": "acob",
+        "dense": "acob (progress reward)",
+        "dopamine": "robo_dopamine",
+    }
+    rows = {r["method"]: r for r in analysis.table_one(analysis.load_runs(str(tmp_path)))}
+    assert rows["acob (progress reward)"]["successes"] == 0 and rows["acob"]["trials"] == 10

@@ -30,13 +30,19 @@ def markdown(table: dict) -> str:
     def fmt(v):
         return "-" if v is None else f"{v:.4f}"
 
-    rows = ["| variant | drift demo / online | arm demo / online | gripper demo / online |", "|---|---|---|---|"]
+    rows = [
+        "| variant | drift demo / online | arm demo / online | gripper demo / online "
+        "| arm step demo / online (Stage I's) |",
+        "|---|---|---|---|---|",
+    ]
     for name, r in table.items():
         if name == "setup":
             continue
         rows.append(
             f"| {name} | {fmt(r['drift_demo'])} / {fmt(r['drift_online'])} | {fmt(r['arm_demo'])} / "
-            f"{fmt(r['arm_online'])} | {fmt(r['gripper_demo'])} / {fmt(r['gripper_online'])} |"
+            f"{fmt(r['arm_online'])} | {fmt(r['gripper_demo'])} / {fmt(r['gripper_online'])} | "
+            f"{fmt(r.get('arm_step_demo'))} / {fmt(r.get('arm_step_online'))} "
+            f"({fmt(r.get('arm_step_ref_demo'))} / {fmt(r.get('arm_step_ref_online'))}) |"
         )
     return "\n".join(rows)
 

@@ -105,7 +105,8 @@ def _stage2_dir(run: str) -> str:
 def drift_table(
     run: str, *, cycles: int = 600, states: int = 256, variants: list[str] | None = None, seed: int = 0, log=print
 ) -> dict:
-    """{variant: {drift_demo, drift_online, gripper_demo, gripper_online, seconds}} plus
+    """{variant: {drift_demo, drift_online, arm_*, gripper_*, arm_step_* (mean |a| over the arm's
+    dims: the variant's, and arm_step_ref_* Stage I's with the same noise), seconds}} plus
     ``noise_floor`` (the same figures for two noise draws of Stage I) and ``setup``."""
     names = list(variants or VARIANTS)
     unknown = [n for n in names if n not in VARIANTS]
@@ -149,6 +150,10 @@ def drift_table(
             out[f"drift_{k}"] = float(d[..., active].mean())
             out[f"arm_{k}"] = float(d[..., arm].mean()) if arm.size else None
             out[f"gripper_{k}"] = float(d[..., grip].mean()) if grip.size else None
+            # The arm's step size, signless: Stage II was seen to shrink the executed steps
+            # (docs/results.md), which |a - a_ref| cannot tell from a change of direction.
+            out[f"arm_step_{k}"] = float(np.abs(a[..., arm]).mean()) if arm.size else None
+            out[f"arm_step_ref_{k}"] = float(np.abs(a_ref[..., arm]).mean()) if arm.size else None
         return out
 
     base = init_acob(r.graphs, r.il, r.acob, jax.random.key(r.spec["seed"] + 1))

@@ -485,6 +485,9 @@ def test_stage2_drift_replays_the_run_without_touching_it(run):
         row = table[name]
         assert all(np.isfinite(row[k]) and row[k] >= 0 for k in ("drift_demo", "drift_online", "gripper_demo"))
         assert row["drift_demo"] > 0  # three cycles moved theta off the reference
+        # same noise: the reference's step size is Stage I's, the same for every variant
+        assert row["arm_step_ref_demo"] == pytest.approx(table["bc_demos"]["arm_step_ref_demo"])
+        assert row["arm_step_demo"] != row["arm_step_ref_demo"]
     assert sorted(os.listdir(os.path.join(out, "stream", "episodes"))) == before
     with pytest.raises(ValueError, match="unknown drift variants"):
         drift_table(out, variants=["bogus"])
